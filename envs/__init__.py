@@ -1,0 +1,1 @@
+"""The driving world of sleepcruise: maps, traffic, ego dynamics, wrist model, gymnasium env."""

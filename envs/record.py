@@ -1,0 +1,168 @@
+"""Trip records: the single hand-off between simulation and analysis (DESIGN.md §2).
+
+A :class:`TripRecord` holds a per-section table (one row per driven section, with the paper's
+14-number state vector, the level, ETA, ATA, ε, reward and wake-up) and, when requested,
+per-tick arrays. ``meta`` holds the seed, setting, config and package versions.
+Records are saved as ``<stem>.sections.parquet`` + ``<stem>.ticks.npz`` + ``<stem>.meta.json``,
+each written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+#: The paper's state vector V_i (eq. state), in order, with SI units in the names.
+STATE_FIELDS = (
+    "m_max_mps2",  # M_max: max sensed wrist acceleration magnitude
+    "m_avg_mps2",  # M_avg: mean sensed wrist acceleration magnitude
+    "n_acc",  # N_acc: acceleration cycles (accelerate after braking)
+    "n_trn",  # N_trn: turn-signal activations (lane changes, junction turns)
+    "w_max_rad",  # W: max |steering-wheel angle|
+    "s_avg_mps",  # S_avg: mean speed
+    "s_lmt_mps",  # S_lmt: posted limit (length-weighted mean)
+    "n_lt",
+    "n_rt",
+    "n_st",
+    "s_lmt_next_mps",
+    "n_lt_next",
+    "n_rt_next",
+    "n_st_next",
+)
+
+#: Further per-section columns.
+SECTION_FIELDS = (
+    "section",
+    "level",
+    "level_requested",
+    "start_m",
+    "end_m",
+    "eta_s",
+    "ata_s",
+    "eps",
+    "reward",
+    "woke",
+    "wake_time_s",
+    "peak_wrist_true_mps2",
+    "peak_wrist_sensed_mps2",
+    "collisions",
+    "min_ttc_s",
+    "timeout",
+    "fallbacks",
+    "decision_time_s",
+    *STATE_FIELDS,
+)
+
+#: Per-tick arrays (all length n_ticks), when the config asks for them.
+TICK_FIELDS = (
+    "time_s",
+    "position_m",
+    "speed_mps",
+    "accel_long_mps2",  # car acceleration along the path
+    "accel_lat_mps2",  # v²κ + lane-change lateral acceleration
+    "accel_vert_mps2",  # sprung-mass vertical acceleration (gravity excluded)
+    "command_mps2",  # longitudinal command
+    "wrist_true_mps2",  # |α_wrist| true
+    "wrist_sensed_mps2",  # |α_wrist| Kalman estimate
+    "wrist_imu_mps2",  # |raw wrist IMU|
+    "lateral_offset_m",  # offset from the right lane's centre
+    "lane",
+    "lead_gap_m",
+    "steering_wheel_rad",
+    "level",
+    "section",
+)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write text so that readers see the old file or the whole new one, never a part."""
+    _atomic_write_bytes(Path(path), text.encode())
+
+
+def atomic_write_parquet(path: str | Path, df: pd.DataFrame) -> None:
+    import io
+
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False)
+    _atomic_write_bytes(Path(path), buf.getvalue())
+
+
+@dataclass
+class TripRecord:
+    """One finished (or ended) trip."""
+
+    sections: pd.DataFrame
+    ticks: dict[str, np.ndarray] | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    # --- trip-level facts used by the metrics ---------------------------------
+    @property
+    def woke(self) -> bool:
+        return bool(self.sections["woke"].any()) if len(self.sections) else False
+
+    @property
+    def final_eta_s(self) -> float:
+        return float(self.sections["eta_s"].iloc[-1])
+
+    @property
+    def final_ata_s(self) -> float:
+        return float(self.sections["ata_s"].iloc[-1])
+
+    def save(self, stem: str | Path) -> None:
+        stem = Path(stem)
+        atomic_write_parquet(stem.with_suffix(".sections.parquet"), self.sections)
+        if self.ticks is not None:
+            import io
+
+            buf = io.BytesIO()
+            np.savez_compressed(buf, **self.ticks)
+            _atomic_write_bytes(stem.with_suffix(".ticks.npz"), buf.getvalue())
+        # meta last: its presence marks a complete record
+        atomic_write_text(stem.with_suffix(".meta.json"), json.dumps(self.meta, indent=1,
+                                                                     default=_json_default))
+
+    @classmethod
+    def load(cls, stem: str | Path) -> TripRecord:
+        stem = Path(stem)
+        meta_path = stem.with_suffix(".meta.json")
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"no complete trip record at {stem} (missing {meta_path.name})")
+        sections = pd.read_parquet(stem.with_suffix(".sections.parquet"))
+        ticks_path = stem.with_suffix(".ticks.npz")
+        ticks = None
+        if ticks_path.is_file():
+            with np.load(ticks_path) as z:
+                ticks = {k: z[k] for k in z.files}
+        return cls(sections=sections, ticks=ticks, meta=json.loads(meta_path.read_text()))
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, tuple):
+        return list(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj)}")

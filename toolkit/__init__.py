@@ -1,0 +1,1 @@
+"""sleepcruise toolkit: configuration, controller registry, benchmark runner, command line."""
