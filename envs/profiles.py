@@ -83,9 +83,9 @@ class LinearProfile(BaseModel):
     decision_period_s: Pair = (1.0, 0.3)
     auto_lane_change_min_level: float = Field(2.0, ge=0.0, le=11.0)
     keep_right_prob: Pair = (1.0, 0.0)
-    max_accel_mps2: Pair = (0.6, 3.0)
-    comfort_decel_mps2: Pair = (1.0, 3.5)
-    curve_lat_accel_mps2: Pair = (1.0, 3.5)
+    max_accel_mps2: Pair = (0.5, 2.5)
+    comfort_decel_mps2: Pair = (0.6, 2.6)
+    curve_lat_accel_mps2: Pair = (1.0, 2.6)
     time_headway_s: Pair = (2.0, 0.8)
     overtake_threshold_mps2: Pair = (1.0, 0.05)
     politeness: Pair = (0.5, 0.0)
@@ -122,7 +122,7 @@ CARLA_LITERAL = LinearProfile(
 )
 INTENDED = LinearProfile(
     name="intended",
-    description="paper's mapping with the speed difference's sign as the text intends: faster with a",
+    description="paper's mapping, speed difference signed as the text intends: faster with a",
     speed_factor=(1.0, 1.15),
 )
 

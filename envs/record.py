@@ -56,6 +56,7 @@ SECTION_FIELDS = (
     "min_ttc_s",
     "timeout",
     "fallbacks",
+    "aeb_events",
     "decision_time_s",
     *STATE_FIELDS,
 )
@@ -140,8 +141,9 @@ class TripRecord:
             np.savez_compressed(buf, **self.ticks)
             _atomic_write_bytes(stem.with_suffix(".ticks.npz"), buf.getvalue())
         # meta last: its presence marks a complete record
-        atomic_write_text(stem.with_suffix(".meta.json"), json.dumps(self.meta, indent=1,
-                                                                     default=_json_default))
+        atomic_write_text(
+            stem.with_suffix(".meta.json"), json.dumps(self.meta, indent=1, default=_json_default)
+        )
 
     @classmethod
     def load(cls, stem: str | Path) -> TripRecord:

@@ -91,7 +91,9 @@ class Route:
             if seg.length_m <= 0:
                 raise ValueError(f"segment {i} length_m = {seg.length_m}: must be > 0")
             if seg.speed_limit_mps <= 0:
-                raise ValueError(f"segment {i} speed_limit_mps = {seg.speed_limit_mps}: must be > 0")
+                raise ValueError(
+                    f"segment {i} speed_limit_mps = {seg.speed_limit_mps}: must be > 0"
+                )
             if seg.lanes not in (1, 2):
                 raise ValueError(f"segment {i} lanes = {seg.lanes}: allowed 1 or 2")
             s = seg.s_end_m

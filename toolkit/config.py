@@ -239,9 +239,7 @@ def build_config(model: type[_Model], data: Any = None, root: str = "", **overri
     elif isinstance(data, dict):
         merged = json.loads(json.dumps(data, default=list))  # deep copy, tuples → lists
     else:
-        raise ConfigError(
-            f"config = {data!r}: expected a {model.__name__}, a dict or None"
-        )
+        raise ConfigError(f"config = {data!r}: expected a {model.__name__}, a dict or None")
     for key, value in overrides.items():
         node = merged
         parts = key.split("__")

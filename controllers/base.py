@@ -1,0 +1,34 @@
+"""The interface every controller implements.
+
+At each route checkpoint a controller receives the observation (the last K state vectors,
+paper eq. observation) and the env's ``info`` and returns an aggressiveness level in [0, 10].
+A controller may also take the autopilot's low-level longitudinal seat
+(:class:`envs.longitudinal.LongitudinalController`), as the MPCs do.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from envs.longitudinal import LongitudinalController
+
+
+class Controller(ABC):
+    """A high-level controller: observation → aggressiveness level."""
+
+    #: the spec string that builds it (set by the registry)
+    spec: str = ""
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start of a trip; seed any randomness from ``seed``."""
+
+    @abstractmethod
+    def act(self, observation: np.ndarray, info: dict[str, Any]) -> float:
+        """Level in [0, 10] for the next section."""
+
+    def low_level(self) -> LongitudinalController | None:
+        """A controller for the autopilot's longitudinal seat, or None for the autopilot's own."""
+        return None

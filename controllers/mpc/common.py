@@ -1,0 +1,162 @@
+"""What both MPCs share: options, the step problem, warm-start bookkeeping and fallbacks.
+
+A subclass implements :meth:`MpcBase._solve`, which returns a :class:`Plan` or ``None``.
+:meth:`MpcBase.command` never raises for an infeasible or failed solve: it first checks the
+hard constraints exactly (:func:`controllers.mpc.problem.hard_feasible`), and when the solve
+is infeasible or fails it shifts the last plan (if that plan still keeps the current stop
+bound from the current state) or else applies
+:func:`controllers.mpc.problem.safe_braking_command`. It counts ``fallbacks`` and records
+``solve_times_s`` (the solver call alone), ``command_times_s`` (all of ``command``),
+``iterations`` and ``statuses``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections import Counter
+from dataclasses import dataclass
+from time import perf_counter
+from typing import Any
+
+import numpy as np
+
+from controllers.mpc.model import LinearModel, S, WristParams, linear_model
+from controllers.mpc.options import MpcOptions
+from controllers.mpc.problem import StepProblem, build_step_problem, safe_braking_command
+from envs.longitudinal import LongitudinalContext
+
+
+@dataclass
+class Plan:
+    """A solved plan: commands u_0..u_{N−1} (m/s²), states x_0..x_N (relative s)."""
+
+    time_s: float
+    position_m: float
+    u_mps2: np.ndarray
+    x: np.ndarray
+    iterations: int
+    status: str
+
+
+class MpcBase(ABC):
+    """Shared machinery of :class:`OsqpMPC` and :class:`CasadiMPC` (see module docstring)."""
+
+    compiled = False
+    #: registry name
+    name: str = ""
+
+    def __init__(self, **options: Any) -> None:
+        self.options = MpcOptions.from_kwargs(**options)
+        self.period_s = self.options.period_s
+        self.horizon_steps = self.options.horizon_steps
+        self._model: LinearModel | None = None
+        self.reset()
+
+    # -- bookkeeping -------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None) -> None:
+        """Start of a trip: forget the plan and the counters (the solver stays built)."""
+        self._plan: Plan | None = None
+        self.fallbacks = 0
+        self.fallback_reasons: Counter[str] = Counter()
+        self.solve_times_s: list[float] = []
+        self.command_times_s: list[float] = []
+        self.iterations: list[int] = []
+        self.statuses: Counter[str] = Counter()
+        self.last_problem: StepProblem | None = None
+        self._reset_warm_start()
+
+    def _reset_warm_start(self) -> None:
+        """Forget solver warm-start data (subclasses)."""
+
+    def model_for(self, ctx: LongitudinalContext) -> LinearModel:
+        """The ZOH model at ``period_s`` for the context's lag and wrist (cached)."""
+        wrist = WristParams(ctx.wrist_mass_kg, ctx.wrist_stiffness_npm, ctx.wrist_damping_nspm)
+        m = self._model
+        key = (
+            self.period_s,
+            float(ctx.actuator_lag_s),
+            wrist.mass_kg,
+            wrist.stiffness_npm,
+            wrist.damping_nspm,
+            self.options.wrist_form,
+        )
+        if m is None or m.key != key:
+            m = linear_model(self.period_s, ctx.actuator_lag_s, wrist, self.options.wrist_form)
+            self._model = m
+        return m
+
+    def _steps_since_plan(self, time_s: float) -> int:
+        assert self._plan is not None
+        return int(round((time_s - self._plan.time_s) / self.period_s))
+
+    def shifted_plan_positions(self, time_s: float) -> np.ndarray | None:
+        """Absolute positions of the last plan at k = 1..N from now (extrapolated at its end).
+
+        Re-based on the last plan's own start, so they are relative motions of that plan.
+        """
+        if self._plan is None:
+            return None
+        i = self._steps_since_plan(time_s)
+        n = self.horizon_steps
+        if i < 0 or i > n:
+            return None
+        x = self._plan.x
+        s_plan = x[:, S]
+        k = np.arange(1, n + 1) + i
+        over = np.maximum(k - n, 0)
+        s_k = s_plan[np.minimum(k, n)] + x[n, 1] * over * self.period_s
+        return s_k - s_plan[i]
+
+    # -- the seat ----------------------------------------------------------------------------
+    def command(self, ctx: LongitudinalContext) -> float:
+        """Acceleration command (m/s²) for the next ``period_s``; never raises on a bad solve."""
+        t0 = perf_counter()
+        model = self.model_for(ctx)
+        rel = self.shifted_plan_positions(ctx.time_s)
+        s_lin = None if rel is None else rel + ctx.position_m
+        problem = build_step_problem(ctx, self.options, model, s_lin)
+        self.last_problem = problem
+        u: float | None = None
+        if not problem.feasible:
+            reason = "hard constraints infeasible"
+        else:
+            t_solve = perf_counter()
+            try:
+                plan = self._solve(problem)
+            except (RuntimeError, ValueError, ArithmeticError) as err:
+                plan = None
+                reason = f"solver error: {type(err).__name__}"
+            self.solve_times_s.append(perf_counter() - t_solve)
+            if plan is not None:
+                self.iterations.append(plan.iterations)
+                self.statuses[plan.status] += 1
+                if np.all(np.isfinite(plan.u_mps2)):
+                    self._plan = plan
+                    u = float(np.clip(plan.u_mps2[0], problem.u_lo, problem.u_hi))
+                else:
+                    reason = "non-finite plan"
+            else:
+                reason = getattr(self, "_last_failure", "solve failed")
+        if u is None:
+            u = self._fallback(problem, reason)
+        self.command_times_s.append(perf_counter() - t0)
+        return u
+
+    def _fallback(self, problem: StepProblem, reason: str) -> float:
+        """Shift the last plan if it still keeps the stop bound; else brake safely."""
+        self.fallbacks += 1
+        self.fallback_reasons[reason] += 1
+        self._reset_warm_start()
+        plan = self._plan
+        if plan is not None:
+            i = self._steps_since_plan(problem.time_s)
+            if 1 <= i < self.horizon_steps:
+                rest = plan.u_mps2[i:]
+                roll = problem.model.rollout(problem.x0, rest)
+                if np.all(roll[1:, S] <= problem.stop_rel + 1e-3):
+                    return float(np.clip(rest[0], problem.u_lo, problem.u_hi))
+        return safe_braking_command(problem, self.options.max_decel_mps2)
+
+    @abstractmethod
+    def _solve(self, problem: StepProblem) -> Plan | None:
+        """Solve one step; ``None`` (and ``self._last_failure``) when it fails."""

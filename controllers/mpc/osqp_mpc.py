@@ -1,0 +1,349 @@
+"""Linear MPC of the longitudinal axis as a sparse QP solved by OSQP (registry: ``mpc-osqp``).
+
+Decision variables (sparse, non-condensed), N = horizon_s / period_s::
+
+    x_0..x_N   states [s, v, a, x_w, ẋ_w] (s relative to the ego's position now)
+    u_0..u_{N−1}   acceleration commands (m/s²)
+    σ_v, σ_0, σ_g, σ_w (k = 1..N)   slacks of the speed bound, v ≥ 0, gap, wake bound
+    σ_e   ETA slack (m)
+
+Cost (½ zᵀPz + qᵀz), with τ the lag and C the wrist row of :mod:`controllers.mpc.model`::
+
+    Σ_k w_jerk · j_k² · τ(1 − e^{−2Δt/τ})/2     the jerk² integrated exactly over each period,
+                                                 j_k = (u_k − a_k)/τ (it decays as e^{−t/τ})
+  + Σ_k w_wrist · Δt · (C x_{k+1})²              predicted wrist acceleration²
+  + w_eta · σ_e²  +  w_term · (v_N − v_ref)²     schedule: ETA shortfall, terminal speed
+  + Σ_k l1 · σ + l2 · σ²                         exact (L1) penalties of the soft constraints
+
+Constraints::
+
+    x_0 = measured;  x_{k+1} = A_d x_k + B_d u_k                    (exact ZOH, hard)
+    u_lo ≤ u_k ≤ u_hi;  |u_k − a_k| ≤ j_max τ                       (accel and jerk, hard)
+    s_k ≤ stop bound                                                 (stop lines, hard)
+    v_k − g_k s_k − σ_v ≤ v_env(ŝ_k) − g_k ŝ_k                       (speed envelope, soft)
+    v_k + σ_0 ≥ 0                                                    (soft)
+    s_k + T_h v_k − σ_g ≤ s_lead,k − g_0                             (gap to lead, soft)
+    |C x_k| ≤ wake threshold × margin + σ_w                          (soft)
+    s_N + σ_e ≥ s_req;  σ ≥ 0
+
+The speed envelope is linearised at the previous plan's shifted positions ŝ_k (tangent
+slope g_k ≤ 0), so the QP keeps the envelope to first order in the position error. The
+problem is set up once; each step updates q, l, u and the changed matrix values in place
+(``OSQP.update``: the envelope slopes every step, headway and level-dependent weights when the
+level changes) and warm-starts from the previous primal/dual solution shifted by one period.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from controllers.mpc.common import MpcBase, Plan
+from controllers.mpc.model import NX, XW, A, LinearModel, S, V
+from controllers.mpc.problem import BIG, StepProblem
+
+#: OSQP settings chosen by measurement (controllers/mpc/bench.py): tolerances well below what
+#: matters for a command (1e-3 m/s²), no polishing, a generous iteration cap.
+DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
+    "eps_abs": 1e-4,
+    "eps_rel": 1e-4,
+    "eps_prim_inf": 1e-5,
+    "eps_dual_inf": 1e-5,
+    "max_iter": 4000,
+    "polishing": False,
+    "warm_starting": True,
+    "check_termination": 10,
+    "adaptive_rho": True,
+    "verbose": False,
+    "scaling": 10,
+}
+OK_STATUSES = ("solved", "solved inaccurate")
+
+
+class _Pattern:
+    """Sparse matrix entries keyed by (row, col), accumulated, with positions in CSC data."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.shape = shape
+        self.entries: dict[tuple[int, int], float] = {}
+
+    def add(self, r: int, c: int, v: float) -> None:
+        self.entries[(r, c)] = self.entries.get((r, c), 0.0) + float(v)
+
+    def csc(self) -> tuple[sp.csc_matrix, dict[tuple[int, int], int]]:
+        keys = list(self.entries)
+        rows = np.array([k[0] for k in keys], dtype=np.int64)
+        cols = np.array([k[1] for k in keys], dtype=np.int64)
+        order = np.lexsort((rows, cols))
+        rows, cols = rows[order], cols[order]
+        vals = np.array([self.entries[keys[i]] for i in order])
+        indptr = np.zeros(self.shape[1] + 1, dtype=np.int64)
+        np.add.at(indptr, cols + 1, 1)
+        indptr = np.cumsum(indptr)
+        mat = sp.csc_matrix((vals, rows, indptr), shape=self.shape)
+        pos = {(int(r), int(c)): i for i, (r, c) in enumerate(zip(rows, cols, strict=True))}
+        return mat, pos
+
+
+class OsqpMPC(MpcBase):
+    """Linear MPC in OSQP (see module docstring). Options: :class:`MpcOptions`, plus
+    ``osqp_settings`` (a mapping merged over :data:`DEFAULT_OSQP_SETTINGS`)."""
+
+    name = "mpc-osqp"
+
+    def __init__(self, osqp_settings: dict[str, Any] | None = None, **options: Any) -> None:
+        self.osqp_settings = dict(DEFAULT_OSQP_SETTINGS)
+        if osqp_settings is not None:
+            if not isinstance(osqp_settings, dict):
+                raise ValueError(f"osqp_settings = {osqp_settings!r}: allowed a dict of settings")
+            self.osqp_settings.update(osqp_settings)
+        self._solver: osqp.OSQP | None = None
+        self._built_key: tuple | None = None
+        super().__init__(**options)
+
+    def _reset_warm_start(self) -> None:
+        self._last_z: np.ndarray | None = None
+        self._last_y: np.ndarray | None = None
+
+    # -- problem layout ----------------------------------------------------------------------
+    def _layout(self) -> None:
+        n = self.horizon_steps
+        self.ix = np.arange((n + 1) * NX).reshape(n + 1, NX)
+        o = (n + 1) * NX
+        self.iu = np.arange(o, o + n)
+        o += n
+        self.isv = np.arange(o, o + n)
+        o += n
+        self.is0 = np.arange(o, o + n)
+        o += n
+        self.isg = np.arange(o, o + n)
+        o += n
+        self.isw = np.arange(o, o + n)
+        o += n
+        self.ise = o
+        self.nz = o + 1
+        r = 0
+        self.r_init = np.arange(r, r + NX)
+        r += NX
+        self.r_dyn = np.arange(r, r + n * NX).reshape(n, NX)
+        r += n * NX
+        blocks = {}
+        for name in ("jerk", "ubox", "speed", "vmin", "gap", "stop", "wlo", "whi"):
+            blocks[name] = np.arange(r, r + n)
+            r += n
+        self.rb = blocks
+        self.r_slack = np.arange(r, r + 4 * n + 1)
+        r += 4 * n + 1
+        self.r_eta = r
+        self.m = r + 1
+
+    def _build(self, problem: StepProblem) -> None:
+        """Set the QP up once for this model (sparsity fixed; values updated per step)."""
+        self._layout()
+        n = self.horizon_steps
+        model = problem.model
+        a_mat = _Pattern((self.m, self.nz))
+        ix, iu = self.ix, self.iu
+        for j in range(NX):
+            a_mat.add(self.r_init[j], ix[0, j], 1.0)
+        for k in range(n):
+            for i in range(NX):
+                r = self.r_dyn[k, i]
+                a_mat.add(r, ix[k + 1, i], 1.0)
+                for j in range(NX):
+                    if model.a_d[i, j] != 0.0:
+                        a_mat.add(r, ix[k, j], -model.a_d[i, j])
+                a_mat.add(r, iu[k], -model.b_d[i])
+            rb = self.rb
+            a_mat.add(rb["jerk"][k], iu[k], 1.0)
+            a_mat.add(rb["jerk"][k], ix[k, A], -1.0)
+            a_mat.add(rb["ubox"][k], iu[k], 1.0)
+            kk = k + 1
+            a_mat.add(rb["speed"][k], ix[kk, V], 1.0)
+            a_mat.add(rb["speed"][k], ix[kk, S], 0.0)  # −g_k, set per step
+            a_mat.add(rb["speed"][k], self.isv[k], -1.0)
+            a_mat.add(rb["vmin"][k], ix[kk, V], 1.0)
+            a_mat.add(rb["vmin"][k], self.is0[k], 1.0)
+            a_mat.add(rb["gap"][k], ix[kk, S], 1.0)
+            a_mat.add(rb["gap"][k], ix[kk, V], problem.headway_s)
+            a_mat.add(rb["gap"][k], self.isg[k], -1.0)
+            a_mat.add(rb["stop"][k], ix[kk, S], 1.0)
+            for j in (A, XW, XW + 1):
+                a_mat.add(rb["wlo"][k], ix[kk, j], model.wrist_row[j])
+                a_mat.add(rb["whi"][k], ix[kk, j], model.wrist_row[j])
+            a_mat.add(rb["wlo"][k], self.isw[k], 1.0)
+            a_mat.add(rb["whi"][k], self.isw[k], -1.0)
+        slack_cols = np.concatenate([self.isv, self.is0, self.isg, self.isw, [self.ise]])
+        for r, c in zip(self.r_slack, slack_cols, strict=True):
+            a_mat.add(r, c, 1.0)
+        a_mat.add(self.r_eta, ix[n, S], 1.0)
+        a_mat.add(self.r_eta, self.ise, 1.0)
+        a_csc, a_pos = a_mat.csc()
+        self.a_idx_slope = np.array([a_pos[(self.rb["speed"][k], ix[k + 1, S])] for k in range(n)])
+        self.a_idx_headway = np.array([a_pos[(self.rb["gap"][k], ix[k + 1, V])] for k in range(n)])
+
+        p_csc, self.p_pos = self._p_pattern(problem).csc()
+        self.p_data = p_csc.data.copy()
+        self._weights_key = self._weights_tuple(problem)
+        self._headway = problem.headway_s
+
+        self.q = np.zeros(self.nz)
+        self._fill_q(problem)
+        self.l = np.full(self.m, -np.inf)
+        self.u = np.full(self.m, np.inf)
+        self.l[self.r_dyn.ravel()] = 0.0
+        self.u[self.r_dyn.ravel()] = 0.0
+        self.l[self.r_slack] = 0.0
+        self._fill_bounds(problem)
+        slope_vals = -problem.env_slope
+        a_csc.data[self.a_idx_slope] = slope_vals
+        self.a_data = a_csc.data.copy()
+        solver = osqp.OSQP()
+        solver.setup(p_csc, self.q, a_csc, self.l, self.u, **self.osqp_settings)
+        self._solver = solver
+        self._built_key = model.key
+        self._reset_warm_start()
+
+    def _jerk_factor(self, model: LinearModel) -> float:
+        """∫₀^Δt (j e^{−t/τ})² dt / j² = τ(1 − e^{−2Δt/τ})/2 (s), the exact integral."""
+        tau = model.actuator_lag_s
+        return tau * (1.0 - np.exp(-2.0 * self.period_s / tau)) / 2.0
+
+    def _p_pattern(self, problem: StepProblem) -> _Pattern:
+        n = self.horizon_steps
+        w = problem.weights
+        model = problem.model
+        tau = model.actuator_lag_s
+        p_mat = _Pattern((self.nz, self.nz))
+        cj = w["jerk"] * self._jerk_factor(model) / tau**2
+        cw = w["wrist"] * self.period_s
+        c = model.wrist_row
+        for k in range(n):
+            a_i, u_i = self.ix[k, A], self.iu[k]
+            p_mat.add(a_i, a_i, 2.0 * cj)
+            p_mat.add(u_i, u_i, 2.0 * cj)
+            p_mat.add(a_i, u_i, -2.0 * cj)
+            idx = (A, XW, XW + 1)
+            for ii, i in enumerate(idx):
+                for j in idx[ii:]:
+                    p_mat.add(self.ix[k + 1, i], self.ix[k + 1, j], 2.0 * cw * c[i] * c[j])
+        p_mat.add(self.ix[n, V], self.ix[n, V], 2.0 * w["terminal_speed"])
+        for cols, l2 in (
+            (self.isv, w["safety_l2"]),
+            (self.is0, w["safety_l2"]),
+            (self.isg, w["safety_l2"]),
+            (self.isw, w["wake_l2"]),
+        ):
+            for col in cols:
+                p_mat.add(col, col, 2.0 * l2)
+        p_mat.add(self.ise, self.ise, 2.0 * w["eta_slack"])
+        return p_mat
+
+    @staticmethod
+    def _weights_tuple(problem: StepProblem) -> tuple[float, ...]:
+        return tuple(sorted(problem.weights.items()))
+
+    def _fill_q(self, problem: StepProblem) -> None:
+        w = problem.weights
+        q = self.q
+        q[:] = 0.0
+        q[self.ix[-1, V]] = -2.0 * w["terminal_speed"] * problem.v_ref
+        q[self.isv] = w["safety_l1"]
+        q[self.is0] = w["safety_l1"]
+        q[self.isg] = w["safety_l1"]
+        q[self.isw] = w["wake_l1"]
+
+    def _fill_bounds(self, problem: StepProblem) -> None:
+        lo, up, rb = self.l, self.u, self.rb
+        lo[self.r_init] = problem.x0
+        up[self.r_init] = problem.x0
+        lo[rb["jerk"]] = -problem.du_max
+        up[rb["jerk"]] = problem.du_max
+        lo[rb["ubox"]] = problem.u_lo
+        up[rb["ubox"]] = problem.u_hi
+        rhs = problem.env_v - problem.env_slope * problem.s_lin
+        up[rb["speed"]] = np.where(problem.env_v >= BIG, np.inf, rhs)
+        lo[rb["vmin"]] = 0.0
+        up[rb["gap"]] = np.where(problem.gap_rhs >= BIG, np.inf, problem.gap_rhs)
+        up[rb["stop"]] = np.inf if problem.stop_rel >= BIG else problem.stop_rel
+        lo[rb["wlo"]] = -problem.wake_bound
+        up[rb["whi"]] = problem.wake_bound
+        lo[self.r_eta] = -np.inf if problem.s_req_rel <= -BIG else problem.s_req_rel
+
+    # -- one step ----------------------------------------------------------------------------
+    def _solve(self, problem: StepProblem) -> Plan | None:
+        if self._solver is None or self._built_key != problem.model.key:
+            self._build(problem)
+        else:
+            self._update(problem)
+        solver = self._solver
+        assert solver is not None
+        if self._last_z is not None:
+            z0, y0 = self._shifted_warm_start(problem)
+            solver.warm_start(x=z0, y=y0)
+        res = solver.solve(raise_error=False)
+        status = str(res.info.status)
+        if status not in OK_STATUSES:
+            self._last_failure = f"osqp: {status}"
+            self._reset_warm_start()
+            return None
+        z = np.array(res.x, copy=True)
+        self._last_z = z
+        self._last_y = np.array(res.y, copy=True)
+        return Plan(
+            time_s=problem.time_s,
+            position_m=problem.position_m,
+            u_mps2=z[self.iu].copy(),
+            x=z[self.ix].copy(),
+            iterations=int(res.info.iter),
+            status=status,
+        )
+
+    def _update(self, problem: StepProblem) -> None:
+        solver = self._solver
+        assert solver is not None
+        key = self._weights_tuple(problem)
+        if key != self._weights_key:
+            p_csc, _ = self._p_pattern(problem).csc()
+            self.p_data = p_csc.data.copy()
+            solver.update(Px=self.p_data)
+            self._weights_key = key
+        self._fill_q(problem)
+        self._fill_bounds(problem)
+        ax_vals = [-problem.env_slope]
+        ax_idx = [self.a_idx_slope]
+        if problem.headway_s != self._headway:
+            ax_vals.append(np.full(self.horizon_steps, problem.headway_s))
+            ax_idx.append(self.a_idx_headway)
+            self._headway = problem.headway_s
+        vals = np.concatenate(ax_vals)
+        idx = np.concatenate(ax_idx)
+        if np.any(self.a_data[idx] != vals):
+            self.a_data[idx] = vals
+            solver.update(q=self.q, l=self.l, u=self.u, Ax=vals, Ax_idx=idx)
+        else:
+            solver.update(q=self.q, l=self.l, u=self.u)
+
+    def _shifted_warm_start(self, problem: StepProblem) -> tuple[np.ndarray, np.ndarray]:
+        """Previous primal/dual solution moved one period on (s re-based on the new origin)."""
+        z_old, y_old = self._last_z, self._last_y
+        assert z_old is not None and y_old is not None
+        z = z_old.copy()
+        x_old = z_old[self.ix]
+        x_new = np.empty_like(x_old)
+        x_new[:-1] = x_old[1:]
+        u_old = z_old[self.iu]
+        x_new[-1] = problem.model.a_d @ x_old[-1] + problem.model.b_d * u_old[-1]
+        x_new[:, S] -= x_old[1, S]
+        x_new[0] = problem.x0
+        z[self.ix] = x_new
+        for cols in (self.iu, self.isv, self.is0, self.isg, self.isw):
+            z[cols[:-1]] = z_old[cols[1:]]
+        y = y_old.copy()
+        y[self.r_dyn[:-1]] = y_old[self.r_dyn[1:]]
+        for rows in self.rb.values():
+            y[rows[:-1]] = y_old[rows[1:]]
+        return z, y

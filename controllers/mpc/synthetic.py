@@ -1,0 +1,325 @@
+"""A synthetic but realistic closed loop for the MPCs, until the simulation takes their seat.
+
+The plant has the same physics the prediction model assumes (DESIGN.md §3): first-order
+actuator lag τ from command to acceleration, the infant-wrist mass–spring–damper on the
+longitudinal axis (driven by the car's acceleration) and on the lateral axis (driven by
+v²κ along the path), both stepped exactly (ZOH) at the physics tick, 100 Hz; the speed is
+clamped at standstill (brakes hold, they do not reverse the car). The controller is called
+every ``period_s`` with a :class:`envs.longitudinal.LongitudinalContext` built the way the
+env will build it, and its command is held in between.
+
+:func:`urban_scenario`: a Town07-like stretch — a 40 mph straight, a 35 mph curve of 60 m
+radius, a signal that is red until ``red_until_s`` (its stop line in the 35 mph zone), a
+25 mph section, and a slower lead vehicle (constant speed) that the ego catches after the
+signal; three checkpoints with ETAs planned at the posted limits. :func:`straight_scenario`:
+one straight road at one limit (the linear model is exact there).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers.mpc.model import NX, A, S, V, WristParams, linear_model
+from envs.longitudinal import LongitudinalContext, LongitudinalController
+from envs.profiles import get_profile
+
+MPH = 0.44704  # m/s per mile per hour
+PHYSICS_TICK_S = 0.01
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A stretch of road with one posted limit and one curvature."""
+
+    start_m: float
+    end_m: float
+    limit_mps: float
+    curvature_1pm: float = 0.0
+
+
+@dataclass(frozen=True)
+class Signal:
+    """A traffic signal whose stop line requires a stop for red_from_s ≤ t < red_until_s."""
+
+    stop_s_m: float
+    red_from_s: float
+    red_until_s: float
+
+
+@dataclass(frozen=True)
+class Lead:
+    """A lead vehicle at constant speed; its rear is at rear0_m + speed_mps · t."""
+
+    rear0_m: float
+    speed_mps: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a synthetic trip needs (SI units)."""
+
+    segments: tuple[Segment, ...]
+    signals: tuple[Signal, ...] = ()
+    lead: Lead | None = None
+    checkpoints_m: tuple[float, ...] = ()
+    eta_s: tuple[float, ...] = ()
+    start_speed_mps: float = 0.0
+    start_position_m: float = 0.0
+    preview_m: float = 250.0
+    actuator_lag_s: float = 0.3
+    wrist: WristParams = field(default_factory=WristParams)
+    wake_threshold_mps2: float = 2.0
+    profile: str = "intended"
+    max_time_s: float = 200.0
+
+    @property
+    def route_length_m(self) -> float:
+        return max(seg.end_m for seg in self.segments)
+
+    def limit_at(self, s_m: np.ndarray, speed_factor: float, curve_lat_mps2: float) -> np.ndarray:
+        """The limit profile the ego must keep (m/s): limit × factor and the curve speed."""
+        s = np.atleast_1d(np.asarray(s_m, dtype=np.float64))
+        out = np.full(s.shape, np.inf)
+        for seg in self.segments:
+            bound = seg.limit_mps * speed_factor
+            if abs(seg.curvature_1pm) > 1e-9:
+                bound = min(bound, float(np.sqrt(curve_lat_mps2 / abs(seg.curvature_1pm))))
+            inside = (s >= seg.start_m) & (s < seg.end_m)
+            out = np.where(inside, np.minimum(out, bound), out)
+        return out
+
+    def curvature_at(self, s_m: float) -> float:
+        for seg in self.segments:
+            if seg.start_m <= s_m < seg.end_m:
+                return seg.curvature_1pm
+        return 0.0
+
+
+def eta_at_limits_s(segments: tuple[Segment, ...], positions_m: tuple[float, ...]) -> tuple:
+    """Times (s) to reach ``positions_m`` driving every segment at its posted limit."""
+    out = []
+    for p in positions_m:
+        t = 0.0
+        for seg in segments:
+            length = max(0.0, min(seg.end_m, p) - seg.start_m)
+            t += length / seg.limit_mps
+        out.append(t)
+    return tuple(out)
+
+
+def urban_scenario(*, red_until_s: float = 40.0, with_lead: bool = True) -> Scenario:
+    """The closed-loop test scenario of the module docstring (about 1.3 km, 100–130 s)."""
+    segments = (
+        Segment(0.0, 300.0, 40 * MPH),
+        Segment(300.0, 420.0, 35 * MPH, 1.0 / 60.0),
+        Segment(420.0, 700.0, 35 * MPH),
+        Segment(700.0, 1300.0, 25 * MPH),
+    )
+    checkpoints = (420.0, 700.0, 1300.0)
+    return Scenario(
+        segments=segments,
+        signals=(Signal(stop_s_m=640.0, red_from_s=0.0, red_until_s=red_until_s),),
+        lead=Lead(rear0_m=820.0, speed_mps=7.0) if with_lead else None,
+        checkpoints_m=checkpoints,
+        eta_s=eta_at_limits_s(segments, checkpoints),
+    )
+
+
+def straight_scenario(
+    *, length_m: float = 600.0, limit_mps: float = 15.0, start_speed_mps: float = 8.0
+) -> Scenario:
+    """A straight road at one limit, no signals and no lead."""
+    segments = (Segment(0.0, length_m, limit_mps),)
+    return Scenario(
+        segments=segments,
+        checkpoints_m=(length_m,),
+        eta_s=eta_at_limits_s(segments, (length_m,)),
+        start_speed_mps=start_speed_mps,
+    )
+
+
+@dataclass
+class PlantState:
+    """True state of the synthetic car: lon model states and the lateral wrist."""
+
+    time_s: float
+    x: np.ndarray  # [s, v, a, x_w, ẋ_w]
+    lat: np.ndarray  # [x_w, ẋ_w] lateral
+
+
+def make_context(scn: Scenario, st: PlantState, level: float) -> LongitudinalContext:
+    """The context the env would give the controller now."""
+    params = get_profile(scn.profile).params(level)
+    s = float(st.x[S])
+    t = st.time_s
+    ahead = [seg for seg in scn.segments if seg.end_m > s and seg.start_m < s + scn.preview_m]
+    stops = [
+        sig.stop_s_m
+        for sig in scn.signals
+        if sig.red_from_s <= t < sig.red_until_s and s < sig.stop_s_m <= s + scn.preview_m
+    ]
+    gap, v_l = np.inf, 0.0
+    if scn.lead is not None:
+        rear = scn.lead.rear0_m + scn.lead.speed_mps * t
+        if 0.0 < rear - s <= scn.preview_m:
+            gap, v_l = rear - s, scn.lead.speed_mps
+    cps = [(c, e) for c, e in zip(scn.checkpoints_m, scn.eta_s, strict=True) if c > s]
+    wrist_state = np.zeros((3, 2))
+    wrist_state[0] = st.x[3:]
+    wrist_state[1] = st.lat
+    return LongitudinalContext(
+        time_s=t,
+        position_m=s,
+        speed_mps=float(st.x[V]),
+        accel_mps2=float(st.x[A]),
+        lane=0,
+        level=float(level),
+        params=params,
+        lead_gap_m=float(gap),
+        lead_speed_mps=float(v_l),
+        lead_accel_mps2=0.0,
+        seg_start_m=np.array([seg.start_m for seg in ahead]),
+        seg_end_m=np.array([seg.end_m for seg in ahead]),
+        seg_limit_mps=np.array([seg.limit_mps for seg in ahead]),
+        seg_curvature_1pm=np.array([seg.curvature_1pm for seg in ahead]),
+        stop_s_m=np.array(stops, dtype=np.float64),
+        checkpoint_s_m=np.array([c for c, _ in cps], dtype=np.float64),
+        checkpoint_eta_s=np.array([e for _, e in cps], dtype=np.float64),
+        route_length_m=scn.route_length_m,
+        wrist_mass_kg=scn.wrist.mass_kg,
+        wrist_stiffness_npm=scn.wrist.stiffness_npm,
+        wrist_damping_nspm=scn.wrist.damping_nspm,
+        wrist_state=wrist_state,
+        actuator_lag_s=scn.actuator_lag_s,
+        wake_threshold_mps2=scn.wake_threshold_mps2,
+        standstill_gap_m=params.following_distance_m,
+    )
+
+
+@dataclass
+class TripLog:
+    """Per-physics-tick record of a synthetic trip (arrays of equal length)."""
+
+    time_s: np.ndarray
+    position_m: np.ndarray
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray
+    command_mps2: np.ndarray
+    wrist_lon_mps2: np.ndarray
+    wrist_lat_mps2: np.ndarray
+    gap_m: np.ndarray  # inf without a lead in preview
+    required_gap_m: np.ndarray  # standstill gap + time headway × speed
+    limit_mps: np.ndarray  # limit profile at the ego's position
+    stop_lines_passed_red: int  # times the ego crossed a stop line while it required a stop
+    arrival_s: float  # when the ego passed the route end (inf if it did not)
+    checkpoint_arrival_s: tuple[float, ...]
+
+    @property
+    def wrist_mps2(self) -> np.ndarray:
+        """Combined horizontal wrist acceleration magnitude (m/s²)."""
+        return np.hypot(self.wrist_lon_mps2, self.wrist_lat_mps2)
+
+    @property
+    def jerk_mps3(self) -> np.ndarray:
+        return np.gradient(self.accel_mps2, self.time_s)
+
+    def rms_wrist_mps2(self) -> float:
+        return float(np.sqrt(np.mean(self.wrist_mps2**2)))
+
+
+def run_trip(
+    controller: LongitudinalController,
+    scn: Scenario,
+    level: float,
+    *,
+    start_state: np.ndarray | None = None,
+    max_time_s: float | None = None,
+    seed: int = 0,
+) -> TripLog:
+    """Drive ``scn`` in closed loop with ``controller`` at ``level``; record every tick."""
+    params = get_profile(scn.profile).params(level)
+    tick = PHYSICS_TICK_S
+    ticks_per_cmd = int(round(controller.period_s / tick))
+    if abs(ticks_per_cmd * tick - controller.period_s) > 1e-9 or ticks_per_cmd < 1:
+        raise ValueError(
+            f"period_s = {controller.period_s!r}: allowed a whole number of {tick} s ticks"
+        )
+    plant = linear_model(tick, scn.actuator_lag_s, scn.wrist)
+    x = np.zeros(NX)
+    x[S] = scn.start_position_m
+    x[V] = scn.start_speed_mps
+    if start_state is not None:
+        x[: len(start_state)] = start_state
+    st = PlantState(time_s=0.0, x=x, lat=np.zeros(2))
+    controller.reset(seed=seed)
+    t_end = scn.max_time_s if max_time_s is None else max_time_s
+    n_max = int(round(t_end / tick))
+    rec = np.full((n_max, 10), np.nan)
+    red_crossings = 0
+    arrival = np.inf
+    cp_arrival = [np.inf] * len(scn.checkpoints_m)
+    u = 0.0
+    n_done = 0
+    for i in range(n_max):
+        if i % ticks_per_cmd == 0:
+            ctx = make_context(scn, st, level)
+            u = float(controller.command(ctx))
+        s_before = st.x[S]
+        kappa = scn.curvature_at(s_before)
+        a_lat = st.x[V] ** 2 * kappa
+        st.x = plant.a_d @ st.x + plant.b_d * u
+        st.lat = plant.lat_a_d @ st.lat + plant.lat_b_d * a_lat
+        if st.x[V] < 0.0:
+            st.x[V] = 0.0
+            st.x[A] = max(st.x[A], 0.0)
+        st.time_s = (i + 1) * tick
+        s_now = st.x[S]
+        for sig in scn.signals:
+            red = sig.red_from_s <= st.time_s < sig.red_until_s
+            if red and s_before <= sig.stop_s_m < s_now:
+                red_crossings += 1
+        for j, c in enumerate(scn.checkpoints_m):
+            if cp_arrival[j] == np.inf and s_now >= c:
+                cp_arrival[j] = st.time_s
+        gap = np.inf
+        if scn.lead is not None:
+            rear = scn.lead.rear0_m + scn.lead.speed_mps * st.time_s
+            if 0.0 < rear - s_now <= scn.preview_m:
+                gap = rear - s_now
+        wrist_lon = float(plant.wrist_row @ st.x)
+        wrist_lat = float(plant.lat_row @ st.lat)
+        limit = scn.limit_at(np.array([s_now]), params.speed_factor, params.curve_lat_accel_mps2)
+        rec[i] = (
+            st.time_s,
+            s_now,
+            st.x[V],
+            st.x[A],
+            u,
+            wrist_lon,
+            wrist_lat,
+            gap,
+            params.following_distance_m + params.time_headway_s * st.x[V],
+            limit[0],
+        )
+        n_done = i + 1
+        if s_now >= scn.route_length_m:
+            arrival = st.time_s
+            break
+    r = rec[:n_done]
+    return TripLog(
+        time_s=r[:, 0],
+        position_m=r[:, 1],
+        speed_mps=r[:, 2],
+        accel_mps2=r[:, 3],
+        command_mps2=r[:, 4],
+        wrist_lon_mps2=r[:, 5],
+        wrist_lat_mps2=r[:, 6],
+        gap_m=r[:, 7],
+        required_gap_m=r[:, 8],
+        limit_mps=r[:, 9],
+        stop_lines_passed_red=red_crossings,
+        arrival_s=float(arrival),
+        checkpoint_arrival_s=tuple(float(c) for c in cp_arrival),
+    )

@@ -1,0 +1,164 @@
+"""Training-speed benchmark of the PPO agents (DESIGN.md §6: performance claims live in a
+benchmark with recorded figures).
+
+:func:`bench_train` trains each policy for a few iterations on the default env (6 km route,
+300 m sections) and extrapolates the paper's schedule (§V-A: 2000 iterations × 20 steps). It
+splits each iteration into rollout time (env steps + policy forward passes) and update time
+(PPO epochs), and times the env alone at a fixed level, so that a miss of the target (≤ 3 min
+per model) can be attributed. Wall times depend on the machine's load; the result records the
+load average and the CPU count next to the figures.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from controllers.ppo.train import POLICIES, _TrainingLog, make_model, make_vec_env
+from controllers.ppo.train import resolve_env_config as _resolve
+from envs.env import SleepCruiseEnv
+from toolkit.config import EnvConfig
+
+PAPER_ITERATIONS = 2000
+PAPER_N_STEPS = 20
+TARGET_SECONDS = 180.0
+
+
+class _Timer(_TrainingLog):
+    """Records when each rollout starts and ends (wall clock)."""
+
+    def __init__(self, out_dir: Path) -> None:
+        super().__init__(out_dir, 0, 10**9, 10**9, 1, progress=False)
+        self.starts: list[float] = []
+        self.ends: list[float] = []
+
+    def _on_rollout_start(self) -> None:
+        self.starts.append(time.perf_counter())
+
+    def _on_rollout_end(self) -> None:
+        self.ends.append(time.perf_counter())
+        super()._on_rollout_end()
+
+
+def env_step_seconds(env_config: EnvConfig | dict | None = None, steps: int = 200,
+                     level: float = 3.0, seed: int = 0) -> float:
+    """Mean wall seconds per env step (one section) at a fixed level, resets included."""
+    env = SleepCruiseEnv(config=_resolve(env_config))
+    env.reset(options={"trip_seed": seed})
+    env.step(np.array([level], dtype=np.float32))  # compile / warm caches
+    n, trip = 0, seed
+    t0 = time.perf_counter()
+    done = True
+    while n < steps:
+        if done:
+            trip += 1
+            env.reset(options={"trip_seed": trip})
+        _, _, term, trunc, _ = env.step(np.array([level], dtype=np.float32))
+        done = term or trunc
+        n += 1
+    return (time.perf_counter() - t0) / n
+
+
+def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_steps: int = 20,
+                env_config: EnvConfig | dict | None = None, n_envs: int = 1,
+                vec_env: str = "dummy", seed: int = 0, num_threads: int = 1) -> dict[str, Any]:
+    """Measure PPO training speed per policy.
+
+    Args:
+        policies: which extractors to time.
+        iterations: iterations timed per policy (the first one, with its warm-up, excluded
+            from the rate when there are at least 3).
+        n_steps: env steps per env per iteration (paper: 20).
+        env_config: env config (default: the toolkit's defaults).
+        n_envs, vec_env: parallel envs ("dummy" or "subproc").
+        seed: training seed.
+        num_threads: torch threads.
+
+    Returns:
+        ``{policy: {"iterations_per_second", "seconds_for_paper_schedule",
+        "rollout_s_per_iteration", "update_s_per_iteration", "setup_s", "iterations",
+        "n_steps", "n_envs", "vec_env"}, ..., "_machine": {...}}``; the paper schedule is
+        2000 iterations × 20 steps, extrapolated from the measured seconds per env step
+        (rollout) and per update, so it stays right when ``n_steps`` differs from 20.
+    """
+    bad = [p for p in policies if p not in POLICIES]
+    if bad:
+        raise ValueError(f"policies {bad}: allowed {POLICIES}")
+    if iterations < 1 or n_steps < 1:
+        raise ValueError(f"iterations = {iterations}, n_steps = {n_steps}: must be >= 1")
+    torch.set_num_threads(num_threads)
+    cfg = _resolve(env_config)
+    result: dict[str, Any] = {}
+    for policy in policies:
+        with tempfile.TemporaryDirectory(prefix="sleepcruise-bench-") as tmp:
+            t_setup = time.perf_counter()
+            env = make_vec_env(cfg, n_envs, "fresh", None, seed, vec_env)  # type: ignore[arg-type]
+            try:
+                model = make_model(policy, env, seed=seed, n_steps=n_steps)
+                timer = _Timer(Path(tmp))
+                setup_s = time.perf_counter() - t_setup
+                t0 = time.perf_counter()
+                model.learn(total_timesteps=iterations * n_steps * n_envs, callback=timer,
+                            progress_bar=False)
+                t_end = time.perf_counter()
+            finally:
+                env.close()
+        starts, ends = np.array(timer.starts), np.array(timer.ends)
+        skip = 1 if iterations >= 3 else 0  # first rollout includes env reset and warm-up
+        rollout = float(np.mean(ends[skip:] - starts[skip:]))
+        nxt = np.append(starts[1:], t_end)
+        update = float(np.mean(nxt[skip:] - ends[skip:]))
+        per_iteration = rollout + update
+        per_step = rollout / (n_steps * n_envs)
+        paper_s = PAPER_ITERATIONS * (PAPER_N_STEPS * per_step + update)
+        result[policy] = {
+            "iterations_per_second": 1.0 / per_iteration,
+            "seconds_for_paper_schedule": paper_s,
+            "meets_target": paper_s <= TARGET_SECONDS,
+            "rollout_s_per_iteration": rollout,
+            "update_s_per_iteration": update,
+            "total_s": t_end - t0,
+            "setup_s": setup_s,
+            "iterations": iterations,
+            "n_steps": n_steps,
+            "n_envs": n_envs,
+            "vec_env": vec_env,
+        }
+    result["_machine"] = {
+        "cpu_count": os.cpu_count(),
+        "load_average": list(os.getloadavg()),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "env_step_s": env_step_seconds(cfg),
+        "target_s": TARGET_SECONDS,
+        "paper_schedule": f"{PAPER_ITERATIONS} iterations x {PAPER_N_STEPS} steps",
+    }
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m controllers.ppo.bench [--iterations N] [--policies lstm,mlp] [--n-envs N]``."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iterations", type=int, default=50)
+    ap.add_argument("--n-steps", type=int, default=20)
+    ap.add_argument("--policies", default=",".join(POLICIES))
+    ap.add_argument("--n-envs", type=int, default=1)
+    ap.add_argument("--vec-env", choices=("dummy", "subproc"), default="dummy")
+    args = ap.parse_args(argv)
+    res = bench_train(tuple(args.policies.split(",")), args.iterations, args.n_steps,
+                      n_envs=args.n_envs, vec_env=args.vec_env)
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

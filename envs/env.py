@@ -1,0 +1,313 @@
+"""The gymnasium env: one step = one route section driven at the chosen aggressiveness level.
+
+Paper §III: at checkpoint i the agent picks a level; the car drives section i; the env returns
+the last K state vectors (eq. observation), the reward R(ε_i) with ε_i = ETA_i/ATA_i
+(eq. rewards), terminates when the infant wakes and truncates at the route's end.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+from gymnasium import spaces
+
+from envs import kernel as K
+from envs.features import FeatureCarry, state_vector
+from envs.longitudinal import LongitudinalController
+from envs.profiles import LEVEL_MAX, LEVEL_MIN
+from envs.record import STATE_FIELDS, TICK_FIELDS, TripRecord
+from envs.reward import eps_ratio, reward
+from envs.sim import NumbaBackend, SimulationBackend
+from envs.sleep import make_sleep_model
+from toolkit.config import EnvConfig, make_env_config
+
+N_STATE = len(STATE_FIELDS)
+
+_TICK_ROWS = {
+    "time_s": K.O_T,
+    "position_m": K.O_S,
+    "speed_mps": K.O_V,
+    "accel_long_mps2": K.O_ALONG,
+    "accel_lat_mps2": K.O_ALAT,
+    "accel_vert_mps2": K.O_AVERT,
+    "command_mps2": K.O_U,
+    "wrist_true_mps2": K.O_WTRUE,
+    "wrist_sensed_mps2": K.O_WSENSED,
+    "wrist_imu_mps2": K.O_WIMU,
+    "lateral_offset_m": K.O_Y,
+    "lane": K.O_LANE,
+    "lead_gap_m": K.O_GAP,
+    "steering_wheel_rad": K.O_STEER,
+}
+
+
+class SleepCruiseEnv(gym.Env):
+    """Infant-sleep cruise control (gymnasium API; registered as ``SleepCruise-v0``).
+
+    Args:
+        config: an :class:`toolkit.config.EnvConfig`, a dict of its fields, or None.
+        **overrides: field overrides, nested with double underscores
+            (``traffic__density_veh_per_km=5``) or whole sections (``sleep={...}``).
+
+    Observation: ``(K, 14)`` float32, the last K state vectors V (oldest first, zero-padded).
+    Action: a level in [0, 10] (``Box(1,)``) or, with ``action_type="discrete"``,
+    ``Discrete(11)``. Out-of-range continuous actions are clipped (reported in ``info``);
+    NaN actions are refused.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        config: EnvConfig | dict | None = None,
+        backend: SimulationBackend | None = None,
+        **overrides: Any,
+    ) -> None:
+        super().__init__()
+        self.config: EnvConfig = make_env_config(config, **overrides)
+        self.backend = backend if backend is not None else NumbaBackend(self.config)
+        self.sim_config = self.backend.config if hasattr(self.backend, "config") else self.config
+        K_hist = self.config.history_length
+        self.observation_space = spaces.Box(0.0, np.inf, shape=(K_hist, N_STATE), dtype=np.float32)
+        if self.config.action_type == "discrete":
+            self.action_space: spaces.Space = spaces.Discrete(int(LEVEL_MAX) + 1)
+        else:
+            self.action_space = spaces.Box(LEVEL_MIN, LEVEL_MAX, shape=(1,), dtype=np.float32)
+        self.sleep_model = make_sleep_model(self.config.sleep)
+        self.low_level: LongitudinalController | None = None
+        self._ep: dict[str, Any] | None = None
+        self._scenario = None
+
+    # ------------------------------------------------------------------------------------
+    def set_low_level(self, controller: LongitudinalController | None) -> None:
+        """Seat a longitudinal controller (None: the built-in autopilot)."""
+        if controller is not None and not isinstance(controller, LongitudinalController):
+            raise TypeError(
+                f"low_level = {controller!r}: must implement envs.longitudinal."
+                "LongitudinalController (period_s, compiled, reset, command)"
+            )
+        self.low_level = controller
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"trip_seed", "low_level"}
+        if unknown:
+            raise ValueError(
+                f"reset options {sorted(unknown)}: unknown; allowed: "
+                "'trip_seed' (int >= 0), 'low_level' (LongitudinalController)"
+            )
+        if "low_level" in options:
+            self.set_low_level(options["low_level"])
+        trip_seed = options.get("trip_seed", seed)
+        if trip_seed is None:
+            trip_seed = int(self.np_random.integers(0, 2**31 - 1))
+        if not isinstance(trip_seed, (int, np.integer)) or trip_seed < 0:
+            raise ValueError(f"trip_seed = {trip_seed!r}: must be an int >= 0")
+        scenario = self.backend.reset(int(trip_seed))
+        self.sleep_model.reset()
+        if self.low_level is not None:
+            self.low_level.reset(seed=int(trip_seed))
+        self._ep = {
+            "trip_seed": int(trip_seed),
+            "history": np.zeros((self.config.history_length, N_STATE), dtype=np.float32),
+            "carry": FeatureCarry(),
+            "rows": [],
+            "ticks": [],
+            "woke": False,
+            "done": False,
+        }
+        self._scenario = scenario
+        return self._ep["history"].copy(), self._info_reset(scenario)
+
+    def _info_reset(self, sc) -> dict[str, Any]:
+        return {
+            "trip_seed": self._ep["trip_seed"],
+            "section": 0,
+            "n_sections": sc.route.n_sections,
+            "route_length_m": sc.route.length_m,
+            "eta_s": float(sc.eta_s[-1]),
+        }
+
+    def _level(self, action: Any) -> tuple[float, float, bool]:
+        """(level, requested level, clipped?) from an action; refuses NaN and junk."""
+        try:
+            arr = np.asarray(action, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"action = {action!r}: must be a number in [0, 10]") from None
+        if arr.size != 1:
+            raise ValueError(
+                f"action = {action!r}: must be one number (shape (1,)), got {arr.size} values"
+            )
+        req = float(arr[0])
+        if not np.isfinite(req):
+            raise ValueError(f"action = {req}: NaN/inf is not a level; allowed [0, 10]")
+        if self.config.action_type == "discrete":
+            if req != round(req) or not (LEVEL_MIN <= req <= LEVEL_MAX):
+                raise ValueError(f"action = {action!r}: allowed integers 0..10")
+            return req, req, False
+        lvl = float(np.clip(req, LEVEL_MIN, LEVEL_MAX))
+        return lvl, req, lvl != req
+
+    def step(self, action: Any):
+        ep = self._ep
+        if ep is None:
+            raise RuntimeError("call reset() before step()")
+        if ep["done"]:
+            raise RuntimeError("episode is over (terminated or truncated): call reset()")
+        level, requested, clipped = self._level(action)
+        sc = self._scenario
+        res = self.backend.drive_section(level, self.low_level)
+        i = res.index
+        T = res.ticks
+        cfg = self.config
+        sensed = T[K.O_WSENSED]
+        wake_signal = T[K.O_WTRUE] if cfg.sleep.signal == "true" else sensed
+        wake_idx = self.sleep_model.update(wake_signal, cfg.sim.dt_s)
+        woke = wake_idx >= 0
+        vec, ep["carry"] = state_vector(
+            sensed,
+            T[K.O_U],
+            T[K.O_TURNSIG],
+            T[K.O_STEER],
+            T[K.O_V],
+            sc.route.section_info(i),
+            sc.route.section_info(i + 1),
+            ep["carry"],
+        )
+        hist = ep["history"]
+        hist[:-1] = hist[1:]
+        hist[-1] = vec
+        eta = float(sc.eta_s[i + 1])
+        eps = eps_ratio(eta, res.ata_s)
+        r = float(reward(eps, cfg.reward.eps_threshold, cfg.reward.rise_rate))
+        timeout = res.reason == K.STOP_TIMEOUT
+        row = {
+            "section": i,
+            "level": level,
+            "level_requested": requested,
+            "start_m": float(sc.route.checkpoints_m[i]),
+            "end_m": float(sc.route.checkpoints_m[i + 1]),
+            "eta_s": eta,
+            "ata_s": res.ata_s,
+            "eps": eps,
+            "reward": r,
+            "woke": woke,
+            "wake_time_s": float(T[K.O_T, wake_idx]) if woke else np.nan,
+            "peak_wrist_true_mps2": float(T[K.O_WTRUE].max()) if T.shape[1] else 0.0,
+            "peak_wrist_sensed_mps2": float(sensed.max()) if T.shape[1] else 0.0,
+            "collisions": res.collisions,
+            "min_ttc_s": res.min_ttc_s,
+            "timeout": timeout,
+            "fallbacks": res.fallbacks,
+            "decision_time_s": float(np.mean(res.decision_times_s))
+            if res.decision_times_s
+            else np.nan,
+            "aeb_events": res.aeb_events,
+            **{name: float(x) for name, x in zip(STATE_FIELDS, vec, strict=True)},
+        }
+        ep["rows"].append(row)
+        if cfg.record_ticks:
+            ep["ticks"].append((T, level, i))
+        terminated = woke
+        truncated = (not woke) and (i + 1 >= sc.route.n_sections or timeout)
+        ep["woke"] = woke
+        ep["done"] = terminated or truncated
+        info = {
+            "section": i,
+            "level": level,
+            "level_requested": requested,
+            "action_clipped": clipped,
+            "eta_s": eta,
+            "ata_s": res.ata_s,
+            "eps": eps,
+            "woke": woke,
+            "wake_time_s": row["wake_time_s"] if woke else None,
+            "late_rate": max((res.ata_s - eta) / eta, 0.0) if eta > 0 else 0.0,
+            "peak_wrist_true_mps2": row["peak_wrist_true_mps2"],
+            "collisions": res.collisions,
+            "aeb_events": res.aeb_events,
+            "min_ttc_s": res.min_ttc_s,
+            "timeout": timeout,
+            "fallbacks": res.fallbacks,
+            "n_sections": sc.route.n_sections,
+            "state": vec.copy(),
+        }
+        return hist.copy(), r, terminated, truncated, info
+
+    # ------------------------------------------------------------------------------------
+    def trip_record(self, extra_meta: dict[str, Any] | None = None) -> TripRecord:
+        """The trip so far as a :class:`envs.record.TripRecord`."""
+        ep = self._ep
+        if ep is None:
+            raise RuntimeError("no trip: call reset() first")
+        from envs.record import SECTION_FIELDS
+
+        sections = pd.DataFrame(ep["rows"], columns=list(SECTION_FIELDS))
+        ticks = None
+        if self.config.record_ticks and ep["ticks"]:
+            parts = {name: [] for name in TICK_FIELDS}
+            for T, level, i in ep["ticks"]:
+                for name, row in _TICK_ROWS.items():
+                    parts[name].append(T[row])
+                parts["level"].append(np.full(T.shape[1], level))
+                parts["section"].append(np.full(T.shape[1], i, dtype=np.int64))
+            ticks = {k: np.concatenate(v) for k, v in parts.items()}
+        sc = self._scenario
+        meta = {
+            "trip_seed": ep["trip_seed"],
+            "setting_index": self.config.traffic.setting_index,
+            "n_sections_route": sc.route.n_sections,
+            "route_length_m": sc.route.length_m,
+            "wake_threshold_mps2": self.config.sleep.threshold_mps2,
+            "dt_s": self.config.sim.dt_s,
+            "config": self.config.model_dump(mode="json"),
+            "versions": package_versions(),
+            **(extra_meta or {}),
+        }
+        return TripRecord(sections=sections, ticks=ticks, meta=meta)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The whole trip state (simulation + env), to branch trips from a checkpoint."""
+        return {
+            "backend": self.backend.snapshot(),
+            "env": copy.deepcopy(self._ep),
+            "sleep": copy.deepcopy(self.sleep_model),
+            "low_level": copy.deepcopy(self.low_level),
+        }
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        self.backend.restore(snap["backend"])
+        self._ep = copy.deepcopy(snap["env"])
+        self.sleep_model = copy.deepcopy(snap["sleep"])
+        self.low_level = copy.deepcopy(snap["low_level"])
+
+    @property
+    def scenario(self):
+        return None if self._ep is None else self._scenario
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that shape results."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in (
+        "sleepcruise",
+        "numpy",
+        "scipy",
+        "numba",
+        "gymnasium",
+        "filterpy",
+        "control",
+        "pandas",
+    ):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    return out

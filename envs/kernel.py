@@ -1,0 +1,1172 @@
+"""The compiled 100 Hz simulation loop (numba): traffic, ego, autopilot, wrist, IMU, Kalman.
+
+This is the one place written by hand for speed (DESIGN.md §6): the loop advances the whole
+world tick by tick without returning to Python, until the ego crosses a checkpoint, the
+external controller's period ends, or the section times out. State lives in flat float64
+arrays (so a snapshot is a copy of a few arrays); every random draw comes from xorshift
+streams whose states are part of that state.
+
+Models (sources):
+* ego longitudinal: s̈ = a, ȧ = (u − a)/τ with the command u held over the tick —
+  integrated exactly (closed form), DESIGN.md §3;
+* traffic: IDM car following (Treiber, Hennecke & Helbing 2000), MOBIL lane changes
+  (Kesting, Treiber & Helbing 2007), ballistic update;
+* ego lateral: minimum-jerk (quintic) lane change; lateral acceleration v²κ + ÿ;
+  steering-wheel angle from a kinematic bicycle δ = atan(L κ_path) × steering ratio;
+* wrist, quarter car, Kalman filter: exact ZOH models designed in envs.wrist, envs.roughness,
+  envs.kalman (python-control, filterpy); the loop only applies their matrices and gains.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from envs.kalman import kalman_step
+from envs.linear import lti_output, lti_step
+from envs.profiles import P
+
+# --- profile parameter indices (see envs.profiles.PARAM_NAMES) ----------------------------
+P_SPEED = P["speed_factor"]
+P_GAP = P["following_distance_m"]
+P_PERIOD = P["decision_period_s"]
+P_LC = P["auto_lane_change"]
+P_KEEPR = P["keep_right_prob"]
+P_AMAX = P["max_accel_mps2"]
+P_B = P["comfort_decel_mps2"]
+P_ALAT = P["curve_lat_accel_mps2"]
+P_T = P["time_headway_s"]
+P_OVT = P["overtake_threshold_mps2"]
+P_POL = P["politeness"]
+P_LCDUR = P["lane_change_duration_s"]
+
+# --- global parameter vector ---------------------------------------------------------------
+G_DT = 0
+G_TAU = 1
+G_LANE_W = 2
+G_WHEELBASE = 3
+G_STEER_RATIO = 4
+G_AEB_TTC = 5
+G_LOOKAHEAD = 6
+G_MAX_BRAKE = 7
+G_TRAFFIC_ALAT = 8
+G_VEH_LEN = 9
+G_TR_POLITE = 10
+G_TR_LC_TH = 11
+G_TR_BIAS = 12
+G_TARGET_VEH = 13  # target number of traffic vehicles in the window
+G_ROUTE_LEN = 14
+G_ROUGH_DX = 15
+G_ROUGH_ON = 16
+G_WIN_BEHIND = 17
+G_WIN_AHEAD = 18
+G_LEAVE_PROB = 19
+G_IMU_NOISE = 20
+G_CAR_NOISE = 21
+G_SAFE_DECEL = 22
+G_TIMEOUT = 23  # absolute trip time at which the current call must stop
+N_GLOBAL = 24
+
+# --- ego state ------------------------------------------------------------------------------
+E_S = 0
+E_V = 1
+E_A = 2
+E_U = 3  # held longitudinal command
+E_T = 4
+E_NEXT_DEC = 5
+E_LANE = 6
+E_LC_ACTIVE = 7
+E_LC_Y0 = 8
+E_LC_Y1 = 9
+E_LC_T0 = 10
+E_LC_DUR = 11
+E_Y = 12
+E_YDD = 13
+E_COLL = 14  # collisions of the ego (count)
+E_IN_COLL = 15
+E_AEB = 16  # AEB activations (count)
+E_IN_AEB = 17
+E_KF_STEP = 18
+E_MIN_TTC = 19
+E_EXT_U = 20  # command from an external low-level controller
+E_SEG = 21
+E_TR_COLL = 22  # traffic–traffic collisions (count)
+E_NEXT_SPAWN = 23
+E_TICK = 24
+E_KAPPA = 25  # path curvature (1/m)
+N_EGO = 26
+
+# --- vehicle table (row 0 is the ego's mirror) -----------------------------------------------
+V_ACTIVE = 0
+V_S = 1
+V_V = 2
+V_A = 3
+V_LANE = 4
+V_V0F = 5
+V_T = 6
+V_S0 = 7
+V_AMAX = 8
+V_B = 9
+V_SEG = 10
+V_JCT = 11
+V_CLEARED = 12
+V_WAIT = 13
+V_NEXT_LC = 14
+V_IN_COLL = 15
+N_VEH_FIELDS = 16
+
+# --- per-tick output rows (order of envs.record.TICK_FIELDS) ----------------------------------
+O_T = 0
+O_S = 1
+O_V = 2
+O_ALONG = 3
+O_ALAT = 4
+O_AVERT = 5
+O_U = 6
+O_WTRUE = 7
+O_WSENSED = 8
+O_WIMU = 9
+O_Y = 10
+O_LANE = 11
+O_GAP = 12
+O_STEER = 13
+O_TURNSIG = 14  # turn-signal flag (lane change or turning at a junction)
+O_WTRUE_X = 15
+O_WTRUE_Y = 16
+O_WTRUE_Z = 17
+N_OUT = 18
+
+# stop reasons
+STOP_CHECKPOINT = 0
+STOP_PERIOD = 1
+STOP_TIMEOUT = 2
+STOP_ROUTE_END = 3
+
+# junction controls (envs.route.CONTROLS order)
+J_NONE = 0
+J_SIGNAL = 1
+J_STOP = 2
+J_YIELD = 3
+M_STRAIGHT = 0
+
+# rng streams
+R_TRAFFIC = 0
+R_SENSOR = 1
+R_EGO = 2
+
+INF = 1.0e9
+TRAFFIC_SUBSTEPS = 10  # traffic decides every 10 ticks (0.1 s), moves every tick
+STOP_MARGIN_M = 0.5  # stop this far before the line (the line is the obstacle's rear)
+TURN_SIGNAL_BEFORE_M = 30.0
+TURN_SIGNAL_AFTER_M = 15.0
+STOP_ZONE_M = 5.0  # standing this close to the line counts as stopped at it (m)
+STOP_TAPER_MPS = 1.5  # below this speed the stopping deceleration tapers (m/s)
+CURVE_EASING_M = 4.0  # path-curvature relaxation length (m)
+
+
+# ============================================================================================
+# random numbers: xorshift64* streams (state in a uint64 array, part of the snapshot)
+# ============================================================================================
+@njit(cache=True)
+def rng_uniform(rng, k):
+    x = rng[k]
+    x ^= x >> np.uint64(12)
+    x ^= x << np.uint64(25)
+    x ^= x >> np.uint64(27)
+    rng[k] = x
+    r = x * np.uint64(2685821657736338717)
+    return (r >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True)
+def rng_normal_pair(rng, k):
+    """Two independent standard normals (Box–Muller)."""
+    u1 = rng_uniform(rng, k)
+    u2 = rng_uniform(rng, k)
+    if u1 < 1e-300:
+        u1 = 1e-300
+    r = math.sqrt(-2.0 * math.log(u1))
+    return r * math.cos(2.0 * math.pi * u2), r * math.sin(2.0 * math.pi * u2)
+
+
+# ============================================================================================
+# car following and route lookups
+# ============================================================================================
+@njit(cache=True)
+def idm_accel(v, v0, gap, dv, T, s0, amax, b):
+    """IDM acceleration (m/s²). gap: bumper-to-bumper (m); dv = v − v_lead (m/s)."""
+    if v0 < 0.1:
+        v0 = 0.1
+    free = 1.0 - (v / v0) ** 4
+    if free < -b / amax:  # far above the desired speed: brake comfortably, not wildly
+        free = -b / amax
+    if gap >= INF * 0.5:
+        return amax * free
+    s_star = s0 + max(0.0, v * T + v * dv / (2.0 * math.sqrt(amax * b)))
+    g = max(gap, 0.1)
+    return amax * (free - (s_star / g) ** 2)
+
+
+@njit(cache=True)
+def seg_at(s, seg_start, seg_end, hint):
+    """Index of the segment containing s, searching forward from ``hint``."""
+    i = int(hint)
+    n = seg_start.shape[0]
+    if i < 0:
+        i = 0
+    if i >= n:
+        i = n - 1
+    while i > 0 and s < seg_start[i]:
+        i -= 1
+    while i < n - 1 and s >= seg_end[i]:
+        i += 1
+    return i
+
+
+@njit(cache=True)
+def segment_speed_bound(k, seg_limit, seg_kappa, speed_factor, alat):
+    """Speed bound (m/s) of segment k: the level's target at the limit, capped by the curve."""
+    v = seg_limit[k] * speed_factor
+    kap = abs(seg_kappa[k])
+    if kap > 1e-6:
+        vc = math.sqrt(alat / kap)
+        if vc < v:
+            v = vc
+    return v
+
+
+@njit(cache=True)
+def lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, horizon_m):
+    """Where the current 2-lane stretch ends (inf if it continues beyond the horizon)."""
+    n = seg_start.shape[0]
+    k = seg
+    while k < n and seg_start[k] < s + horizon_m:
+        if seg_lanes[k] < 2:
+            return seg_start[k]
+        k += 1
+    return INF
+
+
+@njit(cache=True)
+def signal_phase(j, t, sig):
+    """0 green, 1 yellow, 2 red for junction j at time t (s)."""
+    g = sig[j, 0]
+    y = sig[j, 1]
+    r = sig[j, 2]
+    ph = (t + sig[j, 3]) % (g + y + r)
+    if ph < g:
+        return 0
+    if ph < g + y:
+        return 1
+    return 2
+
+
+@njit(cache=True)
+def junction_stop_line(s, v, t, j, cleared, jct_s, jct_control, sig, dwell, b_comf):
+    """Stop-line position (m) that vehicle must respect at junction j now, or INF."""
+    if j >= jct_s.shape[0]:
+        return INF
+    c = jct_control[j]
+    if c == J_SIGNAL:
+        ph = signal_phase(j, t, sig)
+        if ph == 0:
+            return INF
+        if ph == 1:
+            d = jct_s[j] - s
+            if d > v * v / (2.0 * b_comf) + 1.0:
+                return jct_s[j]
+            return INF
+        # red: a vehicle that can no longer stop comfortably goes (it committed on yellow)
+        if jct_s[j] - s < v * v / (2.0 * b_comf) - 0.5:
+            return INF
+        return jct_s[j]
+    if dwell[j] > 0.0 and cleared < 0.5:
+        return jct_s[j]
+    return INF
+
+
+# ============================================================================================
+# neighbours: vehicles sorted by position (order), rank = position of each vehicle in order
+# ============================================================================================
+@njit(cache=True)
+def sort_vehicles(veh, order, rank, n_active):
+    """Insertion sort of ``order[:n_active]`` by position (vehicles are nearly sorted)."""
+    for i in range(1, n_active):
+        key = order[i]
+        ks = veh[key, V_S]
+        j = i - 1
+        while j >= 0 and veh[order[j], V_S] > ks:
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = key
+    for i in range(n_active):
+        rank[order[i]] = i
+
+
+@njit(cache=True)
+def leader_of(veh, order, rank, n_active, i, lane):
+    r = rank[i]
+    for q in range(r + 1, n_active):
+        k = order[q]
+        if veh[k, V_LANE] == lane:
+            return k
+    return -1
+
+
+@njit(cache=True)
+def follower_of(veh, order, rank, n_active, i, lane):
+    r = rank[i]
+    for q in range(r - 1, -1, -1):
+        k = order[q]
+        if veh[k, V_LANE] == lane:
+            return k
+    return -1
+
+
+@njit(cache=True)
+def gap_between(veh, follower, leader, veh_len):
+    if leader < 0 or follower < 0:
+        return INF
+    return veh[leader, V_S] - veh[follower, V_S] - veh_len
+
+
+@njit(cache=True)
+def traffic_v0(veh, k, seg_limit, seg_kappa, alat):
+    seg = int(veh[k, V_SEG])
+    return segment_speed_bound(seg, seg_limit, seg_kappa, veh[k, V_V0F], alat)
+
+
+@njit(cache=True)
+def accel_behind(veh, k, leader, veh_len, v0):
+    """IDM acceleration of vehicle k behind ``leader`` (−1: free road)."""
+    if leader < 0:
+        return idm_accel(
+            veh[k, V_V], v0, INF, 0.0, veh[k, V_T], veh[k, V_S0], veh[k, V_AMAX], veh[k, V_B]
+        )
+    gap = veh[leader, V_S] - veh[k, V_S] - veh_len
+    return idm_accel(
+        veh[k, V_V],
+        v0,
+        gap,
+        veh[k, V_V] - veh[leader, V_V],
+        veh[k, V_T],
+        veh[k, V_S0],
+        veh[k, V_AMAX],
+        veh[k, V_B],
+    )
+
+
+@njit(cache=True)
+def mobil_gain(veh, order, rank, n_active, i, target, v0_i, polite, g, seg_limit, seg_kappa):
+    """MOBIL incentive (m/s²) for vehicle i moving to lane ``target``; −INF if unsafe."""
+    veh_len = g[G_VEH_LEN]
+    alat = g[G_TRAFFIC_ALAT]
+    cur = veh[i, V_LANE]
+    lead_cur = leader_of(veh, order, rank, n_active, i, cur)
+    lead_new = leader_of(veh, order, rank, n_active, i, target)
+    fol_cur = follower_of(veh, order, rank, n_active, i, cur)
+    fol_new = follower_of(veh, order, rank, n_active, i, target)
+    # physical room in the target lane
+    if lead_new >= 0 and gap_between(veh, i, lead_new, veh_len) < 2.0:
+        return -INF
+    if fol_new >= 0 and gap_between(veh, fol_new, i, veh_len) < 2.0:
+        return -INF
+    a_c = accel_behind(veh, i, lead_cur, veh_len, v0_i)
+    a_c_new = accel_behind(veh, i, lead_new, veh_len, v0_i)
+    gain = a_c_new - a_c
+    if a_c_new < -g[G_SAFE_DECEL]:
+        return -INF
+    if fol_new >= 0:
+        v0n = traffic_v0(veh, fol_new, seg_limit, seg_kappa, alat)
+        a_n = accel_behind(veh, fol_new, lead_new, veh_len, v0n)
+        a_n_new = accel_behind(veh, fol_new, i, veh_len, v0n)
+        if a_n_new < -g[G_SAFE_DECEL]:
+            return -INF
+        gain += polite * (a_n_new - a_n)
+    if fol_cur >= 0:
+        v0o = traffic_v0(veh, fol_cur, seg_limit, seg_kappa, alat)
+        a_o = accel_behind(veh, fol_cur, i, veh_len, v0o)
+        a_o_new = accel_behind(veh, fol_cur, lead_cur, veh_len, v0o)
+        gain += polite * (a_o_new - a_o)
+    return gain
+
+
+# ============================================================================================
+# the ego's built-in cruise autopilot (also callable from Python through the seat interface)
+# ============================================================================================
+@njit(cache=True)
+def autopilot_command(
+    s,
+    v,
+    params,
+    lead_gap,
+    lead_v,
+    seg_start,
+    seg_end,
+    seg_limit,
+    seg_kappa,
+    seg,
+    stop_s,
+    lookahead_m,
+    max_brake,
+    lag_s,
+):
+    """Acceleration command (m/s²) of the cruise autopilot at one decision.
+
+    IDM-style following of the lead vehicle and of a stop line (a standing obstacle), free
+    driving toward the level's target speed (limit × speed factor, curve-capped), and a
+    kinematic preview of lower speed bounds ahead (curves, limit drops): when the constant
+    deceleration needed to meet a bound ahead reaches 60 % of the comfort deceleration, it is
+    commanded. Distances to bounds and stop lines are shortened by what the car covers before
+    a command takes effect (actuator lag plus half the decision period), so braking starts
+    early enough and stays near its planned level.
+    """
+    amax = params[P_AMAX]
+    b = params[P_B]
+    T = params[P_T]
+    s0 = params[P_GAP]
+    sf = params[P_SPEED]
+    alat = params[P_ALAT]
+    v0 = segment_speed_bound(seg, seg_limit, seg_kappa, sf, alat)
+    lead_m = v * (lag_s + 0.5 * params[P_PERIOD])
+    acc = idm_accel(v, v0, lead_gap, v - lead_v, T, s0, amax, b)
+    if stop_s < INF * 0.5:
+        # comfortable stop at the line: deceleration tapers as v → 0 (brake release before
+        # standstill, no stopping jerk). With a = −b_eff·min(1, v/v_c) the stopping distance
+        # is (v² + v_c²)/(2 b_eff), so b_eff = (v² + v_c²)/(2 d) meets the line exactly.
+        d = stop_s - STOP_MARGIN_M - s
+        if d < 0.05:
+            d = 0.05
+        b_eff = (v * v + STOP_TAPER_MPS * STOP_TAPER_MPS) / (2.0 * d)
+        b_early = (v * v + STOP_TAPER_MPS * STOP_TAPER_MPS) / (2.0 * max(d - lead_m, 0.05))
+        if b_eff > 2.0 * b:
+            b_eff = 2.0 * b  # harder only through the AEB; yellow lights are run if too close
+        if b_early > 0.6 * b or d < 3.0:
+            a_stop = -b_eff * min(1.0, v / STOP_TAPER_MPS)
+            if stop_s - STOP_MARGIN_M - s > STOP_ZONE_M and v < 2.0:
+                a_stop = min(0.3 * amax, 0.5)  # stopped short of the line: creep up to it
+            if a_stop < acc:
+                acc = a_stop
+    n = seg_start.shape[0]
+    k = seg + 1
+    while k < n and seg_start[k] < s + lookahead_m:
+        vb = segment_speed_bound(k, seg_limit, seg_kappa, sf, alat)
+        if vb < v:
+            d = seg_start[k] - s
+            if d < 0.5:
+                d = 0.5
+            need = (v * v - vb * vb) / (2.0 * d)
+            need_early = (v * v - vb * vb) / (2.0 * max(d - lead_m, 0.5))
+            if need_early > 0.6 * b and -need < acc:
+                acc = -need
+        k += 1
+    if acc > amax:
+        acc = amax
+    if acc < -max_brake:
+        acc = -max_brake
+    return acc
+
+
+def autopilot_accel_from_context(ctx) -> float:
+    """The built-in autopilot's command for a :class:`envs.longitudinal.LongitudinalContext`."""
+    params = ctx.params.as_array()
+    stop = float(ctx.stop_s_m[0]) if len(ctx.stop_s_m) else INF
+    gap = float(ctx.lead_gap_m) if np.isfinite(ctx.lead_gap_m) else INF
+    return float(
+        autopilot_command(
+            float(ctx.position_m),
+            float(ctx.speed_mps),
+            params,
+            gap,
+            float(ctx.lead_speed_mps),
+            np.ascontiguousarray(ctx.seg_start_m, dtype=np.float64),
+            np.ascontiguousarray(ctx.seg_end_m, dtype=np.float64),
+            np.ascontiguousarray(ctx.seg_limit_mps, dtype=np.float64),
+            np.ascontiguousarray(ctx.seg_curvature_1pm, dtype=np.float64),
+            0,
+            stop,
+            1.0e6,
+            8.0,
+            float(ctx.actuator_lag_s),
+        )
+    )
+
+
+# ============================================================================================
+# traffic
+# ============================================================================================
+@njit(cache=True)
+def count_active(veh):
+    n = 0
+    for k in range(1, veh.shape[0]):
+        if veh[k, V_ACTIVE] > 0.5:
+            n += 1
+    return n
+
+
+@njit(cache=True)
+def rebuild_order(veh, order, rank):
+    n = 0
+    for k in range(veh.shape[0]):
+        if veh[k, V_ACTIVE] > 0.5:
+            order[n] = k
+            n += 1
+        else:
+            rank[k] = -1
+    sort_vehicles(veh, order, rank, n)
+    return n
+
+
+@njit(cache=True)
+def try_spawn(
+    veh, g, rng, seg_start, seg_end, seg_lanes, seg_limit, seg_kappa, drivers, jct_s, ego_s, t
+):
+    """Spawn one vehicle ahead of (or behind) the ego if a slot and a safe gap exist."""
+    slot = -1
+    for k in range(1, veh.shape[0]):
+        if veh[k, V_ACTIVE] < 0.5:
+            slot = k
+            break
+    if slot < 0:
+        return
+    behind = rng_uniform(rng, R_TRAFFIC) < 0.25
+    if behind:
+        s_new = ego_s - g[G_WIN_BEHIND] + 10.0
+    else:
+        lo = ego_s + 150.0
+        s_new = lo + rng_uniform(rng, R_TRAFFIC) * (g[G_WIN_AHEAD] - 150.0)
+    if s_new < 0.0 or s_new > g[G_ROUTE_LEN] - 50.0:
+        return
+    seg = seg_at(s_new, seg_start, seg_end, 0)
+    lane = 0.0
+    if seg_lanes[seg] == 2 and rng_uniform(rng, R_TRAFFIC) < 0.4:
+        lane = 1.0
+    # safe gap to neighbours in that lane
+    near_v = -1.0
+    for k in range(veh.shape[0]):
+        if veh[k, V_ACTIVE] > 0.5 and veh[k, V_LANE] == lane:
+            d = veh[k, V_S] - s_new
+            if abs(d) < 30.0:
+                return
+            if 0.0 < d < 80.0:
+                near_v = veh[k, V_V]
+    di = int(rng_uniform(rng, R_TRAFFIC) * drivers.shape[0]) % drivers.shape[0]
+    veh[slot, V_ACTIVE] = 1.0
+    veh[slot, V_S] = s_new
+    veh[slot, V_LANE] = lane
+    veh[slot, V_V0F] = drivers[di, 0]
+    veh[slot, V_T] = drivers[di, 1]
+    veh[slot, V_S0] = drivers[di, 2]
+    veh[slot, V_AMAX] = drivers[di, 3]
+    veh[slot, V_B] = drivers[di, 4]
+    veh[slot, V_SEG] = seg
+    v0 = segment_speed_bound(seg, seg_limit, seg_kappa, drivers[di, 0], g[G_TRAFFIC_ALAT])
+    if near_v >= 0.0 and near_v < v0:
+        v0 = near_v
+    veh[slot, V_V] = 0.8 * v0
+    veh[slot, V_A] = 0.0
+    j = 0
+    while j < jct_s.shape[0] and jct_s[j] < s_new:
+        j += 1
+    veh[slot, V_JCT] = j
+    veh[slot, V_CLEARED] = 0.0
+    veh[slot, V_WAIT] = 0.0
+    veh[slot, V_NEXT_LC] = t + rng_uniform(rng, R_TRAFFIC)
+    veh[slot, V_IN_COLL] = 0.0
+
+
+@njit(cache=True)
+def traffic_accel(
+    veh,
+    k,
+    order,
+    rank,
+    n_active,
+    g,
+    t,
+    seg_start,
+    seg_end,
+    seg_lanes,
+    seg_limit,
+    seg_kappa,
+    jct_s,
+    jct_control,
+    sig,
+    dwell,
+):
+    """IDM acceleration of traffic vehicle k with stop lines, curves ahead and lane ends."""
+    s = veh[k, V_S]
+    v = veh[k, V_V]
+    seg = int(veh[k, V_SEG])
+    alat = g[G_TRAFFIC_ALAT]
+    v0 = segment_speed_bound(seg, seg_limit, seg_kappa, veh[k, V_V0F], alat)
+    lead = leader_of(veh, order, rank, n_active, k, veh[k, V_LANE])
+    acc = accel_behind(veh, k, lead, g[G_VEH_LEN], v0)
+    j = int(veh[k, V_JCT])
+    stop_s = junction_stop_line(
+        s, v, t, j, veh[k, V_CLEARED], jct_s, jct_control, sig, dwell, veh[k, V_B]
+    )
+    if stop_s < INF * 0.5:
+        a2 = idm_accel(
+            v, v0, stop_s - STOP_MARGIN_M - s, v, veh[k, V_T], 1.0, veh[k, V_AMAX], veh[k, V_B]
+        )
+        if a2 < acc:
+            acc = a2
+    if veh[k, V_LANE] > 0.5:
+        end = lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, 200.0)
+        if end < INF * 0.5:
+            a3 = idm_accel(v, v0, end - s, v, veh[k, V_T], 1.0, veh[k, V_AMAX], veh[k, V_B])
+            if a3 < acc:
+                acc = a3
+    n = seg_start.shape[0]
+    if seg + 1 < n:
+        vb = segment_speed_bound(seg + 1, seg_limit, seg_kappa, veh[k, V_V0F], alat)
+        if vb < v:
+            d = max(seg_start[seg + 1] - s, 1.0)
+            need = (v * v - vb * vb) / (2.0 * d)
+            if need > 0.5 * veh[k, V_B] and -need < acc:
+                acc = -need
+    if acc < -9.0:
+        acc = -9.0
+    return acc
+
+
+@njit(cache=True)
+def advance_junction(veh, k, s_new, v, dt, jct_s, dwell):
+    """Stop-sign/yield dwell bookkeeping; returns True when vehicle k crossed a junction."""
+    j = int(veh[k, V_JCT])
+    if j >= jct_s.shape[0]:
+        return False
+    if dwell[j] > 0.0 and veh[k, V_CLEARED] < 0.5:
+        if jct_s[j] - s_new < STOP_ZONE_M + 1.0 and v < 0.3:
+            veh[k, V_WAIT] += dt
+            if veh[k, V_WAIT] >= dwell[j]:
+                veh[k, V_CLEARED] = 1.0
+    if s_new > jct_s[j]:
+        veh[k, V_JCT] = j + 1
+        veh[k, V_CLEARED] = 0.0
+        veh[k, V_WAIT] = 0.0
+        return True
+    return False
+
+
+@njit(cache=True)
+def traffic_bookkeeping(
+    veh,
+    ego,
+    rng,
+    order,
+    rank,
+    n_active,
+    g,
+    t,
+    dt_tr,
+    seg_start,
+    seg_end,
+    seg_lanes,
+    seg_limit,
+    seg_kappa,
+    jct_s,
+    dwell,
+):
+    """At traffic ticks: segments, junction dwell and turning off, order, MOBIL, collisions."""
+    veh_len = g[G_VEH_LEN]
+    n_jct = jct_s.shape[0]
+    despawned = False
+    for q in range(n_active):
+        k = order[q]
+        if k == 0:
+            continue
+        veh[k, V_SEG] = seg_at(veh[k, V_S], seg_start, seg_end, veh[k, V_SEG])
+        if advance_junction(veh, k, veh[k, V_S], veh[k, V_V], dt_tr, jct_s, dwell):
+            if rng_uniform(rng, R_TRAFFIC) < g[G_LEAVE_PROB]:
+                veh[k, V_ACTIVE] = 0.0  # turned off the route
+                despawned = True
+    if despawned:
+        n_active = rebuild_order(veh, order, rank)
+    else:
+        sort_vehicles(veh, order, rank, n_active)
+    # lane changes (MOBIL), each vehicle about once a second
+    for q in range(n_active):
+        k = order[q]
+        if k == 0 or veh[k, V_NEXT_LC] > t:
+            continue
+        veh[k, V_NEXT_LC] = t + 1.0
+        sk = int(veh[k, V_SEG])
+        if seg_lanes[sk] < 2:
+            if veh[k, V_LANE] > 0.5:
+                veh[k, V_LANE] = 0.0  # lane ended at a segment boundary: squeeze in
+            continue
+        jk = int(veh[k, V_JCT])
+        if jk < n_jct and jct_s[jk] - veh[k, V_S] < 30.0:
+            continue
+        tgt = 1.0 - veh[k, V_LANE]
+        v0k = traffic_v0(veh, k, seg_limit, seg_kappa, g[G_TRAFFIC_ALAT])
+        gain = mobil_gain(
+            veh, order, rank, n_active, k, tgt, v0k, g[G_TR_POLITE], g, seg_limit, seg_kappa
+        )
+        end = lanes_end_s(veh[k, V_S], sk, seg_start, seg_end, seg_lanes, 150.0)
+        if tgt > 0.5:
+            ok = end >= INF * 0.5 and gain > g[G_TR_LC_TH] + g[G_TR_BIAS]
+        else:
+            ok = gain > g[G_TR_LC_TH] - g[G_TR_BIAS] or (end < INF * 0.5 and gain > -1e8)
+        if ok:
+            veh[k, V_LANE] = tgt
+    # collisions among traffic, and traffic running into the ego from behind
+    for q in range(n_active):
+        k = order[q]
+        if k == 0:
+            continue
+        ld = leader_of(veh, order, rank, n_active, k, veh[k, V_LANE])
+        hit = ld >= 0 and veh[ld, V_S] - veh[k, V_S] < veh_len
+        if hit and veh[k, V_IN_COLL] < 0.5:
+            if ld == 0:
+                ego[E_COLL] += 1.0
+            else:
+                ego[E_TR_COLL] += 1.0
+            veh[k, V_IN_COLL] = 1.0
+        elif not hit:
+            veh[k, V_IN_COLL] = 0.0
+    return n_active
+
+
+# ============================================================================================
+# the main loop
+# ============================================================================================
+@njit(cache=True)
+def run(
+    ego,
+    veh,
+    rng,
+    order,
+    rank,
+    params,
+    g,
+    seg_start,
+    seg_end,
+    seg_kappa,
+    seg_limit,
+    seg_lanes,
+    jct_s,
+    jct_control,
+    jct_maneuver,
+    sig,
+    dwell,
+    drivers,
+    road_z,
+    qc_x,
+    qc_A,
+    qc_B,
+    qc_C,
+    qc_D,
+    w_x,
+    w_A,
+    w_B,
+    w_C,
+    w_D,
+    kf_x,
+    kf_F,
+    kf_B,
+    kf_H,
+    kf_D,
+    kf_gains,
+    imu_bias,
+    out,
+    stop_s,
+    max_ticks,
+    external,
+):
+    """Advance the world until the ego reaches ``stop_s`` (a checkpoint), ``max_ticks`` ticks
+    have run (external controller period), the trip time reaches ``g[G_TIMEOUT]``, or the route
+    ends. Writes one column of ``out`` per tick. Returns (ticks written, stop reason).
+
+    ``external``: 0 → the built-in autopilot decides the command every P_u; 1 → the command is
+    ``ego[E_EXT_U]``, held (the seat's external controller).
+    """
+    dt = g[G_DT]
+    tau = g[G_TAU]
+    ed = math.exp(-dt / tau)
+    veh_len = g[G_VEH_LEN]
+    route_len = g[G_ROUTE_LEN]
+    seg_start.shape[0]
+    n_jct = jct_s.shape[0]
+    n_out = 0
+    reason = STOP_PERIOD
+    n_active = rebuild_order(veh, order, rank)
+    tick_in_call = 0
+    while True:
+        t = ego[E_T]
+        s = ego[E_S]
+        v = ego[E_V]
+        if s >= stop_s:
+            reason = STOP_CHECKPOINT
+            break
+        if s >= route_len:
+            reason = STOP_ROUTE_END
+            break
+        if t >= g[G_TIMEOUT]:
+            reason = STOP_TIMEOUT
+            break
+        if tick_in_call >= max_ticks:
+            reason = STOP_PERIOD
+            break
+        if n_out >= out.shape[1]:
+            reason = STOP_TIMEOUT
+            break
+        seg = seg_at(s, seg_start, seg_end, ego[E_SEG])
+        ego[E_SEG] = seg
+        veh[0, V_SEG] = seg
+        lane = ego[E_LANE]
+        # the ego's driving parameters mirrored into row 0 (traffic's MOBIL sees the ego)
+        veh[0, V_V0F] = params[P_SPEED]
+        veh[0, V_T] = params[P_T]
+        veh[0, V_S0] = params[P_GAP]
+        veh[0, V_AMAX] = params[P_AMAX]
+        veh[0, V_B] = params[P_B]
+
+        # ---- traffic: spawn/despawn every 0.5 s --------------------------------------------
+        if t >= ego[E_NEXT_SPAWN]:
+            ego[E_NEXT_SPAWN] = t + 0.5
+            for k in range(1, veh.shape[0]):
+                if veh[k, V_ACTIVE] > 0.5:
+                    if veh[k, V_S] < s - g[G_WIN_BEHIND] or veh[k, V_S] > route_len:
+                        veh[k, V_ACTIVE] = 0.0
+            if count_active(veh) < g[G_TARGET_VEH]:
+                try_spawn(
+                    veh,
+                    g,
+                    rng,
+                    seg_start,
+                    seg_end,
+                    seg_lanes,
+                    seg_limit,
+                    seg_kappa,
+                    drivers,
+                    jct_s,
+                    s,
+                    t,
+                )
+            n_active = rebuild_order(veh, order, rank)
+
+        # ---- ego: lead vehicle, stop line -------------------------------------------------
+        lead = leader_of(veh, order, rank, n_active, 0, lane)
+        lead_gap = INF
+        lead_v = 0.0
+        if lead >= 0:
+            lead_gap = veh[lead, V_S] - s - veh_len
+            lead_v = veh[lead, V_V]
+            if lead_gap > g[G_LOOKAHEAD]:
+                lead_gap = INF
+        j_ego = int(veh[0, V_JCT])
+        stop_line = junction_stop_line(
+            s, v, t, j_ego, veh[0, V_CLEARED], jct_s, jct_control, sig, dwell, params[P_B]
+        )
+        if lane > 0.5:
+            end = lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, 200.0)
+            if end < stop_line:
+                stop_line = end
+
+        # ---- ego decision (built-in autopilot) -------------------------------------------
+        decide = False
+        if external == 0:
+            if t >= ego[E_NEXT_DEC] - 1e-9:
+                decide = True
+            elif stop_line < INF * 0.5:
+                # event-triggered update between decisions: the held command cannot stop us
+                room = stop_line - STOP_MARGIN_M - s
+                if v > 0.5 and ego[E_U] > -v * v / (2.0 * max(room, 0.3)) + 0.5 * params[P_B]:
+                    if room < v * params[P_PERIOD] * 2.0:
+                        decide = True
+        if decide:
+            ego[E_U] = autopilot_command(
+                s,
+                v,
+                params,
+                lead_gap,
+                lead_v,
+                seg_start,
+                seg_end,
+                seg_limit,
+                seg_kappa,
+                seg,
+                stop_line,
+                g[G_LOOKAHEAD],
+                g[G_MAX_BRAKE],
+                tau,
+            )
+            if t >= ego[E_NEXT_DEC] - 1e-9:
+                ego[E_NEXT_DEC] = t + max(params[P_PERIOD], dt)
+        elif external == 1:
+            ego[E_U] = ego[E_EXT_U]
+        u = ego[E_U]
+        if external == 0 and u < 0.0 and v < STOP_TAPER_MPS:
+            u *= v / STOP_TAPER_MPS  # the autopilot releases the brake before standstill
+        # ego lane change decision (MOBIL at the level's parameters), at decision instants
+        if (decide or (external == 1 and tick_in_call == 0)) and ego[E_LC_ACTIVE] < 0.5:
+            lanes_here = seg_lanes[seg]
+            near_jct = False
+            j = j_ego
+            if j < n_jct and jct_s[j] - s < 40.0:
+                near_jct = True
+            if lanes_here == 2 and not near_jct and v > 3.0:
+                end = lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, 150.0)
+                v0_ego = segment_speed_bound(
+                    seg, seg_limit, seg_kappa, params[P_SPEED], params[P_ALAT]
+                )
+                target = -1.0
+                if lane < 0.5 and params[P_LC] > 0.5 and end >= INF * 0.5:
+                    gain = mobil_gain(
+                        veh,
+                        order,
+                        rank,
+                        n_active,
+                        0,
+                        1.0,
+                        v0_ego,
+                        params[P_POL],
+                        g,
+                        seg_limit,
+                        seg_kappa,
+                    )
+                    if gain > params[P_OVT] + g[G_TR_BIAS]:
+                        target = 1.0
+                elif lane > 0.5:
+                    gain = mobil_gain(
+                        veh,
+                        order,
+                        rank,
+                        n_active,
+                        0,
+                        0.0,
+                        v0_ego,
+                        params[P_POL],
+                        g,
+                        seg_limit,
+                        seg_kappa,
+                    )
+                    if end < INF * 0.5 and gain > -INF * 0.5:
+                        target = 0.0  # mandatory: the lane ends
+                    elif gain > params[P_OVT] - g[G_TR_BIAS]:
+                        if rng_uniform(rng, R_EGO) < params[P_KEEPR]:
+                            target = 0.0
+                if target >= 0.0:
+                    ego[E_LC_ACTIVE] = 1.0
+                    ego[E_LC_Y0] = ego[E_Y]
+                    ego[E_LC_Y1] = target * g[G_LANE_W]
+                    ego[E_LC_T0] = t
+                    ego[E_LC_DUR] = params[P_LCDUR]
+                    ego[E_LANE] = target
+                    veh[0, V_LANE] = target
+                    lane = target
+                    lead = leader_of(veh, order, rank, n_active, 0, lane)
+                    lead_gap = INF
+                    if lead >= 0:
+                        lead_gap = veh[lead, V_S] - s - veh_len
+                        lead_v = veh[lead, V_V]
+
+        # ---- safety layer: AEB on time-to-collision ------------------------------------
+        ttc = INF
+        if lead_gap < INF * 0.5:
+            closing = v - lead_v
+            if closing > 0.01:
+                ttc = max(lead_gap, 0.0) / closing
+            if ttc < ego[E_MIN_TTC]:
+                ego[E_MIN_TTC] = ttc
+            if ttc < g[G_AEB_TTC] or lead_gap < 0.3 * params[P_GAP]:
+                u = -g[G_MAX_BRAKE]
+                if ego[E_IN_AEB] < 0.5:
+                    ego[E_AEB] += 1.0
+                    ego[E_IN_AEB] = 1.0
+            else:
+                ego[E_IN_AEB] = 0.0
+        else:
+            ego[E_IN_AEB] = 0.0
+
+        # ---- ego longitudinal: exact first-order lag with held u ----------------------
+        a0 = ego[E_A]
+        da = a0 - u
+        a1 = u + da * ed
+        v1 = v + u * dt + da * tau * (1.0 - ed)
+        s1 = s + v * dt + 0.5 * u * dt * dt + da * tau * (dt - tau * (1.0 - ed))
+        if v1 < 0.0:
+            # standstill: the brakes hold the car (no creeping backwards)
+            s1 = s + 0.5 * v * dt
+            v1 = 0.0
+            a1 = 0.0
+        a_long = a1
+        # the wrist sees the tick's mean acceleration (exact Δv/dt): its ZOH input then errs
+        # only to second order in the tick for the smooth lagged acceleration
+        a_mean = (v1 - v) / dt
+        ego[E_S] = s1
+        ego[E_V] = v1
+        ego[E_A] = a1
+
+        # ---- ego lateral: lane-change manoeuvre and curvature ---------------------------
+        ydd = 0.0
+        if ego[E_LC_ACTIVE] > 0.5:
+            tau_lc = (t + dt - ego[E_LC_T0]) / ego[E_LC_DUR]
+            dy = ego[E_LC_Y1] - ego[E_LC_Y0]
+            if tau_lc >= 1.0:
+                ego[E_Y] = ego[E_LC_Y1]
+                ego[E_LC_ACTIVE] = 0.0
+            else:
+                x = tau_lc
+                ego[E_Y] = ego[E_LC_Y0] + dy * (10 * x**3 - 15 * x**4 + 6 * x**5)
+                ydd = dy * (60 * x - 180 * x**2 + 120 * x**3) / (ego[E_LC_DUR] ** 2)
+        # the path's curvature eases into the road's over CURVE_EASING_M (clothoid-like),
+        # dκ/ds = (κ_road − κ)/L: no step in lateral acceleration at curve entry
+        kappa_road = seg_kappa[seg_at(s1, seg_start, seg_end, seg)]
+        w_ease = 1.0 - math.exp(-(s1 - s) / CURVE_EASING_M)
+        kappa = ego[E_KAPPA] + (kappa_road - ego[E_KAPPA]) * w_ease
+        ego[E_KAPPA] = kappa
+        a_lat = v1 * v1 * kappa + ydd
+        vv = max(v1, 1.0)
+        kappa_path = kappa + ydd / (vv * vv)
+        steer = math.atan(g[G_WHEELBASE] * kappa_path) * g[G_STEER_RATIO]
+
+        # ---- vertical: quarter car on the road profile (ZOH of road height) -------------
+        a_vert = 0.0
+        if g[G_ROUGH_ON] > 0.5:
+            pos = s1 / g[G_ROUGH_DX]
+            i0 = int(pos)
+            if i0 >= road_z.shape[0] - 1:
+                i0 = road_z.shape[0] - 2
+            fr = pos - i0
+            zr = road_z[i0] * (1.0 - fr) + road_z[i0 + 1] * fr
+            lti_step(qc_x, zr, qc_A, qc_B)
+            a_vert = lti_output(qc_x, zr, qc_C, qc_D)
+
+        # ---- wrist (true), IMUs and Kalman filter, per axis ------------------------------
+        kstep = int(ego[E_KF_STEP])
+        ego[E_KF_STEP] = kstep + 1
+        wt2 = 0.0
+        ws2 = 0.0
+        wi2 = 0.0
+        for ax in range(3):
+            if ax == 0:
+                ucar = a_mean
+            elif ax == 1:
+                ucar = a_lat
+            else:
+                ucar = a_vert
+            wx = w_x[ax]
+            lti_step(wx, ucar, w_A, w_B)
+            wtrue = lti_output(wx, ucar, w_C, w_D)
+            out[O_WTRUE_X + ax, n_out] = wtrue
+            n_imu, n_car = rng_normal_pair(rng, R_SENSOR)
+            z = wtrue + imu_bias[ax] + g[G_IMU_NOISE] * n_imu
+            umeas = ucar + g[G_CAR_NOISE] * n_car
+            # Kalman predict with the car IMU, correct with the wrist IMU (gains from filterpy)
+            west = kalman_step(kf_x[ax], umeas, z, kstep, kf_F, kf_B, kf_H, kf_D, kf_gains)
+            wt2 += wtrue * wtrue
+            ws2 += west * west
+            wi2 += z * z
+
+        # ---- traffic: accelerations then ballistic update ---------------------------------
+        veh[0, V_S] = s1
+        veh[0, V_V] = v1
+        veh[0, V_A] = a1
+        veh[0, V_LANE] = ego[E_LANE]
+        traffic_tick = int(ego[E_TICK]) % TRAFFIC_SUBSTEPS == 0
+        if traffic_tick:
+            for q in range(n_active):
+                k = order[q]
+                if k != 0:
+                    veh[k, V_A] = traffic_accel(
+                        veh,
+                        k,
+                        order,
+                        rank,
+                        n_active,
+                        g,
+                        t,
+                        seg_start,
+                        seg_end,
+                        seg_lanes,
+                        seg_limit,
+                        seg_kappa,
+                        jct_s,
+                        jct_control,
+                        sig,
+                        dwell,
+                    )
+        # traffic kinematics every tick with the acceleration held between traffic ticks
+        for q in range(n_active):
+            k = order[q]
+            if k == 0:
+                continue
+            vk = veh[k, V_V]
+            ak = veh[k, V_A]
+            vn = vk + ak * dt
+            if vn < 0.0:
+                veh[k, V_S] += 0.5 * vk * dt
+                vn = 0.0
+            else:
+                veh[k, V_S] += vk * dt + 0.5 * ak * dt * dt
+            veh[k, V_V] = vn
+        advance_junction(veh, 0, s1, v1, dt, jct_s, dwell)
+        # the ego's own collisions, every tick
+        if lead >= 0:
+            hit = veh[lead, V_S] - s1 < veh_len and veh[lead, V_LANE] == ego[E_LANE]
+            if hit and ego[E_IN_COLL] < 0.5:
+                ego[E_COLL] += 1.0
+                ego[E_IN_COLL] = 1.0
+            elif not hit:
+                ego[E_IN_COLL] = 0.0
+        if traffic_tick:
+            n_active = traffic_bookkeeping(
+                veh,
+                ego,
+                rng,
+                order,
+                rank,
+                n_active,
+                g,
+                t,
+                dt * TRAFFIC_SUBSTEPS,
+                seg_start,
+                seg_end,
+                seg_lanes,
+                seg_limit,
+                seg_kappa,
+                jct_s,
+                dwell,
+            )
+
+        # ---- turn signal ------------------------------------------------------------------
+        sig_on = 1.0 if ego[E_LC_ACTIVE] > 0.5 else 0.0
+        jn = int(veh[0, V_JCT])
+        if jn < n_jct and jct_maneuver[jn] != M_STRAIGHT and jct_s[jn] - s1 < TURN_SIGNAL_BEFORE_M:
+            sig_on = 1.0
+        if (
+            jn > 0
+            and jct_maneuver[jn - 1] != M_STRAIGHT
+            and s1 - jct_s[jn - 1] < TURN_SIGNAL_AFTER_M
+        ):
+            sig_on = 1.0
+
+        # ---- outputs ------------------------------------------------------------------------
+        t1 = t + dt
+        ego[E_T] = t1
+        ego[E_YDD] = ydd
+        ego[E_TICK] += 1.0
+        out[O_T, n_out] = t1
+        out[O_S, n_out] = s1
+        out[O_V, n_out] = v1
+        out[O_ALONG, n_out] = a_long
+        out[O_ALAT, n_out] = a_lat
+        out[O_AVERT, n_out] = a_vert
+        out[O_U, n_out] = u
+        out[O_WTRUE, n_out] = math.sqrt(wt2)
+        out[O_WSENSED, n_out] = math.sqrt(ws2)
+        out[O_WIMU, n_out] = math.sqrt(wi2)
+        out[O_Y, n_out] = ego[E_Y]
+        out[O_LANE, n_out] = ego[E_LANE]
+        out[O_GAP, n_out] = lead_gap if lead_gap < INF * 0.5 else np.inf
+        out[O_STEER, n_out] = steer
+        out[O_TURNSIG, n_out] = sig_on
+        n_out += 1
+        tick_in_call += 1
+    return n_out, reason

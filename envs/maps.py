@@ -1,0 +1,613 @@
+"""Road maps and route planning (DESIGN.md §3 "Route and map").
+
+A :class:`RoadMap` is an undirected graph: nodes are junctions (with a traffic control) and
+edges are two-way roads, each a circular arc between its two nodes. The default map is
+*Town07-like* (CARLA Town07: rural, about 335 × 417 m, about 31 junctions, mostly one lane
+per direction, limits of 25/35/40 mph, signals at about 5 junctions, stop and yield signs at
+many of the rest). :func:`plan_route` turns a random walk over a map into a
+:class:`envs.route.Route`.
+
+Geometry conventions: positions in metres, headings in radians counter-clockwise from +x,
+curvature in 1/m with positive turning left. An edge's ``bulge_m`` is the signed sagitta of
+its arc: positive puts the arc's midpoint to the left of the chord u→v.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections import deque
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from envs.route import CONTROLS, Junction, Route, Segment
+from toolkit.config import MPH_TO_MPS
+
+if TYPE_CHECKING:
+    from toolkit.config import EnvConfig
+
+#: Town07's posted limits (DESIGN.md §3), m/s.
+TOWN07_LIMITS_MPS = (25.0 * MPH_TO_MPS, 35.0 * MPH_TO_MPS, 40.0 * MPH_TO_MPS)
+#: Town07's extent (DESIGN.md §3), m.
+TOWN07_SIZE_M = (335.0, 417.0)
+
+#: Junction turn radii (m): right turns are tighter than left turns (they cut the near corner).
+RIGHT_TURN_RADIUS_M = 9.0
+LEFT_TURN_RADIUS_M = 14.0
+#: Heading changes below this count as "straight" through the junction (rad).
+STRAIGHT_MAX_TURN_RAD = math.radians(30.0)
+#: A straight crossing is a gentle arc of at least this length (m) and at least this radius (m).
+STRAIGHT_THROUGH_LENGTH_M = 10.0
+STRAIGHT_THROUGH_MIN_RADIUS_M = 40.0
+#: Shortest segment a route may contain (m); shorter pieces are merged into their neighbour.
+MIN_SEGMENT_M = 0.5
+#: Spacing of the route's plotting polyline (m).
+POLYLINE_STEP_M = 2.0
+#: Second seed word that gives route planning its own random stream.
+ROUTE_STREAM_KEY = 0x2047E
+
+
+@dataclass(frozen=True)
+class Node:
+    """A junction (or bend) at (x_m, y_m) with its traffic control (one of CONTROLS)."""
+
+    id: int
+    x_m: float
+    y_m: float
+    control: str
+
+
+@dataclass(frozen=True)
+class Edge:
+    """A two-way road between nodes u and v.
+
+    lanes: lanes per direction (1 or 2); bulge_m: signed sagitta of the arc (0 = straight,
+    positive = midpoint left of the chord u→v).
+    """
+
+    id: int
+    u: int
+    v: int
+    lanes: int
+    speed_limit_mps: float
+    bulge_m: float = 0.0
+
+
+def wrap_angle_rad(angle_rad: float) -> float:
+    """Wrap an angle to (−π, π]."""
+    a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
+
+
+def arc_length_curvature(chord_m: float, sagitta_m: float) -> tuple[float, float]:
+    """Arc length (m) and unsigned curvature (1/m) of the circular arc with this chord/sagitta.
+
+    R = (c²/4 + h²) / (2h), central angle φ = 2·asin(c / (2R)), length = R·φ.
+    Needs |h| < c/2 (less than a semicircle).
+    """
+    h = abs(sagitta_m)
+    if h == 0.0:
+        return chord_m, 0.0
+    if not h < chord_m / 2.0:
+        raise ValueError(f"sagitta {sagitta_m} m must satisfy |h| < chord/2 = {chord_m / 2} m")
+    radius_m = (chord_m * chord_m / 4.0 + h * h) / (2.0 * h)
+    angle_rad = 2.0 * math.asin(min(1.0, chord_m / (2.0 * radius_m)))
+    return radius_m * angle_rad, 1.0 / radius_m
+
+
+def arc_points_xy(
+    x0_m: float, y0_m: float, heading0_rad: float, curvature_1pm: float, s_m: np.ndarray
+) -> np.ndarray:
+    """Points (n, 2) at arc lengths ``s_m`` along a constant-curvature path (exact)."""
+    s = np.asarray(s_m, dtype=float)
+    if abs(curvature_1pm) < 1e-12:
+        x = x0_m + s * math.cos(heading0_rad)
+        y = y0_m + s * math.sin(heading0_rad)
+    else:
+        psi = heading0_rad + curvature_1pm * s
+        x = x0_m + (np.sin(psi) - math.sin(heading0_rad)) / curvature_1pm
+        y = y0_m - (np.cos(psi) - math.cos(heading0_rad)) / curvature_1pm
+    return np.column_stack([x, y])
+
+
+@dataclass(frozen=True)
+class RoadMap:
+    """A road network: junction nodes and two-way arc edges (immutable)."""
+
+    name: str
+    nodes: tuple[Node, ...]
+    edges: tuple[Edge, ...]
+
+    @cached_property
+    def _node_by_id(self) -> dict[int, Node]:
+        return {n.id: n for n in self.nodes}
+
+    @cached_property
+    def _incident(self) -> dict[int, tuple[Edge, ...]]:
+        inc: dict[int, list[Edge]] = {n.id: [] for n in self.nodes}
+        for e in self.edges:
+            inc.setdefault(e.u, []).append(e)
+            if e.v != e.u:
+                inc.setdefault(e.v, []).append(e)
+        return {k: tuple(v) for k, v in inc.items()}
+
+    def node(self, node_id: int) -> Node:
+        """The node with this id (KeyError if absent)."""
+        return self._node_by_id[node_id]
+
+    def incident_edges(self, node_id: int) -> tuple[Edge, ...]:
+        """Edges touching this node."""
+        return self._incident.get(node_id, ())
+
+    def degree(self, node_id: int) -> int:
+        return len(self.incident_edges(node_id))
+
+    def edge_chord_m(self, edge: Edge) -> float:
+        """Straight-line distance between the edge's nodes (m)."""
+        a, b = self.node(edge.u), self.node(edge.v)
+        return math.hypot(b.x_m - a.x_m, b.y_m - a.y_m)
+
+    def edge_length_m(self, edge: Edge) -> float:
+        """Arc length of the edge (m)."""
+        return arc_length_curvature(self.edge_chord_m(edge), edge.bulge_m)[0]
+
+    def edge_curvature_1pm(self, edge: Edge, reverse: bool = False) -> float:
+        """Signed curvature (1/m) travelling u→v (or v→u with ``reverse``), positive = left."""
+        k = arc_length_curvature(self.edge_chord_m(edge), edge.bulge_m)[1]
+        if k == 0.0:
+            return 0.0
+        signed = -math.copysign(k, edge.bulge_m)
+        return -signed if reverse else signed
+
+    def edge_headings_rad(self, edge: Edge, reverse: bool = False) -> tuple[float, float]:
+        """Tangent headings (rad) at the start and at the end of the edge, in travel direction."""
+        a, b = self.node(edge.u), self.node(edge.v)
+        if reverse:
+            a, b = b, a
+        chord_heading = math.atan2(b.y_m - a.y_m, b.x_m - a.x_m)
+        half_turn = 0.5 * self.edge_curvature_1pm(edge, reverse) * self.edge_length_m(edge)
+        return (
+            wrap_angle_rad(chord_heading - half_turn),
+            wrap_angle_rad(chord_heading + half_turn),
+        )
+
+    def edge_polyline(
+        self, edge: Edge, step_m: float, reverse: bool = False, upto_m: float | None = None
+    ) -> np.ndarray:
+        """Points (n, 2) along the edge about every ``step_m`` metres, both ends included.
+
+        ``upto_m`` stops the polyline that far along the edge (for a route cut mid-edge).
+        """
+        if step_m <= 0:
+            raise ValueError(f"step_m = {step_m}: must be > 0")
+        length_m = self.edge_length_m(edge)
+        end_m = length_m if upto_m is None else min(max(upto_m, 0.0), length_m)
+        n = max(2, math.ceil(end_m / step_m) + 1)
+        start = self.node(edge.v if reverse else edge.u)
+        psi0 = self.edge_headings_rad(edge, reverse)[0]
+        kappa = self.edge_curvature_1pm(edge, reverse)
+        return arc_points_xy(start.x_m, start.y_m, psi0, kappa, np.linspace(0.0, end_m, n))
+
+    def is_connected(self) -> bool:
+        """Whether every node can be reached from every other."""
+        if not self.nodes:
+            return False
+        seen = {self.nodes[0].id}
+        todo = deque(seen)
+        while todo:
+            nid = todo.popleft()
+            for e in self.incident_edges(nid):
+                other = e.v if e.u == nid else e.u
+                if other not in seen:
+                    seen.add(other)
+                    todo.append(other)
+        return len(seen) == len(self.nodes)
+
+
+def validate_road_map(road_map: RoadMap) -> None:
+    """Raise ValueError (naming the field, value and what is allowed) if the map is unusable.
+
+    Routes are random walks without U-turns, so every node needs at least two edges and the
+    graph must be connected.
+    """
+    if len(road_map.nodes) < 2:
+        raise ValueError(f"nodes: {len(road_map.nodes)} node(s), a map needs at least 2")
+    if not road_map.edges:
+        raise ValueError("edges: empty, a map needs at least one edge")
+    ids: set[int] = set()
+    for i, n in enumerate(road_map.nodes):
+        if n.id in ids:
+            raise ValueError(f"nodes[{i}].id = {n.id}: duplicate node id")
+        ids.add(n.id)
+        if not (math.isfinite(n.x_m) and math.isfinite(n.y_m)):
+            raise ValueError(f"nodes[{i}] position = ({n.x_m}, {n.y_m}): must be finite")
+        if n.control not in CONTROLS:
+            raise ValueError(f"nodes[{i}].control = {n.control!r}: allowed {CONTROLS}")
+    edge_ids: set[int] = set()
+    for i, e in enumerate(road_map.edges):
+        if e.id in edge_ids:
+            raise ValueError(f"edges[{i}].id = {e.id}: duplicate edge id")
+        edge_ids.add(e.id)
+        for end in ("u", "v"):
+            if getattr(e, end) not in ids:
+                raise ValueError(
+                    f"edges[{i}].{end} = {getattr(e, end)}: no node with this id "
+                    f"(node ids {min(ids)}..{max(ids)})"
+                )
+        if e.u == e.v:
+            raise ValueError(f"edges[{i}].v = {e.v}: equals u, an edge needs two distinct nodes")
+        if e.lanes not in (1, 2):
+            raise ValueError(f"edges[{i}].lanes = {e.lanes}: allowed 1 or 2")
+        if not (math.isfinite(e.speed_limit_mps) and e.speed_limit_mps > 0):
+            raise ValueError(f"edges[{i}].speed_limit_mps = {e.speed_limit_mps}: must be > 0")
+        chord_m = road_map.edge_chord_m(e)
+        if chord_m < 1.0:
+            raise ValueError(
+                f"edges[{i}] chord = {chord_m:.3f} m: nodes {e.u} and {e.v} must be ≥ 1 m apart"
+            )
+        if not (math.isfinite(e.bulge_m) and abs(e.bulge_m) < chord_m / 2.0):
+            raise ValueError(
+                f"edges[{i}].bulge_m = {e.bulge_m}: allowed |bulge_m| < chord/2 = "
+                f"{chord_m / 2.0:.3f} m"
+            )
+    for i, n in enumerate(road_map.nodes):
+        if road_map.degree(n.id) < 2:
+            raise ValueError(
+                f"nodes[{i}] (id {n.id}) degree = {road_map.degree(n.id)}: every node needs "
+                "at least 2 edges (routes must not dead-end)"
+            )
+    if not road_map.is_connected():
+        raise ValueError("edges: the road graph is not connected (every node must be reachable)")
+
+
+# ---------------------------------------------------------------------------------------------
+# Town07-like generator
+
+
+def _grid_connected(n_nodes: int, edges: list[tuple[int, int]]) -> bool:
+    adj: dict[int, list[int]] = {i: [] for i in range(n_nodes)}
+    for u, v in edges:
+        adj[u].append(v)
+        adj[v].append(u)
+    seen = {0}
+    todo = [0]
+    while todo:
+        for w in adj[todo.pop()]:
+            if w not in seen:
+                seen.add(w)
+                todo.append(w)
+    return len(seen) == n_nodes
+
+
+@functools.lru_cache(maxsize=32)
+def generate_town07_map(seed: int) -> RoadMap:
+    """A Town07-like map, deterministic from ``seed`` (numpy ``default_rng(seed)`` only).
+
+    A 5 × 6 jittered grid over 335 × 417 m (30 junctions). One main row and one main column
+    are two-lane 40 mph roads; other roads are one lane at 25 or 35 mph. 4–7 minor roads
+    are removed, keeping the graph connected and every node of degree ≥ 2; about 30 % of the
+    roads are curved. Five junctions (favouring the main roads) are signalised; the other
+    junctions of degree ≥ 3 get stop / yield / none as 40 / 40 / 20 % (Town07: 19 stop and
+    20 yield signs over 31 junctions, i.e. about a third of all junctions each); degree-2
+    bends are uncontrolled. One control per node, shared by all its approaches.
+    """
+    rng = np.random.default_rng(seed)
+    cols, rows = 5, 6
+    width_m, height_m = TOWN07_SIZE_M
+    dx_m, dy_m = width_m / (cols - 1), height_m / (rows - 1)
+    jitter = 0.15
+    xy = np.empty((cols * rows, 2))
+    for r in range(rows):
+        for c in range(cols):
+            x = c * dx_m + rng.uniform(-jitter, jitter) * dx_m
+            y = r * dy_m + rng.uniform(-jitter, jitter) * dy_m
+            xy[r * cols + c] = (min(max(x, 0.0), width_m), min(max(y, 0.0), height_m))
+
+    main_row = int(rng.integers(1, rows - 1))
+    main_col = int(rng.integers(1, cols - 1))
+    pairs: list[tuple[int, int]] = []
+    is_main: list[bool] = []
+    for r in range(rows):
+        for c in range(cols - 1):
+            pairs.append((r * cols + c, r * cols + c + 1))
+            is_main.append(r == main_row)
+    for r in range(rows - 1):
+        for c in range(cols):
+            pairs.append((r * cols + c, (r + 1) * cols + c))
+            is_main.append(c == main_col)
+
+    # Remove some minor roads, keeping every degree ≥ 2 and the graph connected.
+    n_remove = int(rng.integers(4, 8))
+    keep = list(range(len(pairs)))
+    degree = np.zeros(cols * rows, dtype=int)
+    for u, v in pairs:
+        degree[u] += 1
+        degree[v] += 1
+    removed = 0
+    order = rng.permutation(len(pairs))
+    for min_degree in (4, 3):  # interior roads first, so that few bends (degree 2) appear
+        for k in order:
+            u, v = pairs[k]
+            if removed >= n_remove or is_main[k] or min(degree[u], degree[v]) < min_degree:
+                continue
+            if k not in keep:
+                continue
+            trial = [j for j in keep if j != k]
+            if not _grid_connected(cols * rows, [pairs[j] for j in trial]):
+                continue
+            keep = trial
+            degree[u] -= 1
+            degree[v] -= 1
+            removed += 1
+
+    edges: list[Edge] = []
+    main_incident = np.zeros(cols * rows, dtype=int)
+    for new_id, k in enumerate(keep):
+        u, v = pairs[k]
+        chord_m = float(np.hypot(*(xy[v] - xy[u])))
+        if is_main[k]:
+            lanes, limit = 2, TOWN07_LIMITS_MPS[2]
+            main_incident[u] += 1
+            main_incident[v] += 1
+        else:
+            lanes = 1
+            limit = TOWN07_LIMITS_MPS[int(rng.choice(2, p=[0.45, 0.55]))]
+        bulge_m = 0.0
+        if rng.random() < 0.3:
+            max_bulge_m = (0.08 if is_main[k] else 0.15) * chord_m
+            bulge_m = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.03 * chord_m, max_bulge_m))
+        edges.append(Edge(new_id, u, v, lanes, float(limit), bulge_m))
+
+    # Controls.
+    controls = ["none"] * (cols * rows)
+    junctions = np.flatnonzero(degree >= 3)
+    weights = (1.0 + main_incident[junctions]) ** 2
+    signals = rng.choice(
+        junctions, size=min(5, len(junctions)), replace=False, p=weights / weights.sum()
+    )
+    for n in signals:
+        controls[int(n)] = "signal"
+    rest = [int(n) for n in rng.permutation(junctions) if controls[int(n)] == "none"]
+    n_stop = n_yield = round(0.4 * len(rest))
+    for i, n in enumerate(rest):
+        controls[n] = "stop" if i < n_stop else ("yield" if i < n_stop + n_yield else "none")
+
+    nodes = tuple(
+        Node(i, float(xy[i, 0]), float(xy[i, 1]), controls[i]) for i in range(cols * rows)
+    )
+    road_map = RoadMap(f"town07-seed{seed}", nodes, tuple(edges))
+    validate_road_map(road_map)
+    return road_map
+
+
+# ---------------------------------------------------------------------------------------------
+# Route planning
+
+
+def turn_arc(delta_psi_rad: float) -> tuple[float, float, str]:
+    """Length (m), signed curvature (1/m) and manoeuvre of a junction turn changing heading by
+    ``delta_psi_rad`` (positive = left); curvature × length equals the heading change exactly.
+    """
+    mag = abs(delta_psi_rad)
+    if mag < STRAIGHT_MAX_TURN_RAD:
+        length_m = max(STRAIGHT_THROUGH_LENGTH_M, STRAIGHT_THROUGH_MIN_RADIUS_M * mag)
+        maneuver = "straight"
+    elif delta_psi_rad > 0:
+        length_m = LEFT_TURN_RADIUS_M * mag
+        maneuver = "left"
+    else:
+        length_m = RIGHT_TURN_RADIUS_M * mag
+        maneuver = "right"
+    return length_m, delta_psi_rad / length_m, maneuver
+
+
+def checkpoint_positions_m(length_m: float, spacing_m: float) -> np.ndarray:
+    """Checkpoints every ``spacing_m`` from 0, the last at ``length_m``; a remainder shorter
+    than half a spacing is merged into the previous section."""
+    if length_m <= 0 or spacing_m <= 0:
+        raise ValueError(f"length_m = {length_m}, spacing_m = {spacing_m}: both must be > 0")
+    n_full = int(math.floor(length_m / spacing_m + 1e-9))
+    cps = [k * spacing_m for k in range(n_full + 1)]
+    remainder_m = length_m - cps[-1]
+    if remainder_m <= 1e-6 * spacing_m or (remainder_m < 0.5 * spacing_m and len(cps) > 1):
+        cps[-1] = length_m
+    else:
+        cps.append(length_m)
+    if len(cps) < 2:
+        cps = [0.0, length_m]
+    return np.array(cps, dtype=float)
+
+
+@dataclass(frozen=True)
+class _Piece:
+    length_m: float
+    curvature_1pm: float
+    speed_limit_mps: float
+    lanes: int
+    edge_id: int
+    is_junction_turn: bool
+    junction: tuple[str, str, int] | None = None  # (control, maneuver, node_id)
+    edge_reverse: bool = False
+
+
+def plan_route(
+    road_map: RoadMap,
+    rng: np.random.Generator,
+    length_m: float,
+    checkpoint_spacing_m: float,
+) -> Route:
+    """A route of exactly ``length_m`` metres: a random walk over ``road_map``.
+
+    No immediate U-turns; edges used among the last 8 are 20× less likely to be chosen. Each
+    traversed edge is one segment; each node passed becomes a junction turn segment (see
+    :func:`turn_arc`) whose start is the junction's stop line. The walk is cut exactly at
+    ``length_m``; a last piece shorter than MIN_SEGMENT_M is merged into its predecessor.
+    """
+    if not length_m > 0:
+        raise ValueError(f"length_m = {length_m}: must be > 0")
+    start = road_map.nodes[int(rng.integers(len(road_map.nodes)))]
+    node_id = start.id
+    first_choices = road_map.incident_edges(node_id)
+    if not first_choices:
+        raise ValueError(f"node {node_id} has no edges: validate_road_map() the map first")
+    edge = first_choices[int(rng.integers(len(first_choices)))]
+    recent: deque[int] = deque(maxlen=8)
+    pieces: list[_Piece] = []
+    total_m = 0.0
+    while True:
+        reverse = edge.u != node_id
+        edge_len = road_map.edge_length_m(edge)
+        pieces.append(
+            _Piece(
+                edge_len,
+                road_map.edge_curvature_1pm(edge, reverse),
+                edge.speed_limit_mps,
+                edge.lanes,
+                edge.id,
+                False,
+                edge_reverse=reverse,
+            )
+        )
+        total_m += edge_len
+        recent.append(edge.id)
+        node_id = edge.u if reverse else edge.v
+        if total_m >= length_m:
+            break
+        # Next edge: no U-turn, prefer edges not used recently.
+        options = [e for e in road_map.incident_edges(node_id) if e.id != edge.id]
+        if not options:
+            raise ValueError(
+                f"node {node_id} has degree {road_map.degree(node_id)}: routes need degree ≥ 2"
+            )
+        weights = np.array([0.05 if e.id in recent else 1.0 for e in options])
+        nxt = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+        psi_in = road_map.edge_headings_rad(edge, reverse)[1]
+        psi_out = road_map.edge_headings_rad(nxt, nxt.u != node_id)[0]
+        turn_len, turn_kappa, maneuver = turn_arc(wrap_angle_rad(psi_out - psi_in))
+        node = road_map.node(node_id)
+        pieces.append(
+            _Piece(
+                turn_len,
+                turn_kappa,
+                edge.speed_limit_mps,
+                1,
+                -1,
+                True,
+                junction=(node.control, maneuver, node_id),
+            )
+        )
+        total_m += turn_len
+        edge = nxt
+        if total_m >= length_m:
+            break
+
+    # Cut exactly at length_m.
+    segments: list[Segment] = []
+    junctions: list[Junction] = []
+    s_m = 0.0
+    last_edge_upto: float | None = None
+    used_pieces = 0
+    for p in pieces:
+        remaining_m = length_m - s_m
+        seg_len = min(p.length_m, remaining_m)
+        if remaining_m - seg_len < MIN_SEGMENT_M:
+            seg_len = remaining_m  # absorb a sub-minimum tail into this piece
+        segments.append(
+            Segment(
+                s_m,
+                seg_len,
+                p.curvature_1pm,
+                p.speed_limit_mps,
+                p.lanes,
+                p.edge_id,
+                p.is_junction_turn,
+            )
+        )
+        if p.junction is not None:
+            control, maneuver, nid = p.junction
+            junctions.append(Junction(s_m, control, maneuver, nid))
+        if not p.is_junction_turn:
+            last_edge_upto = seg_len
+        used_pieces += 1
+        s_m += seg_len
+        if s_m >= length_m - 1e-9:
+            break
+    # Make the end exact (floating sums).
+    last = segments[-1]
+    segments[-1] = Segment(
+        last.s_start_m,
+        length_m - last.s_start_m,
+        last.curvature_1pm,
+        last.speed_limit_mps,
+        last.lanes,
+        last.edge_id,
+        last.is_junction_turn,
+    )
+
+    polyline = _route_polyline(road_map, pieces[:used_pieces], start.id, last_edge_upto)
+    route = Route(
+        segments=tuple(segments),
+        junctions=tuple(junctions),
+        checkpoints_m=checkpoint_positions_m(length_m, checkpoint_spacing_m),
+        polyline_xy_m=polyline,
+        map_name=road_map.name,
+    )
+    route.validate()
+    return route
+
+
+def _route_polyline(
+    road_map: RoadMap, pieces: list[_Piece], start_node: int, last_edge_upto_m: float | None
+) -> np.ndarray:
+    """The route's 2-D path about every POLYLINE_STEP_M metres (edges only; corners approximate)."""
+    edge_pieces = [p for p in pieces if not p.is_junction_turn]
+    by_id = {e.id: e for e in road_map.edges}
+    chunks: list[np.ndarray] = []
+    for i, p in enumerate(edge_pieces):
+        upto = last_edge_upto_m if i == len(edge_pieces) - 1 else None
+        pts = road_map.edge_polyline(by_id[p.edge_id], POLYLINE_STEP_M, p.edge_reverse, upto)
+        chunks.append(pts if i == 0 else pts[1:])
+    if not chunks:
+        n = road_map.node(start_node)
+        return np.array([[n.x_m, n.y_m]])
+    return np.vstack(chunks)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_map_cached(path: str, mtime_ns: int, size: int) -> RoadMap:
+    """A map file's content, re-read when the file changes (keyed by mtime and size)."""
+    from envs.mapfile import load_map
+
+    return load_map(path)
+
+
+def build_route(config: EnvConfig, trip_seed: int) -> tuple[RoadMap, Route]:
+    """The map and route a trip runs on.
+
+    Map: generated from ``config.map.map_seed``, or loaded from ``config.map.path`` when
+    ``kind == "file"`` (both cached; a changed file is re-read). Route: loaded from
+    ``config.route.path`` if given (the file wins over length and spacing), else planned from
+    ``config.route.route_seed`` (or ``trip_seed`` when that is None) on its own random stream.
+    """
+    from envs.mapfile import load_route
+
+    if config.map.kind == "file":
+        path = Path(str(config.map.path)).resolve()
+        stat = path.stat() if path.is_file() else None
+        road_map = _load_map_cached(
+            str(path), stat.st_mtime_ns if stat else -1, stat.st_size if stat else -1
+        )
+    else:
+        road_map = generate_town07_map(int(config.map.map_seed))
+    if config.route.path:
+        return road_map, load_route(config.route.path)
+    seed = config.route.route_seed if config.route.route_seed is not None else trip_seed
+    rng = np.random.default_rng([int(seed), ROUTE_STREAM_KEY])
+    route = plan_route(road_map, rng, config.route.length_m, config.route.checkpoint_spacing_m)
+    return road_map, route

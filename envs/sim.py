@@ -1,0 +1,548 @@
+"""Trip set-up and section driving: the numba simulation backend.
+
+Data flow: config + trip seed → :class:`Scenario` (route, signals, drivers, road, sensor
+bias, random streams; all drawn from the seed) → :class:`NumbaBackend` drives one section at
+a time through the compiled kernel (:mod:`envs.kernel`) → :class:`SectionResult` (per-tick
+signals of the section, arrival time, safety counters).
+
+The backend interface (:class:`SimulationBackend`) is what the gymnasium env talks to, so an
+external traffic simulator can drive the same env.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from envs import kernel as K
+from envs.eta import checkpoint_etas
+from envs.kalman import KalmanDesign, design_wrist_kalman
+from envs.linear import DiscreteLTI
+from envs.longitudinal import LongitudinalContext, LongitudinalController
+from envs.maps import RoadMap, build_route
+from envs.profiles import AutopilotParams, LinearProfile, get_profile
+from envs.roughness import discrete_quarter_car, road_profile
+from envs.route import CONTROLS, MANEUVERS, Route, RouteArrays
+from envs.settings import apply_setting
+from envs.wrist import discrete_wrist
+from toolkit.config import EnvConfig
+
+ROAD_DX_M = 0.05  # road-profile grid step (m)
+WINDOW_BEHIND_M = 150.0
+WINDOW_AHEAD_M = 600.0
+LEAVE_PROBABILITY = 0.25  # chance that a traffic vehicle turns off at a junction
+SAFE_DECEL_MPS2 = 4.0  # MOBIL safety criterion
+YIELD_ZONE_M = (15.0, 5.0)  # yield speed applies this far before / after the line
+PREVIEW_M = 300.0  # preview handed to external low-level controllers
+
+
+# ============================================================================================
+# models per configuration (cached: they depend only on the config)
+# ============================================================================================
+@dataclass(frozen=True)
+class WorldModels:
+    wrist: DiscreteLTI
+    kalman: KalmanDesign
+    quarter_car: DiscreteLTI
+    profile: LinearProfile
+
+
+@functools.lru_cache(maxsize=16)
+def _models_cached(config_json: str) -> WorldModels:
+    cfg = EnvConfig.model_validate_json(config_json)
+    dt = cfg.sim.dt_s
+    return WorldModels(
+        wrist=discrete_wrist(cfg.wrist, dt),
+        kalman=design_wrist_kalman(cfg.wrist, cfg.imu, cfg.kalman, dt),
+        quarter_car=discrete_quarter_car(cfg.vehicle, dt),
+        profile=get_profile(cfg.autopilot.profile),
+    )
+
+
+def world_models(cfg: EnvConfig) -> WorldModels:
+    return _models_cached(cfg.model_dump_json())
+
+
+# ============================================================================================
+# the trip scenario: everything drawn from the trip seed
+# ============================================================================================
+@dataclass
+class Scenario:
+    """One trip's fixed facts. Same config and seed → identical scenario, whatever drives it."""
+
+    trip_seed: int
+    road_map: RoadMap
+    route: Route
+    arrays: RouteArrays  # kernel arrays (with yield speed zones cut in)
+    signals: np.ndarray  # (n_jct, 4): green, yellow, red, offset (s)
+    dwell_s: np.ndarray  # (n_jct,): required standstill at the line (0: none)
+    drivers: np.ndarray  # (n, 5): desired-speed factor, T, s0, a, b
+    road_z_m: np.ndarray
+    imu_bias_mps2: np.ndarray  # (3,)
+    rng_state: np.ndarray  # uint64 (3,): traffic, sensor, ego streams
+    eta_s: np.ndarray  # ETA at each checkpoint (s from trip start)
+    initial_vehicles: np.ndarray
+
+
+def _insert_speed_zones(a: RouteArrays, zones: list[tuple[float, float, float]]) -> RouteArrays:
+    """Cut segments at zone ends; inside a zone the limit is min(limit, zone limit)."""
+    if not zones:
+        return a
+    cuts = set(a.seg_start_m.tolist()) | {a.length_m}
+    for lo, hi, _ in zones:
+        for c in (lo, hi):
+            if 0.0 < c < a.length_m:
+                cuts.add(c)
+    bounds = np.array(sorted(cuts))
+    starts, ends = bounds[:-1], bounds[1:]
+    keep = ends - starts > 1e-6
+    starts, ends = starts[keep], ends[keep]
+    mids = 0.5 * (starts + ends)
+    idx = np.searchsorted(a.seg_end_m, mids, side="right")
+    idx = np.minimum(idx, len(a.seg_end_m) - 1)
+    limit = a.seg_limit_mps[idx].copy()
+    for lo, hi, v in zones:
+        inside = (mids > lo) & (mids < hi)
+        limit[inside] = np.minimum(limit[inside], v)
+    return RouteArrays(
+        seg_start_m=starts,
+        seg_end_m=ends,
+        seg_curvature_1pm=a.seg_curvature_1pm[idx].copy(),
+        seg_limit_mps=limit,
+        seg_lanes=a.seg_lanes[idx].copy(),
+        jct_s_m=a.jct_s_m,
+        jct_control=a.jct_control,
+        jct_maneuver=a.jct_maneuver,
+        checkpoints_m=a.checkpoints_m,
+        length_m=a.length_m,
+    )
+
+
+def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
+    """Draw a trip's scenario from ``trip_seed`` (and the config's traffic setting)."""
+    tr = cfg.traffic
+    setting = -1 if tr.setting_index is None else tr.setting_index
+    streams = np.random.SeedSequence([int(trip_seed), setting + 1, 0x51EE9]).spawn(8)
+    rngs = [np.random.default_rng(s) for s in streams]
+    road_map, route = build_route(cfg, int(trip_seed))
+    arrays = route.arrays()
+    n_j = len(arrays.jct_s_m)
+
+    r = rngs[0]
+    green = r.uniform(*tr.signal_green_s, n_j)
+    red = r.uniform(*tr.signal_red_s, n_j)
+    cycle = green + tr.signal_yellow_s + red
+    signals = np.column_stack(
+        [green, np.full(n_j, tr.signal_yellow_s), red, r.uniform(0.0, 1.0, n_j) * cycle]
+    )
+
+    r = rngs[1]
+    conflict = r.uniform(size=n_j) < tr.conflict_probability
+    wait = r.uniform(*tr.conflict_wait_s, n_j)
+    dwell = np.zeros(n_j)
+    for j in range(n_j):
+        control = CONTROLS[arrays.jct_control[j]]
+        maneuver = MANEUVERS[arrays.jct_maneuver[j]]
+        if control == "stop":
+            dwell[j] = tr.stop_wait_s + (wait[j] if conflict[j] else 0.0)
+        elif control == "yield" or (control == "none" and maneuver == "left"):
+            dwell[j] = wait[j] if conflict[j] else 0.0
+    zones = [
+        (s - YIELD_ZONE_M[0], s + YIELD_ZONE_M[1], tr.yield_speed_mps)
+        for s, c in zip(arrays.jct_s_m, arrays.jct_control, strict=True)
+        if CONTROLS[c] == "yield"
+    ]
+    arrays = _insert_speed_zones(arrays, zones)
+
+    r = rngs[2]
+    n_drivers = max(2 * tr.max_vehicles, 1)
+    drivers = np.column_stack(
+        [
+            np.clip(
+                r.normal(tr.desired_speed_factor_mean, tr.desired_speed_factor_std, n_drivers),
+                0.5,
+                1.4,
+            ),
+            r.uniform(*tr.time_headway_s, n_drivers),
+            r.uniform(*tr.standstill_gap_m, n_drivers),
+            r.uniform(*tr.max_accel_mps2, n_drivers),
+            r.uniform(*tr.comfort_decel_mps2, n_drivers),
+        ]
+    )
+
+    initial = _initial_vehicles(cfg, arrays, drivers, rngs[3])
+    if cfg.vehicle.roughness == "none":
+        road = np.zeros(2)
+    else:
+        road = road_profile(cfg.vehicle.roughness, arrays.length_m + 10.0, ROAD_DX_M, rngs[4])
+    bias = rngs[5].normal(0.0, cfg.imu.bias_std_mps2, 3)
+    rng_state = rngs[6].integers(1, 2**63 - 1, size=3, dtype=np.uint64)
+    eta = checkpoint_etas(route, cfg.eta.method, cfg.eta.curve_lat_accel_mps2, tr.stop_wait_s)
+    return Scenario(
+        int(trip_seed),
+        road_map,
+        route,
+        arrays,
+        signals,
+        dwell,
+        drivers,
+        road,
+        bias,
+        rng_state,
+        np.asarray(eta, dtype=float),
+        initial,
+    )
+
+
+def _initial_vehicles(
+    cfg: EnvConfig, a: RouteArrays, drivers: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Vehicle table at the start: the ego in row 0, traffic ahead at the configured density."""
+    tr = cfg.traffic
+    veh = np.zeros((tr.max_vehicles + 1, K.N_VEH_FIELDS))
+    veh[0, K.V_ACTIVE] = 1.0
+    if tr.density_veh_per_km <= 0 or tr.max_vehicles == 0:
+        return veh
+    mean_gap = 1000.0 / tr.density_veh_per_km
+    s = 40.0 + rng.exponential(mean_gap)
+    slot = 1
+    while s < min(WINDOW_AHEAD_M, a.length_m - 50.0) and slot <= tr.max_vehicles:
+        k = int(np.searchsorted(a.seg_end_m, s, side="right"))
+        k = min(k, len(a.seg_end_m) - 1)
+        d = drivers[int(rng.integers(len(drivers)))]
+        lane = 1.0 if a.seg_lanes[k] == 2 and rng.uniform() < 0.4 else 0.0
+        veh[slot, [K.V_ACTIVE, K.V_S, K.V_LANE, K.V_V0F, K.V_T, K.V_S0, K.V_AMAX, K.V_B]] = (
+            1.0,
+            s,
+            lane,
+            *d,
+        )
+        vb = min(a.seg_limit_mps[k] * d[0], 15.0)
+        veh[slot, K.V_V] = 0.7 * vb
+        veh[slot, K.V_SEG] = k
+        veh[slot, K.V_JCT] = int(np.searchsorted(a.jct_s_m, s, side="left"))
+        veh[slot, K.V_NEXT_LC] = rng.uniform()
+        slot += 1
+        s += max(rng.exponential(mean_gap), 25.0)
+    return veh
+
+
+# ============================================================================================
+# results and state
+# ============================================================================================
+@dataclass
+class SectionResult:
+    """What happened in one section (per-tick arrays are copies, rows of kernel.O_*)."""
+
+    index: int
+    ticks: np.ndarray  # (N_OUT, n)
+    ata_s: float  # interpolated crossing time of the section's end checkpoint
+    reason: int  # kernel.STOP_*
+    collisions: int
+    aeb_events: int
+    min_ttc_s: float
+    decision_times_s: list[float] = field(default_factory=list)
+    fallbacks: int = 0
+
+
+@dataclass
+class BackendState:
+    ego: np.ndarray
+    veh: np.ndarray
+    rng: np.ndarray
+    qc_x: np.ndarray
+    w_x: np.ndarray
+    kf_x: np.ndarray
+    section: int
+
+
+class SimulationBackend(Protocol):
+    """What the env needs from a simulator."""
+
+    scenario: Scenario
+
+    def reset(self, trip_seed: int) -> Scenario: ...
+
+    def drive_section(
+        self, level: float, low_level: LongitudinalController | None = None
+    ) -> SectionResult: ...
+
+    def snapshot(self) -> object: ...
+
+    def restore(self, snapshot: object) -> None: ...
+
+
+class NumbaBackend:
+    """The built-in simulator: the compiled kernel stepping at ``sim.dt_s``."""
+
+    def __init__(self, config: EnvConfig) -> None:
+        self.config = apply_setting(config)
+        self.models = world_models(self.config)
+        self.profile = self.models.profile
+        cfg = self.config
+        self._max_ticks = int(np.ceil(cfg.sim.max_section_time_s / cfg.sim.dt_s)) + 2
+        self._out = np.zeros((K.N_OUT, self._max_ticks))
+        self.scenario: Scenario | None = None
+        self.state: BackendState | None = None
+
+    # ---- set-up -------------------------------------------------------------------------
+    def _globals(self, sc: Scenario) -> np.ndarray:
+        cfg = self.config
+        g = np.zeros(K.N_GLOBAL)
+        g[K.G_DT] = cfg.sim.dt_s
+        g[K.G_TAU] = cfg.vehicle.actuator_lag_s
+        g[K.G_LANE_W] = cfg.vehicle.lane_width_m
+        g[K.G_WHEELBASE] = cfg.vehicle.wheelbase_m
+        g[K.G_STEER_RATIO] = cfg.vehicle.steering_ratio
+        g[K.G_AEB_TTC] = cfg.autopilot.aeb_ttc_s
+        g[K.G_LOOKAHEAD] = cfg.autopilot.lookahead_m
+        g[K.G_MAX_BRAKE] = cfg.vehicle.max_brake_mps2
+        g[K.G_TRAFFIC_ALAT] = cfg.traffic.turn_lat_accel_mps2
+        g[K.G_VEH_LEN] = cfg.vehicle.length_m
+        g[K.G_TR_POLITE] = cfg.traffic.politeness
+        g[K.G_TR_LC_TH] = cfg.traffic.lane_change_threshold_mps2
+        g[K.G_TR_BIAS] = cfg.traffic.keep_right_bias_mps2
+        window_km = (WINDOW_BEHIND_M + WINDOW_AHEAD_M) / 1000.0
+        g[K.G_TARGET_VEH] = min(
+            cfg.traffic.density_veh_per_km * window_km, cfg.traffic.max_vehicles
+        )
+        g[K.G_ROUTE_LEN] = sc.arrays.length_m
+        g[K.G_ROUGH_DX] = ROAD_DX_M
+        g[K.G_ROUGH_ON] = 0.0 if cfg.vehicle.roughness == "none" else 1.0
+        g[K.G_WIN_BEHIND] = WINDOW_BEHIND_M
+        g[K.G_WIN_AHEAD] = WINDOW_AHEAD_M
+        g[K.G_LEAVE_PROB] = LEAVE_PROBABILITY
+        g[K.G_IMU_NOISE] = cfg.imu.noise_std_mps2
+        g[K.G_CAR_NOISE] = cfg.imu.car_noise_std_mps2
+        g[K.G_SAFE_DECEL] = SAFE_DECEL_MPS2
+        return g
+
+    def reset(self, trip_seed: int) -> Scenario:
+        sc = build_scenario(self.config, trip_seed)
+        self.scenario = sc
+        self._g = self._globals(sc)
+        ego = np.zeros(K.N_EGO)
+        ego[K.E_MIN_TTC] = K.INF
+        kf = self.models.kalman
+        self.state = BackendState(
+            ego=ego,
+            veh=sc.initial_vehicles.copy(),
+            rng=sc.rng_state.copy(),
+            qc_x=np.zeros(self.models.quarter_car.n_states),
+            w_x=np.zeros((3, 2)),
+            kf_x=np.tile(np.asarray(kf.x0, dtype=np.float64), (3, 1)),
+            section=0,
+        )
+        self._order = np.zeros(self.config.traffic.max_vehicles + 1, dtype=np.int64)
+        self._rank = np.full(self.config.traffic.max_vehicles + 1, -1, dtype=np.int64)
+        return sc
+
+    def params_at(self, level: float) -> AutopilotParams:
+        return self.profile.params(level)
+
+    # ---- driving ------------------------------------------------------------------------
+    def _run(
+        self,
+        params: np.ndarray,
+        stop_s: float,
+        max_ticks: int,
+        external: int,
+        offset: int,
+        timeout_s: float,
+    ) -> tuple[int, int]:
+        st, sc, m = self.state, self.scenario, self.models
+        a = sc.arrays
+        self._g[K.G_TIMEOUT] = timeout_s
+        out = self._out[:, offset:]
+        return K.run(
+            st.ego,
+            st.veh,
+            st.rng,
+            self._order,
+            self._rank,
+            params,
+            self._g,
+            a.seg_start_m,
+            a.seg_end_m,
+            a.seg_curvature_1pm,
+            a.seg_limit_mps,
+            a.seg_lanes,
+            a.jct_s_m,
+            a.jct_control,
+            a.jct_maneuver,
+            sc.signals,
+            sc.dwell_s,
+            sc.drivers,
+            sc.road_z_m,
+            st.qc_x,
+            m.quarter_car.A,
+            m.quarter_car.B,
+            m.quarter_car.C,
+            m.quarter_car.D,
+            st.w_x,
+            m.wrist.A,
+            m.wrist.B,
+            m.wrist.C,
+            m.wrist.D,
+            st.kf_x,
+            m.kalman.F,
+            m.kalman.B,
+            m.kalman.H,
+            m.kalman.D,
+            m.kalman.gains,
+            sc.imu_bias_mps2,
+            out,
+            stop_s,
+            max_ticks,
+            external,
+        )
+
+    def drive_section(
+        self, level: float, low_level: LongitudinalController | None = None
+    ) -> SectionResult:
+        """Drive from the current checkpoint to the next at ``level``."""
+        st, sc = self.state, self.scenario
+        if st is None or sc is None:
+            raise RuntimeError("call reset() before drive_section()")
+        i = st.section
+        if i >= sc.route.n_sections:
+            raise RuntimeError("the route has been driven to its end")
+        cp = sc.arrays.checkpoints_m
+        stop_s = float(cp[i + 1]) if i + 1 < len(cp) - 1 else float(sc.arrays.length_m)
+        params = self.params_at(level).as_array()
+        ego = st.ego
+        t_start, s_start = ego[K.E_T], ego[K.E_S]
+        timeout = t_start + self.config.sim.max_section_time_s
+        coll0, aeb0 = ego[K.E_COLL], ego[K.E_AEB]
+        ego[K.E_MIN_TTC] = K.INF
+        ego[K.E_NEXT_DEC] = t_start  # a new level acts at once
+        decision_times: list[float] = []
+        fallbacks0 = getattr(low_level, "fallbacks", 0)
+        if low_level is None or getattr(low_level, "compiled", False):
+            n, reason = self._run(params, stop_s, self._max_ticks, 0, 0, timeout)
+        else:
+            dt = self.config.sim.dt_s
+            period_ticks = max(int(round(low_level.period_s / dt)), 1)
+            n = 0
+            while True:
+                t0 = time.perf_counter()
+                ego[K.E_EXT_U] = float(low_level.command(self.context(level)))
+                decision_times.append(time.perf_counter() - t0)
+                k, reason = self._run(params, stop_s, period_ticks, 1, n, timeout)
+                n += k
+                if reason != K.STOP_PERIOD or n >= self._max_ticks - period_ticks:
+                    if reason == K.STOP_PERIOD:
+                        reason = K.STOP_TIMEOUT
+                    break
+        ticks = self._out[:, :n].copy()
+        ata = self._crossing_time(ticks, stop_s, t_start, s_start)
+        st.section = i + 1
+        return SectionResult(
+            index=i,
+            ticks=ticks,
+            ata_s=ata,
+            reason=int(reason),
+            collisions=int(ego[K.E_COLL] - coll0),
+            aeb_events=int(ego[K.E_AEB] - aeb0),
+            min_ttc_s=float(ego[K.E_MIN_TTC]) if ego[K.E_MIN_TTC] < K.INF * 0.5 else np.inf,
+            decision_times_s=decision_times,
+            fallbacks=int(getattr(low_level, "fallbacks", 0) - fallbacks0),
+        )
+
+    @staticmethod
+    def _crossing_time(ticks: np.ndarray, stop_s: float, t_start: float, s_start: float) -> float:
+        """Time the ego crossed ``stop_s``, interpolated within the crossing tick."""
+        n = ticks.shape[1]
+        if n == 0:
+            return float(t_start)
+        t1, s1 = ticks[K.O_T, -1], ticks[K.O_S, -1]
+        if s1 < stop_s:  # timed out before the checkpoint
+            return float(t1)
+        t0 = ticks[K.O_T, -2] if n > 1 else t_start
+        s0 = ticks[K.O_S, -2] if n > 1 else s_start
+        if s1 - s0 <= 1e-12:
+            return float(t1)
+        return float(t0 + (t1 - t0) * (stop_s - s0) / (s1 - s0))
+
+    # ---- the seat's context for external controllers -------------------------------------
+    def context(self, level: float) -> LongitudinalContext:
+        """What the ego's cruise controller knows now (:class:`LongitudinalContext`)."""
+        st, sc, cfg = self.state, self.scenario, self.config
+        a = sc.arrays
+        ego, veh = st.ego, st.veh
+        s, v, lane = ego[K.E_S], ego[K.E_V], ego[K.E_LANE]
+        gap, lv, la = np.inf, 0.0, 0.0
+        ahead = (veh[:, K.V_ACTIVE] > 0.5) & (veh[:, K.V_LANE] == lane) & (veh[:, K.V_S] > s)
+        ahead[0] = False
+        if ahead.any():
+            k = np.flatnonzero(ahead)[np.argmin(veh[ahead, K.V_S])]
+            gap = veh[k, K.V_S] - s - cfg.vehicle.length_m
+            lv, la = veh[k, K.V_V], veh[k, K.V_A]
+        sel = (a.seg_end_m > s) & (a.seg_start_m < s + PREVIEW_M)
+        j = int(veh[0, K.V_JCT])
+        stops = []
+        params = self.params_at(level)
+        for jj in range(j, len(a.jct_s_m)):
+            if a.jct_s_m[jj] > s + PREVIEW_M:
+                break
+            cleared = veh[0, K.V_CLEARED] if jj == j else 0.0
+            line = K.junction_stop_line(
+                s,
+                v,
+                ego[K.E_T],
+                jj,
+                cleared,
+                a.jct_s_m,
+                a.jct_control,
+                sc.signals,
+                sc.dwell_s,
+                params.comfort_decel_mps2,
+            )
+            if line < K.INF * 0.5:
+                stops.append(line)
+        if lane > 0.5:
+            end = K.lanes_end_s(
+                s, int(ego[K.E_SEG]), a.seg_start_m, a.seg_end_m, a.seg_lanes, PREVIEW_M
+            )
+            if end < K.INF * 0.5:
+                stops.append(end)
+        nxt = a.checkpoints_m > s
+        return LongitudinalContext(
+            time_s=float(ego[K.E_T]),
+            position_m=float(s),
+            speed_mps=float(v),
+            accel_mps2=float(ego[K.E_A]),
+            lane=int(lane),
+            level=float(level),
+            params=params,
+            lead_gap_m=float(gap),
+            lead_speed_mps=float(lv),
+            lead_accel_mps2=float(la),
+            seg_start_m=a.seg_start_m[sel],
+            seg_end_m=a.seg_end_m[sel],
+            seg_limit_mps=a.seg_limit_mps[sel],
+            seg_curvature_1pm=a.seg_curvature_1pm[sel],
+            stop_s_m=np.array(sorted(stops)),
+            checkpoint_s_m=a.checkpoints_m[nxt],
+            checkpoint_eta_s=sc.eta_s[nxt],
+            route_length_m=float(a.length_m),
+            wrist_mass_kg=cfg.wrist.mass_kg,
+            wrist_stiffness_npm=cfg.wrist.stiffness_npm,
+            wrist_damping_nspm=cfg.wrist.damping_nspm,
+            wrist_state=st.w_x.copy(),
+            actuator_lag_s=cfg.vehicle.actuator_lag_s,
+            wake_threshold_mps2=cfg.sleep.threshold_mps2,
+            standstill_gap_m=params.following_distance_m,
+        )
+
+    # ---- snapshots ------------------------------------------------------------------------
+    def snapshot(self) -> BackendState:
+        return copy.deepcopy(self.state)
+
+    def restore(self, snapshot: BackendState) -> None:
+        self.state = copy.deepcopy(snapshot)

@@ -1,0 +1,74 @@
+"""Benchmarks (performance claims live here, not in unit tests; DESIGN.md §6)."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from typing import Any
+
+import numpy as np
+
+
+def _machine() -> dict[str, Any]:
+    return {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+    }
+
+
+def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[str, Any]:
+    """Simulation speed on the default config: one env, one core, 100 Hz physics.
+
+    Drives ``n_trips`` full default routes at random levels (the infant's wake-up is disabled
+    so every trip runs all its sections; wake-ups do not change the cost of a section).
+    Returns ``sim_seconds_per_wall_second`` (inside the simulator), ``env_step_ms_median`` and
+    ``env_step_ms_p95`` (whole ``env.step``: simulation + features + reward), plus context.
+    """
+    from tqdm import tqdm
+
+    from envs.env import SleepCruiseEnv
+
+    env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
+    rng = np.random.default_rng(seed)
+    env.reset(seed=10_000)
+    env.step([5.0])  # compile / load the compiled kernel
+    steps_ms: list[float] = []
+    sim_s = 0.0
+    sim_wall_s = 0.0
+    backend = env.backend
+    drive = backend.drive_section
+
+    def timed_drive(level, low_level=None):
+        nonlocal sim_s, sim_wall_s
+        t0 = time.perf_counter()
+        res = drive(level, low_level)
+        sim_wall_s += time.perf_counter() - t0
+        sim_s += res.ticks.shape[1] * env.config.sim.dt_s
+        return res
+
+    backend.drive_section = timed_drive
+    try:
+        for trip in tqdm(range(n_trips), desc="bench sim", disable=not progress):
+            env.reset(seed=int(seed) * 1000 + trip)
+            done = False
+            while not done:
+                t0 = time.perf_counter()
+                *_, term, trunc, _ = env.step([float(rng.uniform(0, 10))])
+                steps_ms.append((time.perf_counter() - t0) * 1e3)
+                done = term or trunc
+    finally:
+        backend.drive_section = drive
+    return {
+        "benchmark": "sim",
+        "sim_seconds_per_wall_second": sim_s / sim_wall_s,
+        "env_step_ms_median": float(np.median(steps_ms)),
+        "env_step_ms_p95": float(np.percentile(steps_ms, 95)),
+        "env_steps": len(steps_ms),
+        "simulated_s": sim_s,
+        "mean_section_sim_s": sim_s / len(steps_ms),
+        "traffic_density_veh_per_km": env.config.traffic.density_veh_per_km,
+        "dt_s": env.config.sim.dt_s,
+        **_machine(),
+    }
