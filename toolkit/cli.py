@@ -132,6 +132,134 @@ def bench_sim_cmd(
     )
 
 
+def _int_list(text: str, flag: str) -> list[int]:
+    """'0-4,7' → [0,1,2,3,4,7]."""
+    out: list[int] = []
+    try:
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            if "-" in part:
+                lo, hi = part.split("-", 1)
+                out += list(range(int(lo), int(hi) + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        _fail(f"{flag} = {text!r}: expected integers like 0-9 or 0,3,5")
+    if not out or min(out) < 0:
+        _fail(f"{flag} = {text!r}: expected non-negative integers like 0-9 or 0,3,5")
+    return out
+
+
+@app.command()
+def evaluate(
+    controllers: Annotated[
+        str, typer.Option(help="controller specs, comma-separated (see `sleepcruise controllers`)")
+    ] = "actn:2,actn:8,rand",
+    settings: Annotated[
+        str,
+        typer.Option(help="traffic condition settings, e.g. 0-9 or 0,3 ('none': the config's own)"),
+    ] = "0-4",
+    seeds: Annotated[str, typer.Option(help="trip seeds, e.g. 0-19")] = "0-9",
+    out: Annotated[Path, typer.Option(help="results folder (re-running resumes)")] = Path(
+        "results/evaluate"
+    ),
+    config: ConfigOpt = None,
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+    ray: Annotated[
+        str | None,
+        typer.Option("--ray", help="run on a Ray cluster at ADDRESS ('local' starts one)"),
+    ] = None,
+    plugin: Annotated[
+        list[str] | None, typer.Option(help="import MODULE that registers controllers (repeatable)")
+    ] = None,
+) -> None:
+    """Run controllers on the same trips; write results.parquet/csv, summary.csv, manifest."""
+    from analysis.claims import print_claims
+    from toolkit.runner import run_comparison
+
+    specs = [c.strip() for c in controllers.split(",") if c.strip()]
+    sets: list[int | None] = [None] if settings == "none" else _int_list(settings, "--settings")
+    try:
+        df = run_comparison(
+            specs,
+            sets,
+            _int_list(seeds, "--seeds"),
+            out,
+            env_config=_env_config(config),
+            workers=workers,
+            ray_address=ray,
+            plugins=tuple(plugin or ()),
+        )
+    except ValueError as err:
+        _fail(str(err))
+    print_claims(df)
+    typer.echo(f"\nresults: {out}/results.parquet, {out}/results.csv, {out}/summary.csv")
+
+
+@app.command()
+def figures(
+    results_dir: Annotated[Path, typer.Argument(help="folder written by `sleepcruise evaluate`")],
+) -> None:
+    """Draw figures 4–6 and the trade-off figure from saved results (no simulation)."""
+    from analysis.figures import fig_cloud, fig_late_rate, fig_tradeoff, fig_wakeup_rate
+    from analysis.stats import controller_summary
+    from toolkit.runner import load_results
+
+    try:
+        df = load_results(results_dir)
+    except FileNotFoundError as err:
+        _fail(str(err))
+    summary = controller_summary(df)
+    fig_dir = results_dir / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    paths = fig_cloud(df, fig_dir / "fig4_cloud")
+    paths += fig_late_rate(summary, fig_dir / "fig5_late_rate")
+    paths += fig_wakeup_rate(summary, fig_dir / "fig6_wakeup_rate")
+    fixed = sorted(
+        (c for c in df.controller.unique() if c.startswith("actn:")),
+        key=lambda c: float(c.split(":")[1]),
+    )
+    mpc = sorted(c for c in df.controller.unique() if c.startswith("mpc-osqp"))
+    curves = {k: v for k, v in {"fixed levels": fixed, "mpc-osqp": mpc}.items() if len(v) > 1}
+    paths += fig_tradeoff(df, fig_dir / "fig_tradeoff", curves or None)
+    typer.echo("\n".join(map(str, paths)))
+
+
+@app.command()
+def repro(
+    figure: Annotated[
+        list[str] | None,
+        typer.Argument(
+            help="figures to make: fig4 fig5 fig6 reward route timeseries (default: all)"
+        ),
+    ] = None,
+    quick: Annotated[
+        bool, typer.Option("--quick", help="small run (seconds) instead of the paper's scale")
+    ] = False,
+    out: Annotated[Path, typer.Option(help="results and figures folder")] = Path("results/paper"),
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+) -> None:
+    """Reproduce the paper's figures and print its claims with confidence intervals."""
+    from paper_repro.run_all import main as run_all
+
+    argv = ["--out", str(out), "--workers", str(workers)] + (["--quick"] if quick else [])
+    try:
+        run_all(argv, figures=figure or None)
+    except SystemExit as err:
+        if err.code not in (0, None):
+            _fail(str(err.code))
+    sub = "quick" if quick else "full"
+    typer.echo(f"\nfigures: {out}/{sub}/figures/")
+
+
+@app.command("controllers")
+def list_controllers() -> None:
+    """List the registered controller names and their spec syntax."""
+    from controllers.registry import available
+
+    for name, text in available().items():
+        typer.echo(f"{name:<16} {text}")
+
+
 def main() -> None:
     app()
 

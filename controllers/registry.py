@@ -1,0 +1,151 @@
+"""Build controllers from short spec strings: ``actn:8``, ``rand``, ``mpc-osqp:level=5``, ….
+
+A spec is ``NAME`` or ``NAME:ARG`` or ``NAME:key=value,key=value``. Users register their own
+controllers from their own module (``register("mine", factory)``) and load that module with
+the CLI's ``--plugin MODULE`` or the entry-point group ``sleepcruise.controllers``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+
+from controllers.base import Controller
+
+Factory = Callable[[str | None, dict[str, str]], Controller]
+
+
+@dataclass(frozen=True)
+class Entry:
+    factory: Factory
+    help: str
+
+
+_REGISTRY: dict[str, Entry] = {}
+_PLUGINS_LOADED = False
+
+
+def register(name: str, factory: Factory, help: str = "", *, overwrite: bool = False) -> None:
+    """Register ``factory(arg, options) -> Controller`` under ``name``."""
+    if name in _REGISTRY and not overwrite:
+        raise ValueError(f"controller {name!r} is already registered")
+    _REGISTRY[name] = Entry(factory, help)
+
+
+def parse_spec(spec: str) -> tuple[str, str | None, dict[str, str]]:
+    """``'name:arg'`` → (name, arg, {}); ``'name:k=v,k2=v2'`` → (name, None, {k: v, …})."""
+    spec = spec.strip()
+    if not spec:
+        raise ValueError("controller spec is empty")
+    name, _, rest = spec.partition(":")
+    if not rest:
+        return name, None, {}
+    if "=" not in rest:
+        return name, rest, {}
+    opts: dict[str, str] = {}
+    for part in rest.split(","):
+        key, eq, value = part.partition("=")
+        if not eq or not key:
+            raise ValueError(f"controller spec {spec!r}: option {part!r} is not key=value")
+        opts[key.strip()] = value.strip()
+    return name, None, opts
+
+
+def load_plugins(modules: list[str] | None = None) -> None:
+    """Import user modules (and the ``sleepcruise.controllers`` entry points) that register."""
+    global _PLUGINS_LOADED
+    for mod in modules or []:
+        try:
+            importlib.import_module(mod)
+        except ImportError as err:
+            raise ValueError(f"--plugin {mod!r}: cannot import: {err}") from None
+    if not _PLUGINS_LOADED:
+        _PLUGINS_LOADED = True
+        for ep in entry_points(group="sleepcruise.controllers"):
+            ep.load()
+
+
+def available() -> dict[str, str]:
+    _ensure_builtins()
+    return {k: v.help for k, v in sorted(_REGISTRY.items())}
+
+
+def make(spec: str) -> Controller:
+    """The controller a spec names; unknown names and bad options are refused clearly."""
+    _ensure_builtins()
+    name, arg, opts = parse_spec(spec)
+    if name not in _REGISTRY:
+        lines = "\n  ".join(f"{k}: {v}" for k, v in available().items())
+        raise ValueError(f"controller {name!r} (spec {spec!r}) is unknown; available:\n  {lines}")
+    ctrl = _REGISTRY[name].factory(arg, opts)
+    ctrl.spec = spec
+    return ctrl
+
+
+def _float(value: str, what: str, lo: float, hi: float) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        raise ValueError(f"{what} = {value!r}: must be a number in [{lo}, {hi}]") from None
+    if not lo <= x <= hi:
+        raise ValueError(f"{what} = {x}: allowed [{lo}, {hi}]")
+    return x
+
+
+def _no_options(name: str, arg: str | None, opts: dict[str, str]) -> None:
+    if arg is not None or opts:
+        raise ValueError(f"controller {name!r} takes no options, got {arg or opts!r}")
+
+
+def _actn(arg: str | None, opts: dict[str, str]) -> Controller:
+    from controllers.baselines import FixedLevel
+
+    if arg is None and set(opts) - {"level"}:
+        raise ValueError(f"actn: unknown options {sorted(set(opts) - {'level'})}; use actn:LEVEL")
+    value = arg if arg is not None else opts.get("level")
+    if value is None:
+        raise ValueError("actn needs a level: actn:8 (any level 0..10)")
+    return FixedLevel(_float(value, "actn level", 0.0, 10.0))
+
+
+def _rand(arg: str | None, opts: dict[str, str]) -> Controller:
+    from controllers.baselines import RandomLevel
+
+    bad = set(opts) - {"discrete"}
+    if arg is not None or bad:
+        raise ValueError(
+            f"rand: unknown options {sorted(bad) or arg!r}; allowed: discrete=true|false"
+        )
+    discrete = opts.get("discrete", "true").lower()
+    if discrete not in ("true", "false"):
+        raise ValueError(f"rand discrete = {discrete!r}: allowed true|false")
+    return RandomLevel(discrete=discrete == "true")
+
+
+_BUILTINS_DONE = False
+
+
+def _ensure_builtins() -> None:
+    global _BUILTINS_DONE
+    if _BUILTINS_DONE:
+        return
+    _BUILTINS_DONE = True
+    register(
+        "actn",
+        _actn,
+        "fixed level at every checkpoint: actn:8 (paper Actn8), actn:2, …",
+        overwrite=True,
+    )
+    register(
+        "rand",
+        _rand,
+        "uniform random level each checkpoint (paper Rand); rand:discrete=false for [0,10]",
+        overwrite=True,
+    )
+    for module in ("controllers.mpc.registration", "controllers.ppo.registration"):
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            pass

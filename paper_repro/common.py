@@ -1,0 +1,94 @@
+"""Shared by the paper_repro scripts: which controllers, what scale, where results live.
+
+Every script runs the comparison it needs through the runner (``toolkit.runner``) or reuses
+results already on disk (the runner resumes), then draws its figure from the saved results.
+Controllers join by registry name: every registered family with a default spec is included.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pandas as pd
+
+PAPER_BASELINES = ["actn:2", "actn:8", "rand"]
+#: extra controllers joined when their family is registered (spec → registry name)
+OPTIONAL = {"mpc-osqp": "mpc-osqp:level=5", "mpc-casadi": "mpc-casadi:level=5"}
+
+
+def controllers(extra: list[str] | None = None) -> list[str]:
+    from controllers.registry import available
+
+    names = available()
+    specs = list(PAPER_BASELINES)
+    for family, spec in OPTIONAL.items():
+        if family in names:
+            specs.append(spec)
+    for spec in extra or []:
+        if spec not in specs:
+            specs.append(spec)
+    return specs
+
+
+def scale(quick: bool) -> dict:
+    """Quick: a small run for CI. Default: the paper's scale (≥ 100 trips per controller)."""
+    if quick:
+        return {
+            "settings": [0, 1],
+            "seeds": list(range(4)),
+            "env": {"route": {"length_m": 3000.0}},
+            "cloud_trips": 8,
+        }
+    return {"settings": list(range(10)), "seeds": list(range(10)), "env": None, "cloud_trips": 10}
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--quick", action="store_true", help="small run for CI (seconds, not hours)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/paper"),
+        help="results and figures folder (default results/paper)",
+    )
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument(
+        "--controllers",
+        default="",
+        help="extra controller specs, comma-separated (e.g. ppo-lstm:models/lstm)",
+    )
+    return p
+
+
+def results_dir(args) -> Path:
+    return args.out / ("quick" if args.quick else "full")
+
+
+def ensure_results(args) -> pd.DataFrame:
+    from toolkit.runner import run_comparison
+
+    sc = scale(args.quick)
+    extra = [s for s in args.controllers.split(",") if s]
+    return run_comparison(
+        controllers(extra),
+        sc["settings"],
+        sc["seeds"],
+        results_dir(args),
+        env_config=sc["env"],
+        workers=args.workers,
+        progress=True,
+    )
+
+
+def figure_stem(args, name: str) -> Path:
+    d = results_dir(args) / "figures"
+    d.mkdir(parents=True, exist_ok=True)
+    return d / name
+
+
+def sampled_trips(df: pd.DataFrame, n: int) -> pd.DataFrame:
+    """The paper's Fig. 4 sample: the same n trips (setting, seed) for every controller."""
+    trips = df[["setting", "seed"]].drop_duplicates().sort_values(["setting", "seed"])
+    chosen = trips.sample(n=min(n, len(trips)), random_state=0)
+    return df.merge(chosen, on=["setting", "seed"])

@@ -1,0 +1,216 @@
+"""The benchmark runner: controllers × traffic settings × trip seeds, on identical trips.
+
+Every controller drives the same trips: a trip is (setting, seed), and the seed fixes the
+route, traffic, signals and sensor noise whatever the controller does. Each finished trip
+is written atomically as ``trips/<key>.json`` (so a re-run resumes and skips it); at the end
+the tidy table ``results.parquet`` / ``results.csv`` (one row per trip), ``summary.csv`` (per
+controller, with 95 % confidence intervals) and ``manifest.json`` (config, seeds, versions)
+are written. Trip records for figures are kept for the first ``keep_records`` seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from envs.record import atomic_write_parquet, atomic_write_text
+from toolkit.config import EnvConfig, make_env_config
+
+
+@dataclass(frozen=True)
+class TripKey:
+    controller: str
+    setting: int | None
+    seed: int
+
+    @property
+    def slug(self) -> str:
+        ctrl = re.sub(r"[^A-Za-z0-9._=-]+", "_", self.controller)
+        return f"{ctrl}__s{'none' if self.setting is None else self.setting}__{self.seed}"
+
+
+def _env_for(cfg: EnvConfig, setting: int | None) -> EnvConfig:
+    data = cfg.model_dump(mode="json")
+    data["traffic"]["setting_index"] = setting
+    data["record_ticks"] = True  # comfort metrics need the per-tick signals
+    return make_env_config(data)
+
+
+def run_trip(
+    key: TripKey, config_json: str, records_dir: str | None = None, plugins: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """Drive one trip with one controller; returns its results row (metrics + keys)."""
+    from analysis.metrics import trip_metrics
+    from controllers.registry import load_plugins, make
+    from envs.env import SleepCruiseEnv
+
+    load_plugins(list(plugins))
+    cfg = _env_for(EnvConfig.model_validate_json(config_json), key.setting)
+    ctrl = make(key.controller)
+    env = SleepCruiseEnv(cfg)
+    env.set_low_level(ctrl.low_level())
+    ctrl.reset(seed=key.seed)
+    obs, info = env.reset(seed=key.seed)
+    act_s: list[float] = []
+    done = False
+    t_wall = time.perf_counter()
+    while not done:
+        t0 = time.perf_counter()
+        level = float(ctrl.act(obs, info))
+        act_s.append(time.perf_counter() - t0)
+        obs, _, term, trunc, info = env.step(np.array([level], dtype=np.float32))
+        done = term or trunc
+    record = env.trip_record({"controller": key.controller})
+    row: dict[str, Any] = {"controller": key.controller, "setting": key.setting, "seed": key.seed}
+    row.update(trip_metrics(record, cfg.sleep.threshold_mps2, dt_s=cfg.sim.dt_s))
+    row["act_time_ms_mean"] = float(np.mean(act_s) * 1e3)
+    row["mean_level"] = float(record.sections["level"].mean())
+    row["final_eta_s"] = record.final_eta_s
+    row["final_ata_s"] = record.final_ata_s
+    row["route_eta_s"] = float(env.scenario.eta_s[-1])
+    row["wall_s"] = time.perf_counter() - t_wall
+    if records_dir is not None:
+        record.save(Path(records_dir) / key.slug)
+    return row
+
+
+def _trip_path(out: Path, key: TripKey) -> Path:
+    return out / "trips" / f"{key.slug}.json"
+
+
+def run_comparison(
+    controllers: list[str],
+    settings: list[int | None],
+    seeds: list[int],
+    out_dir: str | Path,
+    env_config: EnvConfig | dict | None = None,
+    workers: int | None = None,
+    keep_records: int = 2,
+    progress: bool = True,
+    ray_address: str | None = None,
+    plugins: tuple[str, ...] = (),
+) -> pd.DataFrame:
+    """Run (or resume) a comparison and return the results table (one row per trip)."""
+    from tqdm import tqdm
+
+    from controllers.registry import load_plugins, make
+
+    load_plugins(list(plugins))
+    for spec in controllers:  # refuse bad specs before any work starts
+        make(spec)
+    cfg = make_env_config(env_config)
+    out = Path(out_dir)
+    (out / "trips").mkdir(parents=True, exist_ok=True)
+    records = out / "records"
+    records.mkdir(exist_ok=True)
+    keys = [TripKey(c, s, int(seed)) for c in controllers for s in settings for seed in seeds]
+    todo = [k for k in keys if not _trip_path(out, k).is_file()]
+    keep = set(sorted(seeds)[:keep_records])
+    config_json = cfg.model_dump_json()
+    bar = tqdm(
+        total=len(keys),
+        initial=len(keys) - len(todo),
+        desc="trips",
+        unit="trip",
+        disable=not progress,
+    )
+
+    def finish(key: TripKey, row: dict[str, Any]) -> None:
+        atomic_write_text(_trip_path(out, key), json.dumps(row, default=_json_num))
+        bar.update(1)
+
+    def rec_dir(key: TripKey) -> str | None:
+        return str(records) if key.seed in keep else None
+
+    if ray_address is not None:
+        _run_ray(todo, config_json, rec_dir, finish, ray_address, plugins)
+    elif (workers or 1) <= 1 or len(todo) <= 1:
+        for key in todo:
+            finish(key, run_trip(key, config_json, rec_dir(key), plugins))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(run_trip, k, config_json, rec_dir(k), plugins): k for k in todo}
+            for fut in as_completed(futures):
+                finish(futures[fut], fut.result())
+    bar.close()
+    df = collect(out, keys)
+    write_tables(out, df, cfg, controllers, settings, seeds)
+    return df
+
+
+def _run_ray(todo, config_json, rec_dir, finish, address: str, plugins) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--ray needs Ray: pip install 'sleepcruise[ray]'") from None
+    ray.init(address=None if address in ("", "local") else address, ignore_reinit_error=True)
+    remote = ray.remote(run_trip)
+    refs = {remote.remote(k, config_json, rec_dir(k), plugins): k for k in todo}
+    pending = list(refs)
+    while pending:
+        done, pending = ray.wait(pending)
+        for ref in done:
+            finish(refs[ref], ray.get(ref))
+
+
+def _json_num(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(type(x))
+
+
+def collect(out: Path, keys: list[TripKey]) -> pd.DataFrame:
+    rows = [json.loads(_trip_path(out, k).read_text()) for k in keys]
+    df = pd.DataFrame(rows)
+    from analysis.metrics import comfort_class
+
+    if len(df):
+        df["class"] = [
+            comfort_class(m, r) for m, r in zip(df.rel_max_movement, df.late_rate, strict=True)
+        ]
+    return df
+
+
+def write_tables(out: Path, df: pd.DataFrame, cfg: EnvConfig, controllers, settings, seeds) -> None:
+    from analysis.stats import controller_summary
+    from envs.env import package_versions
+
+    atomic_write_parquet(out / "results.parquet", df)
+    atomic_write_text(out / "results.csv", df.to_csv(index=False))
+    summary = controller_summary(df)
+    atomic_write_text(out / "summary.csv", summary.to_csv(index=False))
+    manifest = {
+        "controllers": controllers,
+        "settings": settings,
+        "seeds": [int(s) for s in seeds],
+        "env_config": cfg.model_dump(mode="json"),
+        "versions": package_versions(),
+        "written_unix_s": time.time(),
+        "trips": len(df),
+    }
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1))
+
+
+def load_results(out_dir: str | Path) -> pd.DataFrame:
+    path = Path(out_dir) / "results.parquet"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no results in {out_dir} (expected results.parquet): run `sleepcruise evaluate` first"
+        )
+    return pd.read_parquet(path)
+
+
+def default_workers() -> int:
+    return max(os.cpu_count() or 1, 1)
+
+
+__all__ = ["TripKey", "run_trip", "run_comparison", "load_results", "asdict"]
