@@ -147,5 +147,6 @@ def _ensure_builtins() -> None:
     for module in ("controllers.mpc.registration", "controllers.ppo.registration"):
         try:
             importlib.import_module(module)
-        except ImportError:
-            pass
+        except ModuleNotFoundError as err:
+            if err.name != module:  # a real missing dependency must not pass silently
+                raise
