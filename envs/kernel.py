@@ -24,7 +24,6 @@ import math
 import numpy as np
 from numba import njit
 
-from envs.kalman import kalman_step
 from envs.linear import lti_output, lti_step
 from envs.profiles import P
 
@@ -161,6 +160,7 @@ TRAFFIC_SUBSTEPS = 10  # traffic decides every 10 ticks (0.1 s), moves every tic
 STOP_MARGIN_M = 0.5  # stop this far before the line (the line is the obstacle's rear)
 TURN_SIGNAL_BEFORE_M = 30.0
 TURN_SIGNAL_AFTER_M = 15.0
+PLAN_DECEL_FRACTION = 0.7  # preview plans its braking at this fraction of b
 STOP_ZONE_M = 5.0  # standing this close to the line counts as stopped at it (m)
 STOP_TAPER_MPS = 1.5  # below this speed the stopping deceleration tapers (m/s)
 CURVE_EASING_M = 4.0  # path-curvature relaxation length (m)
@@ -412,6 +412,7 @@ def autopilot_command(
     lookahead_m,
     max_brake,
     lag_s,
+    a_now,
 ):
     """Acceleration command (m/s²) of the cruise autopilot at one decision.
 
@@ -419,9 +420,10 @@ def autopilot_command(
     driving toward the level's target speed (limit × speed factor, curve-capped), and a
     kinematic preview of lower speed bounds ahead (curves, limit drops): when the constant
     deceleration needed to meet a bound ahead reaches 60 % of the comfort deceleration, it is
-    commanded. Distances to bounds and stop lines are shortened by what the car covers before
-    a command takes effect (actuator lag plus half the decision period), so braking starts
-    early enough and stays near its planned level.
+    commanded. Because the command takes effect only through the actuator lag and is then held
+    for a decision period, the preview plans from the state predicted one lag + period ahead
+    (speed grown by the present acceleration, distance shortened accordingly), so braking
+    starts early enough to stay near its planned level.
     """
     amax = params[P_AMAX]
     b = params[P_B]
@@ -430,7 +432,10 @@ def autopilot_command(
     sf = params[P_SPEED]
     alat = params[P_ALAT]
     v0 = segment_speed_bound(seg, seg_limit, seg_kappa, sf, alat)
-    lead_m = v * (lag_s + 0.5 * params[P_PERIOD])
+    h = lag_s + params[P_PERIOD]
+    a_up = a_now if a_now > 0.0 else 0.0
+    v_p = v + a_up * h  # predicted speed when this command has taken effect
+    lead_m = v * h + 0.5 * a_up * h * h  # distance covered meanwhile
     acc = idm_accel(v, v0, lead_gap, v - lead_v, T, s0, amax, b)
     if stop_s < INF * 0.5:
         # comfortable stop at the line: deceleration tapers as v → 0 (brake release before
@@ -440,7 +445,8 @@ def autopilot_command(
         if d < 0.05:
             d = 0.05
         b_eff = (v * v + STOP_TAPER_MPS * STOP_TAPER_MPS) / (2.0 * d)
-        b_early = (v * v + STOP_TAPER_MPS * STOP_TAPER_MPS) / (2.0 * max(d - lead_m, 0.05))
+        d_early = max(d - v * (lag_s + 0.5 * params[P_PERIOD]), 0.05)
+        b_early = (v * v + STOP_TAPER_MPS * STOP_TAPER_MPS) / (2.0 * d_early)
         if b_eff > 2.0 * b:
             b_eff = 2.0 * b  # harder only through the AEB; yellow lights are run if too close
         if b_early > 0.6 * b or d < 3.0:
@@ -449,19 +455,25 @@ def autopilot_command(
                 a_stop = min(0.3 * amax, 0.5)  # stopped short of the line: creep up to it
             if a_stop < acc:
                 acc = a_stop
+    # speed bounds ahead (curves, lower limits): the allowed speed here is the one from which
+    # braking at PLAN_DECEL_FRACTION × b, starting once the command has taken effect, meets
+    # every bound; the command tracks it from the predicted speed within the horizon h
     n = seg_start.shape[0]
     k = seg + 1
+    b_plan = PLAN_DECEL_FRACTION * b
+    v_allow = INF
     while k < n and seg_start[k] < s + lookahead_m:
         vb = segment_speed_bound(k, seg_limit, seg_kappa, sf, alat)
-        if vb < v:
-            d = seg_start[k] - s
-            if d < 0.5:
-                d = 0.5
-            need = (v * v - vb * vb) / (2.0 * d)
-            need_early = (v * v - vb * vb) / (2.0 * max(d - lead_m, 0.5))
-            if need_early > 0.6 * b and -need < acc:
-                acc = -need
+        if vb < v_p:
+            room = seg_start[k] - s - lead_m
+            va = math.sqrt(vb * vb + 2.0 * b_plan * room) if room > 0.0 else vb
+            if va < v_allow:
+                v_allow = va
         k += 1
+    if v_allow < v_p:
+        a_prev = (v_allow - v_p) / h
+        if a_prev < acc:
+            acc = a_prev
     if acc > amax:
         acc = amax
     if acc < -max_brake:
@@ -490,8 +502,47 @@ def autopilot_accel_from_context(ctx) -> float:
             1.0e6,
             8.0,
             float(ctx.actuator_lag_s),
+            float(ctx.accel_mps2),
         )
     )
+
+
+@njit(cache=True, inline="always")
+def wrist_axis_step(
+    w_x, kf_x, ax, ucar, imu_error, car_error, w_A, w_B, w_C, w_D, F, Bk, H, D, k0, k1, k2
+):
+    """One tick of one axis: true wrist (exact ZOH), wrist IMU, car IMU, Kalman filter.
+
+    ``w_x[ax]`` = [x_m, xdot_mps] (true wrist), ``kf_x[ax]`` = [x̂, x̂dot, b̂] (estimate), both
+    updated in place. ``imu_error`` = bias + noise of the wrist IMU, ``car_error`` = noise of
+    the car IMU (m/s²); (k0, k1, k2) is this step's Kalman gain (designed with filterpy,
+    envs.kalman). Same algebra as envs.kalman.kalman_step, written on scalars for the loop.
+    Returns (true α_wrist, estimated α_wrist, wrist IMU reading) in m/s².
+    """
+    x0 = w_x[ax, 0]
+    x1 = w_x[ax, 1]
+    n0 = w_A[0, 0] * x0 + w_A[0, 1] * x1 + w_B[0] * ucar
+    n1 = w_A[1, 0] * x0 + w_A[1, 1] * x1 + w_B[1] * ucar
+    w_x[ax, 0] = n0
+    w_x[ax, 1] = n1
+    wtrue = w_C[0] * n0 + w_C[1] * n1 + w_D * ucar
+    z = wtrue + imu_error
+    u = ucar + car_error
+    e0 = kf_x[ax, 0]
+    e1 = kf_x[ax, 1]
+    e2 = kf_x[ax, 2]
+    p0 = F[0, 0] * e0 + F[0, 1] * e1 + F[0, 2] * e2 + Bk[0] * u
+    p1 = F[1, 0] * e0 + F[1, 1] * e1 + F[1, 2] * e2 + Bk[1] * u
+    p2 = F[2, 0] * e0 + F[2, 1] * e1 + F[2, 2] * e2 + Bk[2] * u
+    innov = z - D * u - (H[0] * p0 + H[1] * p1 + H[2] * p2)
+    p0 += k0 * innov
+    p1 += k1 * innov
+    p2 += k2 * innov
+    kf_x[ax, 0] = p0
+    kf_x[ax, 1] = p1
+    kf_x[ax, 2] = p2
+    west = D * u + H[0] * p0 + H[1] * p1
+    return wtrue, west, z
 
 
 # ============================================================================================
@@ -812,7 +863,7 @@ def run(
         if tick_in_call >= max_ticks:
             reason = STOP_PERIOD
             break
-        if n_out >= out.shape[1]:
+        if n_out >= out.shape[0]:
             reason = STOP_TIMEOUT
             break
         seg = seg_at(s, seg_start, seg_end, ego[E_SEG])
@@ -895,6 +946,7 @@ def run(
                 g[G_LOOKAHEAD],
                 g[G_MAX_BRAKE],
                 tau,
+                ego[E_A],
             )
             if t >= ego[E_NEXT_DEC] - 1e-9:
                 ego[E_NEXT_DEC] = t + max(params[P_PERIOD], dt)
@@ -1041,6 +1093,7 @@ def run(
         # ---- wrist (true), IMUs and Kalman filter, per axis ------------------------------
         kstep = int(ego[E_KF_STEP])
         ego[E_KF_STEP] = kstep + 1
+        gi = kstep if kstep < kf_gains.shape[0] else kf_gains.shape[0] - 1
         wt2 = 0.0
         ws2 = 0.0
         wi2 = 0.0
@@ -1051,15 +1104,27 @@ def run(
                 ucar = a_lat
             else:
                 ucar = a_vert
-            wx = w_x[ax]
-            lti_step(wx, ucar, w_A, w_B)
-            wtrue = lti_output(wx, ucar, w_C, w_D)
-            out[O_WTRUE_X + ax, n_out] = wtrue
             n_imu, n_car = rng_normal_pair(rng, R_SENSOR)
-            z = wtrue + imu_bias[ax] + g[G_IMU_NOISE] * n_imu
-            umeas = ucar + g[G_CAR_NOISE] * n_car
-            # Kalman predict with the car IMU, correct with the wrist IMU (gains from filterpy)
-            west = kalman_step(kf_x[ax], umeas, z, kstep, kf_F, kf_B, kf_H, kf_D, kf_gains)
+            wtrue, west, z = wrist_axis_step(
+                w_x,
+                kf_x,
+                ax,
+                ucar,
+                imu_bias[ax] + g[G_IMU_NOISE] * n_imu,
+                g[G_CAR_NOISE] * n_car,
+                w_A,
+                w_B,
+                w_C,
+                w_D,
+                kf_F,
+                kf_B,
+                kf_H,
+                kf_D,
+                kf_gains[gi, 0],
+                kf_gains[gi, 1],
+                kf_gains[gi, 2],
+            )
+            out[n_out, O_WTRUE_X + ax] = wtrue
             wt2 += wtrue * wtrue
             ws2 += west * west
             wi2 += z * z
@@ -1152,21 +1217,21 @@ def run(
         ego[E_T] = t1
         ego[E_YDD] = ydd
         ego[E_TICK] += 1.0
-        out[O_T, n_out] = t1
-        out[O_S, n_out] = s1
-        out[O_V, n_out] = v1
-        out[O_ALONG, n_out] = a_long
-        out[O_ALAT, n_out] = a_lat
-        out[O_AVERT, n_out] = a_vert
-        out[O_U, n_out] = u
-        out[O_WTRUE, n_out] = math.sqrt(wt2)
-        out[O_WSENSED, n_out] = math.sqrt(ws2)
-        out[O_WIMU, n_out] = math.sqrt(wi2)
-        out[O_Y, n_out] = ego[E_Y]
-        out[O_LANE, n_out] = ego[E_LANE]
-        out[O_GAP, n_out] = lead_gap if lead_gap < INF * 0.5 else np.inf
-        out[O_STEER, n_out] = steer
-        out[O_TURNSIG, n_out] = sig_on
+        out[n_out, O_T] = t1
+        out[n_out, O_S] = s1
+        out[n_out, O_V] = v1
+        out[n_out, O_ALONG] = a_long
+        out[n_out, O_ALAT] = a_lat
+        out[n_out, O_AVERT] = a_vert
+        out[n_out, O_U] = u
+        out[n_out, O_WTRUE] = math.sqrt(wt2)
+        out[n_out, O_WSENSED] = math.sqrt(ws2)
+        out[n_out, O_WIMU] = math.sqrt(wi2)
+        out[n_out, O_Y] = ego[E_Y]
+        out[n_out, O_LANE] = ego[E_LANE]
+        out[n_out, O_GAP] = lead_gap if lead_gap < INF * 0.5 else np.inf
+        out[n_out, O_STEER] = steer
+        out[n_out, O_TURNSIG] = sig_on
         n_out += 1
         tick_in_call += 1
     return n_out, reason

@@ -286,7 +286,7 @@ class NumbaBackend:
         self.profile = self.models.profile
         cfg = self.config
         self._max_ticks = int(np.ceil(cfg.sim.max_section_time_s / cfg.sim.dt_s)) + 2
-        self._out = np.zeros((K.N_OUT, self._max_ticks))
+        self._out = np.zeros((self._max_ticks, K.N_OUT))  # one row per tick
         self.scenario: Scenario | None = None
         self.state: BackendState | None = None
 
@@ -358,7 +358,7 @@ class NumbaBackend:
         st, sc, m = self.state, self.scenario, self.models
         a = sc.arrays
         self._g[K.G_TIMEOUT] = timeout_s
-        out = self._out[:, offset:]
+        out = self._out[offset:]
         return K.run(
             st.ego,
             st.veh,
@@ -439,7 +439,7 @@ class NumbaBackend:
                     if reason == K.STOP_PERIOD:
                         reason = K.STOP_TIMEOUT
                     break
-        ticks = self._out[:, :n].copy()
+        ticks = np.ascontiguousarray(self._out[:n].T)
         ata = self._crossing_time(ticks, stop_s, t_start, s_start)
         st.section = i + 1
         return SectionResult(

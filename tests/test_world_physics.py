@@ -150,3 +150,47 @@ def test_wrist_resonance_makes_jerk_matter(tmp_path):
     zeta = cfg.wrist.damping_nspm / (2 * math.sqrt(cfg.wrist.stiffness_npm * cfg.wrist.mass_kg))
     overshoot = 1 + math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
     assert w.max() == pytest.approx(overshoot, rel=0.02)
+
+
+@pytest.mark.parametrize("form", ["physical", "paper"])
+def test_kernel_wrist_and_kalman_equal_filterpy_sample_for_sample(form):
+    """The loop's per-axis wrist + Kalman code reproduces filterpy's own filter exactly."""
+    from envs.kalman import design_wrist_kalman, run_filter_filterpy
+    from envs.wrist import discrete_wrist
+
+    cfg = make_env_config(wrist={"form": form})
+    dt = cfg.sim.dt_s
+    w = discrete_wrist(cfg.wrist, dt)
+    kd = design_wrist_kalman(cfg.wrist, cfg.imu, cfg.kalman, dt)
+    rng = np.random.default_rng(0)
+    n = 6000  # past the end of the gain table's transient
+    t = np.arange(n) * dt
+    ucar = 1.2 * (t > 5) - 2.0 * (t > 25) + 0.6 * np.sin(2 * np.pi * 0.4 * t)
+    imu_err = 0.07 + cfg.imu.noise_std_mps2 * rng.normal(size=n)
+    car_err = cfg.imu.car_noise_std_mps2 * rng.normal(size=n)
+    wx = np.zeros((1, 2))
+    kx = np.asarray(kd.x0, dtype=float).reshape(1, 3).copy()
+    est, z = np.empty(n), np.empty(n)
+    for i in range(n):
+        g = kd.gains[min(i, len(kd.gains) - 1)]
+        _, est[i], z[i] = K.wrist_axis_step(
+            wx,
+            kx,
+            0,
+            ucar[i],
+            imu_err[i],
+            car_err[i],
+            w.A,
+            w.B,
+            w.C,
+            w.D,
+            kd.F,
+            kd.B,
+            kd.H,
+            kd.D,
+            g[0],
+            g[1],
+            g[2],
+        )
+    ref = run_filter_filterpy(kd, ucar + car_err, z)
+    np.testing.assert_allclose(est, ref, rtol=0, atol=1e-9)
