@@ -43,7 +43,7 @@ from analysis.metrics import (  # noqa: E402
     comfort_class,
 )
 from analysis.stats import bootstrap_mean_ci, sorted_controllers  # noqa: E402
-from envs.record import TripRecord  # noqa: E402
+from envs.record import TripRecord, default_file_mode  # noqa: E402
 
 #: One paper column (in).
 COLUMN_WIDTH_IN = 3.5
@@ -147,6 +147,7 @@ def _save(fig: Figure, out_stem: str | os.PathLike[str]) -> list[Path]:
                 fh.flush()
                 os.fsync(fh.fileno())
         for tmp, target in zip(tmps, targets, strict=True):
+            os.chmod(tmp, default_file_mode())
             os.replace(tmp, target)
         tmps = []
     finally:

@@ -154,3 +154,13 @@ def test_run_all_prints_claims(repro_out, capsys):
     main(["--quick", "--out", str(repro_out)], figures=["fig5"])
     out = capsys.readouterr().out
     assert "Actn8 wakes the infant most" in out and "wake-up rate [95% CI]" in out
+
+
+def test_results_are_readable_by_others(tmp_path):
+    """Atomic writes must not leave mkstemp's private 0600 mode on results and figures."""
+    from envs.record import default_file_mode
+
+    runner.run_comparison(["actn:2"], [0], [0], tmp_path, env_config=ENV, workers=1,
+                          progress=False)
+    for name in ("results.parquet", "results.csv", "manifest.json"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == default_file_mode()
