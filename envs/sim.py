@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import json
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -123,13 +124,21 @@ def _insert_speed_zones(a: RouteArrays, zones: list[tuple[float, float, float]])
     )
 
 
+@functools.lru_cache(maxsize=512)
+def _route_cached(map_json: str, route_json: str, trip_seed: int) -> tuple[RoadMap, Route]:
+    """Planned routes are immutable: a trip seed met again (a training pool) reuses its route."""
+    cfg = EnvConfig.model_validate({"map": json.loads(map_json), "route": json.loads(route_json)})
+    return build_route(cfg, trip_seed)
+
+
 def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
     """Draw a trip's scenario from ``trip_seed`` (and the config's traffic setting)."""
     tr = cfg.traffic
     setting = -1 if tr.setting_index is None else tr.setting_index
     streams = np.random.SeedSequence([int(trip_seed), setting + 1, 0x51EE9]).spawn(8)
     rngs = [np.random.default_rng(s) for s in streams]
-    road_map, route = build_route(cfg, int(trip_seed))
+    road_map, route = _route_cached(cfg.map.model_dump_json(), cfg.route.model_dump_json(),
+                                    int(trip_seed))
     arrays = route.arrays()
     n_j = len(arrays.jct_s_m)
 

@@ -190,6 +190,8 @@ def test_load_refuses_a_model_for_another_env(tmp_path: Path) -> None:
         load_agent(path, {**TINY, "history_length": 3})
     with pytest.raises(ValueError, match="action_type: expected 'discrete', found 'continuous'"):
         load_agent(path, {**TINY, "action_type": "discrete"})
+    with pytest.raises(ValueError, match="policy: expected 'lstm', found 'mlp'"):
+        load_agent(path, cfg, policy="lstm")
     load_agent(path, {"route": {"length_m": 900.0}})  # another route is fine by default...
     with pytest.raises(ValueError, match=r"route.length_m: expected 900.0, found 600.0"):
         load_agent(path, {"route": {"length_m": 900.0}}, strict=True)  # ...but not strictly
@@ -256,6 +258,8 @@ def test_resume_continues_from_the_latest_checkpoint(tmp_path: Path) -> None:
         ({"setting": -1}, "setting = -1"),
         ({"seed": -1}, "seed = -1"),
         ({"checkpoint_every": 0}, "checkpoint_every = 0"),
+        ({"batch_size": 50}, "batch_size = 50: must be None or 1..n_steps\\*n_envs = 20"),
+        ({"vec_env": "ray"}, "vec_env = 'ray'"),
     ],
 )
 def test_training_argument_errors_are_clear(kwargs: dict, message: str, tmp_path: Path) -> None:
@@ -307,5 +311,9 @@ def test_convergence_iteration_definition() -> None:
     it = fig3.convergence_iteration(curve, window=1)
     assert 110 <= it <= 130
     assert fig3.convergence_iteration(np.full(100, 0.5), window=5) == 1
-    noisy = np.r_[np.zeros(50), np.ones(50)]
-    assert fig3.convergence_iteration(noisy, window=1) == 51
+    step = np.r_[np.zeros(50), np.ones(50)]
+    assert fig3.convergence_iteration(step, window=1) == 51
+    blip = np.r_[np.zeros(10), np.ones(30), np.zeros(5), np.ones(55)]
+    assert fig3.reach_iteration(blip, window=1) == 11
+    assert fig3.convergence_iteration(blip, window=1) == 46
+    assert fig3.convergence_iteration(np.r_[np.ones(99), 0.0], window=1) is None

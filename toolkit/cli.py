@@ -251,6 +251,62 @@ def repro(
     typer.echo(f"\nfigures: {out}/{sub}/figures/")
 
 
+@app.command("train")
+def train_cmd(
+    policy: Annotated[str, typer.Option(help="network: lstm | transformer | mlp")],
+    out: Annotated[Path, typer.Option(help="run folder (logs, checkpoints, model/)")],
+    iterations: Annotated[int, typer.Option(help="PPO iterations (paper: 2000)", min=1)] = 2000,
+    n_steps: Annotated[int, typer.Option(help="env steps per update (paper: 20)", min=2)] = 20,
+    setting: Annotated[int | None, typer.Option(help="traffic setting (one model per setting, "
+                                                "the paper); default: the config's", min=0)
+                       ] = None,
+    seed: Annotated[int, typer.Option(help="training seed", min=0)] = 0,
+    lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 1e-4)")] = 1e-4,
+    gamma: Annotated[float, typer.Option(help="discount (paper: 0.99)")] = 0.99,
+    data_regime: Annotated[str, typer.Option(
+        help="fresh: a new trip each episode; pool: the paper's fixed pool of trips")] = "fresh",
+    pool_size: Annotated[int, typer.Option(help="trips in the pool (paper: 100)", min=1)] = 100,
+    n_envs: Annotated[int, typer.Option(help="parallel envs (DummyVecEnv)", min=1)] = 1,
+    checkpoint_every: Annotated[int, typer.Option(help="iterations between checkpoints",
+                                                  min=1)] = 100,
+    resume: Annotated[bool, typer.Option("--resume", help="continue from the last checkpoint")
+                      ] = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Train a PPO aggressiveness policy (paper §IV–V); the registry loads it as ppo-POLICY:OUT."""
+    from controllers.ppo.train import train
+
+    cfg = _env_config(config)
+    try:
+        model_dir = train(policy, out, iterations=iterations, n_steps=n_steps, setting=setting,
+                          seed=seed, lr=lr, gamma=gamma, data_regime=data_regime,
+                          pool_size=pool_size, env_config=cfg, n_envs=n_envs,
+                          checkpoint_every=checkpoint_every, resume=resume, progress=True)
+    except ValueError as err:
+        _fail(str(err))
+    typer.echo(f"model: {model_dir}  (use it as ppo-{policy}:{out})")
+
+
+@bench_app.command("train")
+def bench_train_cmd(
+    iterations: Annotated[int, typer.Option(help="iterations timed per policy", min=2)] = 50,
+    policies: Annotated[str, typer.Option(help="comma-separated policies")
+                        ] = "lstm,transformer,mlp",
+    json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """PPO training speed per policy, extrapolated to the paper's 2000 × 20 schedule."""
+    from controllers.ppo.bench import bench_train
+
+    res = bench_train(policies=tuple(p for p in policies.split(",") if p), iterations=iterations)
+    if json_out:
+        typer.echo(json.dumps(res))
+        return
+    for name, r in res.get("policies", res).items():
+        if isinstance(r, dict) and "iterations_per_second" in r:
+            typer.echo(f"{name:<12} {r['iterations_per_second']:6.2f} it/s   paper schedule "
+                       f"{r['seconds_for_paper_schedule']:7.0f} s")
+
+
 @app.command("controllers")
 def list_controllers() -> None:
     """List the registered controller names and their spec syntax."""

@@ -180,8 +180,8 @@ class SleepConfig(_Model):
 class RewardConfig(_Model):
     """R(ε) with ε = ETA/ATA (paper §III-C, eq. rewards)."""
 
-    eps_threshold: float = Field(0.5, ge=0.0, lt=1.0, description="ε_th: R=0 at or below")
-    rise_rate: float = Field(4.0, gt=0.0, le=50.0, description="exponential rise rate β")
+    eps_threshold: float = Field(0.3, ge=0.0, lt=1.0, description="ε_th: R=0 at or below")
+    rise_rate: float = Field(2.0, gt=0.0, le=50.0, description="exponential rise rate β")
 
 
 class EtaConfig(_Model):

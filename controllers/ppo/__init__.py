@@ -28,6 +28,7 @@ from controllers.ppo.train import (
     make_model,
     make_vec_env,
     resolve_env_config,
+    save_agent,
     train,
 )
 
@@ -35,5 +36,5 @@ __all__ = [
     "EXTRACTORS", "FEATURE_SCALES", "LSTMExtractor", "MLPExtractor", "TransformerExtractor",
     "feature_scales", "LevelAction", "TripSeedWrapper", "level_from_action", "trip_pool",
     "POLICIES", "PPOController", "controller_from_model", "evaluate_rewards", "load_agent",
-    "make_model", "make_vec_env", "resolve_env_config", "train",
+    "make_model", "make_vec_env", "resolve_env_config", "save_agent", "train",
 ]

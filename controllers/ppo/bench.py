@@ -83,6 +83,8 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
 
     Returns:
         ``{policy: {"iterations_per_second", "seconds_for_paper_schedule",
+        "cpu_seconds_for_paper_schedule" (the same in this process's CPU time: about the wall
+        time on an idle core; with n_envs > 1 in subprocesses it leaves out their CPU),
         "rollout_s_per_iteration", "update_s_per_iteration", "setup_s", "iterations",
         "n_steps", "n_envs", "vec_env"}, ..., "_machine": {...}}``; the paper schedule is
         2000 iterations × 20 steps, extrapolated from the measured seconds per env step
@@ -104,10 +106,10 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
                 model = make_model(policy, env, seed=seed, n_steps=n_steps)
                 timer = _Timer(Path(tmp))
                 setup_s = time.perf_counter() - t_setup
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 model.learn(total_timesteps=iterations * n_steps * n_envs, callback=timer,
                             progress_bar=False)
-                t_end = time.perf_counter()
+                t_end, c_end = time.perf_counter(), time.process_time()
             finally:
                 env.close()
         starts, ends = np.array(timer.starts), np.array(timer.ends)
@@ -118,10 +120,13 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
         per_iteration = rollout + update
         per_step = rollout / (n_steps * n_envs)
         paper_s = PAPER_ITERATIONS * (PAPER_N_STEPS * per_step + update)
+        cpu_share = (c_end - c0) / (t_end - t0)  # this process's CPU time per wall second
         result[policy] = {
             "iterations_per_second": 1.0 / per_iteration,
             "seconds_for_paper_schedule": paper_s,
             "meets_target": paper_s <= TARGET_SECONDS,
+            "cpu_share": cpu_share,
+            "cpu_seconds_for_paper_schedule": paper_s * cpu_share,
             "rollout_s_per_iteration": rollout,
             "update_s_per_iteration": update,
             "total_s": t_end - t0,

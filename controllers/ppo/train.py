@@ -383,7 +383,9 @@ def train(
             episode; "fresh" = a new trip each episode.
         pool_size: trips in the pool (paper: 100).
         env_config: the env's configuration (EnvConfig, dict or None for the defaults).
-        n_envs: parallel envs (``vec_env``: "dummy" = one process, "subproc" = processes).
+        n_envs: parallel envs (``vec_env``: "dummy" = one process, "subproc" = worker
+            processes; a script using "subproc" needs the ``if __name__ == "__main__":``
+            guard). On a loaded 2-core machine "subproc" was slower (see bench.py).
         checkpoint_every: save a checkpoint every this many iterations (kept: the last
             ``keep_checkpoints``).
         resume: continue from the latest checkpoint in ``out_dir`` (its arguments must match;
@@ -406,6 +408,13 @@ def train(
     """
     _validate_args(policy, iterations, n_steps, setting, lr, gamma, data_regime, pool_size,
                    n_envs, checkpoint_every, n_epochs, seed)
+    if batch_size is not None and not (1 <= batch_size <= n_steps * n_envs):
+        raise ValueError(f"batch_size = {batch_size!r}: must be None or 1..n_steps*n_envs "
+                         f"= {n_steps * n_envs}")
+    if keep_checkpoints < 1:
+        raise ValueError(f"keep_checkpoints = {keep_checkpoints!r}: must be >= 1")
+    if vec_env not in ("dummy", "subproc"):
+        raise ValueError(f"vec_env = {vec_env!r}: allowed 'dummy', 'subproc'")
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     cfg = resolve_env_config(env_config, setting)
@@ -472,33 +481,51 @@ def train(
             log.iteration = iterations
             log.save_checkpoint()
         wall_s = time.perf_counter() - t0
-        meta = {
-            "format": MODEL_FORMAT,
-            "policy": policy,
-            "observation_shape": list(observation_shape(cfg)),
-            "state_fields": list(STATE_FIELDS),
-            "feature_scales": [FEATURE_SCALES[f] for f in STATE_FIELDS],
-            "action_type": cfg.action_type,
-            "action_mapping": ("level = 5 + 5*clip(a, -1, 1)" if cfg.action_type == "continuous"
-                               else "level = a (Discrete(11))"),
-            "env_config": cfg.model_dump(mode="json"),
+        mdir = save_agent(model, out / MODEL_DIR, cfg, policy, {
             "setting": setting,
             "seed": seed,
             "iterations": iterations,
-            "num_timesteps": int(model.num_timesteps),
             "train_args": run_args,
             "trip_pool": None if pool is None else [int(s) for s in pool],
             "wall_s_last_segment": wall_s,
             "resumed_from_iteration": start_iteration if ckpt is not None else None,
-            "versions": ml_versions(),
-        }
-        mdir = out / MODEL_DIR
-        mdir.mkdir(exist_ok=True)
-        (mdir / MODEL_JSON).unlink(missing_ok=True)  # model.json (last) marks a complete model
-        _atomic_save_model(model, mdir / MODEL_ZIP)
-        _atomic_write_text(mdir / MODEL_JSON, json.dumps(meta, indent=2))
+        })
     finally:
         env.close()
+    return mdir
+
+
+def save_agent(model: PPO, model_dir: str | Path, env_config: EnvConfig | dict | None,
+               policy: str, extra: dict[str, Any] | None = None) -> Path:
+    """Write ``model_dir/model.zip`` (sb3) and ``model_dir/model.json`` (metadata); atomic.
+
+    The metadata records the policy kind, observation shape, state fields, feature scales,
+    action type and mapping, the whole env config, package versions and ``extra`` (seed,
+    iterations, …). ``model.json`` is removed first and written last, so a directory with a
+    ``model.json`` always holds a complete model. Returns ``model_dir``.
+    """
+    cfg = make_env_config(env_config)
+    if policy not in EXTRACTORS:
+        raise ValueError(f"policy = {policy!r}: allowed {POLICIES}")
+    meta: dict[str, Any] = {
+        "format": MODEL_FORMAT,
+        "policy": policy,
+        "observation_shape": list(observation_shape(cfg)),
+        "state_fields": list(STATE_FIELDS),
+        "feature_scales": [FEATURE_SCALES[f] for f in STATE_FIELDS],
+        "action_type": cfg.action_type,
+        "action_mapping": ("level = 5 + 5*clip(a, -1, 1)" if cfg.action_type == "continuous"
+                           else "level = a (Discrete(11))"),
+        "env_config": cfg.model_dump(mode="json"),
+        "num_timesteps": int(model.num_timesteps),
+        "versions": ml_versions(),
+        **(extra or {}),
+    }
+    mdir = Path(model_dir)
+    mdir.mkdir(parents=True, exist_ok=True)
+    (mdir / MODEL_JSON).unlink(missing_ok=True)
+    _atomic_save_model(model, mdir / MODEL_ZIP)
+    _atomic_write_text(mdir / MODEL_JSON, json.dumps(meta, indent=2))
     return mdir
 
 
@@ -561,8 +588,8 @@ def _config_diff(expected: dict[str, Any], found: dict[str, Any], prefix: str = 
 
 
 def load_agent(path: str | Path, env_config: EnvConfig | dict | None = None, *,
-               strict: bool = False, num_threads: int | None = 1,
-               device: str = "cpu") -> PPOController:
+               policy: str | None = None, strict: bool = False,
+               num_threads: int | None = 1, device: str = "cpu") -> PPOController:
     """Load a trained agent for an env with ``env_config``.
 
     Args:
@@ -571,6 +598,8 @@ def load_agent(path: str | Path, env_config: EnvConfig | dict | None = None, *,
             Always checked: the observation shape (K = ``history_length``, 14 state fields)
             and the action type. Traffic setting, route etc. may differ (a model trained on
             one setting can be evaluated on another).
+        policy: the extractor the caller expects ("lstm", "transformer", "mlp"; e.g. from a
+            registry spec ``ppo-lstm:PATH``); None accepts any.
         strict: also require every env-config field (except ``record_ticks``) to equal the
             training config.
         num_threads: ``torch.set_num_threads`` (None leaves it; 1 is fastest for one
@@ -591,6 +620,8 @@ def load_agent(path: str | Path, env_config: EnvConfig | dict | None = None, *,
     if list(meta.get("state_fields", [])) != list(STATE_FIELDS):
         problems.append(f"state fields: expected {list(STATE_FIELDS)}, "
                         f"found {meta.get('state_fields')}")
+    if policy is not None and meta.get("policy") != policy:
+        problems.append(f"policy: expected {policy!r}, found {meta.get('policy')!r}")
     if env_config is not None:
         cfg = make_env_config(env_config)
         exp_shape = list(observation_shape(cfg))
