@@ -31,7 +31,43 @@ def check_claims(results: pd.DataFrame) -> dict[str, bool | None]:
         )
     else:
         out["baseline claims"] = None
+    agents = _agents(results)
+    baselines = [b for b in ("actn:2", "actn:8", "rand") if b in have]
+    for name in agents.values():
+        for b in baselines:
+            out[
+                f"{name} trades off better than {b} (Pareto: no later, no more wake-ups, "
+                "better on one)"
+            ] = _dominates(s, name, b)
+    if {"lstm", "transformer"} <= set(agents):
+        lstm, tf = agents["lstm"], agents["transformer"]
+        overlap = not (
+            s.loc[lstm, "late_rate_hi"] < s.loc[tf, "late_rate_lo"]
+            or s.loc[tf, "late_rate_hi"] < s.loc[lstm, "late_rate_lo"]
+        )
+        out[f"{lstm} wakes the infant less than {tf}"] = bool(
+            s.loc[lstm, "wake_rate"] < s.loc[tf, "wake_rate"]
+        )
+        out[f"... at similar lateness ({lstm} and {tf} late-rate CIs overlap)"] = bool(overlap)
     return out
+
+
+def _agents(results: pd.DataFrame) -> dict[str, str]:
+    """policy → controller label of the PPO agents in the table (by their spec)."""
+    if "spec" not in results:
+        return {}
+    found = {}
+    for label, spec in results[["controller", "spec"]].drop_duplicates().itertuples(index=False):
+        for policy in ("lstm", "transformer", "mlp"):
+            if str(spec).startswith(f"ppo-{policy}:"):
+                found[policy] = label
+    return found
+
+
+def _dominates(s: pd.DataFrame, a: str, b: str) -> bool:
+    la, lb = s.loc[a, "late_rate_mean"], s.loc[b, "late_rate_mean"]
+    wa, wb = s.loc[a, "wake_rate"], s.loc[b, "wake_rate"]
+    return bool(la <= lb and wa <= wb and (la < lb or wa < wb))
 
 
 def print_claims(results: pd.DataFrame) -> dict[str, bool | None]:

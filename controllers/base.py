@@ -19,8 +19,9 @@ from envs.longitudinal import LongitudinalController
 class Controller(ABC):
     """A high-level controller: observation → aggressiveness level."""
 
-    #: the spec string that builds it (set by the registry)
+    #: the spec string that builds it, and its display label (set by the registry)
     spec: str = ""
+    label: str = ""
 
     def reset(self, seed: int | None = None) -> None:
         """Start of a trip; seed any randomness from ``seed``."""

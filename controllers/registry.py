@@ -1,6 +1,8 @@
 """Build controllers from short spec strings: ``actn:8``, ``rand``, ``mpc-osqp:level=5``, ….
 
-A spec is ``NAME`` or ``NAME:ARG`` or ``NAME:key=value,key=value``. Users register their own
+A spec is ``NAME`` or ``NAME:ARG`` or ``NAME:key=value,key=value``, optionally labelled
+``LABEL=SPEC`` (``LSTM=ppo-lstm:runs/lstm``): the label names the controller in tables and
+figures. Users register their own
 controllers from their own module (``register("mine", factory)``) and load that module with
 the CLI's ``--plugin MODULE`` or the entry-point group ``sleepcruise.controllers``.
 """
@@ -8,6 +10,7 @@ the CLI's ``--plugin MODULE`` or the entry-point group ``sleepcruise.controllers
 from __future__ import annotations
 
 import importlib
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -32,6 +35,18 @@ def register(name: str, factory: Factory, help: str = "", *, overwrite: bool = F
     if name in _REGISTRY and not overwrite:
         raise ValueError(f"controller {name!r} is already registered")
     _REGISTRY[name] = Entry(factory, help)
+
+
+_LABEL = re.compile(r"^([A-Za-z][\w.+-]*)=(.+)$")
+
+
+def split_label(spec: str) -> tuple[str, str]:
+    """``'LSTM=ppo-lstm:DIR'`` → ('LSTM', 'ppo-lstm:DIR'); an unlabelled spec is its own label."""
+    spec = spec.strip()
+    m = _LABEL.match(spec)
+    if m and ":" not in m.group(1):
+        return m.group(1), m.group(2)
+    return spec, spec
 
 
 def parse_spec(spec: str) -> tuple[str, str | None, dict[str, str]]:
@@ -75,12 +90,14 @@ def available() -> dict[str, str]:
 def make(spec: str) -> Controller:
     """The controller a spec names; unknown names and bad options are refused clearly."""
     _ensure_builtins()
+    label, spec = split_label(spec)
     name, arg, opts = parse_spec(spec)
     if name not in _REGISTRY:
         lines = "\n  ".join(f"{k}: {v}" for k, v in available().items())
         raise ValueError(f"controller {name!r} (spec {spec!r}) is unknown; available:\n  {lines}")
     ctrl = _REGISTRY[name].factory(arg, opts)
     ctrl.spec = spec
+    ctrl.label = label
     return ctrl
 
 

@@ -17,7 +17,17 @@ PAPER_BASELINES = ["actn:2", "actn:8", "rand"]
 OPTIONAL = {"mpc-osqp": "mpc-osqp:level=5", "mpc-casadi": "mpc-casadi:level=5"}
 
 
-def controllers(extra: list[str] | None = None) -> list[str]:
+#: the trained agents that join the comparison (Fig. 3's seed-0 runs), when on disk
+AGENT_POLICIES = ("lstm", "transformer")
+
+
+def agent_dir(results: Path, policy: str) -> Path:
+    return results / "fig3_runs" / policy / "seed0"
+
+
+def controllers(extra: list[str] | None = None, results: Path | None = None) -> list[str]:
+    """The paper's baselines, every registered optional family, and the agents trained by
+    ``fig3_convergence.py`` in ``results`` (if any)."""
     from controllers.registry import available
 
     names = available()
@@ -25,6 +35,11 @@ def controllers(extra: list[str] | None = None) -> list[str]:
     for family, spec in OPTIONAL.items():
         if family in names:
             specs.append(spec)
+    if results is not None:
+        for policy in AGENT_POLICIES:
+            if (agent_dir(results, policy) / "model" / "model.json").is_file():
+                label = {"lstm": "LSTM", "transformer": "TF"}[policy]
+                specs.append(f"{label}=ppo-{policy}:{agent_dir(results, policy)}")
     for spec in extra or []:
         if spec not in specs:
             specs.append(spec)
@@ -71,7 +86,7 @@ def ensure_results(args) -> pd.DataFrame:
     sc = scale(args.quick)
     extra = [s for s in args.controllers.split(",") if s]
     return run_comparison(
-        controllers(extra),
+        controllers(extra, results_dir(args)),
         sc["settings"],
         sc["seeds"],
         results_dir(args),

@@ -40,6 +40,7 @@ from scipy.stats import t as student_t
 
 from analysis.figures import PALETTE, _figure, _save
 from controllers.ppo.train import MODEL_DIR, MODEL_JSON, REWARDS_CSV, TRAIN_JSON, train
+from envs.record import atomic_write_text
 
 POLICIES = ("lstm", "transformer")
 LABELS = {"lstm": "LSTM", "transformer": "Transformer"}
@@ -64,8 +65,9 @@ def running_mean(x: np.ndarray, window: int) -> np.ndarray:
         return np.where(n > 0, (s - s_lag) / np.maximum(n, 1), np.nan)
 
 
-def _band(curve: np.ndarray, window: int, tol: float,
-          tail: float) -> tuple[np.ndarray, float, float] | None:
+def _band(
+    curve: np.ndarray, window: int, tol: float, tail: float
+) -> tuple[np.ndarray, float, float] | None:
     """(running mean m, plateau P, band half-width) of a curve; None if it has no data."""
     m = running_mean(curve, window)
     if not np.isfinite(m).any():
@@ -78,8 +80,9 @@ def _band(curve: np.ndarray, window: int, tol: float,
     return m, plateau, band
 
 
-def convergence_iteration(curve: np.ndarray, window: int = 1, tol: float = TOLERANCE,
-                          tail: float = TAIL) -> int | None:
+def convergence_iteration(
+    curve: np.ndarray, window: int = 1, tol: float = TOLERANCE, tail: float = TAIL
+) -> int | None:
     """First iteration (1-based) after which the running mean stays within ``tol``·|P| of the
     plateau P (mean of the running mean over the last ``tail`` of the run); None if the last
     iteration is outside the band. A zero plateau uses ``tol`` × the curve's range instead."""
@@ -95,8 +98,9 @@ def convergence_iteration(curve: np.ndarray, window: int = 1, tol: float = TOLER
     return int(idx[-1]) + 2
 
 
-def reach_iteration(curve: np.ndarray, window: int = 1, tol: float = TOLERANCE,
-                    tail: float = TAIL) -> int | None:
+def reach_iteration(
+    curve: np.ndarray, window: int = 1, tol: float = TOLERANCE, tail: float = TAIL
+) -> int | None:
     """First iteration (1-based) at which the running mean enters the band of
     :func:`convergence_iteration` (it may leave it again: noise); None if never."""
     b = _band(curve, window, tol, tail)
@@ -120,13 +124,22 @@ def mean_band(curves: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.n
     mean = np.nanmean(curves, axis=0) if curves.size else np.array([])
     with np.errstate(invalid="ignore"):
         sd = np.nanstd(curves, axis=0, ddof=1)
-        half = np.where(n >= 2, student_t.ppf(0.5 + level / 2, np.maximum(n - 1, 1))
-                        * sd / np.sqrt(np.maximum(n, 1)), np.nan)
+        half = np.where(
+            n >= 2,
+            student_t.ppf(0.5 + level / 2, np.maximum(n - 1, 1)) * sd / np.sqrt(np.maximum(n, 1)),
+            np.nan,
+        )
     return mean, mean - half, mean + half
 
 
-def run_all(out: Path, policies: Sequence[str], seeds: int, iterations: int, reuse: bool,
-            train_kwargs: dict[str, Any]) -> dict[str, list[Path]]:
+def run_all(
+    out: Path,
+    policies: Sequence[str],
+    seeds: int,
+    iterations: int,
+    reuse: bool,
+    train_kwargs: dict[str, Any],
+) -> dict[str, list[Path]]:
     """Train (or reuse) every (policy, seed) run; returns the run dirs per policy."""
     runs: dict[str, list[Path]] = {}
     for policy in policies:
@@ -135,22 +148,32 @@ def run_all(out: Path, policies: Sequence[str], seeds: int, iterations: int, reu
             run = out / "fig3_runs" / policy / f"seed{seed}"
             final = run / MODEL_DIR / MODEL_JSON
             if run.exists() and not reuse:
-                raise SystemExit(f"{run} exists: pass --reuse to reuse or continue it, "
-                                 "or choose another --out")
-            if (reuse and final.is_file()
-                    and json.loads(final.read_text()).get("iterations") == iterations):
+                raise SystemExit(
+                    f"{run} exists: pass --reuse to reuse or continue it, or choose another --out"
+                )
+            if (
+                reuse
+                and final.is_file()
+                and json.loads(final.read_text()).get("iterations") == iterations
+            ):
                 print(f"reuse {policy} seed {seed}: {run}")
             else:
-                print(f"train {policy} seed {seed} ({iterations} iterations) -> {run}",
-                      flush=True)
-                train(policy, run, iterations=iterations, seed=seed,
-                      resume=reuse and (run / TRAIN_JSON).is_file(), **train_kwargs)
+                print(f"train {policy} seed {seed} ({iterations} iterations) -> {run}", flush=True)
+                train(
+                    policy,
+                    run,
+                    iterations=iterations,
+                    seed=seed,
+                    resume=reuse and (run / TRAIN_JSON).is_file(),
+                    **train_kwargs,
+                )
             runs[policy].append(run)
     return runs
 
 
-def plot(curves: dict[str, np.ndarray], conv: dict[str, int | None], window: int,
-         out_stem: Path) -> list[Path]:
+def plot(
+    curves: dict[str, np.ndarray], conv: dict[str, int | None], window: int, out_stem: Path
+) -> list[Path]:
     """Fig. 3: running-mean accumulated reward vs iteration, mean ± 95 % band over seeds."""
     with _figure(2.2) as (fig, (ax,)):
         for i, (policy, c) in enumerate(curves.items()):
@@ -174,20 +197,30 @@ def plot(curves: dict[str, np.ndarray], conv: dict[str, int | None], window: int
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description="Paper Fig. 3: PPO convergence (LSTM, Transformer)")
-    ap.add_argument("--quick", action="store_true",
-                    help="smoke run: 30 iterations, 2 seeds, 1.5 km routes")
-    ap.add_argument("--out", type=Path, default=Path("results/paper"),
-                    help="output directory (default results/paper, as the other figures)")
+    ap.add_argument(
+        "--quick", action="store_true", help="smoke run: 30 iterations, 2 seeds, 1.5 km routes"
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/paper"),
+        help="output directory (default results/paper, as the other figures)",
+    )
     ap.add_argument("--seeds", type=int, default=None, help="seeds per network (default 3)")
     ap.add_argument("--iterations", type=int, default=None, help="iterations (default 2000)")
-    ap.add_argument("--reuse", action="store_true",
-                    help="reuse finished runs on disk; continue unfinished ones")
+    ap.add_argument(
+        "--reuse", action="store_true", help="reuse finished runs on disk; continue unfinished ones"
+    )
     ap.add_argument("--setting", type=int, default=0, help="traffic setting index (default 0)")
     ap.add_argument("--data-regime", choices=("pool", "fresh"), default="pool")
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--n-steps", type=int, default=20)
-    ap.add_argument("--window", type=int, default=None,
-                    help="running-mean window in iterations (default max(5, iterations/20))")
+    ap.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="running-mean window in iterations (default max(5, iterations/20))",
+    )
     ap.add_argument("--policies", default=",".join(POLICIES))
     args = ap.parse_args(argv)
 
@@ -198,20 +231,33 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     window = args.window or max(5, iterations // 20)
     env_config = {"route": {"length_m": 1500.0}} if args.quick else None
     policies = tuple(args.policies.split(","))
-    train_kwargs = {"n_steps": args.n_steps, "setting": args.setting, "lr": args.lr,
-                    "data_regime": args.data_regime, "env_config": env_config,
-                    "progress": not args.quick, "checkpoint_every": max(1, iterations // 10)}
+    train_kwargs = {
+        "n_steps": args.n_steps,
+        "setting": args.setting,
+        "lr": args.lr,
+        "data_regime": args.data_regime,
+        "env_config": env_config,
+        "progress": not args.quick,
+        "checkpoint_every": max(1, iterations // 10),
+    }
     out: Path = args.out
     runs = run_all(out, policies, seeds, iterations, args.reuse, train_kwargs)
 
     curves = {p: np.vstack([reward_curve(r, iterations) for r in rs]) for p, rs in runs.items()}
     result: dict[str, Any] = {
-        "definition": (f"first iteration after which the trailing running mean (window "
-                       f"{window}) stays within {TOLERANCE:.0%} of its plateau (mean over the "
-                       f"last {TAIL:.0%} of iterations); None = not converged"),
-        "iterations": iterations, "seeds": seeds, "window": window, "setting": args.setting,
-        "data_regime": args.data_regime, "quick": args.quick,
-        "paper_claim_iterations": PAPER_CONVERGENCE_ITERATIONS, "policies": {},
+        "definition": (
+            f"first iteration after which the trailing running mean (window "
+            f"{window}) stays within {TOLERANCE:.0%} of its plateau (mean over the "
+            f"last {TAIL:.0%} of iterations); None = not converged"
+        ),
+        "iterations": iterations,
+        "seeds": seeds,
+        "window": window,
+        "setting": args.setting,
+        "data_regime": args.data_regime,
+        "quick": args.quick,
+        "paper_claim_iterations": PAPER_CONVERGENCE_ITERATIONS,
+        "policies": {},
     }
     conv: dict[str, int | None] = {}
     for policy, c in curves.items():
@@ -233,14 +279,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         }
     figs = plot(curves, conv, window, out / "fig3_convergence")
     result["figures"] = [str(f) for f in figs]
-    (out / "fig3_convergence.json").write_text(json.dumps(result, indent=2))
+    atomic_write_text(out / "fig3_convergence.json", json.dumps(result, indent=2))
     print(f"convergence ({result['definition']}):")
     for policy, r in result["policies"].items():
-        print(f"  {LABELS.get(policy, policy):12s} "
-              f"mean curve: {r['convergence_iteration_mean_curve']}"
-              f"  per seed: {r['convergence_iteration_per_seed']}"
-              f"  (first reached: {r['reach_iteration_mean_curve']})"
-              f"  reward {r['initial_reward']:.3f} -> plateau {r['plateau_reward']:.3f}")
+        print(
+            f"  {LABELS.get(policy, policy):12s} "
+            f"mean curve: {r['convergence_iteration_mean_curve']}"
+            f"  per seed: {r['convergence_iteration_per_seed']}"
+            f"  (first reached: {r['reach_iteration_mean_curve']})"
+            f"  reward {r['initial_reward']:.3f} -> plateau {r['plateau_reward']:.3f}"
+        )
     print("figures:", ", ".join(result["figures"]))
     return result
 

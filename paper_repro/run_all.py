@@ -10,9 +10,10 @@ from paper_repro import (
     fig_route,
     fig_timeseries,
 )
-from paper_repro.common import ensure_results, parser
+from paper_repro.common import ensure_results, parser, results_dir
 
 SCRIPTS = {
+    "fig3": None,  # trains (or reuses) the agents that then join figures 4–6
     "fig4": fig4_cloud,
     "fig5": fig5_late_rate,
     "fig6": fig6_wakeup_rate,
@@ -31,7 +32,14 @@ def main(argv=None, figures: list[str] | None = None) -> list:
         raise SystemExit(f"unknown figure(s) {unknown}; available: {list(SCRIPTS)}")
     paths = []
     for name in figures:
-        paths += SCRIPTS[name].main(argv)
+        if name == "fig3":
+            from paper_repro import fig3_convergence
+
+            fig3_argv = ["--out", str(results_dir(args)), "--reuse"]
+            fig3_argv += ["--quick"] if args.quick else []
+            paths += fig3_convergence.main(fig3_argv)["figures"]
+        else:
+            paths += SCRIPTS[name].main(argv)
     print_claims(ensure_results(args))
     return paths
 

@@ -50,7 +50,7 @@ def run_trip(
 ) -> dict[str, Any]:
     """Drive one trip with one controller; returns its results row (metrics + keys)."""
     from analysis.metrics import trip_metrics
-    from controllers.registry import load_plugins, make
+    from controllers.registry import load_plugins, make, split_label
     from envs.env import SleepCruiseEnv
 
     load_plugins(list(plugins))
@@ -70,7 +70,12 @@ def run_trip(
         obs, _, term, trunc, info = env.step(np.array([level], dtype=np.float32))
         done = term or trunc
     record = env.trip_record({"controller": key.controller})
-    row: dict[str, Any] = {"controller": key.controller, "setting": key.setting, "seed": key.seed}
+    row: dict[str, Any] = {
+        "controller": ctrl.label or key.controller,
+        "spec": split_label(key.controller)[1],
+        "setting": key.setting,
+        "seed": key.seed,
+    }
     row.update(trip_metrics(record, cfg.sleep.threshold_mps2, dt_s=cfg.sim.dt_s))
     row["act_time_ms_mean"] = float(np.mean(act_s) * 1e3)
     row["mean_level"] = float(record.sections["level"].mean())

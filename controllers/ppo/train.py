@@ -59,6 +59,11 @@ PolicyKind = Literal["lstm", "transformer", "mlp"]
 POLICIES: tuple[str, ...] = tuple(EXTRACTORS)
 MODEL_FORMAT = "sleepcruise-ppo/1"
 MODEL_DIR = "model"
+#: initial log σ of the Gaussian policy (normalised action units; σ ≈ 0.22 ≈ 1.1 levels). In
+#: this world the infant wakes reliably from level 6 up; with a wider start (−0.5: σ ≈ 3
+#: levels) most early episodes end in a wake-up and the policy retreats to level ≈ 0–1
+#: (measured: accumulated reward 1.17 after 2000 iterations vs 1.84 after 1000 with −1.5).
+DEFAULT_LOG_STD_INIT = -1.5
 MODEL_ZIP = "model.zip"
 MODEL_JSON = "model.json"
 REWARDS_CSV = "rewards.csv"
@@ -155,7 +160,7 @@ def make_vec_env(env_config: EnvConfig, n_envs: int = 1, data_regime: str = "fre
 
 def make_model(policy: str, env: VecEnv, seed: int = 0, lr: float = 1e-4, gamma: float = 0.99,
                n_steps: int = 20, n_epochs: int = 10, batch_size: int | None = None,
-               share_features_extractor: bool = True, log_std_init: float = -0.5,
+               share_features_extractor: bool = True, log_std_init: float = DEFAULT_LOG_STD_INIT,
                device: str = "cpu") -> PPO:
     """The untrained PPO agent (sb3) with the paper's extractor for ``policy``.
 
@@ -360,7 +365,7 @@ def train(
     n_epochs: int = 10,
     batch_size: int | None = None,
     share_features_extractor: bool = True,
-    log_std_init: float = -0.5,
+    log_std_init: float = DEFAULT_LOG_STD_INIT,
     vec_env: Literal["dummy", "subproc"] = "dummy",
     keep_checkpoints: int = 3,
     num_threads: int | None = 1,
