@@ -72,3 +72,56 @@ def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[s
         "dt_s": env.config.sim.dt_s,
         **_machine(),
     }
+
+
+def bench_mpc_env(
+    solvers: tuple[str, ...] = ("mpc-osqp", "mpc-casadi"),
+    n_sections: int = 3,
+    seeds: tuple[int, ...] = (0, 1),
+    level: float = 5.0,
+    horizon_s: float = 5.0,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Closed-loop MPC solve times on default trips of the env (5 s horizon, 0.1 s steps).
+
+    Each solver drives the first ``n_sections`` sections of each seed's default trip at
+    ``level``; its per-step solve times (the solver call alone, warm-started) are pooled.
+    Returns per solver ``solve_ms_median``, ``solve_ms_p95``, ``solve_ms_max``, ``solves``,
+    ``fallbacks`` and ``command_ms_median`` (all of ``command``: problem update + solve).
+    """
+    from tqdm import tqdm
+
+    from controllers.registry import make
+    from envs.env import SleepCruiseEnv
+
+    out: dict[str, Any] = {"benchmark": "mpc", "horizon_s": horizon_s, "period_s": 0.1,
+                           "level": level, "sections_per_trip": n_sections,
+                           "seeds": list(seeds), **_machine()}
+    for name in solvers:
+        times: list[float] = []
+        cmd: list[float] = []
+        fallbacks = 0
+        for seed in tqdm(seeds, desc=name, disable=not progress):
+            ctrl = make(f"{name}:level={level},horizon={horizon_s}")
+            env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
+            mpc = ctrl.low_level()
+            env.set_low_level(mpc)
+            ctrl.reset(seed=seed)
+            env.reset(seed=seed)
+            for _ in range(n_sections):
+                *_, term, trunc, _ = env.step([level])
+                if term or trunc:
+                    break
+            times += list(mpc.solve_times_s[1:])  # the first solve includes the build
+            cmd += list(getattr(mpc, "command_times_s", [])[1:])
+            fallbacks += int(mpc.fallbacks)
+        t = np.asarray(times) * 1e3
+        out[name] = {
+            "solve_ms_median": float(np.median(t)),
+            "solve_ms_p95": float(np.percentile(t, 95)),
+            "solve_ms_max": float(t.max()),
+            "solves": int(t.size),
+            "fallbacks": fallbacks,
+            "command_ms_median": float(np.median(cmd) * 1e3) if cmd else float("nan"),
+        }
+    return out

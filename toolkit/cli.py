@@ -307,6 +307,42 @@ def bench_train_cmd(
                        f"{r['seconds_for_paper_schedule']:7.0f} s")
 
 
+@bench_app.command("mpc")
+def bench_mpc_cmd(
+    sections: Annotated[int, typer.Option(help="sections driven per trip", min=1)] = 3,
+    seeds: Annotated[str, typer.Option(help="trip seeds, e.g. 0-1")] = "0-1",
+    level: Annotated[float, typer.Option(help="MPC trade-off level 0..10")] = 5.0,
+    synthetic: Annotated[bool, typer.Option(
+        "--synthetic/--no-synthetic",
+        help="also run the synthetic closed loop and the OSQP-vs-CasADi first-move check")
+    ] = True,
+    json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """MPC solve times (median, p95) per solver in closed loop on default trips."""
+    from toolkit.bench import bench_mpc_env
+
+    if not 0.0 <= level <= 10.0:
+        _fail(f"--level = {level}: allowed 0..10")
+    res = bench_mpc_env(n_sections=sections, seeds=tuple(_int_list(seeds, "--seeds")),
+                        level=level, progress=not json_out)
+    if synthetic:
+        from controllers.mpc.bench import bench_mpc
+
+        syn = bench_mpc(level=level)
+        res["synthetic"] = syn
+    if json_out:
+        typer.echo(json.dumps(res, default=float))
+        return
+    for name in ("mpc-osqp", "mpc-casadi"):
+        r = res[name]
+        typer.echo(f"{name:<11} solve median {r['solve_ms_median']:.2f} ms, p95 "
+                   f"{r['solve_ms_p95']:.2f} ms, max {r['solve_ms_max']:.1f} ms over "
+                   f"{r['solves']} solves, fallbacks {r['fallbacks']}")
+    if synthetic and "first_move" in res["synthetic"]:
+        fm = res["synthetic"]["first_move"]
+        typer.echo(f"first move |OSQP − CasADi| on straight-road problems: {fm}")
+
+
 @app.command("controllers")
 def list_controllers() -> None:
     """List the registered controller names and their spec syntax."""

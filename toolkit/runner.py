@@ -83,9 +83,25 @@ def run_trip(
     row["final_ata_s"] = record.final_ata_s
     row["route_eta_s"] = float(env.scenario.eta_s[-1])
     row["wall_s"] = time.perf_counter() - t_wall
+    row.update(solver_stats(env.low_level))
     if records_dir is not None:
         record.save(Path(records_dir) / key.slug)
     return row
+
+
+def solver_stats(low_level: Any) -> dict[str, float]:
+    """Solve-time and iteration statistics of an optimising low-level controller (if any)."""
+    times = np.asarray(getattr(low_level, "solve_times_s", []) or [], dtype=float)
+    if times.size == 0:
+        return {}
+    iters = np.asarray(getattr(low_level, "iterations", []) or [np.nan], dtype=float)
+    return {
+        "solve_ms_median": float(np.median(times) * 1e3),
+        "solve_ms_p95": float(np.percentile(times, 95) * 1e3),
+        "solve_ms_max": float(times.max() * 1e3),
+        "solver_iterations_mean": float(np.nanmean(iters)),
+        "solves": int(times.size),
+    }
 
 
 def _trip_path(out: Path, key: TripKey) -> Path:
