@@ -49,6 +49,21 @@ def split_label(spec: str) -> tuple[str, str]:
     return spec, spec
 
 
+def split_specs(text: str) -> list[str]:
+    """Split a comma-separated list of specs whose options are themselves comma-separated:
+    ``'actn:2,mpc-osqp:level=5,horizon=6,rand'`` → ['actn:2', 'mpc-osqp:level=5,horizon=6',
+    'rand'] (a ``key=value`` token without ``:`` continues the previous spec's options)."""
+    specs: list[str] = []
+    for token in (t.strip() for t in text.split(",")):
+        if not token:
+            continue
+        if specs and "=" in token and ":" not in token and ":" in specs[-1]:
+            specs[-1] += "," + token
+        else:
+            specs.append(token)
+    return specs
+
+
 def parse_spec(spec: str) -> tuple[str, str | None, dict[str, str]]:
     """``'name:arg'`` → (name, arg, {}); ``'name:k=v,k2=v2'`` → (name, None, {k: v, …})."""
     spec = spec.strip()

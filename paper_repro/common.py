@@ -13,8 +13,9 @@ from pathlib import Path
 import pandas as pd
 
 PAPER_BASELINES = ["actn:2", "actn:8", "rand"]
-#: extra controllers joined when their family is registered (spec → registry name)
-OPTIONAL = {"mpc-osqp": "mpc-osqp:level=5", "mpc-casadi": "mpc-casadi:level=5"}
+#: extra controllers joined when their family is registered: family → (spec, in --quick?).
+#: The nonlinear MPC costs ~3 ms a control step (≈ 30 s a trip), so quick runs leave it out.
+OPTIONAL = {"mpc-osqp": ("mpc-osqp:level=5", True), "mpc-casadi": ("mpc-casadi:level=5", False)}
 
 
 #: the trained agents that join the comparison (Fig. 3's seed-0 runs), when on disk
@@ -25,15 +26,17 @@ def agent_dir(results: Path, policy: str) -> Path:
     return results / "fig3_runs" / policy / "seed0"
 
 
-def controllers(extra: list[str] | None = None, results: Path | None = None) -> list[str]:
+def controllers(
+    extra: list[str] | None = None, results: Path | None = None, quick: bool = False
+) -> list[str]:
     """The paper's baselines, every registered optional family, and the agents trained by
     ``fig3_convergence.py`` in ``results`` (if any)."""
     from controllers.registry import available
 
     names = available()
     specs = list(PAPER_BASELINES)
-    for family, spec in OPTIONAL.items():
-        if family in names:
+    for family, (spec, in_quick) in OPTIONAL.items():
+        if family in names and (in_quick or not quick):
             specs.append(spec)
     if results is not None:
         for policy in AGENT_POLICIES:
@@ -51,9 +54,9 @@ def scale(quick: bool) -> dict:
     if quick:
         return {
             "settings": [0, 1],
-            "seeds": list(range(4)),
-            "env": {"route": {"length_m": 3000.0}},
-            "cloud_trips": 8,
+            "seeds": list(range(3)),
+            "env": {"route": {"length_m": 1500.0}},
+            "cloud_trips": 6,
         }
     return {"settings": list(range(10)), "seeds": list(range(10)), "env": None, "cloud_trips": 10}
 
@@ -84,9 +87,11 @@ def ensure_results(args) -> pd.DataFrame:
     from toolkit.runner import run_comparison
 
     sc = scale(args.quick)
-    extra = [s for s in args.controllers.split(",") if s]
+    from controllers.registry import split_specs
+
+    extra = split_specs(args.controllers)
     return run_comparison(
-        controllers(extra, results_dir(args)),
+        controllers(extra, results_dir(args), args.quick),
         sc["settings"],
         sc["seeds"],
         results_dir(args),

@@ -50,7 +50,7 @@ def casadi_mpc() -> CasadiMPC:
 @pytest.fixture(scope="module")
 def safety_trips(casadi_mpc: CasadiMPC) -> dict[str, tuple[TripLog, int]]:
     """Both solvers at level 5 on the urban scenario: curve, long red, slower lead."""
-    scn = urban_scenario(red_until_s=RED_UNTIL_S)
+    scn = urban_scenario(red_until_s=RED_UNTIL_S, lead_speed_mps=4.0)
     out = {}
     for name, ctrl in (("osqp", OsqpMPC()), ("casadi", casadi_mpc)):
         log = run_trip(ctrl, scn, 5.0)

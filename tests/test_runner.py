@@ -105,6 +105,11 @@ def test_registry_specs_and_refusals():
         registry.make("rand:discrete=maybe")
 
 
+def test_spec_lists_keep_comma_separated_options():
+    assert registry.split_specs("actn:2,mpc-osqp:level=5,horizon=6,rand,L=actn:level=3") == [
+        "actn:2", "mpc-osqp:level=5,horizon=6", "rand", "L=actn:level=3"]
+
+
 def test_user_controller_registers_without_editing_package(tmp_path):
     class Half(Controller):
         def act(self, observation, info):

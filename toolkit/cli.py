@@ -174,9 +174,10 @@ def evaluate(
 ) -> None:
     """Run controllers on the same trips; write results.parquet/csv, summary.csv, manifest."""
     from analysis.claims import print_claims
+    from controllers.registry import split_specs
     from toolkit.runner import run_comparison
 
-    specs = [c.strip() for c in controllers.split(",") if c.strip()]
+    specs = split_specs(controllers)
     sets: list[int | None] = [None] if settings == "none" else _int_list(settings, "--settings")
     try:
         df = run_comparison(

@@ -2,12 +2,14 @@
 
 A subclass implements :meth:`MpcBase._solve`, which returns a :class:`Plan` or ``None``.
 :meth:`MpcBase.command` never raises for an infeasible or failed solve: it first checks the
-hard constraints exactly (:func:`controllers.mpc.problem.hard_feasible`), and when the solve
-is infeasible or fails it shifts the last plan (if that plan still keeps the current stop
-bound from the current state) or else applies
-:func:`controllers.mpc.problem.safe_braking_command`. It counts ``fallbacks`` and records
-``solve_times_s`` (the solver call alone), ``command_times_s`` (all of ``command``),
-``iterations`` and ``statuses``.
+stop line exactly (:attr:`controllers.mpc.problem.StepProblem.feasible`), and when the step is
+infeasible or the solve fails it shifts the last plan (if that plan still keeps the current
+stop bound from the current state) or else applies
+:func:`controllers.mpc.problem.safe_braking_command`. It counts ``fallbacks`` (with
+``fallback_reasons``) and records ``solve_times_s`` (the solver call alone),
+``command_times_s`` (all of ``command``), ``iterations`` and ``statuses``. A car pinned at
+standstill before a stop bound (:attr:`controllers.mpc.problem.StepProblem.pinned`) is held
+with the braking law without a solve (``holds``; not a fallback).
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ from controllers.mpc.model import LinearModel, S, WristParams, linear_model
 from controllers.mpc.options import MpcOptions
 from controllers.mpc.problem import StepProblem, build_step_problem, safe_braking_command
 from envs.longitudinal import LongitudinalContext
+
+#: brake command (m/s²) that holds a car pinned at standstill (the brakes hold; a stopped car
+#: does not reverse)
+HOLD_DECEL_MPS2 = 0.5
 
 
 @dataclass
@@ -57,12 +63,14 @@ class MpcBase(ABC):
         """Start of a trip: forget the plan and the counters (the solver stays built)."""
         self._plan: Plan | None = None
         self.fallbacks = 0
+        self.holds = 0
         self.fallback_reasons: Counter[str] = Counter()
         self.solve_times_s: list[float] = []
         self.command_times_s: list[float] = []
         self.iterations: list[int] = []
         self.statuses: Counter[str] = Counter()
         self.last_problem: StepProblem | None = None
+        self._last_failure = ""
         self._reset_warm_start()
 
     def _reset_warm_start(self) -> None:
@@ -117,15 +125,22 @@ class MpcBase(ABC):
         problem = build_step_problem(ctx, self.options, model, s_lin)
         self.last_problem = problem
         u: float | None = None
-        if not problem.feasible:
+        if problem.pinned:
+            # standstill hold (not a fallback): brake to stay, no solve
+            self.holds += 1
+            self.statuses["standstill hold"] += 1
+            self._reset_warm_start()
+            u = min(safe_braking_command(problem, self.options.max_decel_mps2), -HOLD_DECEL_MPS2)
+        elif not problem.feasible:
             reason = "hard constraints infeasible"
         else:
+            self._prepare(problem)  # builds the solver once; a failure here is a bug: raise
             t_solve = perf_counter()
             try:
                 plan = self._solve(problem)
             except (RuntimeError, ValueError, ArithmeticError) as err:
                 plan = None
-                reason = f"solver error: {type(err).__name__}"
+                self._last_failure = f"solver error: {type(err).__name__}: {err}"[:200]
             self.solve_times_s.append(perf_counter() - t_solve)
             if plan is not None:
                 self.iterations.append(plan.iterations)
@@ -136,7 +151,7 @@ class MpcBase(ABC):
                 else:
                     reason = "non-finite plan"
             else:
-                reason = getattr(self, "_last_failure", "solve failed")
+                reason = self._last_failure
         if u is None:
             u = self._fallback(problem, reason)
         self.command_times_s.append(perf_counter() - t0)
@@ -156,6 +171,10 @@ class MpcBase(ABC):
                 if np.all(roll[1:, S] <= problem.stop_rel + 1e-3):
                     return float(np.clip(rest[0], problem.u_lo, problem.u_hi))
         return safe_braking_command(problem, self.options.max_decel_mps2)
+
+    @abstractmethod
+    def _prepare(self, problem: StepProblem) -> None:
+        """Build the solver for this problem's model if not built yet (outside the timing)."""
 
     @abstractmethod
     def _solve(self, problem: StepProblem) -> Plan | None:

@@ -20,16 +20,19 @@ from envs.profiles import LEVEL_MAX, LEVEL_MIN
 #: Cost weights, in the units of the term they multiply (cost is dimensionless):
 #: ``jerk`` per (m/s³)²·s, ``wrist`` per (m/s²)²·s (both integrated over the horizon),
 #: ``eta_slack`` per m² of ETA shortfall at the horizon end, ``terminal_speed`` per (m/s)² of
-#: horizon-end speed below/above the reference, ``safety_l1``/``safety_l2`` per m/s or m
-#: (and squared) of speed-bound, gap and v ≥ 0 violation, ``wake_l1``/``wake_l2`` per m/s²
-#: (and squared) of wrist acceleration above the wake threshold × margin.
+#: horizon-end speed below/above the reference, ``soft_l1``/``soft_l2`` per m/s (and squared)
+#: of comfort-envelope and v ≥ 0 violation at one step, ``wake_l1``/``wake_l2`` per m/s² (and
+#: squared) of wrist acceleration above the wake threshold × margin at one step. The L1 parts
+#: make a soft constraint exact (met whenever possible) as long as what pulls against it is
+#: weaker; a high level's ETA pull may be stronger — that is the trade-off. The limit profile,
+#: the gap and stop lines are hard constraints (:mod:`controllers.mpc.problem`).
 WEIGHT_NAMES: tuple[str, ...] = (
     "jerk",
     "wrist",
     "eta_slack",
     "terminal_speed",
-    "safety_l1",
-    "safety_l2",
+    "soft_l1",
+    "soft_l2",
     "wake_l1",
     "wake_l2",
 )
@@ -44,10 +47,10 @@ TERMINAL_WEIGHT_DECADES = 2.0
 _FIXED_WEIGHTS: dict[str, float] = {
     "jerk": 1.0,
     "wrist": 1.0,
-    "safety_l1": 200.0,
-    "safety_l2": 200.0,
-    "wake_l1": 20.0,
-    "wake_l2": 20.0,
+    "soft_l1": 20.0,
+    "soft_l2": 20.0,
+    "wake_l1": 5.0,
+    "wake_l2": 5.0,
 }
 
 
@@ -99,7 +102,12 @@ class MpcOptions:
     ``level`` is what the :class:`controllers.mpc.controller.MpcController` wrapper returns
     from ``act``; the low-level MPC itself reads the level from ``ctx.level`` every tick.
     ``weights`` overrides individual cost weights (names in :data:`WEIGHT_NAMES`); an
-    overridden weight no longer follows the level.
+    overridden weight no longer follows the level. ``stop_margin_m``: the front stops this far
+    before a stop line. ``wake_margin``: the wrist bound is wake threshold × this.
+    ``max_decel_mps2`` / ``jerk_max_mps3``: hard command bounds (the level's
+    ``max_accel_mps2`` bounds the other side). ``wrist_form``: "physical" or "paper"
+    (:mod:`controllers.mpc.model`). ``curve_transition_m``: length of the linear curvature
+    ramp the nonlinear MPC assumes at each curvature step of the preview (match the env's).
     """
 
     horizon_s: float = 5.0
@@ -111,6 +119,7 @@ class MpcOptions:
     max_decel_mps2: float = 6.0
     jerk_max_mps3: float = 10.0
     wrist_form: str = "physical"
+    curve_transition_m: float = 10.0
 
     def __post_init__(self) -> None:
         period = _range_check("period_s", self.period_s, 0.0, 1.0, lo_open=True)
@@ -126,6 +135,7 @@ class MpcOptions:
         _range_check("wake_margin", self.wake_margin, 0.0, 1.0, lo_open=True)
         _range_check("max_decel_mps2", self.max_decel_mps2, 0.5, 12.0)
         _range_check("jerk_max_mps3", self.jerk_max_mps3, 0.5, 100.0)
+        _range_check("curve_transition_m", self.curve_transition_m, 0.5, 100.0)
         if self.wrist_form not in WRIST_FORMS:
             raise ValueError(f"wrist_form = {self.wrist_form!r}: allowed {WRIST_FORMS}")
         if not isinstance(self.weights, Mapping):

@@ -4,7 +4,7 @@ Decision variables (sparse, non-condensed), N = horizon_s / period_s::
 
     x_0..x_N   states [s, v, a, x_w, ẋ_w] (s relative to the ego's position now)
     u_0..u_{N−1}   acceleration commands (m/s²)
-    σ_v, σ_0, σ_g, σ_w (k = 1..N)   slacks of the speed bound, v ≥ 0, gap, wake bound
+    σ_c, σ_0, σ_w (k = 1..N)   slacks of the comfort envelope, v ≥ 0, wake bound
     σ_e   ETA slack (m)
 
 Cost (½ zᵀPz + qᵀz), with τ the lag and C the wrist row of :mod:`controllers.mpc.model`::
@@ -20,17 +20,20 @@ Constraints::
     x_0 = measured;  x_{k+1} = A_d x_k + B_d u_k                    (exact ZOH, hard)
     u_lo ≤ u_k ≤ u_hi;  |u_k − a_k| ≤ j_max τ                       (accel and jerk, hard)
     s_k ≤ stop bound                                                 (stop lines, hard)
-    v_k − g_k s_k − σ_v ≤ v_env(ŝ_k) − g_k ŝ_k                       (speed envelope, soft)
+    v_k − h_k s_k ≤ v_lim(ŝ_k) − h_k ŝ_k                             (limit envelope, hard*)
+    s_k + T_h v_k ≤ s_lead,k − g_0                                   (gap to lead, hard*)
+    v_k − g_k s_k − σ_c ≤ v_env(ŝ_k) − g_k ŝ_k                       (comfort envelope, soft)
     v_k + σ_0 ≥ 0                                                    (soft)
-    s_k + T_h v_k − σ_g ≤ s_lead,k − g_0                             (gap to lead, soft)
     |C x_k| ≤ wake threshold × margin + σ_w                          (soft)
     s_N + σ_e ≥ s_req;  σ ≥ 0
+    (* relaxed to what braking as hard as allowed achieves where nothing can keep them)
 
-The speed envelope is linearised at the previous plan's shifted positions ŝ_k (tangent
-slope g_k ≤ 0), so the QP keeps the envelope to first order in the position error. The
-problem is set up once; each step updates q, l, u and the changed matrix values in place
-(``OSQP.update``: the envelope slopes every step, headway and level-dependent weights when the
-level changes) and warm-starts from the previous primal/dual solution shifted by one period.
+Both envelopes are linearised at the previous plan's shifted positions ŝ_k (tangent slopes
+g_k, h_k ≤ 0), so the QP keeps them to first order in the position error. The problem is set
+up once; each step updates q, l, u and the changed matrix values in place (``OSQP.update``:
+the envelope slopes when one has moved by more than :data:`SLOPE_TOL`, headway and
+level-dependent weights when the level changes) and warm-starts from the previous
+primal/dual solution shifted by one period.
 """
 
 from __future__ import annotations
@@ -43,13 +46,16 @@ import scipy.sparse as sp
 
 from controllers.mpc.common import MpcBase, Plan
 from controllers.mpc.model import NX, XW, A, LinearModel, S, V
-from controllers.mpc.problem import BIG, StepProblem
+from controllers.mpc.problem import BIG, StepProblem, limit_row_rhs
 
-#: OSQP settings chosen by measurement (controllers/mpc/bench.py): tolerances well below what
-#: matters for a command (1e-3 m/s²), no polishing, a generous iteration cap.
+#: OSQP settings chosen by measurement: replaying 3,749 closed-loop problems (urban scenario,
+#: levels 0/5/10) against a polished 1e-6 solution, eps_abs 1e-4 / eps_rel 3e-4 gives first
+#: moves within 5e-5 (median), 1e-2 (p95), 4e-2 (p99) m/s² — corrected at the next step; the
+#: closed-loop arrival, wrist RMS and jerk RMS equal those at 1e-4/1e-4 to three digits, at
+#: about 3/4 of the p95 solve time. No polishing (it rarely pays here); warm start shifted.
 DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
     "eps_abs": 1e-4,
-    "eps_rel": 1e-4,
+    "eps_rel": 3e-4,
     "eps_prim_inf": 1e-5,
     "eps_dual_inf": 1e-5,
     "max_iter": 4000,
@@ -61,17 +67,33 @@ DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
     "scaling": 10,
 }
 OK_STATUSES = ("solved", "solved inaccurate")
+#: envelope slopes (1/s) in the matrix are renewed only when one moved by more than this:
+#: each renewal makes OSQP refactor its KKT matrix (about 0.2 ms here)
+SLOPE_TOL = 0.05
+#: state magnitudes used to scale the QP's variables (s, v, a, x_w, ẋ_w)
+STATE_SCALE = np.array([10.0, 10.0, 1.0, 0.01, 0.1])
 
 
 class _Pattern:
-    """Sparse matrix entries keyed by (row, col), accumulated, with positions in CSC data."""
+    """Sparse matrix entries keyed by (row, col), accumulated, with positions in CSC data.
 
-    def __init__(self, shape: tuple[int, int]) -> None:
+    Entries are stored for the scaled variables z = D z̃: a column c is multiplied by D_c
+    (and, for a Hessian, row r by D_r too).
+    """
+
+    def __init__(
+        self, shape: tuple[int, int], col_scale: np.ndarray, *, hessian: bool = False
+    ) -> None:
         self.shape = shape
+        self.col_scale = col_scale
+        self.hessian = hessian
         self.entries: dict[tuple[int, int], float] = {}
 
     def add(self, r: int, c: int, v: float) -> None:
-        self.entries[(r, c)] = self.entries.get((r, c), 0.0) + float(v)
+        v = float(v) * self.col_scale[c]
+        if self.hessian:
+            v *= self.col_scale[r]
+        self.entries[(r, c)] = self.entries.get((r, c), 0.0) + v
 
     def csc(self) -> tuple[sp.csc_matrix, dict[tuple[int, int], int]]:
         keys = list(self.entries)
@@ -102,6 +124,8 @@ class OsqpMPC(MpcBase):
             self.osqp_settings.update(osqp_settings)
         self._solver: osqp.OSQP | None = None
         self._built_key: tuple | None = None
+        self._lim_slope: np.ndarray | None = None
+        self._env_slope: np.ndarray | None = None
         super().__init__(**options)
 
     def _reset_warm_start(self) -> None:
@@ -115,28 +139,34 @@ class OsqpMPC(MpcBase):
         o = (n + 1) * NX
         self.iu = np.arange(o, o + n)
         o += n
-        self.isv = np.arange(o, o + n)
+        self.isc = np.arange(o, o + n)
         o += n
         self.is0 = np.arange(o, o + n)
-        o += n
-        self.isg = np.arange(o, o + n)
         o += n
         self.isw = np.arange(o, o + n)
         o += n
         self.ise = o
         self.nz = o + 1
+        # Typical magnitudes (variable z = D z̃, OSQP sees z̃ = O(1)): s 10 m, v 10 m/s,
+        # a 1 m/s², wrist x 1 cm, wrist ẋ 0.1 m/s, u 1 m/s², slacks 1, ETA slack 10 m.
+        d = np.ones(self.nz)
+        d[self.ix[:, S]] = STATE_SCALE[S]
+        for j in range(NX):
+            d[self.ix[:, j]] = STATE_SCALE[j]
+        d[self.ise] = 10.0
+        self.d = d
         r = 0
         self.r_init = np.arange(r, r + NX)
         r += NX
         self.r_dyn = np.arange(r, r + n * NX).reshape(n, NX)
         r += n * NX
         blocks = {}
-        for name in ("jerk", "ubox", "speed", "vmin", "gap", "stop", "wlo", "whi"):
+        for name in ("jerk", "ubox", "limit", "comfort", "vmin", "gap", "stop", "wlo", "whi"):
             blocks[name] = np.arange(r, r + n)
             r += n
         self.rb = blocks
-        self.r_slack = np.arange(r, r + 4 * n + 1)
-        r += 4 * n + 1
+        self.r_slack = np.arange(r, r + 3 * n + 1)
+        r += 3 * n + 1
         self.r_eta = r
         self.m = r + 1
 
@@ -145,7 +175,7 @@ class OsqpMPC(MpcBase):
         self._layout()
         n = self.horizon_steps
         model = problem.model
-        a_mat = _Pattern((self.m, self.nz))
+        a_mat = _Pattern((self.m, self.nz), self.d)
         ix, iu = self.ix, self.iu
         for j in range(NX):
             a_mat.add(self.r_init[j], ix[0, j], 1.0)
@@ -162,27 +192,34 @@ class OsqpMPC(MpcBase):
             a_mat.add(rb["jerk"][k], ix[k, A], -1.0)
             a_mat.add(rb["ubox"][k], iu[k], 1.0)
             kk = k + 1
-            a_mat.add(rb["speed"][k], ix[kk, V], 1.0)
-            a_mat.add(rb["speed"][k], ix[kk, S], 0.0)  # −g_k, set per step
-            a_mat.add(rb["speed"][k], self.isv[k], -1.0)
+            a_mat.add(rb["limit"][k], ix[kk, V], 1.0)
+            a_mat.add(rb["limit"][k], ix[kk, S], 0.0)  # −h_k, set per step
+            a_mat.add(rb["comfort"][k], ix[kk, V], 1.0)
+            a_mat.add(rb["comfort"][k], ix[kk, S], 0.0)  # −g_k, set per step
+            a_mat.add(rb["comfort"][k], self.isc[k], -1.0)
             a_mat.add(rb["vmin"][k], ix[kk, V], 1.0)
             a_mat.add(rb["vmin"][k], self.is0[k], 1.0)
             a_mat.add(rb["gap"][k], ix[kk, S], 1.0)
             a_mat.add(rb["gap"][k], ix[kk, V], problem.headway_s)
-            a_mat.add(rb["gap"][k], self.isg[k], -1.0)
             a_mat.add(rb["stop"][k], ix[kk, S], 1.0)
             for j in (A, XW, XW + 1):
                 a_mat.add(rb["wlo"][k], ix[kk, j], model.wrist_row[j])
                 a_mat.add(rb["whi"][k], ix[kk, j], model.wrist_row[j])
             a_mat.add(rb["wlo"][k], self.isw[k], 1.0)
             a_mat.add(rb["whi"][k], self.isw[k], -1.0)
-        slack_cols = np.concatenate([self.isv, self.is0, self.isg, self.isw, [self.ise]])
+        slack_cols = np.concatenate([self.isc, self.is0, self.isw, [self.ise]])
         for r, c in zip(self.r_slack, slack_cols, strict=True):
             a_mat.add(r, c, 1.0)
         a_mat.add(self.r_eta, ix[n, S], 1.0)
         a_mat.add(self.r_eta, self.ise, 1.0)
         a_csc, a_pos = a_mat.csc()
-        self.a_idx_slope = np.array([a_pos[(self.rb["speed"][k], ix[k + 1, S])] for k in range(n)])
+        self.a_idx_slope = np.array(
+            [
+                a_pos[(self.rb[name][k], ix[k + 1, S])]
+                for name in ("limit", "comfort")
+                for k in range(n)
+            ]
+        )
         self.a_idx_headway = np.array([a_pos[(self.rb["gap"][k], ix[k + 1, V])] for k in range(n)])
 
         p_csc, self.p_pos = self._p_pattern(problem).csc()
@@ -190,6 +227,8 @@ class OsqpMPC(MpcBase):
         self._weights_key = self._weights_tuple(problem)
         self._headway = problem.headway_s
 
+        self._lim_slope = None
+        self._choose_slopes(problem)
         self.q = np.zeros(self.nz)
         self._fill_q(problem)
         self.l = np.full(self.m, -np.inf)
@@ -198,14 +237,33 @@ class OsqpMPC(MpcBase):
         self.u[self.r_dyn.ravel()] = 0.0
         self.l[self.r_slack] = 0.0
         self._fill_bounds(problem)
-        slope_vals = -problem.env_slope
-        a_csc.data[self.a_idx_slope] = slope_vals
+        a_csc.data[self.a_idx_slope] = self._slope_values()
         self.a_data = a_csc.data.copy()
         solver = osqp.OSQP()
         solver.setup(p_csc, self.q, a_csc, self.l, self.u, **self.osqp_settings)
         self._solver = solver
         self._built_key = model.key
         self._reset_warm_start()
+
+    def _slope_values(self) -> np.ndarray:
+        """A's entries −h_k (limit rows) then −g_k (comfort rows) in use, scaled."""
+        d_s = self.d[self.ix[1:, S]]
+        return np.concatenate([-self._lim_slope * d_s, -self._env_slope * d_s])
+
+    def _choose_slopes(self, problem: StepProblem) -> bool:
+        """Take the problem's envelope slopes if any moved by more than :data:`SLOPE_TOL`
+        (then A changes and OSQP refactors); else keep the slopes in use — the rows stay
+        tangent-through-the-point linearisations, at ŝ_k exact. True if they changed."""
+        new_h, new_g = problem.lim_slope, problem.env_slope
+        if (
+            self._lim_slope is None
+            or np.max(np.abs(new_h - self._lim_slope)) > SLOPE_TOL
+            or np.max(np.abs(new_g - self._env_slope)) > SLOPE_TOL
+        ):
+            self._lim_slope = new_h.copy()
+            self._env_slope = new_g.copy()
+            return True
+        return False
 
     def _jerk_factor(self, model: LinearModel) -> float:
         """∫₀^Δt (j e^{−t/τ})² dt / j² = τ(1 − e^{−2Δt/τ})/2 (s), the exact integral."""
@@ -217,7 +275,7 @@ class OsqpMPC(MpcBase):
         w = problem.weights
         model = problem.model
         tau = model.actuator_lag_s
-        p_mat = _Pattern((self.nz, self.nz))
+        p_mat = _Pattern((self.nz, self.nz), self.d, hessian=True)
         cj = w["jerk"] * self._jerk_factor(model) / tau**2
         cw = w["wrist"] * self.period_s
         c = model.wrist_row
@@ -232,9 +290,8 @@ class OsqpMPC(MpcBase):
                     p_mat.add(self.ix[k + 1, i], self.ix[k + 1, j], 2.0 * cw * c[i] * c[j])
         p_mat.add(self.ix[n, V], self.ix[n, V], 2.0 * w["terminal_speed"])
         for cols, l2 in (
-            (self.isv, w["safety_l2"]),
-            (self.is0, w["safety_l2"]),
-            (self.isg, w["safety_l2"]),
+            (self.isc, w["soft_l2"]),
+            (self.is0, w["soft_l2"]),
             (self.isw, w["wake_l2"]),
         ):
             for col in cols:
@@ -251,10 +308,10 @@ class OsqpMPC(MpcBase):
         q = self.q
         q[:] = 0.0
         q[self.ix[-1, V]] = -2.0 * w["terminal_speed"] * problem.v_ref
-        q[self.isv] = w["safety_l1"]
-        q[self.is0] = w["safety_l1"]
-        q[self.isg] = w["safety_l1"]
+        q[self.isc] = w["soft_l1"]
+        q[self.is0] = w["soft_l1"]
         q[self.isw] = w["wake_l1"]
+        q *= self.d
 
     def _fill_bounds(self, problem: StepProblem) -> None:
         lo, up, rb = self.l, self.u, self.rb
@@ -264,33 +321,42 @@ class OsqpMPC(MpcBase):
         up[rb["jerk"]] = problem.du_max
         lo[rb["ubox"]] = problem.u_lo
         up[rb["ubox"]] = problem.u_hi
-        rhs = problem.env_v - problem.env_slope * problem.s_lin
-        up[rb["speed"]] = np.where(problem.env_v >= BIG, np.inf, rhs)
-        lo[rb["vmin"]] = 0.0
+        lim_rhs = limit_row_rhs(
+            problem.lim_v, self._lim_slope, problem.s_lin, problem.s_greedy, problem.v_greedy
+        )
+        lim_ok = problem.limit_on & (problem.lim_v < BIG)
+        up[rb["limit"]] = np.where(lim_ok, lim_rhs, np.inf)
+        rhs = problem.env_v - self._env_slope * problem.s_lin
+        up[rb["comfort"]] = np.where(problem.comfort_on & (problem.env_v < BIG), rhs, np.inf)
+        lo[rb["vmin"]] = np.where(problem.vmin_on, 0.0, -np.inf)
         up[rb["gap"]] = np.where(problem.gap_rhs >= BIG, np.inf, problem.gap_rhs)
-        up[rb["stop"]] = np.inf if problem.stop_rel >= BIG else problem.stop_rel
+        up[rb["stop"]] = np.where(problem.stop_on, problem.stop_rel, np.inf)
         lo[rb["wlo"]] = -problem.wake_bound
         up[rb["whi"]] = problem.wake_bound
         lo[self.r_eta] = -np.inf if problem.s_req_rel <= -BIG else problem.s_req_rel
 
     # -- one step ----------------------------------------------------------------------------
-    def _solve(self, problem: StepProblem) -> Plan | None:
+    def _prepare(self, problem: StepProblem) -> None:
         if self._solver is None or self._built_key != problem.model.key:
             self._build(problem)
-        else:
+            self._fresh = True
+
+    def _solve(self, problem: StepProblem) -> Plan | None:
+        if not getattr(self, "_fresh", False):
             self._update(problem)
+        self._fresh = False
         solver = self._solver
         assert solver is not None
         if self._last_z is not None:
             z0, y0 = self._shifted_warm_start(problem)
-            solver.warm_start(x=z0, y=y0)
+            solver.warm_start(x=z0 / self.d, y=y0)
         res = solver.solve(raise_error=False)
         status = str(res.info.status)
         if status not in OK_STATUSES:
             self._last_failure = f"osqp: {status}"
             self._reset_warm_start()
             return None
-        z = np.array(res.x, copy=True)
+        z = np.array(res.x, copy=True) * self.d
         self._last_z = z
         self._last_y = np.array(res.y, copy=True)
         return Plan(
@@ -311,17 +377,18 @@ class OsqpMPC(MpcBase):
             self.p_data = p_csc.data.copy()
             solver.update(Px=self.p_data)
             self._weights_key = key
+        slopes_changed = self._choose_slopes(problem)
         self._fill_q(problem)
         self._fill_bounds(problem)
-        ax_vals = [-problem.env_slope]
-        ax_idx = [self.a_idx_slope]
+        ax_vals = [self._slope_values()] if slopes_changed else []
+        ax_idx = [self.a_idx_slope] if slopes_changed else []
         if problem.headway_s != self._headway:
-            ax_vals.append(np.full(self.horizon_steps, problem.headway_s))
+            ax_vals.append(np.full(self.horizon_steps, problem.headway_s) * self.d[self.ix[1:, V]])
             ax_idx.append(self.a_idx_headway)
             self._headway = problem.headway_s
-        vals = np.concatenate(ax_vals)
-        idx = np.concatenate(ax_idx)
-        if np.any(self.a_data[idx] != vals):
+        vals = np.concatenate(ax_vals) if ax_vals else np.empty(0)
+        idx = np.concatenate(ax_idx) if ax_idx else np.empty(0, dtype=np.int64)
+        if vals.size and np.any(self.a_data[idx] != vals):
             self.a_data[idx] = vals
             solver.update(q=self.q, l=self.l, u=self.u, Ax=vals, Ax_idx=idx)
         else:
@@ -340,7 +407,7 @@ class OsqpMPC(MpcBase):
         x_new[:, S] -= x_old[1, S]
         x_new[0] = problem.x0
         z[self.ix] = x_new
-        for cols in (self.iu, self.isv, self.is0, self.isg, self.isw):
+        for cols in (self.iu, self.isc, self.is0, self.isw):
             z[cols[:-1]] = z_old[cols[1:]]
         y = y_old.copy()
         y[self.r_dyn[:-1]] = y_old[self.r_dyn[1:]]

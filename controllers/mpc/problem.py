@@ -6,21 +6,35 @@ position (m), times relative to now (s), so the solvers see well-scaled numbers.
 
 Speed bound profile (DESIGN.md §3 "Cruise autopilot"): on each preview segment
 b_i = min(posted limit × speed_factor, sqrt(curve_lat_accel / |κ_i|)). The MPCs bound the
-speed by the *braking envelope* of that profile,
+speed by *braking envelopes* of that profile,
 
-    v_env(s) = min( b_i for the segment containing s,
-                    sqrt(b_j² + 2 d (start_j − s)) for segments j ahead,
-                    sqrt(2 d max(stop − margin − s, 0)) for stop lines ahead ),
+    v_env(s; d) = min( b_i for the segment containing s,
+                       sqrt(b_j² + 2 d (start_j − s)) for segments j ahead,
+                       sqrt(2 d (p − s) + v_c²) toward the stop point p ahead ),
 
-with d the level's planned braking deceleration (``params.comfort_decel_mps2``). Inside a
-segment v_env ≤ b_i, so respecting v_env respects the limit profile, and limits, curves and
-stop lines beyond the horizon are already honoured at its end (the horizon alone would brake
-too late for them).
+(each bound held from 2 m before its segment to 5 m past it, :func:`extend_segments`), twice:
+
+* the **limit envelope**, d = ``max_decel_mps2``, without the stop point (a stop line has its
+  own hard row) — a hard constraint: inside a segment it is b_i itself, so keeping it keeps
+  the limit profile; where the car cannot keep it even braking as hard as allowed (a level
+  change that lowers the bound under the car, a limit that appears too close), the bound is
+  relaxed to exactly what braking as hard as allowed achieves (:func:`greedy_braking`), so
+  the QP stays feasible and the violation is the least possible;
+* the **comfort envelope**, d = the level's ``comfort_decel_mps2`` — soft (L1 + L2 slack): it
+  brakes early enough for curves, limits and stop lines beyond the horizon, and the ETA
+  pressure of a high level may trade it for a later, harder braking.
+
+The gap to the lead is hard in the same relaxed way ("soft only if infeasible"); a stop line
+is hard without relaxation — when braking as hard as allowed cannot stop before it, the step
+is infeasible and the controller falls back (:mod:`controllers.mpc.common`).
 
 ETA requirement: for each next checkpoint i with remaining distance D_i and remaining time
 T_i, the position at the horizon end T_H must be at least s + D_i · min(1, T_H / T_i) —
 the distance the constant average speed D_i/T_i covers in T_H, or the checkpoint itself when
-it is due inside the horizon or already late; the most demanding checkpoint counts.
+it is due inside the horizon or already late; the most demanding checkpoint counts. It is
+capped at the position the comfort envelope, the acceleration bound, the stop bound and the
+lead allow, so the slack measures lateness the controller could avoid and its pull stays
+bounded.
 
 Lead vehicle: its rear is predicted at constant speed (braking to standstill instead when it
 is braking now, which is never less conservative).
@@ -38,10 +52,30 @@ from envs.longitudinal import LongitudinalContext
 
 #: a stopped car may creep this far (m) past the stop bound it already sits on
 STOP_CREEP_M = 0.01
-#: speeds below this (m/s) do not steepen the envelope's slope further
-ENVELOPE_SLOPE_SPEED_FLOOR_MPS = 1.0
+#: crawl speed (m/s) the comfort envelope's braking curve toward a stop point ends at, see
+#: :func:`speed_envelope` (the stop line's hard row makes the final stop)
+STOP_CRAWL_SPEED_MPS = 1.0
+#: width (m) over which that curve's end at the stop point is smoothed
+STOP_SMOOTH_M = 0.5
+#: a segment's bound holds this far past its end (m): about a car length
+RELEASE_LOOKBACK_M = 5.0
+#: ... and from this far before its start (m): one control period's travel at 20 m/s, so
+#: the sample before a lower bound already keeps it (bounds are imposed at sample instants)
+ENTRY_LOOKAHEAD_M = 2.0
 #: numbers above this are "no bound" for the solvers
 BIG = 1e9
+#: margin (m/s or m) a relaxed hard bound keeps above what hard braking achieves
+RELAX_TOL = 1e-3
+#: standstill hold: a car this slow (m/s) and this little accelerating (m/s²) with at most
+#: this much room (m) to its stop bound or a standing lead over the whole horizon is held
+#: (see :attr:`StepProblem.pinned`)
+PIN_SPEED_MPS = 0.1
+PIN_ACCEL_MPS2 = 0.2
+PIN_ROOM_M = 1.0
+#: rows within this (m/s or m) of being reachable stay on; positions checked for the minimum
+#: of an envelope over the reachable range
+ACTIVITY_MARGIN = 0.05
+ACTIVITY_GRID = 33
 
 
 def segment_speed_bounds_mps(ctx: LongitudinalContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -52,16 +86,17 @@ def segment_speed_bounds_mps(ctx: LongitudinalContext) -> tuple[np.ndarray, np.n
     kappa = np.abs(np.asarray(ctx.seg_curvature_1pm, dtype=np.float64))
     with np.errstate(divide="ignore"):
         curve = np.where(
-            kappa > 1e-9, np.sqrt(ctx.params.curve_lat_accel_mps2 / np.maximum(kappa, 1e-12)), np.inf
+            kappa > 1e-9,
+            np.sqrt(ctx.params.curve_lat_accel_mps2 / np.maximum(kappa, 1e-12)),
+            np.inf,
         )
     return start, end, np.minimum(limit, curve)
 
 
-def stop_points_m(ctx: LongitudinalContext, margin_m: float) -> np.ndarray:
-    """Absolute positions the ego's front must not pass: stop line − margin, for lines ahead."""
-    stops = np.asarray(ctx.stop_s_m, dtype=np.float64)
-    stops = stops[stops > ctx.position_m]
-    return stops - margin_m
+def softplus_m(x_m: np.ndarray) -> np.ndarray:
+    """max(x, 0) smoothed over :data:`STOP_SMOOTH_M` (m): w·log(1 + e^{x/w}), stable form."""
+    w = STOP_SMOOTH_M
+    return np.maximum(x_m, 0.0) + w * np.log1p(np.exp(-np.abs(x_m) / w))
 
 
 def speed_envelope(
@@ -69,45 +104,81 @@ def speed_envelope(
     start_m: np.ndarray,
     end_m: np.ndarray,
     bound_mps: np.ndarray,
-    stop_points: np.ndarray,
+    stop_point_m: float,
     decel_mps2: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Braking envelope v_env(s) (m/s) and its slope dv_env/ds (1/s) at positions ``s_m``.
 
-    See the module docstring. Beyond the last preview segment its bound continues; before the
-    first, the first segment's. Past a stop point the envelope is 0.
+    Segments are [start, end) with their bounds (see :func:`extend_segments` for the lookahead,
+    lookback and the open ends); ``stop_point_m`` is the nearest stop point (+inf if none).
+    Braking curves toward a lower bound ahead are sqrt(b² + 2 d (start − s)); toward the stop
+    point sqrt(2 d sp(p − s) + v_c²) with v_c = :data:`STOP_CRAWL_SPEED_MPS` and sp the
+    :func:`softplus_m`: it brakes at d down to a crawl and leaves the final stop to the stop
+    line's own hard row, so it stays smooth and gently sloped where the car stops (a curve
+    that ends at 0 with an unbounded slope makes an active-set QP solver cycle there).
     """
     q = np.asarray(s_m, dtype=np.float64)[:, None]
-    n_q = q.shape[0]
     d2 = 2.0 * decel_mps2
-    parts = []
-    slopes = []
-    if bound_mps.size:
-        inside = (q >= start_m) & (q < end_m)
-        v_in = np.where(inside, bound_mps, np.inf).min(axis=1)
-        v_in = np.where(q[:, 0] >= end_m.max(), bound_mps[np.argmax(end_m)], v_in)
-        v_in = np.where(q[:, 0] < start_m.min(), bound_mps[np.argmin(start_m)], v_in)
-        parts.append(v_in[:, None])
-        slopes.append(np.zeros((n_q, 1)))
-        ahead = start_m > q
-        finite = np.isfinite(bound_mps)
-        v_b = np.sqrt(np.where(finite, bound_mps, 0.0) ** 2 + d2 * np.maximum(start_m - q, 0.0))
-        v_b = np.where(ahead & finite, v_b, np.inf)
-        parts.append(v_b)
-        slopes.append(-decel_mps2 / np.maximum(v_b, ENVELOPE_SLOPE_SPEED_FLOOR_MPS))
-    if stop_points.size:
-        v_s = np.sqrt(d2 * np.maximum(stop_points - q, 0.0))
-        parts.append(v_s)
-        slopes.append(-decel_mps2 / np.maximum(v_s, ENVELOPE_SLOPE_SPEED_FLOOR_MPS))
-    if not parts:
-        return np.full(n_q, np.inf), np.zeros(n_q)
+    finite = np.isfinite(bound_mps)
+    b2 = np.where(finite, bound_mps, 0.0) ** 2
+    inside = (q >= start_m) & (q < end_m)
+    v_in = np.where(inside, bound_mps, np.inf)
+    ahead = (start_m > q) & finite
+    root = np.sqrt(b2 + d2 * np.maximum(start_m - q, 0.0))
+    v_b = np.where(ahead, root, np.inf)
+    g_b = -decel_mps2 / np.maximum(root, 1e-9)
+    parts = [v_in, v_b]
+    slopes = [np.zeros_like(v_in), g_b]
+    if np.isfinite(stop_point_m):
+        vc = STOP_CRAWL_SPEED_MPS
+        x = stop_point_m - q
+        root_s = np.sqrt(d2 * softplus_m(x) + vc * vc)
+        parts.append(root_s)
+        sigmoid = 0.5 * (1.0 + np.tanh(0.5 * x / STOP_SMOOTH_M))
+        slopes.append(-decel_mps2 * sigmoid / root_s)
     v_all = np.concatenate(parts, axis=1)
     g_all = np.concatenate(slopes, axis=1)
     idx = np.argmin(v_all, axis=1)
-    rows = np.arange(n_q)
+    rows = np.arange(q.shape[0])
     v_env = v_all[rows, idx]
     slope = np.where(np.isfinite(v_env), g_all[rows, idx], 0.0)
     return v_env, slope
+
+
+def extend_segments(
+    start_m: np.ndarray, end_m: np.ndarray, bound_mps: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Segment intervals as the envelope uses them: each bound holds from
+    :data:`ENTRY_LOOKAHEAD_M` before its start until the car's rear has left the segment
+    (:data:`RELEASE_LOOKBACK_M` past its end, which also covers the position error of the
+    linearisation at a step up); the first segment extends backwards and the last (farthest)
+    forwards without end."""
+    start = start_m - ENTRY_LOOKAHEAD_M
+    end = end_m + RELEASE_LOOKBACK_M
+    if start.size:
+        start[np.argmin(start_m)] = -np.inf
+        end[np.argmax(end_m)] = np.inf
+    return start, end
+
+
+def curvature_profile(
+    s_m: np.ndarray,
+    start_m: np.ndarray,
+    end_m: np.ndarray,
+    kappa_1pm: np.ndarray,
+    transition_m: float = 10.0,
+) -> np.ndarray:
+    """Signed curvature (1/m) with each segment's step smoothed into a linear ramp of
+    ``transition_m`` centred on its ends (a clothoid's linear curvature change).
+
+    The preview gives piecewise-constant curvature; a step in κ(s) makes v²κ(s) jump where the
+    predicted position crosses it, which a Newton-type solver cannot see coming. The ramp
+    keeps the same integral of κ over s.
+    """
+    q = np.asarray(s_m, dtype=np.float64)[:, None]
+    up = np.clip((q - start_m) / transition_m + 0.5, 0.0, 1.0)
+    down = np.clip((q - end_m) / transition_m + 0.5, 0.0, 1.0)
+    return ((up - down) * kappa_1pm).sum(axis=1)
 
 
 def lead_positions_m(ctx: LongitudinalContext, times_s: np.ndarray) -> np.ndarray:
@@ -154,56 +225,85 @@ class StepProblem:
     lead_gap_m: float  # now (m); inf with no lead
     standstill_gap_m: float
     lead_speed_mps: float
-    gap_rhs: np.ndarray  # (N,) s_k + T_h v_k ≤ gap_rhs_k (relative m); +BIG with no lead
+    gap_rhs: np.ndarray  # (N,) s_k + T_h v_k ≤ gap_rhs_k (relative m, relaxed); BIG: no lead
     stop_rel: float  # s_k ≤ stop_rel (hard; +BIG with no stop line)
     s_req_rel: float  # s_N + σ ≥ s_req_rel (−BIG with no checkpoint ahead)
     v_ref: float  # terminal reference speed (m/s)
     s_lin: np.ndarray  # (N,) linearisation positions of k = 1..N (relative m)
-    env_v: np.ndarray  # (N,) envelope at s_lin (m/s)
+    env_v: np.ndarray  # (N,) comfort envelope at s_lin (m/s)
     env_slope: np.ndarray  # (N,) its slope (1/s)
+    lim_v: np.ndarray  # (N,) limit envelope at s_lin (m/s)
+    lim_slope: np.ndarray  # (N,) its slope (1/s)
+    lim_rhs: np.ndarray  # (N,) linear MPC: v_k − lim_slope_k s_k ≤ lim_rhs_k (relaxed)
+    lim_relax: np.ndarray  # (N,) nonlinear MPC: v_k − v_lim(s_k) ≤ lim_relax_k (≥ 0)
+    s_greedy: np.ndarray  # (N,) braking as hard as allowed: positions (relative m)
+    v_greedy: np.ndarray  # (N,) ... and speeds (m/s)
     wake_bound: float  # |wrist accel| ≤ wake_bound (m/s²), soft
-    seg_start: np.ndarray  # relative
+    seg_start: np.ndarray  # relative, extended (:func:`extend_segments`)
     seg_end: np.ndarray
     seg_bound: np.ndarray
-    seg_kappa: np.ndarray
-    stop_points: np.ndarray  # relative
-    decel_mps2: float
-    feasible: bool  # hard constraints satisfiable (exact check, see :func:`hard_feasible`)
+    seg_kappa: np.ndarray  # signed curvature (1/m) of the segments as given
+    kappa_start: np.ndarray  # relative, as given (no lookback)
+    kappa_end: np.ndarray
+    stop_point: float  # relative nearest stop point (stop line − margin); inf if none
+    curve_transition_m: float
+    decel_mps2: float  # comfort envelope's deceleration
+    decel_limit_mps2: float  # limit envelope's deceleration
+    feasible: bool  # the stop line can be kept (braking as hard as allowed, speed clamped)
+    limit_on: np.ndarray  # (N,) bool: rows that can bind (others get infinite bounds)
+    comfort_on: np.ndarray
+    stop_on: np.ndarray
+    vmin_on: np.ndarray
+    #: standstill with at most PIN_ROOM_M to go before a stop bound or a standing lead over
+    #: the whole horizon: the only plan is to stay, and its QP is degenerate (every position
+    #: row active at once), so the controllers hold instead of solving
+    pinned: bool
 
-    def envelope_at(self, s_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Envelope and slope at relative positions ``s_rel``."""
+    def envelope_at(
+        self, s_rel: np.ndarray, decel_mps2: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Envelope and slope at relative positions (comfort deceleration by default)."""
+        d = self.decel_mps2 if decel_mps2 is None else decel_mps2
         return speed_envelope(
-            s_rel, self.seg_start, self.seg_end, self.seg_bound, self.stop_points, self.decel_mps2
+            s_rel, self.seg_start, self.seg_end, self.seg_bound, self.stop_point, d
         )
 
     def curvature_at(self, s_rel: np.ndarray) -> np.ndarray:
-        """Signed preview curvature (1/m) at relative positions (0 outside the preview)."""
-        q = np.asarray(s_rel, dtype=np.float64)[:, None]
-        inside = (q >= self.seg_start) & (q < self.seg_end)
-        return np.where(inside, self.seg_kappa, 0.0).sum(axis=1)
+        """Preview curvature (1/m) at relative positions, as the NLP models it
+        (:func:`curvature_profile`)."""
+        return curvature_profile(
+            s_rel, self.kappa_start, self.kappa_end, self.seg_kappa, self.curve_transition_m
+        )
 
 
-def hard_feasible(model: LinearModel, x0: np.ndarray, n: int, u_lo: float, du_max: float,
-                  stop_rel: float) -> bool:
-    """Whether some command sequence meets the hard constraints (bounds, jerk, stop line).
+def greedy_braking(
+    model: LinearModel, x0: np.ndarray, n: int, u_lo: float, du_max: float
+) -> np.ndarray:
+    """States x_1..x_N (N, 5) when braking as hard as allowed at every step.
 
-    Positions are increasing in every past command and the jerk bound's lower limit rises
-    with the acceleration, so braking as hard as allowed at every step gives the least
-    position at every step; the speed is clamped at 0 as the real car stops (it cannot
-    reverse to make up a stop line). Feasible iff that trajectory stays behind the bound.
+    u_k = max(u_lo, a_k − du_max): positions, speeds and accelerations are increasing in every
+    past command, and the jerk bound's lower limit rises with the acceleration, so this is
+    the least s, v and a reachable at every step (no speed clamp: the prediction model's).
     """
-    if stop_rel >= BIG:
-        return True
-    x = x0.copy()
-    for _ in range(n):
-        u = max(u_lo, x[A] - du_max)
-        x = model.a_d @ x + model.b_d * u
-        if x[V] < 0.0:
-            x[V] = 0.0
-            x[A] = max(x[A], 0.0)
-        if x[S] > stop_rel + 1e-6:
-            return False
-    return True
+    e = model.a_d[A, A]
+    a = float(x0[A])
+    u = np.empty(n)
+    for k in range(n):
+        u[k] = max(u_lo, a - du_max)
+        a = e * a + (1.0 - e) * u[k]
+    return model.rollout(x0, u)[1:]
+
+
+def limit_row_rhs(
+    lim_v: np.ndarray,
+    slope: np.ndarray,
+    s_lin: np.ndarray,
+    s_greedy: np.ndarray,
+    v_greedy: np.ndarray,
+) -> np.ndarray:
+    """Right-hand side of the linearised limit rows v_k − h_k s_k ≤ rhs_k for slopes h_k:
+    the tangent through (ŝ_k, v_lim(ŝ_k)), relaxed to what hard braking achieves."""
+    return np.maximum(lim_v - slope * s_lin, v_greedy - slope * s_greedy + RELAX_TOL)
 
 
 def build_step_problem(
@@ -234,13 +334,16 @@ def build_step_problem(
     lead = lead_positions_m(ctx, times)
     gap_rhs = np.where(np.isfinite(lead), lead - ctx.standstill_gap_m, BIG)
 
-    stops = stop_points_m(ctx, options.stop_margin_m)
-    if stops.size:
-        lines = stops + options.stop_margin_m
+    lines = np.asarray(ctx.stop_s_m, dtype=np.float64)
+    lines = lines[lines > s0]
+    if lines.size:
+        stops = lines - options.stop_margin_m
         bounds = np.minimum(lines, np.maximum(stops, s0 + STOP_CREEP_M))
         stop_rel = float(bounds.min() - s0)
+        stop_point = float(stops.min() - s0)
     else:
         stop_rel = BIG
+        stop_point = np.inf
 
     s_req = eta_required_position_m(ctx, n * dt)
     s_req_rel = s_req - s0 if np.isfinite(s_req) else -BIG
@@ -253,12 +356,58 @@ def build_step_problem(
     if stop_rel < BIG:
         s_lin = np.minimum(s_lin, stop_rel)
 
-    start, end, bound = segment_speed_bounds_mps(ctx)
-    stop_pts_rel = stops - s0
+    start_abs, end_abs, bound = segment_speed_bounds_mps(ctx)
+    start, end = extend_segments(start_abs - s0, end_abs - s0, bound)
     decel = float(params.comfort_decel_mps2)
-    env_v, env_slope = speed_envelope(s_lin, start - s0, end - s0, bound, stop_pts_rel, decel)
+    decel_lim = float(options.max_decel_mps2)
+    env_v, env_slope = speed_envelope(s_lin, start, end, bound, stop_point, decel)
+    # the stop line is kept by its own hard row; the limit envelope is the limit profile's
+    lim_v, lim_slope = speed_envelope(s_lin, start, end, bound, np.inf, decel_lim)
+
+    # Relax the hard limit-envelope and gap rows to what braking as hard as allowed achieves.
+    greedy = greedy_braking(model, x0, n, u_lo, du_max)
+    s_g, v_g = greedy[:, S], greedy[:, V]
+    lim_rhs = limit_row_rhs(lim_v, lim_slope, s_lin, s_g, v_g)
+    lim_at_g, _ = speed_envelope(s_g, start, end, bound, np.inf, decel_lim)
+    lim_relax = np.maximum(v_g - lim_at_g, 0.0)
+    lim_relax = np.where(lim_relax > 0.0, lim_relax + RELAX_TOL, 0.0)
+    gap_rhs = np.where(
+        gap_rhs < BIG, np.maximum(gap_rhs, s_g + params.time_headway_s * v_g + RELAX_TOL), BIG
+    )
+    # The stop line is not relaxed: with the speed clamped at 0 (the car stops, it cannot
+    # reverse), the least position is the running maximum of the greedy positions.
+    feasible = stop_rel >= BIG or float(np.max(s_g)) <= stop_rel + 1e-6
+
+    # Rows that cannot bind anywhere in the reachable set are switched off (bounds → ∞), so
+    # the solvers never see parallel rows that cannot matter (an active-set QP solver cycles
+    # on them near standstill); this cannot change the solution. With the lag, a ≤
+    # max(a₀, u_hi) bounds every reachable acceleration, hence speed and position.
+    a_up = max(a0, u_hi)
+    v_up = v0 + a_up * times
+    s_up = v0 * times + 0.5 * a_up * times**2
+    grid = np.linspace(min(float(np.min(s_g)), 0.0), float(s_up[-1]), ACTIVITY_GRID)
+    lim_min = float(np.min(speed_envelope(grid, start, end, bound, np.inf, decel_lim)[0]))
+    env_min = float(np.min(speed_envelope(grid, start, end, bound, stop_point, decel)[0]))
+    limit_on = v_up >= lim_min - ACTIVITY_MARGIN
+    comfort_on = v_up >= env_min - ACTIVITY_MARGIN
+    stop_on = s_up >= stop_rel - ACTIVITY_MARGIN
+    vmin_on = v_g <= ACTIVITY_MARGIN
+    room = min(stop_rel, float(gap_rhs[-1]))
+    pinned = v0 <= PIN_SPEED_MPS and abs(a0) <= PIN_ACCEL_MPS2 and room <= PIN_ROOM_M
+
     v_ref = float(env_v[-1]) if np.isfinite(env_v[-1]) else v0
-    feasible = hard_feasible(model, x0, n, u_lo, du_max, stop_rel)
+    if np.isfinite(stop_point):
+        # toward a stop the reference is the ideal braking curve (0 at the point), not the
+        # comfort envelope's crawl, or the plan would keep waiting to crawl at the horizon end
+        v_ref = min(v_ref, float(np.sqrt(2.0 * decel * max(stop_point - s_lin[-1], 0.0))))
+    if gap_rhs[-1] < BIG:
+        # following: the speed that meets the gap exactly at the horizon end
+        v_gap = (gap_rhs[-1] - s_lin[-1]) / params.time_headway_s
+        v_ref = min(v_ref, max(v_gap, 0.0))
+    v_reach = np.minimum(v0 + float(params.max_accel_mps2) * times, env_v)
+    s_reach = float(np.sum(np.maximum(v_reach, 0.0)) * dt)
+    s_reach = min(s_reach, stop_rel, gap_rhs[-1] - params.time_headway_s * ctx.lead_speed_mps)
+    s_req_rel = min(s_req_rel, s_reach)
     return StepProblem(
         time_s=float(ctx.time_s),
         position_m=s0,
@@ -283,14 +432,29 @@ def build_step_problem(
         s_lin=s_lin,
         env_v=np.minimum(env_v, BIG),
         env_slope=env_slope,
+        lim_v=np.minimum(lim_v, BIG),
+        lim_slope=lim_slope,
+        lim_rhs=np.minimum(lim_rhs, BIG),
+        lim_relax=lim_relax,
+        s_greedy=s_g,
+        v_greedy=v_g,
         wake_bound=float(ctx.wake_threshold_mps2) * options.wake_margin,
-        seg_start=start - s0,
-        seg_end=end - s0,
+        seg_start=start,
+        seg_end=end,
         seg_bound=bound,
         seg_kappa=np.asarray(ctx.seg_curvature_1pm, dtype=np.float64),
-        stop_points=stop_pts_rel,
+        kappa_start=start_abs - s0,
+        kappa_end=end_abs - s0,
+        stop_point=stop_point,
+        curve_transition_m=options.curve_transition_m,
         decel_mps2=decel,
-        feasible=feasible,
+        decel_limit_mps2=decel_lim,
+        feasible=bool(feasible),
+        limit_on=limit_on,
+        comfort_on=comfort_on,
+        stop_on=stop_on,
+        vmin_on=vmin_on,
+        pinned=bool(pinned),
     )
 
 
@@ -300,7 +464,7 @@ def safe_braking_command(problem: StepProblem, max_decel_mps2: float) -> float:
     Decelerates by the largest of what the nearest stop bound needs (v²/2d over the distance
     left after the lag's travel), what matching the lead's speed before the standstill gap
     needs ((v − v_L)²/2 over the spare gap), and the planned deceleration when the ego is above
-    the envelope or inside the time headway; capped at ``max_decel_mps2``. With nothing to
+    the limit envelope or inside the time headway; capped at ``max_decel_mps2``. With nothing to
     respect it holds the speed (0).
     """
     v = max(float(problem.x0[V]), 0.0)
@@ -316,7 +480,14 @@ def safe_braking_command(problem: StepProblem, max_decel_mps2: float) -> float:
             need = max(need, (v - v_lead) ** 2 / (2.0 * max(spare, 0.1)))
         if problem.lead_gap_m < problem.standstill_gap_m + problem.headway_s * v:
             need = max(need, problem.decel_mps2)
-    env_now, _ = problem.envelope_at(np.zeros(1))
-    if v > env_now[0]:
+    lim_now, _ = speed_envelope(
+        np.zeros(1),
+        problem.seg_start,
+        problem.seg_end,
+        problem.seg_bound,
+        np.inf,
+        problem.decel_limit_mps2,
+    )
+    if v > lim_now[0]:
         need = max(need, problem.decel_mps2)
     return -min(need, max_decel_mps2)

@@ -3,7 +3,8 @@
 The plant has the same physics the prediction model assumes (DESIGN.md §3): first-order
 actuator lag τ from command to acceleration, the infant-wrist mass–spring–damper on the
 longitudinal axis (driven by the car's acceleration) and on the lateral axis (driven by
-v²κ along the path), both stepped exactly (ZOH) at the physics tick, 100 Hz; the speed is
+v²κ along the path, with 10 m linear curvature transitions at curve ends as clothoids give),
+both stepped exactly (ZOH) at the physics tick, 100 Hz; the speed is
 clamped at standstill (brakes hold, they do not reverse the car). The controller is called
 every ``period_s`` with a :class:`envs.longitudinal.LongitudinalContext` built the way the
 env will build it, and its command is held in between.
@@ -11,8 +12,9 @@ env will build it, and its command is held in between.
 :func:`urban_scenario`: a Town07-like stretch — a 40 mph straight, a 35 mph curve of 60 m
 radius, a signal that is red until ``red_until_s`` (its stop line in the 35 mph zone), a
 25 mph section, and a slower lead vehicle (constant speed) that the ego catches after the
-signal; three checkpoints with ETAs planned at the posted limits. :func:`straight_scenario`:
-one straight road at one limit (the linear model is exact there).
+signal and that turns off at 1300 m; three checkpoints with ETAs planned at the posted
+limits. :func:`straight_scenario`: one straight road at one limit (the linear model is exact
+there).
 """
 
 from __future__ import annotations
@@ -50,10 +52,19 @@ class Signal:
 
 @dataclass(frozen=True)
 class Lead:
-    """A lead vehicle at constant speed; its rear is at rear0_m + speed_mps · t."""
+    """A lead vehicle at constant speed; its rear is at rear0_m + speed_mps · t until it turns
+    off the route when its rear reaches ``exit_m``."""
 
     rear0_m: float
     speed_mps: float
+    exit_m: float = np.inf
+
+    def gap_m(self, t_s: np.ndarray, s_m: np.ndarray, preview_m: float) -> np.ndarray:
+        """Bumper-to-bumper gap from an ego front at ``s_m``; inf when not in preview."""
+        rear = self.rear0_m + self.speed_mps * np.asarray(t_s, dtype=np.float64)
+        gap = rear - np.asarray(s_m, dtype=np.float64)
+        visible = (gap > 0.0) & (gap <= preview_m) & (rear < self.exit_m)
+        return np.where(visible, gap, np.inf)
 
 
 @dataclass(frozen=True)
@@ -73,6 +84,7 @@ class Scenario:
     wake_threshold_mps2: float = 2.0
     profile: str = "intended"
     max_time_s: float = 200.0
+    curve_transition_m: float = 10.0  # clothoid-like linear curvature ramps at curve ends
 
     @property
     def route_length_m(self) -> float:
@@ -91,10 +103,16 @@ class Scenario:
         return out
 
     def curvature_at(self, s_m: float) -> float:
+        """Path curvature (1/m): each segment's value, with linear ramps of
+        ``curve_transition_m`` centred on its ends (the preview still reports the steps)."""
+        half = 0.5 * self.curve_transition_m
+        out = 0.0
         for seg in self.segments:
-            if seg.start_m <= s_m < seg.end_m:
-                return seg.curvature_1pm
-        return 0.0
+            if seg.curvature_1pm != 0.0 and seg.start_m - half <= s_m < seg.end_m + half:
+                up = min(max((s_m - seg.start_m) / self.curve_transition_m + 0.5, 0.0), 1.0)
+                down = min(max((s_m - seg.end_m) / self.curve_transition_m + 0.5, 0.0), 1.0)
+                out += (up - down) * seg.curvature_1pm
+        return out
 
 
 def eta_at_limits_s(segments: tuple[Segment, ...], positions_m: tuple[float, ...]) -> tuple:
@@ -109,33 +127,49 @@ def eta_at_limits_s(segments: tuple[Segment, ...], positions_m: tuple[float, ...
     return tuple(out)
 
 
-def urban_scenario(*, red_until_s: float = 40.0, with_lead: bool = True) -> Scenario:
-    """The closed-loop test scenario of the module docstring (about 1.3 km, 100–130 s)."""
+def urban_scenario(
+    *,
+    red_until_s: float = 40.0,
+    with_lead: bool = True,
+    lead_speed_mps: float = 5.0,
+    lead_rear0_m: float = 660.0,
+) -> Scenario:
+    """The closed-loop test scenario of the module docstring (1.5 km, about 2 minutes)."""
     segments = (
         Segment(0.0, 300.0, 40 * MPH),
         Segment(300.0, 420.0, 35 * MPH, 1.0 / 60.0),
         Segment(420.0, 700.0, 35 * MPH),
-        Segment(700.0, 1300.0, 25 * MPH),
+        Segment(700.0, 1500.0, 25 * MPH),
     )
-    checkpoints = (420.0, 700.0, 1300.0)
+    checkpoints = (420.0, 700.0, 1500.0)
     return Scenario(
         segments=segments,
         signals=(Signal(stop_s_m=640.0, red_from_s=0.0, red_until_s=red_until_s),),
-        lead=Lead(rear0_m=820.0, speed_mps=7.0) if with_lead else None,
+        lead=Lead(rear0_m=lead_rear0_m, speed_mps=lead_speed_mps, exit_m=1300.0)
+        if with_lead
+        else None,
         checkpoints_m=checkpoints,
         eta_s=eta_at_limits_s(segments, checkpoints),
     )
 
 
 def straight_scenario(
-    *, length_m: float = 600.0, limit_mps: float = 15.0, start_speed_mps: float = 8.0
+    *,
+    length_m: float = 600.0,
+    limit_mps: float = 15.0,
+    start_speed_mps: float = 8.0,
+    lead: Lead | None = None,
+    eta_factor: float = 1.0,
 ) -> Scenario:
-    """A straight road at one limit, no signals and no lead."""
+    """A straight road at one limit, no signals; optionally a lead. The ETA is the time at
+    the posted limit × ``eta_factor``."""
     segments = (Segment(0.0, length_m, limit_mps),)
+    eta = tuple(e * eta_factor for e in eta_at_limits_s(segments, (length_m,)))
     return Scenario(
         segments=segments,
+        lead=lead,
         checkpoints_m=(length_m,),
-        eta_s=eta_at_limits_s(segments, (length_m,)),
+        eta_s=eta,
         start_speed_mps=start_speed_mps,
     )
 
@@ -162,9 +196,8 @@ def make_context(scn: Scenario, st: PlantState, level: float) -> LongitudinalCon
     ]
     gap, v_l = np.inf, 0.0
     if scn.lead is not None:
-        rear = scn.lead.rear0_m + scn.lead.speed_mps * t
-        if 0.0 < rear - s <= scn.preview_m:
-            gap, v_l = rear - s, scn.lead.speed_mps
+        gap = float(scn.lead.gap_m(np.array([t]), np.array([s]), scn.preview_m)[0])
+        v_l = scn.lead.speed_mps if np.isfinite(gap) else 0.0
     cps = [(c, e) for c, e in zip(scn.checkpoints_m, scn.eta_s, strict=True) if c > s]
     wrist_state = np.zeros((3, 2))
     wrist_state[0] = st.x[3:]
@@ -283,31 +316,23 @@ def run_trip(
         for j, c in enumerate(scn.checkpoints_m):
             if cp_arrival[j] == np.inf and s_now >= c:
                 cp_arrival[j] = st.time_s
-        gap = np.inf
-        if scn.lead is not None:
-            rear = scn.lead.rear0_m + scn.lead.speed_mps * st.time_s
-            if 0.0 < rear - s_now <= scn.preview_m:
-                gap = rear - s_now
-        wrist_lon = float(plant.wrist_row @ st.x)
-        wrist_lat = float(plant.lat_row @ st.lat)
-        limit = scn.limit_at(np.array([s_now]), params.speed_factor, params.curve_lat_accel_mps2)
-        rec[i] = (
+        rec[i, :7] = (
             st.time_s,
             s_now,
             st.x[V],
             st.x[A],
             u,
-            wrist_lon,
-            wrist_lat,
-            gap,
-            params.following_distance_m + params.time_headway_s * st.x[V],
-            limit[0],
+            plant.wrist_row @ st.x,
+            plant.lat_row @ st.lat,
         )
         n_done = i + 1
         if s_now >= scn.route_length_m:
             arrival = st.time_s
             break
     r = rec[:n_done]
+    r[:, 7] = np.inf if scn.lead is None else scn.lead.gap_m(r[:, 0], r[:, 1], scn.preview_m)
+    r[:, 8] = params.following_distance_m + params.time_headway_s * r[:, 2]
+    r[:, 9] = scn.limit_at(r[:, 1], params.speed_factor, params.curve_lat_accel_mps2)
     return TripLog(
         time_s=r[:, 0],
         position_m=r[:, 1],

@@ -1,0 +1,60 @@
+"""Controller wrappers that put an MPC in the autopilot's longitudinal seat.
+
+:class:`MpcController` is a :class:`controllers.base.Controller`: ``act`` returns its
+configured aggressiveness level (a higher-level policy may set :attr:`MpcController.level`
+between checkpoints), and ``low_level`` returns the MPC the simulation calls every
+``period_s``. The MPC reads the level in force from ``ctx.level`` and maps it to its cost
+weights (:func:`controllers.mpc.options.weights_for_level`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from controllers.base import Controller
+from controllers.mpc.casadi_mpc import CasadiMPC
+from controllers.mpc.common import MpcBase
+from controllers.mpc.options import _check_level
+from controllers.mpc.osqp_mpc import OsqpMPC
+
+
+class MpcController(Controller):
+    """A fixed level on top, ``mpc`` in the longitudinal seat."""
+
+    def __init__(self, mpc: MpcBase, level: float | None = None) -> None:
+        self.mpc = mpc
+        self._level = mpc.options.level if level is None else _check_level(level)
+
+    @property
+    def level(self) -> float:
+        """The level ``act`` returns (0 … 10)."""
+        return self._level
+
+    @level.setter
+    def level(self, value: float) -> None:
+        self._level = _check_level(value)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.mpc.reset(seed=seed)
+
+    def act(self, observation: np.ndarray, info: dict[str, Any]) -> float:
+        return self._level
+
+    def low_level(self) -> MpcBase:
+        return self.mpc
+
+
+class OsqpMpcController(MpcController):
+    """``mpc-osqp``: keyword options as :class:`controllers.mpc.osqp_mpc.OsqpMPC`."""
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(OsqpMPC(**options))
+
+
+class CasadiMpcController(MpcController):
+    """``mpc-casadi``: keyword options as :class:`controllers.mpc.casadi_mpc.CasadiMPC`."""
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(CasadiMPC(**options))
