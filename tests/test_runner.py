@@ -63,6 +63,16 @@ def test_resume_skips_finished_trips(tmp_path, monkeypatch):
     assert calls == [] and len(df) == 12
 
 
+def test_changed_config_does_not_reuse_old_trips(tmp_path):
+    a = runner.run_comparison(["actn:5"], [0], [0], tmp_path, env_config=ENV, workers=1,
+                              progress=False)
+    other = {**ENV, "reward": {"eps_threshold": 0.6}}
+    b = runner.run_comparison(["actn:5"], [0], [0], tmp_path, env_config=other, workers=1,
+                              progress=False)
+    assert a.late_rate.iloc[0] == b.late_rate.iloc[0]  # same driving
+    assert a.accumulated_reward.iloc[0] != b.accumulated_reward.iloc[0]  # re-scored
+
+
 def test_killed_run_leaves_no_partial_file(tmp_path, monkeypatch):
     real = runner.run_trip
     n = {"k": 0}
@@ -78,7 +88,7 @@ def test_killed_run_leaves_no_partial_file(tmp_path, monkeypatch):
         runner.run_comparison(
             CTRLS, [0], [0, 1], tmp_path, env_config=ENV, workers=1, progress=False
         )
-    trips = list((tmp_path / "trips").iterdir())
+    trips = list((tmp_path / "trips").rglob("*.json"))
     assert len(trips) == 2 and all(p.suffix == ".json" for p in trips)
     for p in trips:
         json.loads(p.read_text())  # complete JSON

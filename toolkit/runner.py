@@ -2,7 +2,8 @@
 
 Every controller drives the same trips: a trip is (setting, seed), and the seed fixes the
 route, traffic, signals and sensor noise whatever the controller does. Each finished trip
-is written atomically as ``trips/<key>.json`` (so a re-run resumes and skips it); at the end
+is written atomically as ``trips/<config id>/<key>.json`` (a re-run under the same env config
+resumes and skips it; a changed config re-runs every trip); at the end
 the tidy table ``results.parquet`` / ``results.csv`` (one row per trip), ``summary.csv`` (per
 controller, with 95 % confidence intervals) and ``manifest.json`` (config, seeds, versions)
 are written. Trip records for figures are kept for the first ``keep_records`` seeds.
@@ -10,6 +11,7 @@ are written. Trip records for figures are kept for the first ``keep_records`` se
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -104,8 +106,13 @@ def solver_stats(low_level: Any) -> dict[str, float]:
     }
 
 
-def _trip_path(out: Path, key: TripKey) -> Path:
-    return out / "trips" / f"{key.slug}.json"
+def config_id(config_json: str) -> str:
+    """Short hash of the env config: finished trips are reused only under the same config."""
+    return hashlib.sha1(config_json.encode()).hexdigest()[:12]
+
+
+def _trip_path(out: Path, key: TripKey, cfg_id: str) -> Path:
+    return out / "trips" / cfg_id / f"{key.slug}.json"
 
 
 def run_comparison(
@@ -129,14 +136,15 @@ def run_comparison(
     for spec in controllers:  # refuse bad specs before any work starts
         make(spec)
     cfg = make_env_config(env_config)
+    config_json = cfg.model_dump_json()
+    cfg_id = config_id(config_json)
     out = Path(out_dir)
-    (out / "trips").mkdir(parents=True, exist_ok=True)
+    (out / "trips" / cfg_id).mkdir(parents=True, exist_ok=True)
     records = out / "records"
     records.mkdir(exist_ok=True)
     keys = [TripKey(c, s, int(seed)) for c in controllers for s in settings for seed in seeds]
-    todo = [k for k in keys if not _trip_path(out, k).is_file()]
+    todo = [k for k in keys if not _trip_path(out, k, cfg_id).is_file()]
     keep = set(sorted(seeds)[:keep_records])
-    config_json = cfg.model_dump_json()
     bar = tqdm(
         total=len(keys),
         initial=len(keys) - len(todo),
@@ -146,7 +154,7 @@ def run_comparison(
     )
 
     def finish(key: TripKey, row: dict[str, Any]) -> None:
-        atomic_write_text(_trip_path(out, key), json.dumps(row, default=_json_num))
+        atomic_write_text(_trip_path(out, key, cfg_id), json.dumps(row, default=_json_num))
         bar.update(1)
 
     def rec_dir(key: TripKey) -> str | None:
@@ -163,7 +171,7 @@ def run_comparison(
             for fut in as_completed(futures):
                 finish(futures[fut], fut.result())
     bar.close()
-    df = collect(out, keys)
+    df = collect(out, keys, cfg_id)
     write_tables(out, df, cfg, controllers, settings, seeds)
     return df
 
@@ -189,8 +197,8 @@ def _json_num(x: Any) -> Any:
     raise TypeError(type(x))
 
 
-def collect(out: Path, keys: list[TripKey]) -> pd.DataFrame:
-    rows = [json.loads(_trip_path(out, k).read_text()) for k in keys]
+def collect(out: Path, keys: list[TripKey], cfg_id: str) -> pd.DataFrame:
+    rows = [json.loads(_trip_path(out, k, cfg_id).read_text()) for k in keys]
     df = pd.DataFrame(rows)
     from analysis.metrics import comfort_class
 
@@ -214,6 +222,7 @@ def write_tables(out: Path, df: pd.DataFrame, cfg: EnvConfig, controllers, setti
         "settings": settings,
         "seeds": [int(s) for s in seeds],
         "env_config": cfg.model_dump(mode="json"),
+        "config_id": config_id(cfg.model_dump_json()),
         "versions": package_versions(),
         "written_unix_s": time.time(),
         "trips": len(df),
