@@ -135,7 +135,8 @@ def test_first_moves_agree_on_straight_road(casadi_mpc: CasadiMPC) -> None:
     tolerances (OSQP polished to 1e-7, SQP/qrqp active-set to 1e-8); the wake bound, whose
     NLP form is smoothed by < 1e-3 m/s², stays inactive. 1e-3 m/s² is far above the solver
     error and far below anything a car or a wrist could notice."""
-    problems = record_problems(OsqpMPC(), straight_comparison_scenario(), 5.0, 120)
+    recorder = OsqpMPC(osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4})
+    problems = record_problems(recorder, straight_comparison_scenario(), 5.0, 120)
     assert all(np.all(p.seg_kappa == 0.0) for p in problems)
     tight_osqp = OsqpMPC(
         osqp_settings={"eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True, "max_iter": 100000}

@@ -52,10 +52,14 @@ from controllers.mpc.problem import BIG, StepProblem, limit_row_rhs
 #: levels 0/5/10) against a polished 1e-6 solution, eps_abs 1e-4 / eps_rel 3e-4 gives first
 #: moves within 5e-5 (median), 1e-2 (p95), 4e-2 (p99) m/s² — corrected at the next step; the
 #: closed-loop arrival, wrist RMS and jerk RMS equal those at 1e-4/1e-4 to three digits, at
-#: about 3/4 of the p95 solve time. No polishing (it rarely pays here); warm start shifted.
+#: about 3/4 of the p95 solve time. In the env (frequent stop lines, 9 m junction turns,
+#: 4 m/s yield zones) that p95 was 2.6 ms; 1e-3 / 1e-3 brings it under the 2 ms target at
+#: about 8e-3 m/s² p95 first-move error (below the car IMU's 0.02 m/s² noise), so it is the
+#: default; pass ``osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4}`` for the tighter solve.
+#: No polishing (it rarely pays here); warm start shifted.
 DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
-    "eps_abs": 1e-4,
-    "eps_rel": 3e-4,
+    "eps_abs": 1e-3,
+    "eps_rel": 1e-3,
     "eps_prim_inf": 1e-5,
     "eps_dual_inf": 1e-5,
     "max_iter": 4000,
