@@ -70,7 +70,6 @@ class SleepCruiseEnv(gym.Env):
         super().__init__()
         self.config: EnvConfig = make_env_config(config, **overrides)
         self.backend = backend if backend is not None else NumbaBackend(self.config)
-        self.sim_config = self.backend.config if hasattr(self.backend, "config") else self.config
         K_hist = self.config.history_length
         self.observation_space = spaces.Box(0.0, np.inf, shape=(K_hist, N_STATE), dtype=np.float32)
         if self.config.action_type == "discrete":

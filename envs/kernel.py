@@ -416,14 +416,13 @@ def autopilot_command(
 ):
     """Acceleration command (m/s²) of the cruise autopilot at one decision.
 
-    IDM-style following of the lead vehicle and of a stop line (a standing obstacle), free
-    driving toward the level's target speed (limit × speed factor, curve-capped), and a
-    kinematic preview of lower speed bounds ahead (curves, limit drops): when the constant
-    deceleration needed to meet a bound ahead reaches 60 % of the comfort deceleration, it is
-    commanded. Because the command takes effect only through the actuator lag and is then held
-    for a decision period, the preview plans from the state predicted one lag + period ahead
-    (speed grown by the present acceleration, distance shortened accordingly), so braking
-    starts early enough to stay near its planned level.
+    IDM following of the lead vehicle, free driving toward the level's target speed (limit ×
+    speed factor, curve-capped), a comfortable tapered stop at a required stop line, and a
+    preview of lower speed bounds ahead (curves, limit drops): the allowed speed here is the
+    one from which braking at PLAN_DECEL_FRACTION × b meets every bound, and the command tracks
+    it. Because a command takes effect only through the actuator lag and is then held for a
+    decision period, the preview plans from the state predicted one lag + period ahead, so
+    braking starts early enough to stay near its planned level.
     """
     amax = params[P_AMAX]
     b = params[P_B]
