@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -239,8 +238,4 @@ def load_results(out_dir: str | Path) -> pd.DataFrame:
     return pd.read_parquet(path)
 
 
-def default_workers() -> int:
-    return max(os.cpu_count() or 1, 1)
-
-
-__all__ = ["TripKey", "run_trip", "run_comparison", "load_results", "asdict"]
+__all__ = ["TripKey", "run_trip", "run_comparison", "load_results"]
