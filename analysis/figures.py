@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -43,7 +42,8 @@ from analysis.metrics import (  # noqa: E402
     comfort_class,
 )
 from analysis.stats import bootstrap_mean_ci, sorted_controllers  # noqa: E402
-from envs.record import TripRecord, default_file_mode  # noqa: E402
+from envs.io import atomic_path  # noqa: E402
+from envs.record import TripRecord  # noqa: E402
 
 #: One paper column (in).
 COLUMN_WIDTH_IN = 3.5
@@ -127,34 +127,15 @@ def _targets(out_stem: str | os.PathLike[str]) -> list[Path]:
 
 
 def _save(fig: Figure, out_stem: str | os.PathLike[str]) -> list[Path]:
-    """Render ``fig`` to ``<out_stem>.png`` and ``.pdf``: both to temporary files in the
-    target folder first, then both moved into place; on any failure the temporaries are
-    removed and no target is touched."""
-    targets = _targets(out_stem)
-    tmps: list[str] = []
-    try:
-        targets[0].parent.mkdir(parents=True, exist_ok=True)
-        for target in targets:
-            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.",
-                                       suffix=".tmp")
-            tmps.append(tmp)
-            fmt = target.suffix[1:]
-            with os.fdopen(fd, "wb") as fh:
-                if fmt == "pdf":
-                    fig.savefig(fh, format=fmt, metadata={"CreationDate": None})
-                else:
-                    fig.savefig(fh, format=fmt, dpi=300)
-                fh.flush()
-                os.fsync(fh.fileno())
-        for tmp, target in zip(tmps, targets, strict=True):
-            os.chmod(tmp, default_file_mode())
-            os.replace(tmp, target)
-        tmps = []
-    finally:
-        for tmp in tmps:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-    return targets
+    """Render ``fig`` to ``<out_stem>.png`` and ``.pdf``, atomically: both are rendered to
+    temporary files first and moved into place only when both succeeded."""
+    png, pdf = _targets(out_stem)
+    with atomic_path(png) as png_tmp, atomic_path(pdf) as pdf_tmp:
+        with open(png_tmp, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=300)
+        with open(pdf_tmp, "wb") as fh:
+            fig.savefig(fh, format="pdf", metadata={"CreationDate": None})
+    return [png, pdf]
 
 
 def _require(df: pd.DataFrame, cols: Sequence[str], what: str) -> None:

@@ -16,6 +16,7 @@ import pandas as pd
 from gymnasium import spaces
 
 from envs import kernel as K
+from envs.config import EnvConfig, make_env_config
 from envs.features import FeatureCarry, state_vector
 from envs.longitudinal import LongitudinalController
 from envs.profiles import LEVEL_MAX, LEVEL_MIN
@@ -23,7 +24,6 @@ from envs.record import STATE_FIELDS, TICK_FIELDS, TripRecord
 from envs.reward import eps_ratio, reward
 from envs.sim import NumbaBackend, SimulationBackend
 from envs.sleep import make_sleep_model
-from toolkit.config import EnvConfig, make_env_config
 
 N_STATE = len(STATE_FIELDS)
 
@@ -49,7 +49,7 @@ class SleepCruiseEnv(gym.Env):
     """Infant-sleep cruise control (gymnasium API; registered as ``SleepCruise-v0``).
 
     Args:
-        config: an :class:`toolkit.config.EnvConfig`, a dict of its fields, or None.
+        config: an :class:`envs.config.EnvConfig`, a dict of its fields, or None.
         **overrides: field overrides, nested with double underscores
             (``traffic__density_veh_per_km=5``) or whole sections (``sleep={...}``).
 

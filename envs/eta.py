@@ -1,7 +1,7 @@
 """The route planner's estimated time of arrival (ETA) at each checkpoint (paper §III-C).
 
 ε_i = ETA_i / ATA_i compares the actual arrival time with this estimate. Methods
-(``toolkit.config.EtaConfig.method``):
+(``envs.config.EtaConfig.method``):
 
 * ``posted_limits``: free flow at v_ref(s) = min(posted limit, sqrt(a_lat / |κ|)), the posted
   limit capped by the planner's curve speed. v_ref is piecewise constant per segment, so

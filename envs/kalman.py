@@ -19,7 +19,7 @@ Q = σ_car² B Bᵀ, plus the bias random walk q_b = σ_rw² dt on the bias. The
 feedthrough is removed before the update, z − D u_meas, in both implementations; in paper form
 that residual carries −D w, so R = σ² + D² σ_car² (its correlation with the process noise is
 neglected — the filter stays the standard filterpy filter). Initial covariance
-P0 = diag(σ_x², (ωn σ_x)², σ_b²) from :class:`toolkit.config.KalmanConfig` (velocity spread
+P0 = diag(σ_x², (ωn σ_x)², σ_b²) from :class:`envs.config.KalmanConfig` (velocity spread
 taken as ωn times the displacement spread), initial state zero.
 
 Tick convention (as :mod:`envs.linear`): at tick k, ``u_meas`` is the car IMU's reading of the
@@ -35,9 +35,9 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from numba import njit
 
+from envs.config import ImuConfig, KalmanConfig, WristConfig
 from envs.linear import lti_step
 from envs.wrist import discrete_wrist, natural_frequency_hz
-from toolkit.config import ImuConfig, KalmanConfig, WristConfig
 
 GAIN_TOLERANCE = 1e-12  # converged: gain change per step, and its geometric tail, below this
 MAX_GAIN_STEPS = 20_000  # cap on the covariance recursion (200 s at 100 Hz)

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from envs.maps import Edge, Node, RoadMap, validate_road_map
-from envs.record import atomic_write_text
+from envs.io import atomic_write_text
+from envs.roadmap import Edge, Node, RoadMap, validate_road_map
 from envs.route import CONTROLS, MANEUVERS, Junction, Route, Segment
-from toolkit.config import MPH_TO_MPS
+from envs.units import MPH_TO_MPS
 
 MAP_FORMAT = "sleepcruise-map"
 ROUTE_FORMAT = "sleepcruise-route"

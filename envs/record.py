@@ -10,14 +10,14 @@ each written atomically.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+
+from envs.io import atomic_write_npz, atomic_write_parquet, atomic_write_text
 
 #: The paper's state vector V_i (eq. state), in order, with SI units in the names.
 STATE_FIELDS = (
@@ -82,42 +82,6 @@ TICK_FIELDS = (
 )
 
 
-def default_file_mode() -> int:
-    """The mode a plainly created file gets (0o666 less the umask); mkstemp's is 0o600."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write text so that readers see the old file or the whole new one, never a part."""
-    _atomic_write_bytes(Path(path), text.encode())
-
-
-def atomic_write_parquet(path: str | Path, df: pd.DataFrame) -> None:
-    import io
-
-    buf = io.BytesIO()
-    df.to_parquet(buf, index=False)
-    _atomic_write_bytes(Path(path), buf.getvalue())
-
-
 @dataclass
 class TripRecord:
     """One finished (or ended) trip."""
@@ -143,11 +107,7 @@ class TripRecord:
         stem = Path(stem)
         atomic_write_parquet(stem.with_suffix(".sections.parquet"), self.sections)
         if self.ticks is not None:
-            import io
-
-            buf = io.BytesIO()
-            np.savez_compressed(buf, **self.ticks)
-            _atomic_write_bytes(stem.with_suffix(".ticks.npz"), buf.getvalue())
+            atomic_write_npz(stem.with_suffix(".ticks.npz"), **self.ticks)
         # meta last: its presence marks a complete record
         atomic_write_text(
             stem.with_suffix(".meta.json"), json.dumps(self.meta, indent=1, default=_json_default)

@@ -25,8 +25,8 @@ from __future__ import annotations
 import control
 import numpy as np
 
+from envs.config import VehicleConfig
 from envs.linear import DiscreteLTI, discretize_zoh
-from toolkit.config import VehicleConfig
 
 ISO8608_N0_CYCLES_PER_M = 0.1
 ISO8608_WAVINESS = 2.0

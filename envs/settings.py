@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.config import EnvConfig, make_env_config
+from envs.config import EnvConfig, make_env_config
 
 SETTINGS_SEED = 20250606
 ROUGHNESS_CHOICES = ("none", "A", "A", "B")

@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from envs import kernel as K
+from envs.config import EnvConfig
 from envs.eta import checkpoint_etas
 from envs.kalman import KalmanDesign, design_wrist_kalman
 from envs.linear import DiscreteLTI
@@ -31,7 +32,6 @@ from envs.roughness import discrete_quarter_car, road_profile
 from envs.route import CONTROLS, MANEUVERS, Route, RouteArrays
 from envs.settings import apply_setting
 from envs.wrist import discrete_wrist
-from toolkit.config import EnvConfig
 
 ROAD_DX_M = 0.05  # road-profile grid step (m)
 WINDOW_BEHIND_M = 150.0

@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.ndimage import maximum_filter1d
 
-from toolkit.config import SleepConfig
+from envs.config import SleepConfig
 
 
 class SleepModel(ABC):

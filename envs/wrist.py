@@ -28,8 +28,8 @@ import control
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from envs.config import WristConfig
 from envs.linear import DiscreteLTI, discretize_zoh
-from toolkit.config import WristConfig
 
 
 def wrist_feedthrough(cfg: WristConfig) -> float:

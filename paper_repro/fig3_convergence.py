@@ -40,7 +40,7 @@ from scipy.stats import t as student_t
 
 from analysis.figures import PALETTE, _figure, _save
 from controllers.ppo.train import MODEL_DIR, MODEL_JSON, REWARDS_CSV, TRAIN_JSON, train
-from envs.record import atomic_write_text
+from envs.io import atomic_write_text
 
 POLICIES = ("lstm", "transformer")
 LABELS = {"lstm": "LSTM", "transformer": "Transformer"}

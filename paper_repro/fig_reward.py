@@ -1,9 +1,9 @@
 """Paper Fig. 2: the reward function R(ε), ε = ETA/ATA, at the configured ε_th and rise rate."""
 
 from analysis.figures import fig_reward
+from envs.config import RewardConfig
 from envs.reward import reward
 from paper_repro.common import figure_stem, parser
-from toolkit.config import RewardConfig
 
 
 def main(argv=None) -> list:

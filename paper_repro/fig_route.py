@@ -3,9 +3,9 @@
 import numpy as np
 
 from analysis.figures import fig_route
+from envs.config import make_env_config
 from envs.maps import build_route
 from paper_repro.common import figure_stem, parser, scale
-from toolkit.config import make_env_config
 
 
 def main(argv=None) -> list:

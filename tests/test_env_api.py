@@ -6,8 +6,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs  # noqa: F401  (registers SleepCruise-v0)
+from envs.config import ConfigError
 from envs.env import SleepCruiseEnv
-from toolkit.config import ConfigError
 
 SHORT = {"route": {"length_m": 1200.0, "checkpoint_spacing_m": 300.0}}
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
+from envs.config import ImuConfig, KalmanConfig, WristConfig
 from envs.kalman import (
     GAIN_TOLERANCE,
     design_wrist_kalman,
@@ -19,7 +20,6 @@ from envs.kalman import (
 )
 from envs.linear import lti_output, lti_step
 from envs.wrist import discrete_wrist
-from toolkit.config import ImuConfig, KalmanConfig, WristConfig
 
 DT_S = 0.01
 DURATION_S = 80.0  # 8000 ticks: past the gain transient (~4600 ticks), into steady state

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from envs.config import make_env_config
 from envs.eta import checkpoint_etas
 from envs.mapfile import load_map, load_route, routes_equal, save_map, save_route
 from envs.maps import (
@@ -29,7 +30,7 @@ from envs.maps import (
     wrap_angle_rad,
 )
 from envs.route import CONTROLS, Junction, Route, Segment
-from toolkit.config import MPH_TO_MPS, make_env_config
+from envs.units import MPH_TO_MPS
 
 SEEDS = (0, 7, 123)
 

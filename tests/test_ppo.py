@@ -33,9 +33,9 @@ from controllers.ppo import (
 )
 from controllers.ppo.extractors import LSTMExtractor, TransformerExtractor
 from controllers.ppo.train import checkpoints
+from envs.config import ConfigError
 from envs.env import SleepCruiseEnv
 from envs.record import STATE_FIELDS
-from toolkit.config import ConfigError
 
 torch.set_num_threads(1)
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.signal import welch
 
+from envs.config import VehicleConfig
 from envs.linear import lti_output, lti_step
 from envs.roughness import (
     ISO8608_BAND_CYCLES_PER_M,
@@ -18,7 +19,6 @@ from envs.roughness import (
     quarter_car_state_space,
     road_profile,
 )
-from toolkit.config import VehicleConfig
 
 CLASSES = ("A", "B", "C", "D", "E")
 

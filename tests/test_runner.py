@@ -173,7 +173,7 @@ def test_run_all_prints_claims(repro_out, capsys):
 
 def test_results_are_readable_by_others(tmp_path):
     """Atomic writes must not leave mkstemp's private 0600 mode on results and figures."""
-    from envs.record import default_file_mode
+    from envs.io import default_file_mode
 
     runner.run_comparison(["actn:2"], [0], [0], tmp_path, env_config=ENV, workers=1,
                           progress=False)

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from envs import kernel as K
+from envs.config import make_env_config
 from envs.env import SleepCruiseEnv
 from envs.mapfile import save_route
 from envs.route import Route, Segment
 from envs.sim import NumbaBackend
-from toolkit.config import make_env_config
 
 
 class ConstantCommand:

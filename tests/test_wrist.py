@@ -12,6 +12,7 @@ import control
 import numpy as np
 import pytest
 
+from envs.config import WristConfig
 from envs.linear import DiscreteLTI, discretize_zoh, lti_output, lti_step
 from envs.wrist import (
     damping_ratio,
@@ -21,7 +22,6 @@ from envs.wrist import (
     resonance_gain,
     wrist_state_space,
 )
-from toolkit.config import WristConfig
 
 FORMS = ("physical", "paper")
 

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from toolkit.config import ConfigError, load_config_file
+from envs.config import ConfigError, load_config_file
 
 app = typer.Typer(
     help="sleepcruise: compare cruise controllers that keep an infant asleep yet on schedule.",
@@ -32,7 +32,7 @@ def _fail(msg: str) -> None:
 
 
 def _env_config(config: Path | None):
-    from toolkit.config import make_env_config
+    from envs.config import make_env_config
 
     try:
         return make_env_config(load_config_file(config) if config else None)

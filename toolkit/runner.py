@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from envs.record import atomic_write_parquet, atomic_write_text
-from toolkit.config import EnvConfig, make_env_config
+from envs.config import EnvConfig, make_env_config
+from envs.io import atomic_write_parquet, atomic_write_text
 
 
 @dataclass(frozen=True)

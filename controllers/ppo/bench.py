@@ -23,8 +23,8 @@ import torch
 
 from controllers.ppo.train import POLICIES, _TrainingLog, make_model, make_vec_env
 from controllers.ppo.train import resolve_env_config as _resolve
+from envs.config import EnvConfig
 from envs.env import SleepCruiseEnv
-from toolkit.config import EnvConfig
 
 PAPER_ITERATIONS = 2000
 PAPER_N_STEPS = 20

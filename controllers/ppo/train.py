@@ -29,7 +29,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -50,10 +49,11 @@ from controllers.base import Controller
 from controllers.ppo.data import DATA_REGIMES, LevelAction, TripSeedWrapper, level_from_action
 from controllers.ppo.data import trip_pool as make_trip_pool
 from controllers.ppo.extractors import EXTRACTORS, FEATURE_SCALES
+from envs.config import EnvConfig, make_env_config
 from envs.env import SleepCruiseEnv, package_versions
+from envs.io import atomic_path, atomic_write_text
 from envs.profiles import LEVEL_MAX, LEVEL_MIN
 from envs.record import STATE_FIELDS
-from toolkit.config import EnvConfig, make_env_config
 
 PolicyKind = Literal["lstm", "transformer", "mlp"]
 POLICIES: tuple[str, ...] = tuple(EXTRACTORS)
@@ -90,16 +90,9 @@ _CKPT_RE = re.compile(r"^iter_(\d{6,})\.zip$")
 
 # ----------------------------------------------------------------------------------------
 # helpers
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _atomic_save_model(model: PPO, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    model.save(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        model.save(tmp)
 
 
 def ml_versions() -> dict[str, str]:
@@ -321,7 +314,7 @@ class _TrainingLog(BaseCallback):
         zip_path = d / f"iter_{self.iteration:06d}.zip"
         side = {"iteration": self.iteration, "num_timesteps": int(self.model.num_timesteps),
                 "rng_states": self.model.get_env().env_method("rng_state")}
-        _atomic_write_text(zip_path.with_suffix(".json"), json.dumps(side))
+        atomic_write_text(zip_path.with_suffix(".json"), json.dumps(side))
         _atomic_save_model(self.model, zip_path)
         for _, old in checkpoints(self.out_dir)[:-self.keep_checkpoints]:
             old.unlink(missing_ok=True)
@@ -335,12 +328,10 @@ def _truncate_rewards(path: Path, iteration: int) -> None:
         return
     with path.open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(REWARD_COLUMNS))
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------
@@ -408,7 +399,7 @@ def train(
     Raises:
         ValueError: a bad argument (named, with its value and what is allowed), or
             ``resume=True`` with arguments that differ from the stored run's.
-        toolkit.config.ConfigError: a bad ``env_config``.
+        envs.config.ConfigError: a bad ``env_config``.
         FileExistsError: ``out_dir`` already holds a run and ``resume`` is False.
     """
     _validate_args(policy, iterations, n_steps, setting, lr, gamma, data_regime, pool_size,
@@ -459,7 +450,7 @@ def train(
         if final.exists() and json.loads(final.read_text()).get("iterations") == iterations:
             return final.parent
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write_text(train_json, json.dumps(run_args, indent=2))
+    atomic_write_text(train_json, json.dumps(run_args, indent=2))
     _truncate_rewards(out / REWARDS_CSV, start_iteration)
 
     env = make_vec_env(cfg, n_envs, data_regime, pool, seed, vec_env)
@@ -530,7 +521,7 @@ def save_agent(model: PPO, model_dir: str | Path, env_config: EnvConfig | dict |
     mdir.mkdir(parents=True, exist_ok=True)
     (mdir / MODEL_JSON).unlink(missing_ok=True)
     _atomic_save_model(model, mdir / MODEL_ZIP)
-    _atomic_write_text(mdir / MODEL_JSON, json.dumps(meta, indent=2))
+    atomic_write_text(mdir / MODEL_JSON, json.dumps(meta, indent=2))
     return mdir
 
 

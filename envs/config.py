@@ -15,8 +15,6 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-MPH_TO_MPS = 0.44704
-
 
 class ConfigError(ValueError):
     """A configuration value is not allowed. The message names field, value and range."""
