@@ -4,7 +4,7 @@ Every setting is a pydantic model field with its unit in the name and its allowe
 the field's constraints. Bad input is refused at the boundary with :class:`ConfigError`,
 whose message names the field, the offending value and what is allowed.
 
-Sources: DESIGN.md §3 (world), the paper §III and §V-A (state, reward, parameters).
+Sources: docs/model.md (world), the paper §III and §V-A (state, reward, parameters).
 """
 
 from __future__ import annotations
@@ -128,18 +128,16 @@ class VehicleConfig(_Model):
 
 
 class AutopilotConfig(_Model):
-    """Cruise autopilot: which level→parameter profile, lane-change manoeuvre, safety layer."""
+    """Cruise autopilot: which level→parameter profile (it sets the lane-change duration too),
+    preview and safety layer."""
 
     profile: str = Field("intended", description="registered profile name (envs.profiles)")
-    lane_change_duration_s: tuple[float, float] = Field(
-        (6.0, 3.0), description="lane-change duration at level 0 and at level 10"
-    )
     aeb_ttc_s: float = Field(1.2, gt=0.0, le=5.0, description="automatic emergency braking TTC")
     lookahead_m: float = Field(200.0, gt=10.0, le=1000.0, description="preview for curves/stops")
 
 
 class WristConfig(_Model):
-    """Infant wrist mass–spring–damper, per axis (DESIGN.md §3)."""
+    """Infant wrist mass–spring–damper, per axis (docs/model.md#infant-wrist)."""
 
     mass_kg: float = Field(0.4, gt=0.0, le=10.0)
     stiffness_npm: float = Field(50.0, gt=0.0, le=10_000.0)

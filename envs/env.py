@@ -20,29 +20,13 @@ from envs.config import EnvConfig, make_env_config
 from envs.features import FeatureCarry, state_vector
 from envs.longitudinal import LongitudinalController
 from envs.profiles import LEVEL_MAX, LEVEL_MIN
-from envs.record import STATE_FIELDS, TICK_FIELDS, TripRecord
-from envs.reward import eps_ratio, reward
+from envs.record import SECTION_FIELDS, STATE_FIELDS, TripRecord
+from envs.reward import eps_ratio, late_rate, reward
+from envs.schema import RECORDED_KERNEL_TICK_FIELDS, TICK_FIELDS
 from envs.sim import NumbaBackend, SimulationBackend
 from envs.sleep import make_sleep_model
 
 N_STATE = len(STATE_FIELDS)
-
-_TICK_ROWS = {
-    "time_s": K.O_T,
-    "position_m": K.O_S,
-    "speed_mps": K.O_V,
-    "accel_long_mps2": K.O_ALONG,
-    "accel_lat_mps2": K.O_ALAT,
-    "accel_vert_mps2": K.O_AVERT,
-    "command_mps2": K.O_U,
-    "wrist_true_mps2": K.O_WTRUE,
-    "wrist_sensed_mps2": K.O_WSENSED,
-    "wrist_imu_mps2": K.O_WIMU,
-    "lateral_offset_m": K.O_Y,
-    "lane": K.O_LANE,
-    "lead_gap_m": K.O_GAP,
-    "steering_wheel_rad": K.O_STEER,
-}
 
 
 class SleepCruiseEnv(gym.Env):
@@ -163,17 +147,18 @@ class SleepCruiseEnv(gym.Env):
         res = self.backend.drive_section(level, self.low_level)
         i = res.index
         T = res.ticks
+        n_ticks = T.n_ticks
         cfg = self.config
-        sensed = T[K.O_WSENSED]
-        wake_signal = T[K.O_WTRUE] if cfg.sleep.signal == "true" else sensed
+        sensed = T["wrist_sensed_mps2"]
+        wake_signal = T["wrist_true_mps2"] if cfg.sleep.signal == "true" else sensed
         wake_idx = self.sleep_model.update(wake_signal, cfg.sim.dt_s)
         woke = wake_idx >= 0
         vec, ep["carry"] = state_vector(
             sensed,
-            T[K.O_U],
-            T[K.O_TURNSIG],
-            T[K.O_STEER],
-            T[K.O_V],
+            T["command_mps2"],
+            T["turn_signal"],
+            T["steering_wheel_rad"],
+            T["speed_mps"],
             sc.route.section_info(i),
             sc.route.section_info(i + 1),
             ep["carry"],
@@ -196,9 +181,9 @@ class SleepCruiseEnv(gym.Env):
             "eps": eps,
             "reward": r,
             "woke": woke,
-            "wake_time_s": float(T[K.O_T, wake_idx]) if woke else np.nan,
-            "peak_wrist_true_mps2": float(T[K.O_WTRUE].max()) if T.shape[1] else 0.0,
-            "peak_wrist_sensed_mps2": float(sensed.max()) if T.shape[1] else 0.0,
+            "wake_time_s": float(T["time_s"][wake_idx]) if woke else np.nan,
+            "peak_wrist_true_mps2": float(T["wrist_true_mps2"].max()) if n_ticks else 0.0,
+            "peak_wrist_sensed_mps2": float(sensed.max()) if n_ticks else 0.0,
             "collisions": res.collisions,
             "min_ttc_s": res.min_ttc_s,
             "timeout": timeout,
@@ -226,7 +211,7 @@ class SleepCruiseEnv(gym.Env):
             "eps": eps,
             "woke": woke,
             "wake_time_s": row["wake_time_s"] if woke else None,
-            "late_rate": max((res.ata_s - eta) / eta, 0.0) if eta > 0 else 0.0,
+            "late_rate": late_rate(eta, res.ata_s) if eta > 0 else 0.0,
             "peak_wrist_true_mps2": row["peak_wrist_true_mps2"],
             "collisions": res.collisions,
             "aeb_events": res.aeb_events,
@@ -244,17 +229,15 @@ class SleepCruiseEnv(gym.Env):
         ep = self._ep
         if ep is None:
             raise RuntimeError("no trip: call reset() first")
-        from envs.record import SECTION_FIELDS
-
         sections = pd.DataFrame(ep["rows"], columns=list(SECTION_FIELDS))
         ticks = None
         if self.config.record_ticks and ep["ticks"]:
             parts = {name: [] for name in TICK_FIELDS}
             for T, level, i in ep["ticks"]:
-                for name, row in _TICK_ROWS.items():
-                    parts[name].append(T[row])
-                parts["level"].append(np.full(T.shape[1], level))
-                parts["section"].append(np.full(T.shape[1], i, dtype=np.int64))
+                for name in RECORDED_KERNEL_TICK_FIELDS:
+                    parts[name].append(T[name])
+                parts["level"].append(np.full(T.n_ticks, level))
+                parts["section"].append(np.full(T.n_ticks, i, dtype=np.int64))
             ticks = {k: np.concatenate(v) for k, v in parts.items()}
         sc = self._scenario
         meta = {

@@ -1,11 +1,11 @@
 """Kalman filter on the infant wrist state, designed with filterpy, stepped compiled.
 
-DESIGN.md §3 "Infant wrist": the wrist IMU samples at the physics rate with noise and bias; a
-Kalman filter on the wrist state, driven by the car's own IMU, estimates the wrist
-acceleration. DESIGN.md §6: the covariance recursion does not depend on the measurements, so
-the gains are computed once per configuration with filterpy's ``KalmanFilter`` and applied
-inside the compiled loop; :func:`run_filter_filterpy` is filterpy's own filter on the same
-model, the reference the compiled estimate must equal sample for sample.
+docs/model.md#imus-and-kalman-filter: the wrist IMU samples at the physics rate with noise and
+bias; a Kalman filter on the wrist state, driven by the car's own IMU, estimates the wrist
+acceleration. docs/architecture.md#performance-intent: the covariance recursion does not depend
+on the measurements, so the gains are computed once per configuration with filterpy's
+``KalmanFilter`` and applied inside the compiled loop; :func:`run_filter_filterpy` is filterpy's
+own filter on the same model, the reference the compiled estimate must equal sample for sample.
 
 Model, per axis, at tick ``dt_s`` (ZOH-exact wrist from :func:`envs.wrist.discrete_wrist`):
 
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -48,6 +49,16 @@ def _frozen(arr: np.ndarray) -> np.ndarray:
     out = np.ascontiguousarray(np.asarray(arr, dtype=np.float64).copy())
     out.setflags(write=False)
     return out
+
+
+class KalmanArrays(NamedTuple):
+    """What the compiled loop applies of a :class:`KalmanDesign` (one argument)."""
+
+    F: np.ndarray  # (3, 3)
+    B: np.ndarray  # (3,)
+    H: np.ndarray  # (3,)
+    D: float
+    gains: np.ndarray  # (N, 3)
 
 
 @dataclass(frozen=True)
@@ -81,6 +92,11 @@ class KalmanDesign:
     gains: np.ndarray
     converged: bool
     dt_s: float
+
+    @property
+    def arrays(self) -> KalmanArrays:
+        """``(F, B, H, D, gains)`` as one :class:`KalmanArrays` for the compiled loop."""
+        return KalmanArrays(self.F, self.B, self.H, self.D, self.gains)
 
     @property
     def steady_state_gain(self) -> np.ndarray:
@@ -122,7 +138,7 @@ def design_wrist_kalman(
     exactly and its steady state thereafter. See the module docstring for the model.
 
     Args:
-        wrist: wrist mass–spring–damper and output form (DESIGN.md §3).
+        wrist: wrist mass–spring–damper and output form (docs/model.md#wrist-output-form).
         imu: wrist-IMU white noise σ (m/s²) and car-IMU white noise σ_car (m/s²).
         kalman: bias random walk (m/s²/√s) and initial spreads (m, m/s²).
         dt_s: tick, s.

@@ -1,14 +1,31 @@
 """The compiled 100 Hz simulation loop (numba): traffic, ego, autopilot, wrist, IMU, Kalman.
 
-This is the one place written by hand for speed (DESIGN.md §6): the loop advances the whole
-world tick by tick without returning to Python, until the ego crosses a checkpoint, the
-external controller's period ends, or the section times out. State lives in flat float64
-arrays (so a snapshot is a copy of a few arrays); every random draw comes from xorshift
-streams whose states are part of that state.
+This is the one place written by hand for speed (``docs/architecture.md#performance-intent``):
+the loop advances the whole world tick by tick without returning to Python, until the ego
+crosses a checkpoint, the external controller's period ends, or the section times out. State
+lives in flat float64 arrays (so a snapshot is a copy of a few arrays); every random draw comes
+from xorshift streams whose states are part of that state.
+
+Data by name: the ego's state, the vehicle table and the output columns are float64 arrays
+whose column indices (``E_*``, ``V_*``, ``O_*``) are generated from the name tuples
+:data:`EGO_FIELDS`, :data:`VEHICLE_FIELDS` and :data:`envs.schema.KERNEL_TICK_FIELDS`; the
+per-trip globals are one structured record (:data:`GLOBALS_DTYPE`, from :data:`GLOBAL_FIELDS`);
+the route, the trip's fixed arrays, the state and each linear model travel as NamedTuples
+(:class:`envs.route.RouteArrays`, :class:`TripArrays`, :class:`KernelState`,
+:class:`envs.linear.LTIArrays`, :class:`envs.kalman.KalmanArrays`). Helpers called every tick
+take the arrays they need, with the parameter names of the RouteArrays fields.
+
+Reference counting: numba counts references to arrays each time a function binds one to a
+variable (an argument, a NamedTuple member, an inlined call's parameter), with atomic
+operations that can dominate a tick. The helpers allocate nothing and are compiled with
+``_nrt=False`` (no reference counting inside them; the two ``inline="always"`` ones become part
+of their caller); only :func:`run`, which needs the runtime
+for the inlined ``envs.linear`` kernels, counts references, and it reads the NamedTuples'
+members into locals once before the loop.
 
 Models (sources):
 * ego longitudinal: s̈ = a, ȧ = (u − a)/τ with the command u held over the tick —
-  integrated exactly (closed form), DESIGN.md §3;
+  integrated exactly (closed form), ``docs/model.md``;
 * traffic: IDM car following (Treiber, Hennecke & Helbing 2000), MOBIL lane changes
   (Kesting, Treiber & Helbing 2007), ballistic update;
 * ego lateral: minimum-jerk (quintic) lane change; lateral acceleration v²κ + ÿ;
@@ -20,12 +37,19 @@ Models (sources):
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numba import njit
 
-from envs.linear import lti_output, lti_step
+from envs.linear import LTIArrays, lti_output, lti_step
 from envs.profiles import P
+from envs.route import RouteArrays
+from envs.schema import KERNEL_TICK_FIELDS, TICK_COLUMN
+
+if TYPE_CHECKING:
+    from envs.kalman import KalmanArrays
+
 
 # --- profile parameter indices (see envs.profiles.PARAM_NAMES) ----------------------------
 P_SPEED = P["speed_factor"]
@@ -41,101 +65,179 @@ P_OVT = P["overtake_threshold_mps2"]
 P_POL = P["politeness"]
 P_LCDUR = P["lane_change_duration_s"]
 
-# --- global parameter vector ---------------------------------------------------------------
-G_DT = 0
-G_TAU = 1
-G_LANE_W = 2
-G_WHEELBASE = 3
-G_STEER_RATIO = 4
-G_AEB_TTC = 5
-G_LOOKAHEAD = 6
-G_MAX_BRAKE = 7
-G_TRAFFIC_ALAT = 8
-G_VEH_LEN = 9
-G_TR_POLITE = 10
-G_TR_LC_TH = 11
-G_TR_BIAS = 12
-G_TARGET_VEH = 13  # target number of traffic vehicles in the window
-G_ROUTE_LEN = 14
-G_ROUGH_DX = 15
-G_ROUGH_ON = 16
-G_WIN_BEHIND = 17
-G_WIN_AHEAD = 18
-G_LEAVE_PROB = 19
-G_IMU_NOISE = 20
-G_CAR_NOISE = 21
-G_SAFE_DECEL = 22
-G_TIMEOUT = 23  # absolute trip time at which the current call must stop
-N_GLOBAL = 24
+# --- per-trip globals: one structured record (read as g.<name> in the loop) ----------------
+GLOBAL_FIELDS = (
+    "dt_s",  # physics tick
+    "actuator_lag_s",  # τ of the ego's acceleration lag
+    "lane_width_m",
+    "wheelbase_m",
+    "steering_ratio",
+    "aeb_ttc_s",  # AEB brakes below this time-to-collision
+    "lookahead_m",  # the ego's perception and preview range
+    "max_brake_mps2",
+    "traffic_lat_accel_mps2",  # traffic's curve speed bound: sqrt(a_lat / |κ|)
+    "vehicle_length_m",  # all vehicles
+    "traffic_politeness",  # MOBIL politeness of traffic
+    "traffic_lc_threshold_mps2",  # MOBIL incentive threshold of traffic
+    "keep_right_bias_mps2",  # MOBIL keep-right bias
+    "target_vehicles",  # target number of traffic vehicles in the window
+    "road_dx_m",  # road-profile grid step
+    "roughness_on",  # 1: the quarter car rides the road profile
+    "window_behind_m",  # traffic window behind the ego
+    "window_ahead_m",  # traffic window ahead of the ego
+    "leave_prob",  # chance that a traffic vehicle turns off at a junction
+    "imu_noise_mps2",  # wrist IMU white noise σ
+    "car_noise_mps2",  # car IMU white noise σ
+    "safe_decel_mps2",  # MOBIL safety criterion
+    "timeout_s",  # absolute trip time at which the current call must stop
+)
+GLOBALS_DTYPE = np.dtype([(name, np.float64) for name in GLOBAL_FIELDS], align=True)
+
+
+def make_globals() -> np.void:
+    """A zeroed globals record (a view into its own one-element array)."""
+    return np.zeros(1, dtype=GLOBALS_DTYPE)[0]
+
 
 # --- ego state ------------------------------------------------------------------------------
-E_S = 0
-E_V = 1
-E_A = 2
-E_U = 3  # held longitudinal command
-E_T = 4
-E_NEXT_DEC = 5
-E_LANE = 6
-E_LC_ACTIVE = 7
-E_LC_Y0 = 8
-E_LC_Y1 = 9
-E_LC_T0 = 10
-E_LC_DUR = 11
-E_Y = 12
-E_YDD = 13
-E_COLL = 14  # collisions of the ego (count)
-E_IN_COLL = 15
-E_AEB = 16  # AEB activations (count)
-E_IN_AEB = 17
-E_KF_STEP = 18
-E_MIN_TTC = 19
-E_EXT_U = 20  # command from an external low-level controller
-E_SEG = 21
-E_TR_COLL = 22  # traffic–traffic collisions (count)
-E_NEXT_SPAWN = 23
-E_TICK = 24
-E_KAPPA = 25  # path curvature (1/m)
-N_EGO = 26
+EGO_FIELDS = (
+    "position_m",
+    "speed_mps",
+    "accel_mps2",
+    "command_mps2",  # held longitudinal command
+    "time_s",
+    "next_decision_s",
+    "lane",
+    "lc_active",  # 1 during a lane change
+    "lc_from_m",  # lateral offset at the lane change's start
+    "lc_to_m",  # lateral offset at its end
+    "lc_start_s",
+    "lc_duration_s",
+    "lateral_offset_m",
+    "lateral_accel_lc_mps2",  # ÿ of the lane change
+    "collisions",  # collisions of the ego (count)
+    "in_collision",
+    "aeb_events",  # AEB activations (count)
+    "in_aeb",
+    "kalman_step",
+    "min_ttc_s",
+    "external_command_mps2",  # command from an external low-level controller
+    "segment",
+    "traffic_collisions",  # traffic–traffic collisions (count)
+    "next_spawn_s",
+    "tick",
+    "path_curvature_1pm",
+)
+EGO = {name: i for i, name in enumerate(EGO_FIELDS)}
+E_S = EGO["position_m"]
+E_V = EGO["speed_mps"]
+E_A = EGO["accel_mps2"]
+E_U = EGO["command_mps2"]
+E_T = EGO["time_s"]
+E_NEXT_DEC = EGO["next_decision_s"]
+E_LANE = EGO["lane"]
+E_LC_ACTIVE = EGO["lc_active"]
+E_LC_Y0 = EGO["lc_from_m"]
+E_LC_Y1 = EGO["lc_to_m"]
+E_LC_T0 = EGO["lc_start_s"]
+E_LC_DUR = EGO["lc_duration_s"]
+E_Y = EGO["lateral_offset_m"]
+E_YDD = EGO["lateral_accel_lc_mps2"]
+E_COLL = EGO["collisions"]
+E_IN_COLL = EGO["in_collision"]
+E_AEB = EGO["aeb_events"]
+E_IN_AEB = EGO["in_aeb"]
+E_KF_STEP = EGO["kalman_step"]
+E_MIN_TTC = EGO["min_ttc_s"]
+E_EXT_U = EGO["external_command_mps2"]
+E_SEG = EGO["segment"]
+E_TR_COLL = EGO["traffic_collisions"]
+E_NEXT_SPAWN = EGO["next_spawn_s"]
+E_TICK = EGO["tick"]
+E_KAPPA = EGO["path_curvature_1pm"]
+N_EGO = len(EGO_FIELDS)
 
 # --- vehicle table (row 0 is the ego's mirror) -----------------------------------------------
-V_ACTIVE = 0
-V_S = 1
-V_V = 2
-V_A = 3
-V_LANE = 4
-V_V0F = 5
-V_T = 6
-V_S0 = 7
-V_AMAX = 8
-V_B = 9
-V_SEG = 10
-V_JCT = 11
-V_CLEARED = 12
-V_WAIT = 13
-V_NEXT_LC = 14
-V_IN_COLL = 15
-N_VEH_FIELDS = 16
+VEHICLE_FIELDS = (
+    "active",
+    "position_m",
+    "speed_mps",
+    "accel_mps2",
+    "lane",
+    "speed_factor",  # desired speed / posted limit
+    "time_headway_s",
+    "standstill_gap_m",
+    "max_accel_mps2",
+    "comfort_decel_mps2",
+    "segment",
+    "next_junction",
+    "cleared",  # 1: served the dwell at the next junction
+    "wait_s",  # standstill time at the next junction's line
+    "next_lane_change_s",
+    "in_collision",
+)
+VEH = {name: i for i, name in enumerate(VEHICLE_FIELDS)}
+V_ACTIVE = VEH["active"]
+V_S = VEH["position_m"]
+V_V = VEH["speed_mps"]
+V_A = VEH["accel_mps2"]
+V_LANE = VEH["lane"]
+V_V0F = VEH["speed_factor"]
+V_T = VEH["time_headway_s"]
+V_S0 = VEH["standstill_gap_m"]
+V_AMAX = VEH["max_accel_mps2"]
+V_B = VEH["comfort_decel_mps2"]
+V_SEG = VEH["segment"]
+V_JCT = VEH["next_junction"]
+V_CLEARED = VEH["cleared"]
+V_WAIT = VEH["wait_s"]
+V_NEXT_LC = VEH["next_lane_change_s"]
+V_IN_COLL = VEH["in_collision"]
+N_VEH_FIELDS = len(VEHICLE_FIELDS)
 
-# --- per-tick output rows (order of envs.record.TICK_FIELDS) ----------------------------------
-O_T = 0
-O_S = 1
-O_V = 2
-O_ALONG = 3
-O_ALAT = 4
-O_AVERT = 5
-O_U = 6
-O_WTRUE = 7
-O_WSENSED = 8
-O_WIMU = 9
-O_Y = 10
-O_LANE = 11
-O_GAP = 12
-O_STEER = 13
-O_TURNSIG = 14  # turn-signal flag (lane change or turning at a junction)
-O_WTRUE_X = 15
-O_WTRUE_Y = 16
-O_WTRUE_Z = 17
-N_OUT = 18
+# --- per-tick output columns (envs.schema.KERNEL_TICK_FIELDS) --------------------------------
+O_T = TICK_COLUMN["time_s"]
+O_S = TICK_COLUMN["position_m"]
+O_V = TICK_COLUMN["speed_mps"]
+O_ALONG = TICK_COLUMN["accel_long_mps2"]
+O_ALAT = TICK_COLUMN["accel_lat_mps2"]
+O_AVERT = TICK_COLUMN["accel_vert_mps2"]
+O_U = TICK_COLUMN["command_mps2"]
+O_WTRUE = TICK_COLUMN["wrist_true_mps2"]
+O_WSENSED = TICK_COLUMN["wrist_sensed_mps2"]
+O_WIMU = TICK_COLUMN["wrist_imu_mps2"]
+O_Y = TICK_COLUMN["lateral_offset_m"]
+O_LANE = TICK_COLUMN["lane"]
+O_GAP = TICK_COLUMN["lead_gap_m"]
+O_STEER = TICK_COLUMN["steering_wheel_rad"]
+O_TURNSIG = TICK_COLUMN["turn_signal"]
+O_WTRUE_X = TICK_COLUMN["wrist_true_x_mps2"]  # y and z follow in the next two columns
+N_OUT = len(KERNEL_TICK_FIELDS)
+assert TICK_COLUMN["wrist_true_z_mps2"] == O_WTRUE_X + 2
+
+
+class KernelState(NamedTuple):
+    """The mutable world state the loop advances in place (all arrays)."""
+
+    ego: np.ndarray  # (N_EGO,) float64, columns E_*
+    veh: np.ndarray  # (n_vehicles + 1, N_VEH_FIELDS) float64, columns V_*; row 0 is the ego
+    rng: np.ndarray  # (3,) uint64: traffic, sensor, ego random streams
+    order: np.ndarray  # (n_vehicles + 1,) int64: active vehicles sorted by position
+    rank: np.ndarray  # (n_vehicles + 1,) int64: position of each vehicle in ``order``
+    qc_x: np.ndarray  # quarter-car state
+    w_x: np.ndarray  # (3, 2): true wrist [x_m, xdot_mps] per axis
+    kf_x: np.ndarray  # (3, 3): Kalman estimate [x̂, x̂dot, b̂] per axis
+
+
+class TripArrays(NamedTuple):
+    """A trip's fixed arrays beside its route (drawn from the trip seed)."""
+
+    signals: np.ndarray  # (n_jct, 4): green, yellow, red, offset (s)
+    dwell_s: np.ndarray  # (n_jct,): required standstill at the line (0: none)
+    drivers: np.ndarray  # (n, 5): desired-speed factor, T (s), s0 (m), a, b (m/s²)
+    road_z_m: np.ndarray  # road height on a road_dx_m grid
+    imu_bias_mps2: np.ndarray  # (3,): wrist IMU bias per axis
+
 
 # stop reasons
 STOP_CHECKPOINT = 0
@@ -164,12 +266,14 @@ PLAN_DECEL_FRACTION = 0.7  # preview plans its braking at this fraction of b
 STOP_ZONE_M = 5.0  # standing this close to the line counts as stopped at it (m)
 STOP_TAPER_MPS = 1.5  # below this speed the stopping deceleration tapers (m/s)
 CURVE_EASING_M = 4.0  # path-curvature relaxation length (m)
+LANE_END_PERCEPTION_M = 200.0  # a vehicle in the left lane sees the lane's end this far ahead
+LANE_END_LC_M = 150.0  # no lane change to the left this close before its end (m)
 
 
 # ============================================================================================
 # random numbers: xorshift64* streams (state in a uint64 array, part of the snapshot)
 # ============================================================================================
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def rng_uniform(rng, k):
     x = rng[k]
     x ^= x >> np.uint64(12)
@@ -180,7 +284,7 @@ def rng_uniform(rng, k):
     return (r >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def rng_normal_pair(rng, k):
     """Two independent standard normals (Box–Muller)."""
     u1 = rng_uniform(rng, k)
@@ -194,7 +298,7 @@ def rng_normal_pair(rng, k):
 # ============================================================================================
 # car following and route lookups
 # ============================================================================================
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def idm_accel(v, v0, gap, dv, T, s0, amax, b):
     """IDM acceleration (m/s²). gap: bumper-to-bumper (m); dv = v − v_lead (m/s)."""
     if v0 < 0.1:
@@ -209,9 +313,11 @@ def idm_accel(v, v0, gap, dv, T, s0, amax, b):
     return amax * (free - (s_star / g) ** 2)
 
 
-@njit(cache=True)
-def seg_at(s, seg_start, seg_end, hint):
-    """Index of the segment containing s, searching forward from ``hint``."""
+@njit(cache=True, _nrt=False)
+def seg_at(s, seg_start_m, seg_end_m, hint):
+    """Index of the route segment containing s (m), searching from segment ``hint``."""
+    seg_start = seg_start_m
+    seg_end = seg_end_m
     i = int(hint)
     n = seg_start.shape[0]
     if i < 0:
@@ -225,11 +331,12 @@ def seg_at(s, seg_start, seg_end, hint):
     return i
 
 
-@njit(cache=True)
-def segment_speed_bound(k, seg_limit, seg_kappa, speed_factor, alat):
-    """Speed bound (m/s) of segment k: the level's target at the limit, capped by the curve."""
-    v = seg_limit[k] * speed_factor
-    kap = abs(seg_kappa[k])
+@njit(cache=True, _nrt=False)
+def segment_speed_bound(k, seg_limit_mps, seg_curvature_1pm, speed_factor, alat):
+    """Speed bound (m/s) of segment k: the target at the limit × speed_factor, capped by the
+    curve at lateral acceleration ``alat`` (m/s²)."""
+    v = seg_limit_mps[k] * speed_factor
+    kap = abs(seg_curvature_1pm[k])
     if kap > 1e-6:
         vc = math.sqrt(alat / kap)
         if vc < v:
@@ -237,9 +344,11 @@ def segment_speed_bound(k, seg_limit, seg_kappa, speed_factor, alat):
     return v
 
 
-@njit(cache=True)
-def lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, horizon_m):
-    """Where the current 2-lane stretch ends (inf if it continues beyond the horizon)."""
+@njit(cache=True, _nrt=False)
+def lanes_end_s(s, seg, seg_start_m, seg_lanes, horizon_m):
+    """Where (m) the 2-lane stretch at s (in segment ``seg``) ends; INF if it continues
+    beyond ``horizon_m`` ahead."""
+    seg_start = seg_start_m
     n = seg_start.shape[0]
     k = seg
     while k < n and seg_start[k] < s + horizon_m:
@@ -249,7 +358,7 @@ def lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, horizon_m):
     return INF
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def signal_phase(j, t, sig):
     """0 green, 1 yellow, 2 red for junction j at time t (s)."""
     g = sig[j, 0]
@@ -263,14 +372,18 @@ def signal_phase(j, t, sig):
     return 2
 
 
-@njit(cache=True)
-def junction_stop_line(s, v, t, j, cleared, jct_s, jct_control, sig, dwell, b_comf):
-    """Stop-line position (m) that vehicle must respect at junction j now, or INF."""
+@njit(cache=True, _nrt=False)
+def junction_stop_line(s, v, t, j, cleared, jct_s_m, jct_control, signals, dwell_s, b_comf):
+    """Stop-line position (m) that a vehicle at s (m), v (m/s) must respect at junction j at
+    time t (s), or INF. ``cleared``: it has served the junction's dwell; ``b_comf``: its
+    comfortable deceleration (m/s²)."""
+    jct_s = jct_s_m
+    dwell = dwell_s
     if j >= jct_s.shape[0]:
         return INF
     c = jct_control[j]
     if c == J_SIGNAL:
-        ph = signal_phase(j, t, sig)
+        ph = signal_phase(j, t, signals)
         if ph == 0:
             return INF
         if ph == 1:
@@ -290,7 +403,7 @@ def junction_stop_line(s, v, t, j, cleared, jct_s, jct_control, sig, dwell, b_co
 # ============================================================================================
 # neighbours: vehicles sorted by position (order), rank = position of each vehicle in order
 # ============================================================================================
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def sort_vehicles(veh, order, rank, n_active):
     """Insertion sort of ``order[:n_active]`` by position (vehicles are nearly sorted)."""
     for i in range(1, n_active):
@@ -305,7 +418,7 @@ def sort_vehicles(veh, order, rank, n_active):
         rank[order[i]] = i
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def leader_of(veh, order, rank, n_active, i, lane):
     r = rank[i]
     for q in range(r + 1, n_active):
@@ -315,8 +428,8 @@ def leader_of(veh, order, rank, n_active, i, lane):
     return -1
 
 
-@njit(cache=True)
-def follower_of(veh, order, rank, n_active, i, lane):
+@njit(cache=True, _nrt=False)
+def follower_of(veh, order, rank, i, lane):
     r = rank[i]
     for q in range(r - 1, -1, -1):
         k = order[q]
@@ -325,20 +438,21 @@ def follower_of(veh, order, rank, n_active, i, lane):
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def gap_between(veh, follower, leader, veh_len):
     if leader < 0 or follower < 0:
         return INF
     return veh[leader, V_S] - veh[follower, V_S] - veh_len
 
 
-@njit(cache=True)
-def traffic_v0(veh, k, seg_limit, seg_kappa, alat):
+@njit(cache=True, _nrt=False)
+def traffic_v0(veh, k, seg_limit_mps, seg_curvature_1pm, alat):
+    """Desired speed (m/s) of vehicle k in its current segment."""
     seg = int(veh[k, V_SEG])
-    return segment_speed_bound(seg, seg_limit, seg_kappa, veh[k, V_V0F], alat)
+    return segment_speed_bound(seg, seg_limit_mps, seg_curvature_1pm, veh[k, V_V0F], alat)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def accel_behind(veh, k, leader, veh_len, v0):
     """IDM acceleration of vehicle k behind ``leader`` (−1: free road)."""
     if leader < 0:
@@ -358,16 +472,18 @@ def accel_behind(veh, k, leader, veh_len, v0):
     )
 
 
-@njit(cache=True)
-def mobil_gain(veh, order, rank, n_active, i, target, v0_i, polite, g, seg_limit, seg_kappa):
+@njit(cache=True, _nrt=False)
+def mobil_gain(veh, order, rank, n_active, i, target, v0_i, polite, g, route):
     """MOBIL incentive (m/s²) for vehicle i moving to lane ``target``; −INF if unsafe."""
-    veh_len = g[G_VEH_LEN]
-    alat = g[G_TRAFFIC_ALAT]
+    veh_len = g.vehicle_length_m
+    alat = g.traffic_lat_accel_mps2
+    seg_limit_mps = route.seg_limit_mps
+    seg_curvature_1pm = route.seg_curvature_1pm
     cur = veh[i, V_LANE]
     lead_cur = leader_of(veh, order, rank, n_active, i, cur)
     lead_new = leader_of(veh, order, rank, n_active, i, target)
-    fol_cur = follower_of(veh, order, rank, n_active, i, cur)
-    fol_new = follower_of(veh, order, rank, n_active, i, target)
+    fol_cur = follower_of(veh, order, rank, i, cur)
+    fol_new = follower_of(veh, order, rank, i, target)
     # physical room in the target lane
     if lead_new >= 0 and gap_between(veh, i, lead_new, veh_len) < 2.0:
         return -INF
@@ -376,17 +492,17 @@ def mobil_gain(veh, order, rank, n_active, i, target, v0_i, polite, g, seg_limit
     a_c = accel_behind(veh, i, lead_cur, veh_len, v0_i)
     a_c_new = accel_behind(veh, i, lead_new, veh_len, v0_i)
     gain = a_c_new - a_c
-    if a_c_new < -g[G_SAFE_DECEL]:
+    if a_c_new < -g.safe_decel_mps2:
         return -INF
     if fol_new >= 0:
-        v0n = traffic_v0(veh, fol_new, seg_limit, seg_kappa, alat)
+        v0n = traffic_v0(veh, fol_new, seg_limit_mps, seg_curvature_1pm, alat)
         a_n = accel_behind(veh, fol_new, lead_new, veh_len, v0n)
         a_n_new = accel_behind(veh, fol_new, i, veh_len, v0n)
-        if a_n_new < -g[G_SAFE_DECEL]:
+        if a_n_new < -g.safe_decel_mps2:
             return -INF
         gain += polite * (a_n_new - a_n)
     if fol_cur >= 0:
-        v0o = traffic_v0(veh, fol_cur, seg_limit, seg_kappa, alat)
+        v0o = traffic_v0(veh, fol_cur, seg_limit_mps, seg_curvature_1pm, alat)
         a_o = accel_behind(veh, fol_cur, i, veh_len, v0o)
         a_o_new = accel_behind(veh, fol_cur, lead_cur, veh_len, v0o)
         gain += polite * (a_o_new - a_o)
@@ -394,19 +510,113 @@ def mobil_gain(veh, order, rank, n_active, i, target, v0_i, polite, g, seg_limit
 
 
 # ============================================================================================
-# the ego's built-in cruise autopilot (also callable from Python through the seat interface)
+# the ego's perception and its built-in cruise autopilot
 # ============================================================================================
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def perceive_lead(veh, order, rank, n_active, s, lane, veh_len, lookahead_m):
+    """The ego's lead vehicle: the next one ahead in ``lane`` by ``order``/``rank``.
+
+    Returns (its row or −1, bumper-to-bumper gap in m, its speed in m/s). A lead farther than
+    ``lookahead_m`` is not seen (gap INF), though its row is still returned: the ego's own
+    collision check uses it.
+    """
+    lead = leader_of(veh, order, rank, n_active, 0, lane)
+    lead_gap = INF
+    lead_v = 0.0
+    if lead >= 0:
+        lead_gap = veh[lead, V_S] - s - veh_len
+        lead_v = veh[lead, V_V]
+        if lead_gap > lookahead_m:
+            lead_gap = INF
+    return lead, lead_gap, lead_v
+
+
+@njit(cache=True, _nrt=False)
+def perceive(
+    veh,
+    order,
+    rank,
+    n_active,
+    s,
+    v,
+    t,
+    lane,
+    seg,
+    b_comf,
+    veh_len,
+    lookahead_m,
+    seg_start_m,
+    seg_lanes,
+    jct_s_m,
+    jct_control,
+    signals,
+    dwell_s,
+):
+    """What the ego perceives at s (m), speed v (m/s), time t (s), in ``lane``, segment ``seg``.
+
+    The one perception of the ego, used by the loop and (through :func:`perceive_on`) by the
+    seat's context for external controllers: the lead vehicle within ``lookahead_m``
+    (:func:`perceive_lead`), and the stop line the ego must respect — the next junction's
+    line when it requires a stop now (braking at ``b_comf``, m/s²), or, in the left lane, the
+    lane's end within LANE_END_PERCEPTION_M, whichever is nearer. ``order``/``rank`` must be
+    sorted by position (:func:`rebuild_order`).
+
+    Returns (lead row or −1, lead gap m (INF: none seen), lead speed m/s, stop line m (INF:
+    none)).
+    """
+    lead, lead_gap, lead_v = perceive_lead(
+        veh, order, rank, n_active, s, lane, veh_len, lookahead_m
+    )
+    j_ego = int(veh[0, V_JCT])
+    stop_line = junction_stop_line(
+        s, v, t, j_ego, veh[0, V_CLEARED], jct_s_m, jct_control, signals, dwell_s, b_comf
+    )
+    if lane > 0.5:
+        end = lanes_end_s(s, seg, seg_start_m, seg_lanes, LANE_END_PERCEPTION_M)
+        if end < stop_line:
+            stop_line = end
+    return lead, lead_gap, lead_v, stop_line
+
+
+@njit(cache=True, _nrt=False)
+def perceive_on(veh, order, rank, n_active, ego, params, g, route, trip):
+    """:func:`perceive` for the ego's current state ``ego`` (E_*) at the level's ``params``.
+
+    Returns (segment, lead row or −1, lead gap m, lead speed m/s, stop line m).
+    """
+    s = ego[E_S]
+    seg = seg_at(s, route.seg_start_m, route.seg_end_m, ego[E_SEG])
+    lead, gap, lead_v, stop_line = perceive(
+        veh,
+        order,
+        rank,
+        n_active,
+        s,
+        ego[E_V],
+        ego[E_T],
+        ego[E_LANE],
+        seg,
+        params[P_B],
+        g.vehicle_length_m,
+        g.lookahead_m,
+        route.seg_start_m,
+        route.seg_lanes,
+        route.jct_s_m,
+        route.jct_control,
+        trip.signals,
+        trip.dwell_s,
+    )
+    return seg, lead, gap, lead_v, stop_line
+
+
+@njit(cache=True, _nrt=False)
 def autopilot_command(
     s,
     v,
     params,
     lead_gap,
     lead_v,
-    seg_start,
-    seg_end,
-    seg_limit,
-    seg_kappa,
+    route,
     seg,
     stop_s,
     lookahead_m,
@@ -430,7 +640,9 @@ def autopilot_command(
     s0 = params[P_GAP]
     sf = params[P_SPEED]
     alat = params[P_ALAT]
-    v0 = segment_speed_bound(seg, seg_limit, seg_kappa, sf, alat)
+    seg_limit_mps = route.seg_limit_mps
+    seg_curvature_1pm = route.seg_curvature_1pm
+    v0 = segment_speed_bound(seg, seg_limit_mps, seg_curvature_1pm, sf, alat)
     h = lag_s + params[P_PERIOD]
     a_up = a_now if a_now > 0.0 else 0.0
     v_p = v + a_up * h  # predicted speed when this command has taken effect
@@ -457,12 +669,13 @@ def autopilot_command(
     # speed bounds ahead (curves, lower limits): the allowed speed here is the one from which
     # braking at PLAN_DECEL_FRACTION × b, starting once the command has taken effect, meets
     # every bound; the command tracks it from the predicted speed within the horizon h
+    seg_start = route.seg_start_m
     n = seg_start.shape[0]
     k = seg + 1
     b_plan = PLAN_DECEL_FRACTION * b
     v_allow = INF
     while k < n and seg_start[k] < s + lookahead_m:
-        vb = segment_speed_bound(k, seg_limit, seg_kappa, sf, alat)
+        vb = segment_speed_bound(k, seg_limit_mps, seg_curvature_1pm, sf, alat)
         if vb < v_p:
             room = seg_start[k] - s - lead_m
             va = math.sqrt(vb * vb + 2.0 * b_plan * room) if room > 0.0 else vb
@@ -480,74 +693,68 @@ def autopilot_command(
     return acc
 
 
-def autopilot_accel_from_context(ctx) -> float:
-    """The built-in autopilot's command for a :class:`envs.longitudinal.LongitudinalContext`."""
-    params = ctx.params.as_array()
-    stop = float(ctx.stop_s_m[0]) if len(ctx.stop_s_m) else INF
-    gap = float(ctx.lead_gap_m) if np.isfinite(ctx.lead_gap_m) else INF
-    return float(
-        autopilot_command(
-            float(ctx.position_m),
-            float(ctx.speed_mps),
-            params,
-            gap,
-            float(ctx.lead_speed_mps),
-            np.ascontiguousarray(ctx.seg_start_m, dtype=np.float64),
-            np.ascontiguousarray(ctx.seg_end_m, dtype=np.float64),
-            np.ascontiguousarray(ctx.seg_limit_mps, dtype=np.float64),
-            np.ascontiguousarray(ctx.seg_curvature_1pm, dtype=np.float64),
-            0,
-            stop,
-            1.0e6,
-            8.0,
-            float(ctx.actuator_lag_s),
-            float(ctx.accel_mps2),
-        )
-    )
+@njit(cache=True, _nrt=False)
+def wrist_coefficients(wrist, kalman):
+    """The wrist model's and the Kalman filter's entries as one tuple of 25 floats.
+
+    Order: wrist A00, A01, A10, A11, B0, B1, C0, C1, D; filter F (row-major, 9), B (3), H (3),
+    D. Scalars rather than arrays: the loop reads them without reference counting.
+    """
+    A = wrist.A
+    B = wrist.B
+    C = wrist.C
+    F = kalman.F
+    Bk = kalman.B
+    H = kalman.H
+    return (
+        A[0, 0], A[0, 1], A[1, 0], A[1, 1], B[0], B[1], C[0], C[1], wrist.D,
+        F[0, 0], F[0, 1], F[0, 2], F[1, 0], F[1, 1], F[1, 2], F[2, 0], F[2, 1], F[2, 2],
+        Bk[0], Bk[1], Bk[2], H[0], H[1], H[2], kalman.D,
+    )  # fmt: skip
 
 
 @njit(cache=True, inline="always")
-def wrist_axis_step(
-    w_x, kf_x, ax, ucar, imu_error, car_error, w_A, w_B, w_C, w_D, F, Bk, H, D, k0, k1, k2
-):
+def wrist_axis_step(w_x, kf_x, ax, ucar, imu_error, car_error, c, k0, k1, k2):
     """One tick of one axis: true wrist (exact ZOH), wrist IMU, car IMU, Kalman filter.
 
     ``w_x[ax]`` = [x_m, xdot_mps] (true wrist), ``kf_x[ax]`` = [x̂, x̂dot, b̂] (estimate), both
     updated in place. ``imu_error`` = bias + noise of the wrist IMU, ``car_error`` = noise of
-    the car IMU (m/s²); (k0, k1, k2) is this step's Kalman gain (designed with filterpy,
-    envs.kalman). Same algebra as envs.kalman.kalman_step, written on scalars for the loop.
-    Returns (true α_wrist, estimated α_wrist, wrist IMU reading) in m/s².
+    the car IMU (m/s²); ``c``: :func:`wrist_coefficients`; (k0, k1, k2) is this step's Kalman
+    gain (designed with filterpy, envs.kalman). Same algebra as envs.kalman.kalman_step,
+    written on scalars for the loop. Returns (true α_wrist, estimated α_wrist, wrist IMU
+    reading) in m/s².
     """
     x0 = w_x[ax, 0]
     x1 = w_x[ax, 1]
-    n0 = w_A[0, 0] * x0 + w_A[0, 1] * x1 + w_B[0] * ucar
-    n1 = w_A[1, 0] * x0 + w_A[1, 1] * x1 + w_B[1] * ucar
+    n0 = c[0] * x0 + c[1] * x1 + c[4] * ucar
+    n1 = c[2] * x0 + c[3] * x1 + c[5] * ucar
     w_x[ax, 0] = n0
     w_x[ax, 1] = n1
-    wtrue = w_C[0] * n0 + w_C[1] * n1 + w_D * ucar
+    wtrue = c[6] * n0 + c[7] * n1 + c[8] * ucar
     z = wtrue + imu_error
     u = ucar + car_error
     e0 = kf_x[ax, 0]
     e1 = kf_x[ax, 1]
     e2 = kf_x[ax, 2]
-    p0 = F[0, 0] * e0 + F[0, 1] * e1 + F[0, 2] * e2 + Bk[0] * u
-    p1 = F[1, 0] * e0 + F[1, 1] * e1 + F[1, 2] * e2 + Bk[1] * u
-    p2 = F[2, 0] * e0 + F[2, 1] * e1 + F[2, 2] * e2 + Bk[2] * u
-    innov = z - D * u - (H[0] * p0 + H[1] * p1 + H[2] * p2)
+    p0 = c[9] * e0 + c[10] * e1 + c[11] * e2 + c[18] * u
+    p1 = c[12] * e0 + c[13] * e1 + c[14] * e2 + c[19] * u
+    p2 = c[15] * e0 + c[16] * e1 + c[17] * e2 + c[20] * u
+    D = c[24]
+    innov = z - D * u - (c[21] * p0 + c[22] * p1 + c[23] * p2)
     p0 += k0 * innov
     p1 += k1 * innov
     p2 += k2 * innov
     kf_x[ax, 0] = p0
     kf_x[ax, 1] = p1
     kf_x[ax, 2] = p2
-    west = D * u + H[0] * p0 + H[1] * p1
+    west = D * u + c[21] * p0 + c[22] * p1
     return wtrue, west, z
 
 
 # ============================================================================================
 # traffic
 # ============================================================================================
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def count_active(veh):
     n = 0
     for k in range(1, veh.shape[0]):
@@ -556,7 +763,7 @@ def count_active(veh):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def rebuild_order(veh, order, rank):
     n = 0
     for k in range(veh.shape[0]):
@@ -569,10 +776,8 @@ def rebuild_order(veh, order, rank):
     return n
 
 
-@njit(cache=True)
-def try_spawn(
-    veh, g, rng, seg_start, seg_end, seg_lanes, seg_limit, seg_kappa, drivers, jct_s, ego_s, t
-):
+@njit(cache=True, _nrt=False)
+def try_spawn(veh, g, rng, route, drivers, ego_s, t):
     """Spawn one vehicle ahead of (or behind) the ego if a slot and a safe gap exist."""
     slot = -1
     for k in range(1, veh.shape[0]):
@@ -583,15 +788,15 @@ def try_spawn(
         return
     behind = rng_uniform(rng, R_TRAFFIC) < 0.25
     if behind:
-        s_new = ego_s - g[G_WIN_BEHIND] + 10.0
+        s_new = ego_s - g.window_behind_m + 10.0
     else:
         lo = ego_s + 150.0
-        s_new = lo + rng_uniform(rng, R_TRAFFIC) * (g[G_WIN_AHEAD] - 150.0)
-    if s_new < 0.0 or s_new > g[G_ROUTE_LEN] - 50.0:
+        s_new = lo + rng_uniform(rng, R_TRAFFIC) * (g.window_ahead_m - 150.0)
+    if s_new < 0.0 or s_new > route.length_m - 50.0:
         return
-    seg = seg_at(s_new, seg_start, seg_end, 0)
+    seg = seg_at(s_new, route.seg_start_m, route.seg_end_m, 0)
     lane = 0.0
-    if seg_lanes[seg] == 2 and rng_uniform(rng, R_TRAFFIC) < 0.4:
+    if route.seg_lanes[seg] == 2 and rng_uniform(rng, R_TRAFFIC) < 0.4:
         lane = 1.0
     # safe gap to neighbours in that lane
     near_v = -1.0
@@ -612,11 +817,14 @@ def try_spawn(
     veh[slot, V_AMAX] = drivers[di, 3]
     veh[slot, V_B] = drivers[di, 4]
     veh[slot, V_SEG] = seg
-    v0 = segment_speed_bound(seg, seg_limit, seg_kappa, drivers[di, 0], g[G_TRAFFIC_ALAT])
+    v0 = segment_speed_bound(
+        seg, route.seg_limit_mps, route.seg_curvature_1pm, drivers[di, 0], g.traffic_lat_accel_mps2
+    )
     if near_v >= 0.0 and near_v < v0:
         v0 = near_v
     veh[slot, V_V] = 0.8 * v0
     veh[slot, V_A] = 0.0
+    jct_s = route.jct_s_m
     j = 0
     while j < jct_s.shape[0] and jct_s[j] < s_new:
         j += 1
@@ -627,36 +835,31 @@ def try_spawn(
     veh[slot, V_IN_COLL] = 0.0
 
 
-@njit(cache=True)
-def traffic_accel(
-    veh,
-    k,
-    order,
-    rank,
-    n_active,
-    g,
-    t,
-    seg_start,
-    seg_end,
-    seg_lanes,
-    seg_limit,
-    seg_kappa,
-    jct_s,
-    jct_control,
-    sig,
-    dwell,
-):
+@njit(cache=True, _nrt=False)
+def traffic_accel(veh, k, order, rank, n_active, g, t, route, trip):
     """IDM acceleration of traffic vehicle k with stop lines, curves ahead and lane ends."""
     s = veh[k, V_S]
     v = veh[k, V_V]
     seg = int(veh[k, V_SEG])
-    alat = g[G_TRAFFIC_ALAT]
-    v0 = segment_speed_bound(seg, seg_limit, seg_kappa, veh[k, V_V0F], alat)
+    alat = g.traffic_lat_accel_mps2
+    seg_start_m = route.seg_start_m
+    seg_limit_mps = route.seg_limit_mps
+    seg_curvature_1pm = route.seg_curvature_1pm
+    v0 = segment_speed_bound(seg, seg_limit_mps, seg_curvature_1pm, veh[k, V_V0F], alat)
     lead = leader_of(veh, order, rank, n_active, k, veh[k, V_LANE])
-    acc = accel_behind(veh, k, lead, g[G_VEH_LEN], v0)
+    acc = accel_behind(veh, k, lead, g.vehicle_length_m, v0)
     j = int(veh[k, V_JCT])
     stop_s = junction_stop_line(
-        s, v, t, j, veh[k, V_CLEARED], jct_s, jct_control, sig, dwell, veh[k, V_B]
+        s,
+        v,
+        t,
+        j,
+        veh[k, V_CLEARED],
+        route.jct_s_m,
+        route.jct_control,
+        trip.signals,
+        trip.dwell_s,
+        veh[k, V_B],
     )
     if stop_s < INF * 0.5:
         a2 = idm_accel(
@@ -665,16 +868,16 @@ def traffic_accel(
         if a2 < acc:
             acc = a2
     if veh[k, V_LANE] > 0.5:
-        end = lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, 200.0)
+        end = lanes_end_s(s, seg, seg_start_m, route.seg_lanes, LANE_END_PERCEPTION_M)
         if end < INF * 0.5:
             a3 = idm_accel(v, v0, end - s, v, veh[k, V_T], 1.0, veh[k, V_AMAX], veh[k, V_B])
             if a3 < acc:
                 acc = a3
-    n = seg_start.shape[0]
+    n = seg_start_m.shape[0]
     if seg + 1 < n:
-        vb = segment_speed_bound(seg + 1, seg_limit, seg_kappa, veh[k, V_V0F], alat)
+        vb = segment_speed_bound(seg + 1, seg_limit_mps, seg_curvature_1pm, veh[k, V_V0F], alat)
         if vb < v:
-            d = max(seg_start[seg + 1] - s, 1.0)
+            d = max(seg_start_m[seg + 1] - s, 1.0)
             need = (v * v - vb * vb) / (2.0 * d)
             if need > 0.5 * veh[k, V_B] and -need < acc:
                 acc = -need
@@ -683,9 +886,10 @@ def traffic_accel(
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def advance_junction(veh, k, s_new, v, dt, jct_s, dwell):
-    """Stop-sign/yield dwell bookkeeping; returns True when vehicle k crossed a junction."""
+    """Stop-sign/yield dwell bookkeeping for vehicle k now at s_new (m), v (m/s) after dt (s);
+    ``jct_s``: stop lines (m), ``dwell``: required standstill (s). True when it crossed one."""
     j = int(veh[k, V_JCT])
     if j >= jct_s.shape[0]:
         return False
@@ -702,7 +906,7 @@ def advance_junction(veh, k, s_new, v, dt, jct_s, dwell):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def traffic_bookkeeping(
     veh,
     ego,
@@ -713,25 +917,25 @@ def traffic_bookkeeping(
     g,
     t,
     dt_tr,
-    seg_start,
-    seg_end,
-    seg_lanes,
-    seg_limit,
-    seg_kappa,
-    jct_s,
-    dwell,
+    route,
+    trip,
 ):
     """At traffic ticks: segments, junction dwell and turning off, order, MOBIL, collisions."""
-    veh_len = g[G_VEH_LEN]
+    veh_len = g.vehicle_length_m
+    seg_start_m = route.seg_start_m
+    seg_end_m = route.seg_end_m
+    seg_lanes = route.seg_lanes
+    jct_s = route.jct_s_m
+    dwell_s = trip.dwell_s
     n_jct = jct_s.shape[0]
     despawned = False
     for q in range(n_active):
         k = order[q]
         if k == 0:
             continue
-        veh[k, V_SEG] = seg_at(veh[k, V_S], seg_start, seg_end, veh[k, V_SEG])
-        if advance_junction(veh, k, veh[k, V_S], veh[k, V_V], dt_tr, jct_s, dwell):
-            if rng_uniform(rng, R_TRAFFIC) < g[G_LEAVE_PROB]:
+        veh[k, V_SEG] = seg_at(veh[k, V_S], seg_start_m, seg_end_m, veh[k, V_SEG])
+        if advance_junction(veh, k, veh[k, V_S], veh[k, V_V], dt_tr, jct_s, dwell_s):
+            if rng_uniform(rng, R_TRAFFIC) < g.leave_prob:
                 veh[k, V_ACTIVE] = 0.0  # turned off the route
                 despawned = True
     if despawned:
@@ -753,15 +957,16 @@ def traffic_bookkeeping(
         if jk < n_jct and jct_s[jk] - veh[k, V_S] < 30.0:
             continue
         tgt = 1.0 - veh[k, V_LANE]
-        v0k = traffic_v0(veh, k, seg_limit, seg_kappa, g[G_TRAFFIC_ALAT])
-        gain = mobil_gain(
-            veh, order, rank, n_active, k, tgt, v0k, g[G_TR_POLITE], g, seg_limit, seg_kappa
+        v0k = traffic_v0(
+            veh, k, route.seg_limit_mps, route.seg_curvature_1pm, g.traffic_lat_accel_mps2
         )
-        end = lanes_end_s(veh[k, V_S], sk, seg_start, seg_end, seg_lanes, 150.0)
+        gain = mobil_gain(veh, order, rank, n_active, k, tgt, v0k, g.traffic_politeness, g, route)
+        end = lanes_end_s(veh[k, V_S], sk, seg_start_m, seg_lanes, LANE_END_LC_M)
+        th = g.traffic_lc_threshold_mps2
         if tgt > 0.5:
-            ok = end >= INF * 0.5 and gain > g[G_TR_LC_TH] + g[G_TR_BIAS]
+            ok = end >= INF * 0.5 and gain > th + g.keep_right_bias_mps2
         else:
-            ok = gain > g[G_TR_LC_TH] - g[G_TR_BIAS] or (end < INF * 0.5 and gain > -1e8)
+            ok = gain > th - g.keep_right_bias_mps2 or (end < INF * 0.5 and gain > -1e8)
         if ok:
             veh[k, V_LANE] = tgt
     # collisions among traffic, and traffic running into the ego from behind
@@ -787,60 +992,61 @@ def traffic_bookkeeping(
 # ============================================================================================
 @njit(cache=True)
 def run(
-    ego,
-    veh,
-    rng,
-    order,
-    rank,
-    params,
-    g,
-    seg_start,
-    seg_end,
-    seg_kappa,
-    seg_limit,
-    seg_lanes,
-    jct_s,
-    jct_control,
-    jct_maneuver,
-    sig,
-    dwell,
-    drivers,
-    road_z,
-    qc_x,
-    qc_A,
-    qc_B,
-    qc_C,
-    qc_D,
-    w_x,
-    w_A,
-    w_B,
-    w_C,
-    w_D,
-    kf_x,
-    kf_F,
-    kf_B,
-    kf_H,
-    kf_D,
-    kf_gains,
-    imu_bias,
-    out,
-    stop_s,
-    max_ticks,
-    external,
-):
-    """Advance the world until the ego reaches ``stop_s`` (a checkpoint), ``max_ticks`` ticks
-    have run (external controller period), the trip time reaches ``g[G_TIMEOUT]``, or the route
-    ends. Writes one column of ``out`` per tick. Returns (ticks written, stop reason).
+    state: KernelState,
+    params: np.ndarray,
+    g: np.void,
+    route: RouteArrays,
+    trip: TripArrays,
+    quarter_car: LTIArrays,
+    wrist: LTIArrays,
+    kalman: KalmanArrays,
+    out: np.ndarray,
+    stop_s: float,
+    max_ticks: int,
+    external: int,
+) -> tuple[int, int]:
+    """Advance the world until the ego reaches ``stop_s`` (m, a checkpoint), ``max_ticks``
+    ticks have run (external controller period), the trip time reaches ``g.timeout_s``, or
+    the route ends. Writes one row of ``out`` (columns O_*) per tick. Returns (ticks written,
+    stop reason STOP_*).
 
+    ``state`` is advanced in place; ``params``: the level's autopilot parameters
+    (envs.profiles.PARAM_NAMES order); ``g``: the globals record (GLOBALS_DTYPE).
     ``external``: 0 → the built-in autopilot decides the command every P_u; 1 → the command is
     ``ego[E_EXT_U]``, held (the seat's external controller).
     """
-    dt = g[G_DT]
-    tau = g[G_TAU]
+    ego = state.ego
+    veh = state.veh
+    rng = state.rng
+    order = state.order
+    rank = state.rank
+    qc_x = state.qc_x
+    w_x = state.w_x
+    kf_x = state.kf_x
+    # route and trip arrays as locals: each read of a NamedTuple member costs a reference count
+    seg_start_m = route.seg_start_m
+    seg_end_m = route.seg_end_m
+    seg_limit_mps = route.seg_limit_mps
+    seg_curvature_1pm = route.seg_curvature_1pm
+    seg_lanes = route.seg_lanes
+    jct_s = route.jct_s_m
+    jct_control = route.jct_control
+    jct_maneuver = route.jct_maneuver
+    signals = trip.signals
+    road_z = trip.road_z_m
+    imu_bias = trip.imu_bias_mps2
+    kf_gains = kalman.gains
+    qc_A = quarter_car.A
+    qc_B = quarter_car.B
+    qc_C = quarter_car.C
+    qc_D = quarter_car.D
+    wk = wrist_coefficients(wrist, kalman)
+    dwell = trip.dwell_s
+    dt = g.dt_s
+    tau = g.actuator_lag_s
     ed = math.exp(-dt / tau)
-    veh_len = g[G_VEH_LEN]
-    route_len = g[G_ROUTE_LEN]
-    seg_start.shape[0]
+    veh_len = g.vehicle_length_m
+    route_len = route.length_m
     n_jct = jct_s.shape[0]
     n_out = 0
     reason = STOP_PERIOD
@@ -856,7 +1062,7 @@ def run(
         if s >= route_len:
             reason = STOP_ROUTE_END
             break
-        if t >= g[G_TIMEOUT]:
+        if t >= g.timeout_s:
             reason = STOP_TIMEOUT
             break
         if tick_in_call >= max_ticks:
@@ -865,7 +1071,7 @@ def run(
         if n_out >= out.shape[0]:
             reason = STOP_TIMEOUT
             break
-        seg = seg_at(s, seg_start, seg_end, ego[E_SEG])
+        seg = seg_at(s, seg_start_m, seg_end_m, ego[E_SEG])
         ego[E_SEG] = seg
         veh[0, V_SEG] = seg
         lane = ego[E_LANE]
@@ -881,42 +1087,34 @@ def run(
             ego[E_NEXT_SPAWN] = t + 0.5
             for k in range(1, veh.shape[0]):
                 if veh[k, V_ACTIVE] > 0.5:
-                    if veh[k, V_S] < s - g[G_WIN_BEHIND] or veh[k, V_S] > route_len:
+                    if veh[k, V_S] < s - g.window_behind_m or veh[k, V_S] > route_len:
                         veh[k, V_ACTIVE] = 0.0
-            if count_active(veh) < g[G_TARGET_VEH]:
-                try_spawn(
-                    veh,
-                    g,
-                    rng,
-                    seg_start,
-                    seg_end,
-                    seg_lanes,
-                    seg_limit,
-                    seg_kappa,
-                    drivers,
-                    jct_s,
-                    s,
-                    t,
-                )
+            if count_active(veh) < g.target_vehicles:
+                try_spawn(veh, g, rng, route, trip.drivers, s, t)
             n_active = rebuild_order(veh, order, rank)
 
         # ---- ego: lead vehicle, stop line -------------------------------------------------
-        lead = leader_of(veh, order, rank, n_active, 0, lane)
-        lead_gap = INF
-        lead_v = 0.0
-        if lead >= 0:
-            lead_gap = veh[lead, V_S] - s - veh_len
-            lead_v = veh[lead, V_V]
-            if lead_gap > g[G_LOOKAHEAD]:
-                lead_gap = INF
-        j_ego = int(veh[0, V_JCT])
-        stop_line = junction_stop_line(
-            s, v, t, j_ego, veh[0, V_CLEARED], jct_s, jct_control, sig, dwell, params[P_B]
+        lead, lead_gap, lead_v, stop_line = perceive(
+            veh,
+            order,
+            rank,
+            n_active,
+            s,
+            v,
+            t,
+            lane,
+            seg,
+            params[P_B],
+            veh_len,
+            g.lookahead_m,
+            seg_start_m,
+            seg_lanes,
+            jct_s,
+            jct_control,
+            signals,
+            dwell,
         )
-        if lane > 0.5:
-            end = lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, 200.0)
-            if end < stop_line:
-                stop_line = end
+        j_ego = int(veh[0, V_JCT])
 
         # ---- ego decision (built-in autopilot) -------------------------------------------
         decide = False
@@ -936,14 +1134,11 @@ def run(
                 params,
                 lead_gap,
                 lead_v,
-                seg_start,
-                seg_end,
-                seg_limit,
-                seg_kappa,
+                route,
                 seg,
                 stop_line,
-                g[G_LOOKAHEAD],
-                g[G_MAX_BRAKE],
+                g.lookahead_m,
+                g.max_brake_mps2,
                 tau,
                 ego[E_A],
             )
@@ -962,60 +1157,43 @@ def run(
             if j < n_jct and jct_s[j] - s < 40.0:
                 near_jct = True
             if lanes_here == 2 and not near_jct and v > 3.0:
-                end = lanes_end_s(s, seg, seg_start, seg_end, seg_lanes, 150.0)
+                end = lanes_end_s(s, seg, seg_start_m, seg_lanes, LANE_END_LC_M)
                 v0_ego = segment_speed_bound(
-                    seg, seg_limit, seg_kappa, params[P_SPEED], params[P_ALAT]
+                    seg, seg_limit_mps, seg_curvature_1pm, params[P_SPEED], params[P_ALAT]
                 )
                 target = -1.0
                 if lane < 0.5 and params[P_LC] > 0.5 and end >= INF * 0.5:
                     gain = mobil_gain(
-                        veh,
-                        order,
-                        rank,
-                        n_active,
-                        0,
-                        1.0,
-                        v0_ego,
-                        params[P_POL],
-                        g,
-                        seg_limit,
-                        seg_kappa,
+                        veh, order, rank, n_active, 0, 1.0, v0_ego, params[P_POL], g, route
                     )
-                    if gain > params[P_OVT] + g[G_TR_BIAS]:
+                    if gain > params[P_OVT] + g.keep_right_bias_mps2:
                         target = 1.0
                 elif lane > 0.5:
                     gain = mobil_gain(
-                        veh,
-                        order,
-                        rank,
-                        n_active,
-                        0,
-                        0.0,
-                        v0_ego,
-                        params[P_POL],
-                        g,
-                        seg_limit,
-                        seg_kappa,
+                        veh, order, rank, n_active, 0, 0.0, v0_ego, params[P_POL], g, route
                     )
                     if end < INF * 0.5 and gain > -INF * 0.5:
                         target = 0.0  # mandatory: the lane ends
-                    elif gain > params[P_OVT] - g[G_TR_BIAS]:
+                    elif gain > params[P_OVT] - g.keep_right_bias_mps2:
                         if rng_uniform(rng, R_EGO) < params[P_KEEPR]:
                             target = 0.0
                 if target >= 0.0:
                     ego[E_LC_ACTIVE] = 1.0
                     ego[E_LC_Y0] = ego[E_Y]
-                    ego[E_LC_Y1] = target * g[G_LANE_W]
+                    ego[E_LC_Y1] = target * g.lane_width_m
                     ego[E_LC_T0] = t
                     ego[E_LC_DUR] = params[P_LCDUR]
                     ego[E_LANE] = target
                     veh[0, V_LANE] = target
                     lane = target
-                    lead = leader_of(veh, order, rank, n_active, 0, lane)
-                    lead_gap = INF
-                    if lead >= 0:
-                        lead_gap = veh[lead, V_S] - s - veh_len
-                        lead_v = veh[lead, V_V]
+                    # the new lane's lead, seen at any distance for the rest of this tick
+                    new_lead, new_gap, new_v = perceive_lead(
+                        veh, order, rank, n_active, s, lane, veh_len, INF
+                    )
+                    lead = new_lead
+                    lead_gap = new_gap
+                    if new_lead >= 0:
+                        lead_v = new_v
 
         # ---- safety layer: AEB on time-to-collision ------------------------------------
         ttc = INF
@@ -1025,8 +1203,8 @@ def run(
                 ttc = max(lead_gap, 0.0) / closing
             if ttc < ego[E_MIN_TTC]:
                 ego[E_MIN_TTC] = ttc
-            if ttc < g[G_AEB_TTC] or lead_gap < 0.3 * params[P_GAP]:
-                u = -g[G_MAX_BRAKE]
+            if ttc < g.aeb_ttc_s or lead_gap < 0.3 * params[P_GAP]:
+                u = -g.max_brake_mps2
                 if ego[E_IN_AEB] < 0.5:
                     ego[E_AEB] += 1.0
                     ego[E_IN_AEB] = 1.0
@@ -1068,19 +1246,19 @@ def run(
                 ydd = dy * (60 * x - 180 * x**2 + 120 * x**3) / (ego[E_LC_DUR] ** 2)
         # the path's curvature eases into the road's over CURVE_EASING_M (clothoid-like),
         # dκ/ds = (κ_road − κ)/L: no step in lateral acceleration at curve entry
-        kappa_road = seg_kappa[seg_at(s1, seg_start, seg_end, seg)]
+        kappa_road = seg_curvature_1pm[seg_at(s1, seg_start_m, seg_end_m, seg)]
         w_ease = 1.0 - math.exp(-(s1 - s) / CURVE_EASING_M)
         kappa = ego[E_KAPPA] + (kappa_road - ego[E_KAPPA]) * w_ease
         ego[E_KAPPA] = kappa
         a_lat = v1 * v1 * kappa + ydd
         vv = max(v1, 1.0)
         kappa_path = kappa + ydd / (vv * vv)
-        steer = math.atan(g[G_WHEELBASE] * kappa_path) * g[G_STEER_RATIO]
+        steer = math.atan(g.wheelbase_m * kappa_path) * g.steering_ratio
 
         # ---- vertical: quarter car on the road profile (ZOH of road height) -------------
         a_vert = 0.0
-        if g[G_ROUGH_ON] > 0.5:
-            pos = s1 / g[G_ROUGH_DX]
+        if g.roughness_on > 0.5:
+            pos = s1 / g.road_dx_m
             i0 = int(pos)
             if i0 >= road_z.shape[0] - 1:
                 i0 = road_z.shape[0] - 2
@@ -1109,16 +1287,9 @@ def run(
                 kf_x,
                 ax,
                 ucar,
-                imu_bias[ax] + g[G_IMU_NOISE] * n_imu,
-                g[G_CAR_NOISE] * n_car,
-                w_A,
-                w_B,
-                w_C,
-                w_D,
-                kf_F,
-                kf_B,
-                kf_H,
-                kf_D,
+                imu_bias[ax] + g.imu_noise_mps2 * n_imu,
+                g.car_noise_mps2 * n_car,
+                wk,
                 kf_gains[gi, 0],
                 kf_gains[gi, 1],
                 kf_gains[gi, 2],
@@ -1138,24 +1309,7 @@ def run(
             for q in range(n_active):
                 k = order[q]
                 if k != 0:
-                    veh[k, V_A] = traffic_accel(
-                        veh,
-                        k,
-                        order,
-                        rank,
-                        n_active,
-                        g,
-                        t,
-                        seg_start,
-                        seg_end,
-                        seg_lanes,
-                        seg_limit,
-                        seg_kappa,
-                        jct_s,
-                        jct_control,
-                        sig,
-                        dwell,
-                    )
+                    veh[k, V_A] = traffic_accel(veh, k, order, rank, n_active, g, t, route, trip)
         # traffic kinematics every tick with the acceleration held between traffic ticks
         for q in range(n_active):
             k = order[q]
@@ -1190,13 +1344,8 @@ def run(
                 g,
                 t,
                 dt * TRAFFIC_SUBSTEPS,
-                seg_start,
-                seg_end,
-                seg_lanes,
-                seg_limit,
-                seg_kappa,
-                jct_s,
-                dwell,
+                route,
+                trip,
             )
 
         # ---- turn signal ------------------------------------------------------------------

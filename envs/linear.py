@@ -3,8 +3,8 @@
 The world's linear models (infant wrist, quarter car, the Kalman filter's model) are designed
 and analysed with python-control, discretised exactly with a zero-order hold (ZOH), and then
 stepped inside the compiled (numba) 100 Hz loop with :func:`lti_step` / :func:`lti_output`
-(DESIGN.md §3 "Discretise exactly (zero-order hold)", §6 "python-control for its analysis and
-discretisation, the loop for its stepping").
+(``docs/model.md``: exact zero-order-hold discretisation; python-control for analysis and
+discretisation, the loop for stepping).
 
 Tick convention (used by every model built on this module): at each tick the input ``u`` is
 the value held over the tick that ends now; the loop calls ``lti_step(x, u, A, B)`` to bring
@@ -14,7 +14,7 @@ times exactly, whatever the tick.
 
 The kernels are ``@njit(cache=True, inline="always")``: numba inlines them into the calling
 @njit loop, which avoids a call with array reference counting on every tick (a 2-state
-step + output costs ≈ 3.5 ns inlined against ≈ 30 ns called). They remain callable from
+step + output is several times cheaper inlined than called). They remain callable from
 Python. Numba's cache does not track callees: after editing a kernel, clear the callers'
 ``__pycache__`` entries.
 """
@@ -22,6 +22,7 @@ Python. Numba's cache does not track callees: after editing a kernel, clear the 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import control
 import numpy as np
@@ -36,6 +37,15 @@ def _frozen_array(value: np.ndarray, shape: tuple[int, ...], name: str) -> np.nd
         raise ValueError(f"DiscreteLTI.{name} contains non-finite values")
     arr.setflags(write=False)
     return arr
+
+
+class LTIArrays(NamedTuple):
+    """The matrices of a :class:`DiscreteLTI`, the form the compiled loop takes (one argument)."""
+
+    A: np.ndarray  # (n, n)
+    B: np.ndarray  # (n,)
+    C: np.ndarray  # (n,)
+    D: float
 
 
 @dataclass(frozen=True)
@@ -73,6 +83,11 @@ class DiscreteLTI:
             raise ValueError(f"DiscreteLTI.dt_s = {self.dt_s}: must be > 0")
 
     @property
+    def arrays(self) -> LTIArrays:
+        """``(A, B, C, D)`` as one :class:`LTIArrays` for the compiled loop."""
+        return LTIArrays(self.A, self.B, self.C, self.D)
+
+    @property
     def n_states(self) -> int:
         """Number of states n."""
         return int(self.A.shape[0])
@@ -88,7 +103,7 @@ def discretize_zoh(sys: control.StateSpace, dt_s: float) -> DiscreteLTI:
 
     Uses python-control's ``c2d(sys, dt_s, method="zoh")``: the input is held constant over
     each tick, so the discrete model equals the continuous one at the tick times
-    (DESIGN.md §3).
+    (``docs/model.md``).
 
     Args:
         sys: continuous-time (``sys.dt == 0``), single-input single-output ``StateSpace``.

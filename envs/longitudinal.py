@@ -6,9 +6,10 @@ carries exactly that; a :class:`LongitudinalController` turns it into an acceler
 (m/s²), which the vehicle follows through its actuator lag. The command is held for the
 controller's ``period_s``.
 
-The built-in cruise autopilot is one implementation; it runs compiled inside the simulation
-kernel (``compiled = True``), so the per-tick loop never returns to Python for it. Any other
-controller (the MPCs of ``controllers``) is called from Python once per ``period_s``.
+The built-in cruise autopilot runs compiled inside the simulation kernel (seat no controller,
+or one with ``compiled = True``), so the per-tick loop never returns to Python for it. Any
+other controller (the MPCs of ``controllers``) is called from Python once per ``period_s``
+with a context built from the kernel's own perception (:func:`envs.kernel.perceive`).
 """
 
 from __future__ import annotations
@@ -72,23 +73,3 @@ class LongitudinalController(Protocol):
 
     def command(self, ctx: LongitudinalContext) -> float:
         """Acceleration command in m/s² for the next ``period_s``."""
-
-
-class CruiseAutopilot:
-    """The built-in cruise autopilot (IDM-style following with curve and stop preview).
-
-    Its per-tick logic lives in the compiled kernel; this object is its seat-holder.
-    """
-
-    compiled = True
-
-    def __init__(self) -> None:
-        self.period_s = 0.0  # the kernel uses the level's decision period P_u
-
-    def reset(self, *, seed: int | None = None) -> None:  # noqa: D401 - nothing to reset
-        return None
-
-    def command(self, ctx: LongitudinalContext) -> float:
-        from envs.kernel import autopilot_accel_from_context
-
-        return autopilot_accel_from_context(ctx)

@@ -1,10 +1,11 @@
-"""Trip records: the single hand-off between simulation and analysis (DESIGN.md §2).
+"""Trip records: the single hand-off between simulation and analysis (``docs/architecture.md``).
 
 A :class:`TripRecord` holds a per-section table (one row per driven section, with the paper's
 14-number state vector, the level, ETA, ATA, ε, reward and wake-up) and, when requested,
-per-tick arrays. ``meta`` holds the seed, setting, config and package versions.
-Records are saved as ``<stem>.sections.parquet`` + ``<stem>.ticks.npz`` + ``<stem>.meta.json``,
-each written atomically.
+per-tick arrays named by :data:`TICK_FIELDS` (defined in :mod:`envs.schema`). ``meta``
+holds the seed, setting, config and package versions. Records are saved as
+``<stem>.sections.parquet`` + ``<stem>.ticks.npz`` + ``<stem>.meta.json``, each written
+atomically.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ import numpy as np
 import pandas as pd
 
 from envs.io import atomic_write_npz, atomic_write_parquet, atomic_write_text
+from envs.schema import TICK_FIELDS
+
+__all__ = ["SECTION_FIELDS", "STATE_FIELDS", "TICK_FIELDS", "TripRecord"]
 
 #: The paper's state vector V_i (eq. state), in order, with SI units in the names.
 STATE_FIELDS = (
@@ -59,26 +63,6 @@ SECTION_FIELDS = (
     "aeb_events",
     "decision_time_s",
     *STATE_FIELDS,
-)
-
-#: Per-tick arrays (all length n_ticks), when the config asks for them.
-TICK_FIELDS = (
-    "time_s",
-    "position_m",
-    "speed_mps",
-    "accel_long_mps2",  # car acceleration along the path
-    "accel_lat_mps2",  # v²κ + lane-change lateral acceleration
-    "accel_vert_mps2",  # sprung-mass vertical acceleration (gravity excluded)
-    "command_mps2",  # longitudinal command
-    "wrist_true_mps2",  # |α_wrist| true
-    "wrist_sensed_mps2",  # |α_wrist| Kalman estimate
-    "wrist_imu_mps2",  # |raw wrist IMU|
-    "lateral_offset_m",  # offset from the right lane's centre
-    "lane",
-    "lead_gap_m",
-    "steering_wheel_rad",
-    "level",
-    "section",
 )
 
 

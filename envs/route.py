@@ -9,6 +9,7 @@ generator (``envs.maps``) builds routes; the kernel reads :meth:`Route.arrays`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -46,9 +47,12 @@ class Junction:
     node_id: int = -1
 
 
-@dataclass(frozen=True)
-class RouteArrays:
-    """Flat float64/int64 arrays of a route, the form the compiled kernel reads."""
+class RouteArrays(NamedTuple):
+    """Flat float64/int64 arrays of a route, the form the compiled kernel reads (one argument).
+
+    Segment ``k`` covers [seg_start_m[k], seg_end_m[k]); junction ``j`` has its stop line at
+    jct_s_m[j] (m along the route).
+    """
 
     seg_start_m: np.ndarray
     seg_end_m: np.ndarray

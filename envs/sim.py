@@ -3,7 +3,7 @@
 Data flow: config + trip seed → :class:`Scenario` (route, signals, drivers, road, sensor
 bias, random streams; all drawn from the seed) → :class:`NumbaBackend` drives one section at
 a time through the compiled kernel (:mod:`envs.kernel`) → :class:`SectionResult` (per-tick
-signals of the section, arrival time, safety counters).
+signals of the section by name (:mod:`envs.schema`), arrival time, safety counters).
 
 The backend interface (:class:`SimulationBackend`) is what the gymnasium env talks to, so an
 external traffic simulator can drive the same env.
@@ -30,6 +30,7 @@ from envs.maps import RoadMap, build_route
 from envs.profiles import AutopilotParams, LinearProfile, get_profile
 from envs.roughness import discrete_quarter_car, road_profile
 from envs.route import CONTROLS, MANEUVERS, Route, RouteArrays
+from envs.schema import SectionTicks
 from envs.settings import apply_setting
 from envs.wrist import discrete_wrist
 
@@ -39,7 +40,7 @@ WINDOW_AHEAD_M = 600.0
 LEAVE_PROBABILITY = 0.25  # chance that a traffic vehicle turns off at a junction
 SAFE_DECEL_MPS2 = 4.0  # MOBIL safety criterion
 YIELD_ZONE_M = (15.0, 5.0)  # yield speed applies this far before / after the line
-PREVIEW_M = 300.0  # preview handed to external low-level controllers
+PREVIEW_M = 300.0  # map preview (segments) handed to external low-level controllers
 
 
 # ============================================================================================
@@ -137,8 +138,9 @@ def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
     setting = -1 if tr.setting_index is None else tr.setting_index
     streams = np.random.SeedSequence([int(trip_seed), setting + 1, 0x51EE9]).spawn(8)
     rngs = [np.random.default_rng(s) for s in streams]
-    road_map, route = _route_cached(cfg.map.model_dump_json(), cfg.route.model_dump_json(),
-                                    int(trip_seed))
+    road_map, route = _route_cached(
+        cfg.map.model_dump_json(), cfg.route.model_dump_json(), int(trip_seed)
+    )
     arrays = route.arrays()
     n_j = len(arrays.jct_s_m)
 
@@ -246,10 +248,10 @@ def _initial_vehicles(
 # ============================================================================================
 @dataclass
 class SectionResult:
-    """What happened in one section (per-tick arrays are copies, rows of kernel.O_*)."""
+    """What happened in one section; ``ticks`` by name (envs.schema.KERNEL_TICK_FIELDS)."""
 
     index: int
-    ticks: np.ndarray  # (N_OUT, n)
+    ticks: SectionTicks  # name → (n,) array
     ata_s: float  # interpolated crossing time of the section's end checkpoint
     reason: int  # kernel.STOP_*
     collisions: int
@@ -293,6 +295,9 @@ class NumbaBackend:
         self.config = apply_setting(config)
         self.models = world_models(self.config)
         self.profile = self.models.profile
+        self._quarter_car = self.models.quarter_car.arrays
+        self._wrist = self.models.wrist.arrays
+        self._kalman = self.models.kalman.arrays
         cfg = self.config
         self._max_ticks = int(np.ceil(cfg.sim.max_section_time_s / cfg.sim.dt_s)) + 2
         self._out = np.zeros((self._max_ticks, K.N_OUT))  # one row per tick
@@ -300,41 +305,56 @@ class NumbaBackend:
         self.state: BackendState | None = None
 
     # ---- set-up -------------------------------------------------------------------------
-    def _globals(self, sc: Scenario) -> np.ndarray:
+    def _globals(self) -> np.void:
+        """The kernel's globals record (kernel.GLOBAL_FIELDS) for this config."""
         cfg = self.config
-        g = np.zeros(K.N_GLOBAL)
-        g[K.G_DT] = cfg.sim.dt_s
-        g[K.G_TAU] = cfg.vehicle.actuator_lag_s
-        g[K.G_LANE_W] = cfg.vehicle.lane_width_m
-        g[K.G_WHEELBASE] = cfg.vehicle.wheelbase_m
-        g[K.G_STEER_RATIO] = cfg.vehicle.steering_ratio
-        g[K.G_AEB_TTC] = cfg.autopilot.aeb_ttc_s
-        g[K.G_LOOKAHEAD] = cfg.autopilot.lookahead_m
-        g[K.G_MAX_BRAKE] = cfg.vehicle.max_brake_mps2
-        g[K.G_TRAFFIC_ALAT] = cfg.traffic.turn_lat_accel_mps2
-        g[K.G_VEH_LEN] = cfg.vehicle.length_m
-        g[K.G_TR_POLITE] = cfg.traffic.politeness
-        g[K.G_TR_LC_TH] = cfg.traffic.lane_change_threshold_mps2
-        g[K.G_TR_BIAS] = cfg.traffic.keep_right_bias_mps2
         window_km = (WINDOW_BEHIND_M + WINDOW_AHEAD_M) / 1000.0
-        g[K.G_TARGET_VEH] = min(
-            cfg.traffic.density_veh_per_km * window_km, cfg.traffic.max_vehicles
-        )
-        g[K.G_ROUTE_LEN] = sc.arrays.length_m
-        g[K.G_ROUGH_DX] = ROAD_DX_M
-        g[K.G_ROUGH_ON] = 0.0 if cfg.vehicle.roughness == "none" else 1.0
-        g[K.G_WIN_BEHIND] = WINDOW_BEHIND_M
-        g[K.G_WIN_AHEAD] = WINDOW_AHEAD_M
-        g[K.G_LEAVE_PROB] = LEAVE_PROBABILITY
-        g[K.G_IMU_NOISE] = cfg.imu.noise_std_mps2
-        g[K.G_CAR_NOISE] = cfg.imu.car_noise_std_mps2
-        g[K.G_SAFE_DECEL] = SAFE_DECEL_MPS2
+        values = {
+            "dt_s": cfg.sim.dt_s,
+            "actuator_lag_s": cfg.vehicle.actuator_lag_s,
+            "lane_width_m": cfg.vehicle.lane_width_m,
+            "wheelbase_m": cfg.vehicle.wheelbase_m,
+            "steering_ratio": cfg.vehicle.steering_ratio,
+            "aeb_ttc_s": cfg.autopilot.aeb_ttc_s,
+            "lookahead_m": cfg.autopilot.lookahead_m,
+            "max_brake_mps2": cfg.vehicle.max_brake_mps2,
+            "traffic_lat_accel_mps2": cfg.traffic.turn_lat_accel_mps2,
+            "vehicle_length_m": cfg.vehicle.length_m,
+            "traffic_politeness": cfg.traffic.politeness,
+            "traffic_lc_threshold_mps2": cfg.traffic.lane_change_threshold_mps2,
+            "keep_right_bias_mps2": cfg.traffic.keep_right_bias_mps2,
+            "target_vehicles": min(
+                cfg.traffic.density_veh_per_km * window_km, cfg.traffic.max_vehicles
+            ),
+            "road_dx_m": ROAD_DX_M,
+            "roughness_on": 0.0 if cfg.vehicle.roughness == "none" else 1.0,
+            "window_behind_m": WINDOW_BEHIND_M,
+            "window_ahead_m": WINDOW_AHEAD_M,
+            "leave_prob": LEAVE_PROBABILITY,
+            "imu_noise_mps2": cfg.imu.noise_std_mps2,
+            "car_noise_mps2": cfg.imu.car_noise_std_mps2,
+            "safe_decel_mps2": SAFE_DECEL_MPS2,
+            "timeout_s": 0.0,  # set before each call
+        }
+        missing = set(K.GLOBAL_FIELDS) ^ set(values)
+        if missing:
+            raise RuntimeError(f"kernel globals out of step with the backend: {sorted(missing)}")
+        g = K.make_globals()
+        for name, value in values.items():
+            g[name] = value
         return g
 
     def reset(self, trip_seed: int) -> Scenario:
         sc = build_scenario(self.config, trip_seed)
         self.scenario = sc
-        self._g = self._globals(sc)
+        self._g = self._globals()
+        self._trip = K.TripArrays(
+            signals=sc.signals,
+            dwell_s=sc.dwell_s,
+            drivers=sc.drivers,
+            road_z_m=sc.road_z_m,
+            imu_bias_mps2=sc.imu_bias_mps2,
+        )
         ego = np.zeros(K.N_EGO)
         ego[K.E_MIN_TTC] = K.INF
         kf = self.models.kalman
@@ -364,48 +384,21 @@ class NumbaBackend:
         offset: int,
         timeout_s: float,
     ) -> tuple[int, int]:
-        st, sc, m = self.state, self.scenario, self.models
-        a = sc.arrays
-        self._g[K.G_TIMEOUT] = timeout_s
-        out = self._out[offset:]
+        st = self.state
+        self._g["timeout_s"] = timeout_s
+        state = K.KernelState(
+            st.ego, st.veh, st.rng, self._order, self._rank, st.qc_x, st.w_x, st.kf_x
+        )
         return K.run(
-            st.ego,
-            st.veh,
-            st.rng,
-            self._order,
-            self._rank,
+            state,
             params,
             self._g,
-            a.seg_start_m,
-            a.seg_end_m,
-            a.seg_curvature_1pm,
-            a.seg_limit_mps,
-            a.seg_lanes,
-            a.jct_s_m,
-            a.jct_control,
-            a.jct_maneuver,
-            sc.signals,
-            sc.dwell_s,
-            sc.drivers,
-            sc.road_z_m,
-            st.qc_x,
-            m.quarter_car.A,
-            m.quarter_car.B,
-            m.quarter_car.C,
-            m.quarter_car.D,
-            st.w_x,
-            m.wrist.A,
-            m.wrist.B,
-            m.wrist.C,
-            m.wrist.D,
-            st.kf_x,
-            m.kalman.F,
-            m.kalman.B,
-            m.kalman.H,
-            m.kalman.D,
-            m.kalman.gains,
-            sc.imu_bias_mps2,
-            out,
+            self.scenario.arrays,
+            self._trip,
+            self._quarter_car,
+            self._wrist,
+            self._kalman,
+            self._out[offset:],
             stop_s,
             max_ticks,
             external,
@@ -448,7 +441,7 @@ class NumbaBackend:
                     if reason == K.STOP_PERIOD:
                         reason = K.STOP_TIMEOUT
                     break
-        ticks = np.ascontiguousarray(self._out[:n].T)
+        ticks = SectionTicks.from_columns(np.ascontiguousarray(self._out[:n].T))
         ata = self._crossing_time(ticks, stop_s, t_start, s_start)
         st.section = i + 1
         return SectionResult(
@@ -464,62 +457,47 @@ class NumbaBackend:
         )
 
     @staticmethod
-    def _crossing_time(ticks: np.ndarray, stop_s: float, t_start: float, s_start: float) -> float:
-        """Time the ego crossed ``stop_s``, interpolated within the crossing tick."""
-        n = ticks.shape[1]
+    def _crossing_time(ticks: SectionTicks, stop_s: float, t_start: float, s_start: float) -> float:
+        """Time (s) the ego crossed ``stop_s`` (m), interpolated within the crossing tick."""
+        time_s, pos_m = ticks["time_s"], ticks["position_m"]
+        n = len(time_s)
         if n == 0:
             return float(t_start)
-        t1, s1 = ticks[K.O_T, -1], ticks[K.O_S, -1]
+        t1, s1 = time_s[-1], pos_m[-1]
         if s1 < stop_s:  # timed out before the checkpoint
             return float(t1)
-        t0 = ticks[K.O_T, -2] if n > 1 else t_start
-        s0 = ticks[K.O_S, -2] if n > 1 else s_start
+        t0 = time_s[-2] if n > 1 else t_start
+        s0 = pos_m[-2] if n > 1 else s_start
         if s1 - s0 <= 1e-12:
             return float(t1)
         return float(t0 + (t1 - t0) * (stop_s - s0) / (s1 - s0))
 
     # ---- the seat's context for external controllers -------------------------------------
     def context(self, level: float) -> LongitudinalContext:
-        """What the ego's cruise controller knows now (:class:`LongitudinalContext`)."""
+        """What the ego's cruise controller knows now (:class:`LongitudinalContext`).
+
+        The lead vehicle and the stop line come from the kernel's own perception
+        (:func:`envs.kernel.perceive`), so an external controller sees what the built-in
+        autopilot would; the map preview (segments) covers ``PREVIEW_M`` ahead.
+        """
         st, sc, cfg = self.state, self.scenario, self.config
         a = sc.arrays
         ego, veh = st.ego, st.veh
         s, v, lane = ego[K.E_S], ego[K.E_V], ego[K.E_LANE]
-        gap, lv, la = np.inf, 0.0, 0.0
-        ahead = (veh[:, K.V_ACTIVE] > 0.5) & (veh[:, K.V_LANE] == lane) & (veh[:, K.V_S] > s)
-        ahead[0] = False
-        if ahead.any():
-            k = np.flatnonzero(ahead)[np.argmin(veh[ahead, K.V_S])]
-            gap = veh[k, K.V_S] - s - cfg.vehicle.length_m
-            lv, la = veh[k, K.V_V], veh[k, K.V_A]
-        sel = (a.seg_end_m > s) & (a.seg_start_m < s + PREVIEW_M)
-        j = int(veh[0, K.V_JCT])
-        stops = []
         params = self.params_at(level)
-        for jj in range(j, len(a.jct_s_m)):
-            if a.jct_s_m[jj] > s + PREVIEW_M:
-                break
-            cleared = veh[0, K.V_CLEARED] if jj == j else 0.0
-            line = K.junction_stop_line(
-                s,
-                v,
-                ego[K.E_T],
-                jj,
-                cleared,
-                a.jct_s_m,
-                a.jct_control,
-                sc.signals,
-                sc.dwell_s,
-                params.comfort_decel_mps2,
-            )
-            if line < K.INF * 0.5:
-                stops.append(line)
-        if lane > 0.5:
-            end = K.lanes_end_s(
-                s, int(ego[K.E_SEG]), a.seg_start_m, a.seg_end_m, a.seg_lanes, PREVIEW_M
-            )
-            if end < K.INF * 0.5:
-                stops.append(end)
+        # the kernel sorts the vehicles on entry; sort copies the same way here
+        order, rank = self._order.copy(), self._rank.copy()
+        n_active = K.rebuild_order(veh, order, rank)
+        _, lead, gap, lv, stop_line = K.perceive_on(
+            veh, order, rank, n_active, ego, params.as_array(), self._g, a, self._trip
+        )
+        la = 0.0
+        if gap < K.INF * 0.5:
+            la = veh[lead, K.V_A]
+        else:
+            gap, lv = np.inf, 0.0
+        stops = [stop_line] if stop_line < K.INF * 0.5 else []
+        sel = (a.seg_end_m > s) & (a.seg_start_m < s + PREVIEW_M)
         nxt = a.checkpoints_m > s
         return LongitudinalContext(
             time_s=float(ego[K.E_T]),
@@ -536,7 +514,7 @@ class NumbaBackend:
             seg_end_m=a.seg_end_m[sel],
             seg_limit_mps=a.seg_limit_mps[sel],
             seg_curvature_1pm=a.seg_curvature_1pm[sel],
-            stop_s_m=np.array(sorted(stops)),
+            stop_s_m=np.array(stops, dtype=np.float64),
             checkpoint_s_m=a.checkpoints_m[nxt],
             checkpoint_eta_s=sc.eta_s[nxt],
             route_length_m=float(a.length_m),

@@ -58,12 +58,12 @@ def test_longitudinal_lag_matches_analytic_response(tmp_path, dt_s):
     b.reset(0)
     u = 1.2
     res = b.drive_section(5.0, ConstantCommand(u))
-    t = res.ticks[K.O_T]
+    t = res.ticks["time_s"]
     tau = cfg.vehicle.actuator_lag_s
     v_exact = u * (t - tau * (1 - np.exp(-t / tau)))
     s_exact = u * (t**2 / 2 - tau * t + tau**2 * (1 - np.exp(-t / tau)))
-    np.testing.assert_allclose(res.ticks[K.O_V], v_exact, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(res.ticks[K.O_S], s_exact, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(res.ticks["speed_mps"], v_exact, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(res.ticks["position_m"], s_exact, rtol=1e-9, atol=1e-9)
     # the checkpoint crossing time is the analytic time of s(t) = 1000 m
     from scipy.optimize import brentq
 
@@ -83,12 +83,12 @@ def test_result_independent_of_tick(tmp_path):
         res = b.drive_section(5.0, ConstantCommand(0.8))
         out[dt] = res.ticks
     a, h = out[0.01], out[0.005]
-    n = min(a.shape[1], h.shape[1] // 2)
-    for row in (K.O_V, K.O_S):
-        np.testing.assert_allclose(a[row, :n], h[row, 1 : 2 * n : 2], rtol=1e-8, atol=1e-9)
+    n = min(a.n_ticks, h.n_ticks // 2)
+    for name in ("speed_mps", "position_m"):
+        np.testing.assert_allclose(a[name][:n], h[name][1 : 2 * n : 2], rtol=1e-8, atol=1e-9)
     # the wrist is exact for piecewise-constant input (tests/test_wrist.py); driven by the
     # smooth lagged acceleration through its tick mean, it agrees to second order in the tick
-    w_a, w_h = a[K.O_WTRUE, :n], h[K.O_WTRUE, 1 : 2 * n : 2]
+    w_a, w_h = a["wrist_true_mps2"][:n], h["wrist_true_mps2"][1 : 2 * n : 2]
     assert np.max(np.abs(w_a - w_h)) < 2e-3 * np.max(np.abs(w_a))
 
 
@@ -146,7 +146,7 @@ def test_wrist_resonance_makes_jerk_matter(tmp_path):
     b = NumbaBackend(cfg)
     b.reset(0)
     res = b.drive_section(5.0, ConstantCommand(1.0, period_s=10.0))
-    w = res.ticks[K.O_WTRUE_X][:300]
+    w = res.ticks["wrist_true_x_mps2"][:300]
     zeta = cfg.wrist.damping_nspm / (2 * math.sqrt(cfg.wrist.stiffness_npm * cfg.wrist.mass_kg))
     overshoot = 1 + math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
     assert w.max() == pytest.approx(overshoot, rel=0.02)
@@ -171,6 +171,7 @@ def test_kernel_wrist_and_kalman_equal_filterpy_sample_for_sample(form):
     wx = np.zeros((1, 2))
     kx = np.asarray(kd.x0, dtype=float).reshape(1, 3).copy()
     est, z = np.empty(n), np.empty(n)
+    coeffs = K.wrist_coefficients(w.arrays, kd.arrays)
     for i in range(n):
         g = kd.gains[min(i, len(kd.gains) - 1)]
         _, est[i], z[i] = K.wrist_axis_step(
@@ -180,14 +181,7 @@ def test_kernel_wrist_and_kalman_equal_filterpy_sample_for_sample(form):
             ucar[i],
             imu_err[i],
             car_err[i],
-            w.A,
-            w.B,
-            w.C,
-            w.D,
-            kd.F,
-            kd.B,
-            kd.H,
-            kd.D,
+            coeffs,
             g[0],
             g[1],
             g[2],
