@@ -126,11 +126,6 @@ def _float(value: str, what: str, lo: float, hi: float) -> float:
     return x
 
 
-def _no_options(name: str, arg: str | None, opts: dict[str, str]) -> None:
-    if arg is not None or opts:
-        raise ValueError(f"controller {name!r} takes no options, got {arg or opts!r}")
-
-
 def _actn(arg: str | None, opts: dict[str, str]) -> Controller:
     from controllers.baselines import FixedLevel
 

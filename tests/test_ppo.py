@@ -25,12 +25,14 @@ from controllers.ppo import (
     level_from_action,
     load_agent,
     make_model,
+    make_train_config,
     make_vec_env,
     resolve_env_config,
     save_agent,
     train,
     trip_pool,
 )
+from controllers.ppo.config import EXECUTION_FIELDS, TrainConfig, load_train_config
 from controllers.ppo.extractors import LSTMExtractor, TransformerExtractor
 from controllers.ppo.train import checkpoints
 from envs.config import ConfigError
@@ -242,30 +244,61 @@ def test_resume_continues_from_the_latest_checkpoint(tmp_path: Path) -> None:
     assert train("mlp", run, iterations=5, resume=True, **kw) == path  # done: reused
 
 
+def test_train_json_holds_the_config_and_older_runs_resume(tmp_path: Path) -> None:
+    cfg = TrainConfig(policy="mlp", iterations=2, n_steps=8, env_config=TINY,
+                      checkpoint_every=1)
+    run = tmp_path / "run"
+    path = train(cfg, run, progress=False)
+    assert load_train_config(run / "train.json") == cfg
+    assert json.loads((path / "model.json").read_text())["train_config"] == cfg.model_dump(
+        mode="json")
+    # a run written before TrainConfig: train.json held only the run's arguments
+    old = {**cfg.run_key(), "iterations": 2}
+    assert old["pool_size"] is None and old["batch_size"] == 8
+    (run / "train.json").write_text(json.dumps(old))
+    assert load_train_config(run / "train.json").run_key() == cfg.run_key()
+    # execution fields may change on resume, iterations may grow; nothing else may
+    more = make_train_config(cfg, iterations=3, checkpoint_every=5, keep_checkpoints=1)
+    path = train(more, run, resume=True, progress=False)
+    assert json.loads((path / "model.json").read_text())["resumed_from_iteration"] == 2
+    assert [i for i, _ in checkpoints(run)] == [3]
+    assert load_train_config(run / "train.json") == more
+    with pytest.raises(ValueError, match="n_epochs: stored 10, given 3"):
+        train(more, run, resume=True, progress=False, n_epochs=3)
+    assert set(TrainConfig.model_fields) > EXECUTION_FIELDS
+    assert tuple(EXTRACTORS) == POLICIES
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"policy": "gru"}, r"policy = 'gru': allowed \('lstm', 'transformer', 'mlp'\)"),
-        ({"iterations": 0}, "iterations = 0: must be an int >= 1"),
-        ({"iterations": -5}, "iterations = -5: must be an int >= 1"),
-        ({"iterations": 2.5}, "iterations = 2.5: must be an int >= 1"),
-        ({"n_steps": 0}, "n_steps = 0"),
+        ({"policy": "gru"}, r"policy = 'gru': Input should be 'lstm', 'transformer' or 'mlp'"),
+        ({"iterations": 0}, "iterations = 0: .*allowed 1 <= iterations"),
+        ({"iterations": -5}, "iterations = -5: .*allowed 1 <= iterations"),
+        ({"iterations": 2.5}, "iterations = 2.5: must be an integer"),
+        ({"iterations": True}, "iterations = True: must be an integer"),
+        ({"n_steps": 0}, "n_steps = 0: .*allowed 1 <= n_steps"),
         ({"n_envs": 0}, "n_envs = 0"),
-        ({"lr": 0.0}, r"lr = 0.0: must be in \(0, 1\)"),
-        ({"gamma": 1.5}, r"gamma = 1.5: must be in \(0, 1\]"),
-        ({"data_regime": "replay"}, r"data_regime = 'replay': allowed \('fresh', 'pool'\)"),
+        ({"lr": 0.0}, r"lr = 0.0: .*allowed 0.0 < lr < 1.0"),
+        ({"lr": float("nan")}, r"lr = nan: .*allowed 0.0 < lr < 1.0"),
+        ({"gamma": 1.5}, r"gamma = 1.5: .*allowed 0.0 < gamma <= 1.0"),
+        ({"data_regime": "replay"}, r"data_regime = 'replay': Input should be 'fresh' or 'pool'"),
         ({"pool_size": 0}, "pool_size = 0"),
-        ({"setting": -1}, "setting = -1"),
+        ({"setting": -1}, r"setting = -1: .*allowed 0 <= setting \(or None\)"),
         ({"seed": -1}, "seed = -1"),
         ({"checkpoint_every": 0}, "checkpoint_every = 0"),
+        ({"keep_checkpoints": 0}, "keep_checkpoints = 0"),
         ({"batch_size": 50}, "batch_size = 50: must be None or 1..n_steps\\*n_envs = 20"),
         ({"vec_env": "ray"}, "vec_env = 'ray'"),
+        ({"n_epocs": 3}, "n_epocs = 3: unknown field"),
     ],
 )
 def test_training_argument_errors_are_clear(kwargs: dict, message: str, tmp_path: Path) -> None:
-    args = {"policy": "lstm", "out_dir": tmp_path / "x", "progress": False, **kwargs}
-    with pytest.raises(ValueError, match=message):
-        train(**args)
+    args = {"policy": "lstm", **kwargs}
+    with pytest.raises(ConfigError, match=message):
+        make_train_config(args)
+    with pytest.raises(ConfigError, match=message):
+        train(args, tmp_path / "x", progress=False)
     assert not (tmp_path / "x").exists()
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from controllers import registry
+from controllers import episode, registry
 from controllers.base import Controller
 from toolkit import runner
 
@@ -55,12 +55,24 @@ def test_same_trip_for_every_controller(tmp_path):
 
 def test_resume_skips_finished_trips(tmp_path, monkeypatch):
     _table(tmp_path, 1)
-    calls = []
-    monkeypatch.setattr(runner, "run_trip", lambda *a, **k: calls.append(a) or {})
+    trips, episodes = [], []
+    real_trip, real_episode = runner.run_trip, episode.run_episode
+    # count every trip the runner starts and every episode driven; both still run for real
+    monkeypatch.setattr(runner, "run_trip", lambda *a, **k: trips.append(a) or real_trip(*a, **k))
+    monkeypatch.setattr(
+        episode, "run_episode", lambda *a, **k: episodes.append(a) or real_episode(*a, **k)
+    )
     df = runner.run_comparison(
         CTRLS, [0, 1], [0, 1], tmp_path, env_config=ENV, workers=1, progress=False
     )
-    assert calls == [] and len(df) == 12
+    assert trips == [] and episodes == []  # no finished trip is driven again
+    assert len(df) == 12
+    df = runner.run_comparison(
+        CTRLS, [0, 1], [0, 1, 2], tmp_path, env_config=ENV, workers=1, progress=False
+    )
+    assert len(trips) == len(episodes) == 6  # only the new seed's trips
+    assert {key.seed for key, *_ in trips} == {2}
+    assert len(df) == 18
 
 
 def test_changed_config_does_not_reuse_old_trips(tmp_path):

@@ -1,4 +1,9 @@
-"""Benchmarks (performance claims live here, not in unit tests; DESIGN.md §6)."""
+"""Benchmarks: performance claims live here, not in unit tests
+(docs/architecture.md#performance-intent).
+
+Every benchmark drives its trips with :func:`controllers.episode.run_episode`, the one trip
+loop, with float64 actions (the levels pass to the env unrounded).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from controllers.base import Controller
+
 
 def _machine() -> dict[str, Any]:
     return {
@@ -16,6 +23,16 @@ def _machine() -> dict[str, Any]:
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
     }
+
+
+class _UniformLevels(Controller):
+    """Levels drawn uniformly from [0, 10] by one generator across all trips (not reseeded)."""
+
+    def __init__(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def act(self, observation: np.ndarray, info: dict[str, Any]) -> float:
+        return float(self._rng.uniform(0, 10))
 
 
 def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[str, Any]:
@@ -28,12 +45,14 @@ def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[s
     """
     from tqdm import tqdm
 
+    from controllers.baselines import FixedLevel
+    from controllers.episode import run_episode
     from envs.env import SleepCruiseEnv
 
     env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
-    rng = np.random.default_rng(seed)
-    env.reset(seed=10_000)
-    env.step([5.0])  # compile / load the compiled kernel
+    levels = _UniformLevels(seed)
+    # compile / load the compiled kernel
+    run_episode(FixedLevel(5.0), env, seed=10_000, max_sections=1, action_dtype=np.float64)
     steps_ms: list[float] = []
     sim_s = 0.0
     sim_wall_s = 0.0
@@ -45,19 +64,14 @@ def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[s
         t0 = time.perf_counter()
         res = drive(level, low_level)
         sim_wall_s += time.perf_counter() - t0
-        sim_s += res.ticks.shape[1] * env.config.sim.dt_s
+        sim_s += res.ticks.n_ticks * env.config.sim.dt_s
         return res
 
     backend.drive_section = timed_drive
     try:
         for trip in tqdm(range(n_trips), desc="bench sim", disable=not progress):
-            env.reset(seed=int(seed) * 1000 + trip)
-            done = False
-            while not done:
-                t0 = time.perf_counter()
-                *_, term, trunc, _ = env.step([float(rng.uniform(0, 10))])
-                steps_ms.append((time.perf_counter() - t0) * 1e3)
-                done = term or trunc
+            ep = run_episode(levels, env, seed=int(seed) * 1000 + trip, action_dtype=np.float64)
+            steps_ms += [t * 1e3 for t in ep.step_times_s]
     finally:
         backend.drive_section = drive
     return {
@@ -91,6 +105,7 @@ def bench_mpc_env(
     """
     from tqdm import tqdm
 
+    from controllers.episode import run_episode
     from controllers.registry import make
     from envs.env import SleepCruiseEnv
 
@@ -104,14 +119,8 @@ def bench_mpc_env(
         for seed in tqdm(seeds, desc=name, disable=not progress):
             ctrl = make(f"{name}:level={level},horizon={horizon_s}")
             env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
-            mpc = ctrl.low_level()
-            env.set_low_level(mpc)
-            ctrl.reset(seed=seed)
-            env.reset(seed=seed)
-            for _ in range(n_sections):
-                *_, term, trunc, _ = env.step([level])
-                if term or trunc:
-                    break
+            run_episode(ctrl, env, seed=seed, max_sections=n_sections, action_dtype=np.float64)
+            mpc = env.low_level
             times += list(mpc.solve_times_s[1:])  # the first solve includes the build
             cmd += list(getattr(mpc, "command_times_s", [])[1:])
             fallbacks += int(mpc.fallbacks)

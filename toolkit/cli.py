@@ -53,7 +53,12 @@ def drive(
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
 ) -> None:
     """Drive one trip at a fixed level and print its summary."""
+    import numpy as np
+
+    from controllers.baselines import FixedLevel
+    from controllers.episode import run_episode
     from envs.env import SleepCruiseEnv
+    from envs.reward import late_rate
 
     if not 0.0 <= level <= 10.0:
         _fail(f"--level = {level}: allowed 0..10")
@@ -62,16 +67,11 @@ def drive(
         cfg = cfg.model_copy(
             update={"traffic": cfg.traffic.model_copy(update={"setting_index": setting})}
         )
-    env = SleepCruiseEnv(cfg)
-    env.reset(seed=seed)
-    done = False
-    total = 0.0
-    while not done:
-        _, r, term, trunc, info = env.step([level])
-        total += r
-        done = term or trunc
-    sec = env.trip_record().sections
-    late = max((sec.ata_s.iloc[-1] - sec.eta_s.iloc[-1]) / sec.eta_s.iloc[-1], 0.0)
+    episode = run_episode(FixedLevel(level), SleepCruiseEnv(cfg), seed=seed,
+                          action_dtype=np.float64)
+    info, total = episode.info, episode.total_reward
+    sec = episode.record.sections
+    late = late_rate(float(sec.eta_s.iloc[-1]), float(sec.ata_s.iloc[-1]))
     summary = {
         "trip_seed": seed,
         "level": level,
@@ -221,7 +221,7 @@ def figures(
     )
     mpc = sorted(c for c in df.controller.unique() if c.startswith("mpc-osqp"))
     curves = {k: v for k, v in {"fixed levels": fixed, "mpc-osqp": mpc}.items() if len(v) > 1}
-    paths += fig_tradeoff(df, fig_dir / "fig_tradeoff", curves or None)
+    paths += fig_tradeoff(summary, fig_dir / "fig_tradeoff", curves or None)
     typer.echo("\n".join(map(str, paths)))
 
 
@@ -230,7 +230,7 @@ def repro(
     figure: Annotated[
         list[str] | None,
         typer.Argument(
-            help="figures to make: fig4 fig5 fig6 reward route timeseries (default: all)"
+            help="figures to make: fig3 fig4 fig5 fig6 reward route timeseries (default: all)"
         ),
     ] = None,
     quick: Annotated[
@@ -240,11 +240,10 @@ def repro(
     workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
-    from paper_repro.run_all import main as run_all
+    from toolkit.repro import ReproOptions, run
 
-    argv = ["--out", str(out), "--workers", str(workers)] + (["--quick"] if quick else [])
     try:
-        run_all(argv, figures=figure or None)
+        run(ReproOptions(out=out, quick=quick, workers=workers), figure or None)
     except SystemExit as err:
         if err.code not in (0, None):
             _fail(str(err.code))
@@ -255,7 +254,7 @@ def repro(
 @app.command("train")
 def train_cmd(
     policy: Annotated[str, typer.Option(help="network: lstm | transformer | mlp")],
-    out: Annotated[Path, typer.Option(help="run folder (logs, checkpoints, model/)")],
+    out: Annotated[Path, typer.Option(help="run folder (train.json, logs, checkpoints, model/)")],
     iterations: Annotated[int, typer.Option(help="PPO iterations (paper: 2000)", min=1)] = 2000,
     n_steps: Annotated[int, typer.Option(help="env steps per update (paper: 20)", min=2)] = 20,
     setting: Annotated[int | None, typer.Option(help="traffic setting (one model per setting, "
@@ -267,23 +266,42 @@ def train_cmd(
     data_regime: Annotated[str, typer.Option(
         help="fresh: a new trip each episode; pool: the paper's fixed pool of trips")] = "fresh",
     pool_size: Annotated[int, typer.Option(help="trips in the pool (paper: 100)", min=1)] = 100,
+    pool_seed: Annotated[int, typer.Option(help="which pool of trips (independent of --seed)",
+                                           min=0)] = 0,
     n_envs: Annotated[int, typer.Option(help="parallel envs (DummyVecEnv)", min=1)] = 1,
+    n_epochs: Annotated[int, typer.Option(help="passes over each rollout per update",
+                                          min=1)] = 10,
+    batch_size: Annotated[int | None, typer.Option(
+        help="minibatch in env steps; default: the whole rollout (n-steps × n-envs)", min=1)
+    ] = None,
+    log_std_init: Annotated[float | None, typer.Option(
+        help="initial log σ of the Gaussian policy, normalised action units; default: "
+        "TrainConfig's")
+    ] = None,
     checkpoint_every: Annotated[int, typer.Option(help="iterations between checkpoints",
                                                   min=1)] = 100,
-    resume: Annotated[bool, typer.Option("--resume", help="continue from the last checkpoint")
+    keep_checkpoints: Annotated[int, typer.Option(help="checkpoints kept (the latest)",
+                                                  min=1)] = 3,
+    resume: Annotated[bool, typer.Option("--resume", help="continue from the last checkpoint "
+                                         "(the settings must match the run's train.json)")
                       ] = False,
     config: ConfigOpt = None,
 ) -> None:
     """Train a PPO aggressiveness policy (paper §IV–V); the registry loads it as ppo-POLICY:OUT."""
+    from controllers.ppo.config import make_train_config
     from controllers.ppo.train import train
 
-    cfg = _env_config(config)
     try:
-        model_dir = train(policy, out, iterations=iterations, n_steps=n_steps, setting=setting,
-                          seed=seed, lr=lr, gamma=gamma, data_regime=data_regime,
-                          pool_size=pool_size, env_config=cfg, n_envs=n_envs,
-                          checkpoint_every=checkpoint_every, resume=resume, progress=True)
-    except ValueError as err:
+        train_config = make_train_config(
+            policy=policy, iterations=iterations, n_steps=n_steps, setting=setting, seed=seed,
+            lr=lr, gamma=gamma, data_regime=data_regime, pool_size=pool_size,
+            pool_seed=pool_seed, n_envs=n_envs, n_epochs=n_epochs, batch_size=batch_size,
+            checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints,
+            env_config=_env_config(config),
+            **({} if log_std_init is None else {"log_std_init": log_std_init}),
+        )
+        model_dir = train(train_config, out, resume=resume, progress=True)
+    except (ValueError, FileExistsError) as err:
         _fail(str(err))
     typer.echo(f"model: {model_dir}  (use it as ppo-{policy}:{out})")
 
@@ -313,9 +331,10 @@ def bench_mpc_cmd(
     sections: Annotated[int, typer.Option(help="sections driven per trip", min=1)] = 3,
     seeds: Annotated[str, typer.Option(help="trip seeds, e.g. 0-1")] = "0-1",
     level: Annotated[float, typer.Option(help="MPC trade-off level 0..10")] = 5.0,
-    synthetic: Annotated[bool, typer.Option(
-        "--synthetic/--no-synthetic",
-        help="also run the synthetic closed loop and the OSQP-vs-CasADi first-move check")
+    replay: Annotated[bool, typer.Option(
+        "--replay/--no-replay",
+        help="also replay contexts recorded on a default trip through both MPCs: cold and "
+             "warm solve times and the OSQP-vs-CasADi first-move check")
     ] = True,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
@@ -326,11 +345,10 @@ def bench_mpc_cmd(
         _fail(f"--level = {level}: allowed 0..10")
     res = bench_mpc_env(n_sections=sections, seeds=tuple(_int_list(seeds, "--seeds")),
                         level=level, progress=not json_out)
-    if synthetic:
-        from controllers.mpc.bench import bench_mpc
+    if replay:
+        from toolkit.mpc_bench import bench_mpc_replay
 
-        syn = bench_mpc(level=level)
-        res["synthetic"] = syn
+        res["replay"] = bench_mpc_replay(level=level)
     if json_out:
         typer.echo(json.dumps(res, default=float))
         return
@@ -339,9 +357,9 @@ def bench_mpc_cmd(
         typer.echo(f"{name:<11} solve median {r['solve_ms_median']:.2f} ms, p95 "
                    f"{r['solve_ms_p95']:.2f} ms, max {r['solve_ms_max']:.1f} ms over "
                    f"{r['solves']} solves, fallbacks {r['fallbacks']}")
-    if synthetic and "first_move" in res["synthetic"]:
-        fm = res["synthetic"]["first_move"]
-        typer.echo(f"first move |OSQP − CasADi| on straight-road problems: {fm}")
+    if replay:
+        fm = res["replay"]["first_move"]
+        typer.echo(f"first move |OSQP − CasADi| on recorded trip problems: {fm}")
 
 
 @app.command("controllers")

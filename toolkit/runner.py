@@ -51,6 +51,7 @@ def run_trip(
 ) -> dict[str, Any]:
     """Drive one trip with one controller; returns its results row (metrics + keys)."""
     from analysis.metrics import trip_metrics
+    from controllers.episode import run_episode
     from controllers.registry import load_plugins, make, split_label
     from envs.env import SleepCruiseEnv
 
@@ -58,19 +59,9 @@ def run_trip(
     cfg = _env_for(EnvConfig.model_validate_json(config_json), key.setting)
     ctrl = make(key.controller)
     env = SleepCruiseEnv(cfg)
-    env.set_low_level(ctrl.low_level())
-    ctrl.reset(seed=key.seed)
-    obs, info = env.reset(seed=key.seed)
-    act_s: list[float] = []
-    done = False
     t_wall = time.perf_counter()
-    while not done:
-        t0 = time.perf_counter()
-        level = float(ctrl.act(obs, info))
-        act_s.append(time.perf_counter() - t0)
-        obs, _, term, trunc, info = env.step(np.array([level], dtype=np.float32))
-        done = term or trunc
-    record = env.trip_record({"controller": key.controller})
+    episode = run_episode(ctrl, env, seed=key.seed, record_meta={"controller": key.controller})
+    record = episode.record
     row: dict[str, Any] = {
         "controller": ctrl.label or key.controller,
         "spec": split_label(key.controller)[1],
@@ -78,7 +69,7 @@ def run_trip(
         "seed": key.seed,
     }
     row.update(trip_metrics(record, cfg.sleep.threshold_mps2, dt_s=cfg.sim.dt_s))
-    row["act_time_ms_mean"] = float(np.mean(act_s) * 1e3)
+    row["act_time_ms_mean"] = float(np.mean(episode.act_times_s) * 1e3)
     row["mean_level"] = float(record.sections["level"].mean())
     row["final_eta_s"] = record.final_eta_s
     row["final_ata_s"] = record.final_ata_s
@@ -199,12 +190,10 @@ def _json_num(x: Any) -> Any:
 def collect(out: Path, keys: list[TripKey], cfg_id: str) -> pd.DataFrame:
     rows = [json.loads(_trip_path(out, k, cfg_id).read_text()) for k in keys]
     df = pd.DataFrame(rows)
-    from analysis.metrics import comfort_class
+    from analysis.metrics import comfort_classes
 
     if len(df):
-        df["class"] = [
-            comfort_class(m, r) for m, r in zip(df.rel_max_movement, df.late_rate, strict=True)
-        ]
+        df["class"] = comfort_classes(df.rel_max_movement, df.late_rate)
     return df
 
 

@@ -1,5 +1,5 @@
-"""Training-speed benchmark of the PPO agents (DESIGN.md §6: performance claims live in a
-benchmark with recorded figures).
+"""Training-speed benchmark of the PPO agents (performance claims live in a benchmark with
+recorded figures, not in unit tests; see docs/architecture.md#performance-intent).
 
 :func:`bench_train` trains each policy for a few iterations on the default env (6 km route,
 300 m sections) and extrapolates the paper's schedule (§V-A: 2000 iterations × 20 steps). It
@@ -21,8 +21,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from controllers.ppo.train import POLICIES, _TrainingLog, make_model, make_vec_env
-from controllers.ppo.train import resolve_env_config as _resolve
+from controllers.baselines import FixedLevel
+from controllers.episode import run_episode
+from controllers.ppo.callbacks import TrainingLog
+from controllers.ppo.config import POLICIES
+from controllers.ppo.config import resolve_env_config as _resolve
+from controllers.ppo.model import make_model
+from controllers.ppo.training_env import make_vec_env
 from envs.config import EnvConfig
 from envs.env import SleepCruiseEnv
 
@@ -31,7 +36,7 @@ PAPER_N_STEPS = 20
 TARGET_SECONDS = 180.0
 
 
-class _Timer(_TrainingLog):
+class _Timer(TrainingLog):
     """Records when each rollout starts and ends (wall clock)."""
 
     def __init__(self, out_dir: Path) -> None:
@@ -49,20 +54,19 @@ class _Timer(_TrainingLog):
 
 def env_step_seconds(env_config: EnvConfig | dict | None = None, steps: int = 200,
                      level: float = 3.0, seed: int = 0) -> float:
-    """Mean wall seconds per env step (one section) at a fixed level, resets included."""
+    """Mean wall seconds per env step (one section) at a fixed level, resets included.
+
+    Drives trips ``seed + 1``, ``seed + 2``, … with :func:`controllers.episode.run_episode`
+    until ``steps`` sections are done (after one warm-up section on trip ``seed``).
+    """
     env = SleepCruiseEnv(config=_resolve(env_config))
-    env.reset(options={"trip_seed": seed})
-    env.step(np.array([level], dtype=np.float32))  # compile / warm caches
+    fixed = FixedLevel(level)
+    run_episode(fixed, env, options={"trip_seed": seed}, max_sections=1)  # compile / warm caches
     n, trip = 0, seed
     t0 = time.perf_counter()
-    done = True
     while n < steps:
-        if done:
-            trip += 1
-            env.reset(options={"trip_seed": trip})
-        _, _, term, trunc, _ = env.step(np.array([level], dtype=np.float32))
-        done = term or trunc
-        n += 1
+        trip += 1
+        n += run_episode(fixed, env, options={"trip_seed": trip}, max_sections=steps - n).sections
     return (time.perf_counter() - t0) / n
 
 

@@ -40,7 +40,7 @@ from envs.record import STATE_FIELDS
 #: divided by it, so typical values land in about [0, 2]. Sources: wrist motion — the wake
 #: threshold 2 m/s² (paper §V-A); counts (acceleration cycles, turn signals, intersections per
 #: 300 m section) — 5; steering-wheel angle — π rad (half a turn); speeds — 20 m/s (the
-#: Town07-like map's top limit is 40 mph ≈ 17.9 m/s, DESIGN.md §3).
+#: Town07-like map's top limit is 40 mph ≈ 17.9 m/s, docs/model.md).
 FEATURE_SCALES: dict[str, float] = {
     "m_max_mps2": 2.0,
     "m_avg_mps2": 2.0,

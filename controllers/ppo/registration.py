@@ -11,7 +11,7 @@ from controllers.registry import register
 
 def _factory(policy: str):
     def make(arg: str | None, opts: dict[str, str]) -> Controller:
-        from controllers.ppo.train import load_agent
+        from controllers.ppo.agent import load_agent
 
         path = arg if arg is not None else opts.pop("path", None)
         if path is None or opts:

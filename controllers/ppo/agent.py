@@ -1,0 +1,89 @@
+"""A trained PPO agent as a controller: :class:`PPOController` and :func:`load_agent`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+
+from controllers.base import Controller
+from controllers.ppo.config import observation_shape
+from controllers.ppo.data import level_from_action
+from controllers.ppo.persistence import load_model
+from envs.config import EnvConfig, make_env_config
+from envs.profiles import LEVEL_MAX, LEVEL_MIN
+
+
+class PPOController(Controller):
+    """A trained PPO agent as a :class:`controllers.base.Controller`.
+
+    ``act`` returns the policy's deterministic level (the Gaussian's mean mapped by
+    ``5 + 5·clip(a, −1, 1)``, or the most likely discrete level), clipped to [0, 10].
+    """
+
+    def __init__(self, model: PPO, metadata: dict[str, Any]) -> None:
+        self.model = model
+        self.metadata = metadata
+        self.policy_kind: str = metadata.get("policy", "")
+        self.observation_shape = tuple(metadata["observation_shape"])
+        self.action_type: str = metadata.get("action_type", "continuous")
+        self.model.policy.set_training_mode(False)
+
+    def act(self, observation: np.ndarray, info: dict[str, Any]) -> float:
+        obs = np.asarray(observation, dtype=np.float32)
+        if obs.shape != self.observation_shape:
+            raise ValueError(f"observation shape {obs.shape}: this {self.policy_kind} model "
+                             f"expects {self.observation_shape}")
+        action, _ = self.model.predict(obs, deterministic=True)
+        if self.action_type == "continuous":
+            level = level_from_action(action)
+        else:
+            level = float(np.asarray(action).reshape(-1)[0])
+        return float(np.clip(level, LEVEL_MIN, LEVEL_MAX))
+
+    def __repr__(self) -> str:
+        return (f"PPOController(policy={self.policy_kind!r}, "
+                f"observation_shape={self.observation_shape})")
+
+
+def load_agent(path: str | Path, env_config: EnvConfig | dict | None = None, *,
+               policy: str | None = None, strict: bool = False,
+               num_threads: int | None = 1, device: str = "cpu") -> PPOController:
+    """Load a trained agent for an env with ``env_config``.
+
+    Args:
+        path: the model directory returned by :func:`controllers.ppo.train.train`, its run
+            directory, or the zip.
+        env_config: the config of the env the caller will drive (None: skip env checks).
+            Always checked: the observation shape (K = ``history_length``, 14 state fields)
+            and the action type. Traffic setting, route etc. may differ (a model trained on
+            one setting can be evaluated on another).
+        policy: the extractor the caller expects ("lstm", "transformer", "mlp"; e.g. from a
+            registry spec ``ppo-lstm:PATH``); None accepts any.
+        strict: also require every env-config field (except ``record_ticks``) to equal the
+            training config.
+        num_threads: ``torch.set_num_threads`` (None leaves it; 1 is fastest for one
+            observation at a time).
+        device: torch device.
+
+    Raises:
+        FileNotFoundError: no model at ``path``.
+        ValueError: the model does not fit: names each mismatch, expected (the caller's env)
+            vs found (the model).
+    """
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    model, meta = load_model(path, env_config, policy=policy, strict=strict, device=device)
+    return PPOController(model, meta)
+
+
+def controller_from_model(model: PPO, env_config: EnvConfig | dict | None = None,
+                          policy: str = "") -> PPOController:
+    """Wrap an in-memory sb3 model (e.g. an untrained one from
+    :func:`controllers.ppo.model.make_model`)."""
+    cfg = make_env_config(env_config)
+    return PPOController(model, {"policy": policy, "observation_shape": observation_shape(cfg),
+                                 "action_type": cfg.action_type})

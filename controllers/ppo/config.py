@@ -1,0 +1,250 @@
+"""The typed, validated settings of one PPO training run (paper §V-A), saved as ``train.json``.
+
+Every setting that :func:`controllers.ppo.train.train` takes is a field of :class:`TrainConfig`,
+with its allowed range as the field's constraints. Bad values are refused with
+:class:`envs.config.ConfigError`, whose message names the field, the value and what is allowed.
+Unknown fields are refused (a typo must not be ignored silently).
+
+Fields fall into two groups:
+
+* **run fields** decide what is learned (policy, seeds, PPO hyper-parameters, data regime,
+  env config); a resumed run must have the same ones (:meth:`TrainConfig.run_key`);
+* **execution fields** (:data:`EXECUTION_FIELDS`) say how the run is executed and may change
+  when it is resumed; ``iterations`` may grow.
+
+This module imports neither torch nor stable-baselines3.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+from annotated_types import Ge, Gt, Le, Lt
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from controllers.ppo.data import DataRegime
+from envs.config import ConfigError, EnvConfig, make_env_config
+from envs.record import STATE_FIELDS
+
+PolicyKind = Literal["lstm", "transformer", "mlp"]
+#: the feature extractors (:mod:`controllers.ppo.extractors`), in this order
+POLICIES: tuple[str, ...] = ("lstm", "transformer", "mlp")
+#: initial log σ of the Gaussian policy (normalised action units; σ ≈ 0.22 ≈ 1.1 levels). In
+#: this world the infant wakes reliably from level 6 up; with a wider start (−0.5: σ ≈ 3
+#: levels) most early episodes end in a wake-up and the policy retreats to level ≈ 0–1.
+DEFAULT_LOG_STD_INIT = -1.5
+#: fields that say how a run is executed, not what it learns: they may change on resume
+EXECUTION_FIELDS: frozenset[str] = frozenset(
+    {"iterations", "checkpoint_every", "keep_checkpoints", "vec_env", "num_threads", "device"}
+)
+_INT_FIELDS = ("iterations", "n_steps", "setting", "seed", "pool_size", "pool_seed", "n_envs",
+               "n_epochs", "batch_size", "checkpoint_every", "keep_checkpoints", "num_threads")
+
+
+class TrainConfig(BaseModel):
+    """One PPO training run: network, schedule, PPO hyper-parameters, data, env, execution."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    policy: PolicyKind = Field(
+        description="feature extractor: lstm, transformer (the paper's) or mlp (ablation)"
+    )
+    iterations: int = Field(
+        2000, ge=1, description="PPO iterations (paper: 2000); each = one rollout + one update"
+    )
+    n_steps: int = Field(20, ge=1, description="sections per env per iteration (paper: 20)")
+    setting: int | None = Field(
+        None, ge=0, description="traffic setting index (one model per setting); None: the env "
+        "config's own"
+    )
+    seed: int = Field(0, ge=0, description="seeds the weights, the action noise and the trip draw")
+    lr: float = Field(1e-4, gt=0.0, lt=1.0, description="Adam learning rate (paper: 1e-4)")
+    gamma: float = Field(0.99, gt=0.0, le=1.0, description="discount γ (paper: 0.99)")
+    data_regime: DataRegime = Field(
+        "fresh", description="pool: the paper's fixed pool of trips; fresh: a new trip each episode"
+    )
+    pool_size: int = Field(100, ge=1, description="trips in the pool (paper: 100)")
+    pool_seed: int = Field(
+        0, ge=0, description="which pool (controllers.ppo.data.trip_pool); independent of seed"
+    )
+    n_envs: int = Field(1, ge=1, description="parallel training envs")
+    n_epochs: int = Field(10, ge=1, description="passes over each rollout per update")
+    batch_size: int | None = Field(
+        None, ge=1, description="minibatch in sections; None: the whole rollout (n_steps × n_envs)"
+    )
+    share_features_extractor: bool = Field(
+        True, description="one feature extractor for actor and critic"
+    )
+    log_std_init: float = Field(
+        DEFAULT_LOG_STD_INIT, ge=-20.0, le=5.0,
+        description="initial log σ of the Gaussian policy, normalised action units",
+    )
+    env_config: EnvConfig = Field(
+        default_factory=EnvConfig,
+        description="the training env's config; its traffic setting is `setting` when given",
+    )
+    checkpoint_every: int = Field(100, ge=1, description="iterations between checkpoints")
+    keep_checkpoints: int = Field(3, ge=1, description="checkpoints kept (the latest ones)")
+    vec_env: Literal["dummy", "subproc"] = Field(
+        "dummy", description="dummy: all envs in this process; subproc: one worker process each"
+    )
+    num_threads: int | None = Field(
+        1, ge=1, description="torch threads of this process; None leaves torch's setting"
+    )
+    device: str = Field("cpu", min_length=1, description="torch device")
+
+    @field_validator(*_INT_FIELDS, mode="before")
+    @classmethod
+    def _plain_int(cls, value: Any) -> Any:
+        """Refuse bools and non-integral numbers; accept numpy integers."""
+        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+            raise ValueError("must be an integer")
+        if hasattr(value, "dtype") and getattr(value.dtype, "kind", "") in "iu":
+            return int(value)
+        return value
+
+    @field_validator("lr", "gamma", "log_std_init")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrainConfig:
+        rollout = self.n_steps * self.n_envs
+        if self.batch_size is not None and self.batch_size > rollout:
+            raise ValueError(
+                f"batch_size = {self.batch_size}: must be None or 1..n_steps*n_envs = {rollout}"
+            )
+        if self.setting is not None and self.env_config.traffic.setting_index != self.setting:
+            env = make_env_config(self.env_config, traffic__setting_index=self.setting)
+            object.__setattr__(self, "env_config", env)  # the effective env config
+        return self
+
+    # --------------------------------------------------------------------------------
+    @property
+    def rollout_steps(self) -> int:
+        """Sections per iteration, all envs together (n_steps × n_envs)."""
+        return self.n_steps * self.n_envs
+
+    @property
+    def resolved_batch_size(self) -> int:
+        """The minibatch in sections (``batch_size``, or the whole rollout)."""
+        return self.batch_size or self.rollout_steps
+
+    def run_key(self) -> dict[str, Any]:
+        """The fields that decide what is learned (JSON types), normalised: a resumed run must
+        have the same. Pool fields are None for ``data_regime="fresh"``; ``batch_size`` is
+        resolved."""
+        key = self.model_dump(mode="json", exclude=set(EXECUTION_FIELDS))
+        key["batch_size"] = self.resolved_batch_size
+        if self.data_regime != "pool":
+            key["pool_size"] = key["pool_seed"] = None
+        return key
+
+    def to_json(self) -> str:
+        """The whole config as indented JSON (what ``train.json`` holds)."""
+        return self.model_dump_json(indent=2)
+
+
+def observation_shape(env_config: EnvConfig) -> tuple[int, int]:
+    """(K, 14): the observation shape an env with this config produces."""
+    return (int(env_config.history_length), len(STATE_FIELDS))
+
+
+def resolve_env_config(env_config: EnvConfig | dict | None = None,
+                       setting: int | None = None) -> EnvConfig:
+    """The training env's config: ``env_config`` with ``traffic.setting_index = setting``.
+
+    ``setting=None`` keeps the config's own setting (the default config has none).
+    """
+    cfg = make_env_config(env_config)
+    if setting is not None:
+        cfg = make_env_config(cfg, traffic__setting_index=int(setting))
+    return cfg
+
+
+_BOUNDS = ((Gt, "gt", "<"), (Ge, "ge", "<="), (Lt, "lt", "<"), (Le, "le", "<="))
+
+
+def _allowed(name: str) -> str:
+    """The allowed range of a top-level field, e.g. ``'allowed 0.0 < lr < 1.0'``."""
+    info = TrainConfig.model_fields.get(name)
+    if info is None:
+        return ""
+    lower, upper = "", ""
+    for meta in info.metadata:
+        for kind, attr, op in _BOUNDS:
+            if isinstance(meta, kind):
+                bound = getattr(meta, attr)
+                if attr.startswith("g"):
+                    lower = f"{bound} {op} "
+                else:
+                    upper = f" {op} {bound}"
+    if not (lower or upper):
+        return ""
+    optional = " (or None)" if info.default is None else ""
+    return f"allowed {lower}{name}{upper}{optional}"
+
+
+def _format(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = [str(p) for p in e["loc"]]
+        field = ".".join(loc)
+        msg = "unknown field" if e["type"] == "extra_forbidden" else e["msg"]
+        msg = msg.removeprefix("Value error, ")
+        allowed = _allowed(loc[0]) if len(loc) == 1 else ""
+        if allowed and allowed not in msg:
+            msg = f"{msg}; {allowed}"
+        if not loc:  # a model-level check names its own field
+            lines.append(msg)
+        else:
+            lines.append(f"{field} = {e.get('input')!r}: {msg}")
+    return "invalid training configuration:\n  " + "\n  ".join(lines)
+
+
+def make_train_config(config: TrainConfig | dict | str | None = None,
+                      **overrides: Any) -> TrainConfig:
+    """A :class:`TrainConfig` from a config, a dict, a policy name or None, plus field keywords.
+
+    ``make_train_config("lstm", iterations=30)`` is ``TrainConfig(policy="lstm",
+    iterations=30)``; ``env_config`` may be an :class:`envs.config.EnvConfig`, a dict or None.
+    Raises :class:`envs.config.ConfigError` naming every bad field, its value and what is
+    allowed.
+    """
+    if config is None:
+        data: dict[str, Any] = {}
+    elif isinstance(config, TrainConfig):
+        data = {k: getattr(config, k) for k in TrainConfig.model_fields}
+    elif isinstance(config, str):
+        data = {"policy": config}
+    elif isinstance(config, dict):
+        data = dict(config)
+    else:
+        raise ConfigError(f"config = {config!r}: expected a TrainConfig, a dict, a policy name "
+                          "or None")
+    data.update(overrides)
+    if data.get("env_config") is None:
+        data.pop("env_config", None)
+    try:
+        return TrainConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format(err)) from None
+
+
+def load_train_config(path: str | Path) -> TrainConfig:
+    """Read a ``train.json``, also one written before :class:`TrainConfig` existed.
+
+    Older files hold only the run fields, with ``pool_size``/``pool_seed`` None for the fresh
+    regime and ``batch_size`` resolved; the execution fields then take their defaults.
+    """
+    data = json.loads(Path(path).read_text())
+    for key in ("pool_size", "pool_seed"):
+        if key in data and data[key] is None:
+            del data[key]
+    return make_train_config(data)
