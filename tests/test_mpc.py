@@ -1,6 +1,6 @@
-"""The MPCs in closed loop on the synthetic plant (controllers/mpc/synthetic.py).
+"""The MPCs in closed loop on the synthetic plant (tests/mpc_plant.py).
 
-Performance is not asserted here (it lives in controllers/mpc/bench.py).
+Performance is not asserted here (it lives in toolkit/mpc_bench.py and toolkit/bench.py).
 """
 
 from __future__ import annotations
@@ -8,33 +8,26 @@ from __future__ import annotations
 import control
 import numpy as np
 import pytest
-
-from controllers.mpc import (
-    REGISTRY,
-    CasadiMPC,
-    MpcController,
-    OsqpMPC,
-    OsqpMpcController,
-    weights_for_level,
-)
-from controllers.mpc.bench import (
-    first_move_differences,
-    record_problems,
-    straight_comparison_scenario,
-)
-from controllers.mpc.model import A, V, WristParams, linear_model, longitudinal_continuous
-from controllers.mpc.synthetic import (
+from mpc_plant import (
+    PlantScenario,
+    PlantSegment,
     PlantState,
-    Scenario,
-    Segment,
     Signal,
     TripLog,
     make_context,
+    record_problems,
     run_trip,
+    straight_comparison_scenario,
     straight_scenario,
     urban_scenario,
 )
+
+from controllers.mpc import CasadiMPC, MpcController, OsqpMPC, weights_for_level
+from controllers.mpc.model import A, V, WristParams, linear_model, longitudinal_continuous
+from controllers.mpc.registration import MPCS
+from controllers.registry import make
 from envs.longitudinal import LongitudinalController
+from toolkit.mpc_bench import first_move_differences
 
 LIMIT_TOL_MPS = 0.02  # speed above the limit profile tolerated (solver tolerance, sampling)
 GAP_TOL_M = 0.01  # gap below the required gap tolerated
@@ -137,7 +130,7 @@ def test_first_moves_agree_on_straight_road(casadi_mpc: CasadiMPC) -> None:
     error and far below anything a car or a wrist could notice."""
     recorder = OsqpMPC(osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4})
     problems = record_problems(recorder, straight_comparison_scenario(), 5.0, 120)
-    assert all(np.all(p.seg_kappa == 0.0) for p in problems)
+    assert all(np.all(p.nonlinear.seg_kappa == 0.0) for p in problems)
     tight_osqp = OsqpMPC(
         osqp_settings={"eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True, "max_iter": 100000}
     )
@@ -150,10 +143,10 @@ def test_first_moves_agree_on_straight_road(casadi_mpc: CasadiMPC) -> None:
 
 
 # -- fallbacks ---------------------------------------------------------------------------------
-def _too_fast_before_red() -> Scenario:
+def _too_fast_before_red() -> PlantScenario:
     """15 m/s with a red stop line 20 m ahead: no braking can stop before it."""
-    return Scenario(
-        segments=(Segment(0.0, 400.0, 15.0),),
+    return PlantScenario(
+        segments=(PlantSegment(0.0, 400.0, 15.0),),
         signals=(Signal(stop_s_m=20.0, red_from_s=0.0, red_until_s=1e9),),
         checkpoints_m=(400.0,),
         eta_s=(30.0,),
@@ -222,8 +215,8 @@ def test_bad_solver_options_refused() -> None:
 
 
 def test_controller_wrapper() -> None:
-    ctrl = OsqpMpcController(level=7.0)
-    assert isinstance(ctrl, MpcController)
+    ctrl = make("mpc-osqp:level=7")
+    assert isinstance(ctrl, MpcController) and isinstance(ctrl.low_level(), OsqpMPC)
     assert ctrl.act(np.zeros((5, 14)), {}) == 7.0
     ctrl.level = 3.0
     assert ctrl.act(np.zeros((5, 14)), {}) == 3.0
@@ -232,7 +225,8 @@ def test_controller_wrapper() -> None:
     mpc = ctrl.low_level()
     assert isinstance(mpc, LongitudinalController)
     assert mpc.compiled is False and mpc.period_s == pytest.approx(0.1)
-    assert set(REGISTRY) == {"mpc-osqp", "mpc-casadi"}
+    assert set(MPCS) == {"mpc-osqp", "mpc-casadi"}
+    assert isinstance(make("mpc-casadi:max_sqp_iter=6").low_level(), CasadiMPC)
 
 
 def test_command_is_a_float_with_the_speed_axis_respected() -> None:

@@ -4,6 +4,7 @@ level knob trades lateness against wrist motion on the same trips."""
 import numpy as np
 import pytest
 
+from controllers.episode import run_episode
 from controllers.registry import make
 from envs.env import SleepCruiseEnv
 from toolkit import runner
@@ -14,14 +15,8 @@ SHORT = {"route": {"length_m": 900.0}, "traffic": {"setting_index": 1}}
 def drive(spec: str, seed: int = 3):
     ctrl = make(spec)
     env = SleepCruiseEnv(SHORT, record_ticks=True, sleep={"threshold_mps2": 50.0})
-    env.set_low_level(ctrl.low_level())
-    ctrl.reset(seed=seed)
-    obs, info = env.reset(seed=seed)
-    done = False
-    while not done:
-        obs, _, term, trunc, info = env.step([ctrl.act(obs, info)])
-        done = term or trunc
-    return env.trip_record(), ctrl.low_level()
+    episode = run_episode(ctrl, env, seed=seed)
+    return episode.record, ctrl.low_level()
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +55,22 @@ def test_solver_statistics_reach_the_results_table(tmp_path):
 def test_bad_mpc_options_are_refused():
     with pytest.raises(ValueError, match="horizon"):
         make("mpc-osqp:horizon=0.33")
-    with pytest.raises(ValueError, match="must be a number"):
+    with pytest.raises(ValueError, match=r"level = 'fast': allowed a number in \[0, 10\]"):
         make("mpc-casadi:level=fast")
     with pytest.raises(ValueError, match="unknown"):
         make("mpc-osqp:colour=3")
+
+
+def test_replay_bench_on_recorded_trip_contexts():
+    """toolkit/mpc_bench: contexts recorded on a real trip replay through both MPCs, and the
+    linear MPC's problems of that replay are solved by both (first moves compared)."""
+    from controllers.mpc import CasadiMPC, OsqpMPC
+    from toolkit.mpc_bench import first_move_differences, problems_of, record_contexts, replay
+
+    contexts = record_contexts((3,), n_sections=1, env_config=SHORT)[:80]
+    assert len(contexts) == 80
+    res = replay(OsqpMPC(), contexts)
+    assert res["n_contexts"] == 80 and res["n_solves"] > 40 and res["build_s"] > 0.0
+    problems = problems_of(OsqpMPC(), contexts)[:20]
+    diff = first_move_differences(problems, OsqpMPC(), CasadiMPC())
+    assert len(problems) == 20 and np.isfinite(diff).sum() >= 15

@@ -2,33 +2,29 @@
 
 * :class:`OsqpMPC` (``mpc-osqp``): linear MPC of the longitudinal axis as a sparse QP in OSQP.
 * :class:`CasadiMPC` (``mpc-casadi``): nonlinear MPC in CasADi, longitudinal and lateral axes.
-* :class:`MpcController`, :class:`OsqpMpcController`, :class:`CasadiMpcController`: the
-  :class:`controllers.base.Controller` wrappers (``act`` → level, ``low_level`` → the MPC).
-* :func:`controllers.mpc.bench.bench_mpc`: closed-loop timings and solver agreement.
+* :class:`MpcBase` (:mod:`controllers.mpc.base`): what both share; :mod:`.problem` the step
+  problem, :mod:`.model` the prediction model, :mod:`.options` the validated options.
+* :class:`MpcController`: the :class:`controllers.base.Controller` wrapper (``act`` → level,
+  ``low_level`` → the MPC).
 
-:data:`REGISTRY` maps the registry names to the wrapper classes (keyword options → instance).
+The spec names are registered once, in :mod:`controllers.mpc.registration` (loaded by
+:mod:`controllers.registry`); build one with ``controllers.registry.make("mpc-osqp:level=5")``.
 """
 
-from controllers.mpc.casadi_mpc import CasadiMPC
-from controllers.mpc.common import MpcBase
-from controllers.mpc.controller import CasadiMpcController, MpcController, OsqpMpcController
+from controllers.mpc.base import MpcBase
+from controllers.mpc.casadi_mpc import CasadiMPC, CasadiOptions
+from controllers.mpc.controller import MpcController
 from controllers.mpc.options import WEIGHT_NAMES, MpcOptions, weights_for_level
-from controllers.mpc.osqp_mpc import OsqpMPC
-
-REGISTRY: dict[str, type[MpcController]] = {
-    "mpc-osqp": OsqpMpcController,
-    "mpc-casadi": CasadiMpcController,
-}
+from controllers.mpc.osqp_mpc import OsqpMPC, OsqpOptions
 
 __all__ = [
-    "REGISTRY",
     "WEIGHT_NAMES",
     "CasadiMPC",
-    "CasadiMpcController",
+    "CasadiOptions",
     "MpcBase",
     "MpcController",
     "MpcOptions",
     "OsqpMPC",
-    "OsqpMpcController",
+    "OsqpOptions",
     "weights_for_level",
 ]

@@ -21,30 +21,29 @@ once per controller) as an SX expression graph; every step only the parameter ve
 bounds change, and the solve is warm-started from the previous primal/dual solution shifted
 one period.
 
-Solver (chosen by measurement on this project's 2-core machine, 5 s horizon, 0.1 s steps,
-closed loop on :mod:`controllers.mpc.synthetic`): CasADi ``sqpmethod`` with its ``qrqp``
-active-set QP solver, at most 4 SQP iterations, warm-started — median about 2 ms, p95 about
-6 ms per solve. A Gauss–Newton-type Hessian (``hess_lag``) keeps every QP convex: the
-cost's own (constant) Hessian plus the curvature of the convex constraint rows (envelopes,
-wake bound) plus a proximal 1e-3·I; the v²κ dynamics' curvature, of either sign, is left
-out. For comparison, on the same trip (urban, level 5, first 30–60 s): ``solver="ipopt"``
-(warm-started interior point) median 11 ms, p95 14 ms; ``solver="sqp-osqp"`` median 8 ms,
-p95 0.44 s (sqp-qrqp there: median 2.5 ms, p95 4 ms); CasADi's
-JIT code generation (gcc -O2) left the sqp-qrqp times unchanged (the QP dominates) at 2
-minutes of compilation. When the car comes to rest before a stop line the QPs become
-degenerate and qrqp can cycle; its iterations are capped (:data:`QRQP_MAX_ITER`) and an SQP
-iterate that did not converge is used only if it meets every constraint to 1e-3.
+Solver (chosen by measurement; the figures are in the README's benchmark table,
+``sleepcruise bench mpc``): CasADi ``sqpmethod`` with its ``qrqp`` active-set QP solver, at
+most 4 SQP iterations, warm-started. A Gauss–Newton-type Hessian (``hess_lag``) keeps every
+QP convex: the cost's own (constant) Hessian plus the curvature of the convex constraint rows
+(envelopes, wake bound) plus a proximal 1e-3·I; the v²κ dynamics' curvature, of either sign,
+is left out. ``solver="ipopt"`` (warm-started interior point) and ``solver="sqp-osqp"`` are
+slower on the same trips, and CasADi's JIT code generation does not speed up sqp-qrqp (the
+QP dominates). When the car comes to rest before a stop line the QPs become degenerate and
+qrqp can cycle; its iterations are capped (:data:`QRQP_MAX_ITER`) and an SQP iterate that
+did not converge is used only if it meets every constraint to 1e-3.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
+from pydantic import Field
 
-from controllers.mpc.common import MpcBase, Plan
+from controllers.mpc.base import MpcBase, Plan
 from controllers.mpc.model import NX, A, LinearModel, S, V
+from controllers.mpc.options import MpcOptions
 from controllers.mpc.problem import BIG, STOP_CRAWL_SPEED_MPS, STOP_SMOOTH_M, StepProblem
 
 NXC = NX + 2  # longitudinal states + lateral wrist [y_w, ẏ_w]
@@ -55,6 +54,7 @@ NG = NXC + 7  # per stage: dynamics, jerk, limit, comfort, v ≥ 0, gap, stop, w
 WAKE_EPS_MPS2 = 0.05
 #: numbers standing for ±∞ inside the CasADi parameters (kept moderate for the arithmetic)
 CA_BIG = 1e6
+SolverName = Literal["sqp-qrqp", "sqp-osqp", "ipopt"]
 SOLVERS: tuple[str, ...] = ("sqp-qrqp", "sqp-osqp", "ipopt")
 #: proximal term added to the SQP's Hessian approximation: makes every QP strictly convex
 #: (positions and speeds carry no cost curvature of their own, and at standstill before a
@@ -113,36 +113,33 @@ def _curvature_sx(s: ca.SX, start: ca.SX, end: ca.SX, kappa: ca.SX, transition_m
     return out
 
 
+class CasadiOptions(MpcOptions):
+    """:class:`MpcOptions` plus the NLP solver's: ``solver`` (one of :data:`SOLVERS`),
+    ``max_sqp_iter`` (SQP iterations per step), ``segment_slots`` (preview segments the NLP
+    sees individually; farther ones are merged conservatively) and ``solver_options`` (CasADi
+    ``nlpsol`` options merged over the chosen ones; not settable from a spec string)."""
+
+    solver: SolverName = "sqp-qrqp"
+    max_sqp_iter: int = Field(4, ge=1, le=100)
+    segment_slots: int = Field(8, ge=2, le=32)
+    solver_options: dict[str, Any] = Field(default_factory=dict)
+
+
 class CasadiMPC(MpcBase):
-    """Nonlinear MPC (see module docstring). Options: :class:`MpcOptions`, plus ``solver``
-    (one of :data:`SOLVERS`), ``max_sqp_iter`` (1…100), ``segment_slots`` (2…32, preview
-    segments the NLP sees individually; farther ones are merged conservatively) and
-    ``solver_options`` (CasADi ``nlpsol`` options merged over the chosen ones)."""
+    """Nonlinear MPC (see module docstring). Options: :class:`CasadiOptions`."""
 
     name = "mpc-casadi"
+    options_model = CasadiOptions
 
-    def __init__(
-        self,
-        solver: str = "sqp-qrqp",
-        max_sqp_iter: int = 4,
-        segment_slots: int = 8,
-        solver_options: dict[str, Any] | None = None,
-        **options: Any,
-    ) -> None:
-        if solver not in SOLVERS:
-            raise ValueError(f"solver = {solver!r}: allowed {SOLVERS}")
-        if not (isinstance(max_sqp_iter, int) and 1 <= max_sqp_iter <= 100):
-            raise ValueError(f"max_sqp_iter = {max_sqp_iter!r}: allowed an integer in [1, 100]")
-        if not (isinstance(segment_slots, int) and 2 <= segment_slots <= 32):
-            raise ValueError(f"segment_slots = {segment_slots!r}: allowed an integer in [2, 32]")
-        if solver_options is not None and not isinstance(solver_options, dict):
-            raise ValueError(f"solver_options = {solver_options!r}: allowed a dict of options")
-        self.solver_options = dict(solver_options or {})
-        self.solver_name = solver
-        self.max_sqp_iter = max_sqp_iter
-        self.segment_slots = segment_slots
+    def __init__(self, options: CasadiOptions | None = None, **kwargs: Any) -> None:
         self._solvers: dict[tuple, ca.Function] = {}
-        super().__init__(**options)
+        super().__init__(options, **kwargs)
+        opts = self.options
+        assert isinstance(opts, CasadiOptions)
+        self.solver_options = dict(opts.solver_options)
+        self.solver_name = opts.solver
+        self.max_sqp_iter = opts.max_sqp_iter
+        self.segment_slots = opts.segment_slots
 
     def _reset_warm_start(self) -> None:
         self._last_w: np.ndarray | None = None
@@ -334,9 +331,10 @@ class CasadiMPC(MpcBase):
     # -- one step ----------------------------------------------------------------------------
     def _pack_segments(self, problem: StepProblem) -> dict[str, np.ndarray]:
         m = self.segment_slots
+        nl = problem.nonlinear
         order = np.argsort(problem.seg_start)
         st, en, bd = problem.seg_start[order], problem.seg_end[order], problem.seg_bound[order]
-        ks, ke, kp = problem.kappa_start[order], problem.kappa_end[order], problem.seg_kappa[order]
+        ks, ke, kp = nl.kappa_start[order], nl.kappa_end[order], nl.seg_kappa[order]
         if st.size > m:
             rest = slice(m - 1, None)
             worst = m - 1 + int(np.argmax(np.abs(kp[rest])))
@@ -360,7 +358,7 @@ class CasadiMPC(MpcBase):
     def _params(self, problem: StepProblem) -> np.ndarray:
         p = np.zeros(self.np_)
         sl = self.p_slices
-        p[sl["x0"]] = np.concatenate([problem.x0, problem.lat0])
+        p[sl["x0"]] = np.concatenate([problem.x0, problem.nonlinear.lat0])
         for k, v in self._pack_segments(problem).items():
             p[sl[k]] = v
         p[sl["stop_point"]] = min(problem.stop_point, CA_BIG)
@@ -384,7 +382,7 @@ class CasadiMPC(MpcBase):
         lbg[self.g_dyn.ravel()] = 0.0
         lbg[self.g_jerk] = -problem.du_max
         ubg[self.g_jerk] = problem.du_max
-        ubg[self.g_limit] = np.where(problem.limit_on, problem.lim_relax, np.inf)
+        ubg[self.g_limit] = np.where(problem.limit_on, problem.nonlinear.lim_relax, np.inf)
         ubg[self.g_comfort] = np.where(problem.comfort_on, 0.0, np.inf)
         lbg[self.g_vmin] = np.where(problem.vmin_on, 0.0, -np.inf)
         ubg[self.g_vmin] = np.inf

@@ -1,10 +1,11 @@
-"""Controller wrappers that put an MPC in the autopilot's longitudinal seat.
+"""The controller wrapper that puts an MPC in the autopilot's longitudinal seat.
 
 :class:`MpcController` is a :class:`controllers.base.Controller`: ``act`` returns its
 configured aggressiveness level (a higher-level policy may set :attr:`MpcController.level`
 between checkpoints), and ``low_level`` returns the MPC the simulation calls every
 ``period_s``. The MPC reads the level in force from ``ctx.level`` and maps it to its cost
-weights (:func:`controllers.mpc.options.weights_for_level`).
+weights (:func:`controllers.mpc.options.weights_for_level`). The registry builds it from a
+spec (:mod:`controllers.mpc.registration`).
 """
 
 from __future__ import annotations
@@ -14,10 +15,8 @@ from typing import Any
 import numpy as np
 
 from controllers.base import Controller
-from controllers.mpc.casadi_mpc import CasadiMPC
-from controllers.mpc.common import MpcBase
-from controllers.mpc.options import _check_level
-from controllers.mpc.osqp_mpc import OsqpMPC
+from controllers.mpc.base import MpcBase
+from controllers.mpc.options import check_level
 
 
 class MpcController(Controller):
@@ -25,7 +24,7 @@ class MpcController(Controller):
 
     def __init__(self, mpc: MpcBase, level: float | None = None) -> None:
         self.mpc = mpc
-        self._level = mpc.options.level if level is None else _check_level(level)
+        self._level = mpc.options.level if level is None else check_level(level)
 
     @property
     def level(self) -> float:
@@ -34,7 +33,7 @@ class MpcController(Controller):
 
     @level.setter
     def level(self, value: float) -> None:
-        self._level = _check_level(value)
+        self._level = check_level(value)
 
     def reset(self, seed: int | None = None) -> None:
         self.mpc.reset(seed=seed)
@@ -44,17 +43,3 @@ class MpcController(Controller):
 
     def low_level(self) -> MpcBase:
         return self.mpc
-
-
-class OsqpMpcController(MpcController):
-    """``mpc-osqp``: keyword options as :class:`controllers.mpc.osqp_mpc.OsqpMPC`."""
-
-    def __init__(self, **options: Any) -> None:
-        super().__init__(OsqpMPC(**options))
-
-
-class CasadiMpcController(MpcController):
-    """``mpc-casadi``: keyword options as :class:`controllers.mpc.casadi_mpc.CasadiMPC`."""
-
-    def __init__(self, **options: Any) -> None:
-        super().__init__(CasadiMPC(**options))

@@ -7,7 +7,7 @@ States (longitudinal axis), in this order (:data:`S`, :data:`V`, :data:`A`, :dat
 
 Input: the acceleration command u (m/s²), held for one control period.
 
-Continuous dynamics (DESIGN.md §3 "Ego vehicle" and "Infant wrist")::
+Continuous dynamics (``docs/model.md``: ego vehicle, infant wrist)::
 
     ṡ = v,   v̇ = a,   ȧ = (u − a)/τ                  first-order actuator lag τ (s)
     m ẍ_w = −k x_w − c ẋ_w − m a                       wrist relative to the seat
@@ -19,32 +19,33 @@ a period, the lag already makes the jerk a linear function j = (u − a)/τ of s
 and the model stays at five states.
 
 ``wrist_form="paper"`` uses the paper's α_w = a + (−k x_w − c ẋ_w)/m instead (arXiv
-2506.06459 §III; DESIGN.md §3 Note: it counts the car's acceleration twice).
+2506.06459 §III; ``docs/model.md``: it counts the car's acceleration twice).
 
-Discretisation is exact for a piecewise-constant command (zero-order hold, the matrix
-exponential of the augmented matrix [[A, B], [0, 0]]·dt; Van Loan 1978), so the prediction
+Discretisation is exact for a piecewise-constant command: the env's zero-order hold
+(:func:`envs.linear.discretize_zoh`, python-control ``c2d(..., "zoh")``), so the prediction
 equals the simulated lag + wrist response at the sample instants, whatever the period.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
+import control
 import numpy as np
-from scipy.linalg import expm
+
+from envs.linear import discretize_zoh
 
 # State indices of the longitudinal model.
 S, V, A, XW, VW = 0, 1, 2, 3, 4
 NX = 5
 
-WristForm = Literal["physical", "paper"]
 WRIST_FORMS: tuple[str, ...] = ("physical", "paper")
 
 
 @dataclass(frozen=True)
 class WristParams:
-    """Wrist mass–spring–damper per axis (DESIGN.md §3: m = 0.4 kg, k = 50 N/m, c = 1 N·s/m)."""
+    """Wrist mass–spring–damper per axis (``docs/model.md``: m = 0.4 kg, k = 50 N/m,
+    c = 1 N·s/m)."""
 
     mass_kg: float = 0.4
     stiffness_npm: float = 50.0
@@ -58,21 +59,16 @@ class WristParams:
 
 
 def zoh(a_c: np.ndarray, b_c: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation of ẋ = A x + B u over ``dt_s`` seconds.
+    """Exact zero-order-hold discretisation of the single-input ẋ = A x + B u over ``dt_s``.
 
-    Returns (A_d, B_d) with A_d = e^{A dt}, B_d = ∫₀^dt e^{A t} dt B, both read off the
-    exponential of the augmented matrix [[A, B], [0, 0]]·dt (Van Loan 1978).
+    Returns (A_d (n×n), B_d (n×1)) from :func:`envs.linear.discretize_zoh`, the discretisation
+    the env's own linear models use (the output row is irrelevant here and set to zero).
     """
-    if not (np.isfinite(dt_s) and dt_s > 0.0):
-        raise ValueError(f"dt_s = {dt_s!r}: allowed a finite value > 0")
     a_c = np.atleast_2d(np.asarray(a_c, dtype=np.float64))
-    b_c = np.asarray(b_c, dtype=np.float64).reshape(a_c.shape[0], -1)
-    n, m = b_c.shape
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n] = a_c
-    aug[:n, n:] = b_c
-    phi = expm(aug * dt_s)
-    return phi[:n, :n].copy(), phi[:n, n:].copy()
+    n = a_c.shape[0]
+    b_c = np.asarray(b_c, dtype=np.float64).reshape(n, 1)
+    lti = discretize_zoh(control.ss(a_c, b_c, np.zeros((1, n)), [[0.0]]), dt_s)
+    return np.array(lti.A), np.array(lti.B).reshape(n, 1)
 
 
 def wrist_continuous(wrist: WristParams) -> tuple[np.ndarray, np.ndarray]:

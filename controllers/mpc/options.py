@@ -1,20 +1,25 @@
-"""Options of the MPCs, their validation, and the level → weight mapping.
+"""Options of the MPCs (typed, validated like the env config), and the level → weight mapping.
 
-Every option is refused with a :class:`ValueError` that names the option, the value given and
-the allowed range. The trade-off knob is the aggressiveness level a ∈ [0, 10]
-(``ctx.level`` at run time): it leaves the comfort weights (jerk, wrist) at 1 and raises the
-ETA-slack and terminal-speed weights log-linearly, so the ratio schedule/comfort grows
-monotonically with the level (:func:`weights_for_level`).
+:class:`MpcOptions` holds the options both MPCs share; each solver extends it with its own
+(:class:`controllers.mpc.osqp_mpc.OsqpOptions`, :class:`controllers.mpc.casadi_mpc.CasadiOptions`).
+They are pydantic models (``extra="forbid"``, ranges as field constraints, as
+:mod:`envs.config`); :meth:`MpcOptions.from_kwargs` refuses a bad option with one
+:class:`ValueError` that names the option, the value given and the allowed range.
+
+The trade-off knob is the aggressiveness level a ∈ [0, 10] (``ctx.level`` at run time): it
+leaves the comfort weights (jerk, wrist) at 1 and raises the ETA-slack and terminal-speed
+weights log-linearly, so the ratio schedule/comfort grows monotonically with the level
+(:func:`weights_for_level`).
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal, get_args, get_origin
 
-from controllers.mpc.model import WRIST_FORMS
+import annotated_types as at
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic.fields import FieldInfo
+
 from envs.profiles import LEVEL_MAX, LEVEL_MIN
 
 #: Cost weights, in the units of the term they multiply (cost is dimensionless):
@@ -26,7 +31,7 @@ from envs.profiles import LEVEL_MAX, LEVEL_MIN
 #: make a soft constraint exact (met whenever possible) as long as what pulls against it is
 #: weaker; a high level's ETA pull may be stronger — that is the trade-off. The limit profile,
 #: the gap and stop lines are hard constraints (:mod:`controllers.mpc.problem`).
-WEIGHT_NAMES: tuple[str, ...] = (
+WeightName = Literal[
     "jerk",
     "wrist",
     "eta_slack",
@@ -35,7 +40,10 @@ WEIGHT_NAMES: tuple[str, ...] = (
     "soft_l2",
     "wake_l1",
     "wake_l2",
-)
+]
+WEIGHT_NAMES: tuple[str, ...] = get_args(WeightName)
+#: wrist acceleration as the models compute it (:mod:`controllers.mpc.model`)
+WristFormName = Literal["physical", "paper"]
 
 #: ETA-slack weight at level 0 and decades gained over the level range 0 → 10.
 ETA_WEIGHT_AT_0 = 1e-3
@@ -43,6 +51,8 @@ ETA_WEIGHT_DECADES = 4.0
 #: terminal-speed weight at level 0 and decades gained over 0 → 10.
 TERMINAL_WEIGHT_AT_0 = 0.1
 TERMINAL_WEIGHT_DECADES = 2.0
+#: horizon length in control periods: allowed range
+MIN_STEPS, MAX_STEPS = 5, 200
 
 _FIXED_WEIGHTS: dict[str, float] = {
     "jerk": 1.0,
@@ -52,18 +62,6 @@ _FIXED_WEIGHTS: dict[str, float] = {
     "wake_l1": 5.0,
     "wake_l2": 5.0,
 }
-
-
-def _check_level(level: float, name: str = "level") -> float:
-    try:
-        value = float(level)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"{name} = {level!r}: allowed a number in [{LEVEL_MIN}, {LEVEL_MAX}]"
-        ) from None
-    if not (LEVEL_MIN <= value <= LEVEL_MAX):
-        raise ValueError(f"{name} = {level!r}: allowed [{LEVEL_MIN}, {LEVEL_MAX}]")
-    return value
 
 
 def weights_for_level(level: float) -> dict[str, float]:
@@ -81,21 +79,10 @@ def weights_for_level(level: float) -> dict[str, float]:
     return out
 
 
-def _range_check(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False) -> float:
-    lo_txt = "(" if lo_open else "["
-    allowed = f"{lo_txt}{lo}, {hi}]"
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} = {value!r}: allowed a number in {allowed}") from None
-    ok = math.isfinite(x) and (x > lo if lo_open else x >= lo) and x <= hi
-    if not ok:
-        raise ValueError(f"{name} = {value!r}: allowed {allowed}")
-    return x
+Weight = Annotated[float, Field(ge=0.0, le=1e6)]
 
 
-@dataclass(frozen=True)
-class MpcOptions:
+class MpcOptions(BaseModel):
     """Options shared by both MPCs (SI units).
 
     ``horizon_s`` must be a whole number of ``period_s`` steps (5 … 200 steps).
@@ -110,43 +97,39 @@ class MpcOptions:
     ramp the nonlinear MPC assumes at each curvature step of the preview (match the env's).
     """
 
-    horizon_s: float = 5.0
-    period_s: float = 0.1
-    level: float = 5.0
-    weights: Mapping[str, float] = field(default_factory=dict)
-    stop_margin_m: float = 1.0
-    wake_margin: float = 0.8
-    max_decel_mps2: float = 6.0
-    jerk_max_mps3: float = 10.0
-    wrist_form: str = "physical"
-    curve_transition_m: float = 10.0
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    def __post_init__(self) -> None:
-        period = _range_check("period_s", self.period_s, 0.0, 1.0, lo_open=True)
-        horizon = _range_check("horizon_s", self.horizon_s, 0.0, 20.0, lo_open=True)
-        steps = horizon / period
-        if abs(steps - round(steps)) > 1e-6 * max(steps, 1.0) or not (5 <= round(steps) <= 200):
+    #: spec-string short names (``mpc-osqp:horizon=6``) → field names
+    ALIASES: ClassVar[dict[str, str]] = {"horizon": "horizon_s", "period": "period_s"}
+
+    horizon_s: float = Field(5.0, gt=0.0, le=20.0)
+    period_s: float = Field(0.1, gt=0.0, le=1.0)
+    level: float = Field(5.0, ge=LEVEL_MIN, le=LEVEL_MAX)
+    weights: dict[WeightName, Weight] = Field(default_factory=dict)
+    stop_margin_m: float = Field(1.0, ge=0.0, le=10.0)
+    wake_margin: float = Field(0.8, gt=0.0, le=1.0)
+    max_decel_mps2: float = Field(6.0, ge=0.5, le=12.0)
+    jerk_max_mps3: float = Field(10.0, ge=0.5, le=100.0)
+    wrist_form: WristFormName = "physical"
+    curve_transition_m: float = Field(10.0, ge=0.5, le=100.0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_weights_is_empty(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("weights", {}) is None:
+            data = {**data, "weights": {}}
+        return data
+
+    @model_validator(mode="after")
+    def _whole_horizon(self) -> MpcOptions:
+        steps = self.horizon_s / self.period_s
+        whole = abs(steps - round(steps)) <= 1e-6 * max(steps, 1.0)
+        if not (whole and MIN_STEPS <= round(steps) <= MAX_STEPS):
             raise ValueError(
                 f"horizon_s = {self.horizon_s!r} with period_s = {self.period_s!r}: allowed a "
-                "whole number of periods, 5 to 200 steps"
+                f"whole number of periods, {MIN_STEPS} to {MAX_STEPS} steps"
             )
-        _check_level(self.level)
-        _range_check("stop_margin_m", self.stop_margin_m, 0.0, 10.0)
-        _range_check("wake_margin", self.wake_margin, 0.0, 1.0, lo_open=True)
-        _range_check("max_decel_mps2", self.max_decel_mps2, 0.5, 12.0)
-        _range_check("jerk_max_mps3", self.jerk_max_mps3, 0.5, 100.0)
-        _range_check("curve_transition_m", self.curve_transition_m, 0.5, 100.0)
-        if self.wrist_form not in WRIST_FORMS:
-            raise ValueError(f"wrist_form = {self.wrist_form!r}: allowed {WRIST_FORMS}")
-        if not isinstance(self.weights, Mapping):
-            raise ValueError(
-                f"weights = {self.weights!r}: allowed a mapping of {WEIGHT_NAMES} to numbers"
-            )
-        for key, value in self.weights.items():
-            if key not in WEIGHT_NAMES:
-                raise ValueError(f"weights[{key!r}] = {value!r}: unknown; allowed {WEIGHT_NAMES}")
-            _range_check(f"weights[{key!r}]", value, 0.0, 1e6)
-        object.__setattr__(self, "weights", {k: float(v) for k, v in self.weights.items()})
+        return self
 
     @property
     def horizon_steps(self) -> int:
@@ -155,18 +138,105 @@ class MpcOptions:
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> MpcOptions:
-        """Build from keyword options, refusing unknown names with a :class:`ValueError`."""
-        allowed = tuple(f.name for f in fields(cls))
-        for key, value in kwargs.items():
-            if key not in allowed:
-                raise ValueError(f"{key} = {value!r}: unknown option; allowed {allowed}")
-        weights = kwargs.get("weights")
-        if weights is None:
-            kwargs["weights"] = {}
-        return cls(**kwargs)
+        """Validate keyword options; a bad one raises one :class:`ValueError` naming it."""
+        try:
+            return cls.model_validate(kwargs)
+        except ValidationError as err:
+            raise ValueError(format_option_errors(err, cls)) from None
+
+    @classmethod
+    def from_spec(cls, name: str, opts: dict[str, str]) -> MpcOptions:
+        """Validate a spec's ``key=value`` texts (``horizon``/``period`` short names,
+        ``w_NAME`` for one cost weight); errors name the controller too."""
+        kw: dict[str, Any] = {}
+        weights: dict[str, str] = {}
+        for key, text in opts.items():
+            if key.startswith("w_"):
+                weights[key[2:]] = text
+            else:
+                kw[cls.ALIASES.get(key, key)] = text
+        if weights:
+            kw["weights"] = weights
+        try:
+            return cls.model_validate(kw)
+        except ValidationError as err:
+            raise ValueError(f"{name}: {format_option_errors(err, cls)}") from None
 
     def weights_at(self, level: float) -> dict[str, float]:
         """Weights at ``level`` with this instance's overrides applied."""
         out = weights_for_level(level)
         out.update(self.weights)
         return out
+
+
+def check_level(value: Any, name: str = "level") -> float:
+    """``value`` as a level in [0, 10]; else a :class:`ValueError` naming it and the range."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = float("nan")
+    if not LEVEL_MIN <= x <= LEVEL_MAX:
+        raise ValueError(f"{name} = {value!r}: allowed a number in [{LEVEL_MIN}, {LEVEL_MAX}]")
+    return x
+
+
+def _allowed(info: FieldInfo | None) -> str:
+    """The allowed values of a field, in words: a range from its constraints or a choice."""
+    if info is None:
+        return "see the option list"
+    lo = hi = None
+    lo_open = hi_open = False
+    for m in info.metadata:
+        if isinstance(m, at.Gt):
+            lo, lo_open = m.gt, True
+        elif isinstance(m, at.Ge):
+            lo = m.ge
+        elif isinstance(m, at.Lt):
+            hi, hi_open = m.lt, True
+        elif isinstance(m, at.Le):
+            hi = m.le
+    if get_origin(info.annotation) is dict:
+        return "a mapping (dict), given as a keyword option"
+    choices = get_args(info.annotation) if info.annotation is not None else ()
+    if choices and all(isinstance(c, str) for c in choices):
+        return f"one of {choices}"
+    kind = "an integer" if info.annotation is int else "a number"
+    if lo is None and hi is None:
+        return kind if info.annotation in (int, float) else f"a {info.annotation}"
+    left = "(" if lo_open else "["
+    right = ")" if hi_open else "]"
+    lo_txt = "-inf" if lo is None else f"{lo:g}"
+    hi_txt = "inf" if hi is None else f"{hi:g}"
+    return f"{kind} in {left}{lo_txt}, {hi_txt}{right}"
+
+
+_WEIGHT_INFO = FieldInfo.from_annotation(Weight)
+
+
+def format_option_errors(err: ValidationError, model: type[BaseModel]) -> str:
+    """One line per bad option: ``option = value: allowed …`` (joined by ``; ``)."""
+    fields = model.model_fields
+    lines: list[str] = []
+    for e in err.errors():
+        loc = e["loc"]
+        value = e.get("input")
+        if not loc:  # a model validator (the horizon's whole number of periods)
+            lines.append(str(e.get("ctx", {}).get("error", e["msg"])))
+            continue
+        name = str(loc[0])
+        if e["type"] == "extra_forbidden":
+            aliases = model.ALIASES if issubclass(model, MpcOptions) else {}
+            short = {v: k for k, v in aliases.items()}
+            allowed = ", ".join(f"{f} ({short[f]})" if f in short else f for f in fields)
+            lines.append(f"{name} = {value!r}: unknown option; allowed options: {allowed}")
+        elif name == "weights" and len(loc) >= 2:
+            key = loc[1]
+            if loc[-1] == "[key]":
+                lines.append(f"weights[{key!r}]: unknown weight; allowed one of {WEIGHT_NAMES}")
+            else:
+                lines.append(f"weights[{key!r}] = {value!r}: allowed {_allowed(_WEIGHT_INFO)}")
+        elif name == "weights":
+            lines.append(f"weights = {value!r}: allowed a mapping of {WEIGHT_NAMES} to numbers")
+        else:
+            lines.append(f"{name} = {value!r}: allowed {_allowed(fields.get(name))}")
+    return "; ".join(lines)

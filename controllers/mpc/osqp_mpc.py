@@ -43,20 +43,18 @@ from typing import Any
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from pydantic import Field
 
-from controllers.mpc.common import MpcBase, Plan
+from controllers.mpc.base import MpcBase, Plan
 from controllers.mpc.model import NX, XW, A, LinearModel, S, V
+from controllers.mpc.options import MpcOptions
 from controllers.mpc.problem import BIG, StepProblem, limit_row_rhs
 
-#: OSQP settings chosen by measurement: replaying 3,749 closed-loop problems (urban scenario,
-#: levels 0/5/10) against a polished 1e-6 solution, eps_abs 1e-4 / eps_rel 3e-4 gives first
-#: moves within 5e-5 (median), 1e-2 (p95), 4e-2 (p99) m/s² — corrected at the next step; the
-#: closed-loop arrival, wrist RMS and jerk RMS equal those at 1e-4/1e-4 to three digits, at
-#: about 3/4 of the p95 solve time. In the env (frequent stop lines, 9 m junction turns,
-#: 4 m/s yield zones) that p95 was 2.6 ms; 1e-3 / 1e-3 brings it under the 2 ms target at
-#: about 8e-3 m/s² p95 first-move error (below the car IMU's 0.02 m/s² noise), so it is the
-#: default; pass ``osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4}`` for the tighter solve.
-#: No polishing (it rarely pays here); warm start shifted.
+#: OSQP settings: absolute and relative tolerance 1e-3 keep the first move's error below the
+#: car IMU's noise (0.02 m/s²) and the p95 solve time under the 2 ms target in the env
+#: (measurements: the README's benchmark table, ``sleepcruise bench mpc``); pass
+#: ``osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4}`` for a tighter solve. No polishing
+#: (it rarely pays here); warm start shifted.
 DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
     "eps_abs": 1e-3,
     "eps_rel": 1e-3,
@@ -72,7 +70,7 @@ DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
 }
 OK_STATUSES = ("solved", "solved inaccurate")
 #: envelope slopes (1/s) in the matrix are renewed only when one moved by more than this:
-#: each renewal makes OSQP refactor its KKT matrix (about 0.2 ms here)
+#: each renewal makes OSQP refactor its KKT matrix
 SLOPE_TOL = 0.05
 #: state magnitudes used to scale the QP's variables (s, v, a, x_w, ẋ_w)
 STATE_SCALE = np.array([10.0, 10.0, 1.0, 0.01, 0.1])
@@ -114,23 +112,27 @@ class _Pattern:
         return mat, pos
 
 
+class OsqpOptions(MpcOptions):
+    """:class:`MpcOptions` plus ``osqp_settings``, OSQP settings merged over
+    :data:`DEFAULT_OSQP_SETTINGS` (not settable from a spec string)."""
+
+    osqp_settings: dict[str, Any] = Field(default_factory=dict)
+
+
 class OsqpMPC(MpcBase):
-    """Linear MPC in OSQP (see module docstring). Options: :class:`MpcOptions`, plus
-    ``osqp_settings`` (a mapping merged over :data:`DEFAULT_OSQP_SETTINGS`)."""
+    """Linear MPC in OSQP (see module docstring). Options: :class:`OsqpOptions`."""
 
     name = "mpc-osqp"
+    options_model = OsqpOptions
 
-    def __init__(self, osqp_settings: dict[str, Any] | None = None, **options: Any) -> None:
-        self.osqp_settings = dict(DEFAULT_OSQP_SETTINGS)
-        if osqp_settings is not None:
-            if not isinstance(osqp_settings, dict):
-                raise ValueError(f"osqp_settings = {osqp_settings!r}: allowed a dict of settings")
-            self.osqp_settings.update(osqp_settings)
+    def __init__(self, options: OsqpOptions | None = None, **kwargs: Any) -> None:
         self._solver: osqp.OSQP | None = None
         self._built_key: tuple | None = None
         self._lim_slope: np.ndarray | None = None
         self._env_slope: np.ndarray | None = None
-        super().__init__(**options)
+        super().__init__(options, **kwargs)
+        assert isinstance(self.options, OsqpOptions)
+        self.osqp_settings = {**DEFAULT_OSQP_SETTINGS, **self.options.osqp_settings}
 
     def _reset_warm_start(self) -> None:
         self._last_z: np.ndarray | None = None
@@ -258,7 +260,7 @@ class OsqpMPC(MpcBase):
         """Take the problem's envelope slopes if any moved by more than :data:`SLOPE_TOL`
         (then A changes and OSQP refactors); else keep the slopes in use — the rows stay
         tangent-through-the-point linearisations, at ŝ_k exact. True if they changed."""
-        new_h, new_g = problem.lim_slope, problem.env_slope
+        new_h, new_g = problem.linear.lim_slope, problem.linear.env_slope
         if (
             self._lim_slope is None
             or np.max(np.abs(new_h - self._lim_slope)) > SLOPE_TOL
@@ -319,19 +321,18 @@ class OsqpMPC(MpcBase):
 
     def _fill_bounds(self, problem: StepProblem) -> None:
         lo, up, rb = self.l, self.u, self.rb
+        lin = problem.linear
         lo[self.r_init] = problem.x0
         up[self.r_init] = problem.x0
         lo[rb["jerk"]] = -problem.du_max
         up[rb["jerk"]] = problem.du_max
         lo[rb["ubox"]] = problem.u_lo
         up[rb["ubox"]] = problem.u_hi
-        lim_rhs = limit_row_rhs(
-            problem.lim_v, self._lim_slope, problem.s_lin, problem.s_greedy, problem.v_greedy
-        )
-        lim_ok = problem.limit_on & (problem.lim_v < BIG)
+        lim_rhs = limit_row_rhs(lin.lim_v, self._lim_slope, lin.s_lin, lin.s_greedy, lin.v_greedy)
+        lim_ok = problem.limit_on & (lin.lim_v < BIG)
         up[rb["limit"]] = np.where(lim_ok, lim_rhs, np.inf)
-        rhs = problem.env_v - self._env_slope * problem.s_lin
-        up[rb["comfort"]] = np.where(problem.comfort_on & (problem.env_v < BIG), rhs, np.inf)
+        rhs = lin.env_v - self._env_slope * lin.s_lin
+        up[rb["comfort"]] = np.where(problem.comfort_on & (lin.env_v < BIG), rhs, np.inf)
         lo[rb["vmin"]] = np.where(problem.vmin_on, 0.0, -np.inf)
         up[rb["gap"]] = np.where(problem.gap_rhs >= BIG, np.inf, problem.gap_rhs)
         up[rb["stop"]] = np.where(problem.stop_on, problem.stop_rel, np.inf)

@@ -1,10 +1,14 @@
 """One MPC step's numbers, computed from a :class:`envs.longitudinal.LongitudinalContext`.
 
 Both MPCs solve the same problem; only how they treat the position-dependent speed bound and
-the lateral axis differs. Positions inside the problem are relative to the ego's current
-position (m), times relative to now (s), so the solvers see well-scaled numbers.
+the lateral axis differs. :class:`StepProblem` holds what both use; its :attr:`linear`
+(:class:`LinearRows`, ``mpc-osqp``: the envelopes linearised along the previous plan) and
+:attr:`nonlinear` (:class:`NonlinearPreview`, ``mpc-casadi``: the lateral wrist and the
+curvature preview) parts what one solver uses. Positions inside the problem are relative to
+the ego's current position (m), times relative to now (s), so the solvers see well-scaled
+numbers.
 
-Speed bound profile (DESIGN.md §3 "Cruise autopilot"): on each preview segment
+Speed bound profile (``docs/model.md``, cruise autopilot): on each preview segment
 b_i = min(posted limit × speed_factor, sqrt(curve_lat_accel / |κ_i|)). The MPCs bound the
 speed by *braking envelopes* of that profile,
 
@@ -26,7 +30,7 @@ speed by *braking envelopes* of that profile,
 
 The gap to the lead is hard in the same relaxed way ("soft only if infeasible"); a stop line
 is hard without relaxation — when braking as hard as allowed cannot stop before it, the step
-is infeasible and the controller falls back (:mod:`controllers.mpc.common`).
+is infeasible and the controller falls back (:mod:`controllers.mpc.base`).
 
 ETA requirement: for each next checkpoint i with remaining distance D_i and remaining time
 T_i, the position at the horizon end T_H must be at least s + D_i · min(1, T_H / T_i) —
@@ -206,6 +210,33 @@ def eta_required_position_m(ctx: LongitudinalContext, horizon_s: float) -> float
 
 
 @dataclass
+class LinearRows:
+    """``mpc-osqp``'s part: both envelopes linearised at the previous plan's shifted
+    positions ŝ_k, and braking as hard as allowed (to relax the limit rows). Shapes (N,)."""
+
+    s_lin: np.ndarray  # linearisation positions of k = 1..N (relative m)
+    env_v: np.ndarray  # comfort envelope at s_lin (m/s)
+    env_slope: np.ndarray  # its slope (1/s)
+    lim_v: np.ndarray  # limit envelope at s_lin (m/s)
+    lim_slope: np.ndarray  # its slope (1/s)
+    s_greedy: np.ndarray  # braking as hard as allowed: positions (relative m)
+    v_greedy: np.ndarray  # ... and speeds (m/s)
+
+
+@dataclass
+class NonlinearPreview:
+    """``mpc-casadi``'s part: the lateral wrist, the limit rows' relaxation at the predicted
+    positions, and the preview's curvature (:func:`curvature_profile`)."""
+
+    lat0: np.ndarray  # lateral wrist [x_w, ẋ_w] now
+    lim_relax: np.ndarray  # (N,) v_k − v_lim(s_k) ≤ lim_relax_k (≥ 0)
+    seg_kappa: np.ndarray  # signed curvature (1/m) of the segments as given
+    kappa_start: np.ndarray  # relative, as given (no lookback)
+    kappa_end: np.ndarray
+    curve_transition_m: float
+
+
+@dataclass
 class StepProblem:
     """Numbers of one MPC step (relative positions, SI units). See the module docstring."""
 
@@ -215,7 +246,6 @@ class StepProblem:
     dt_s: float
     model: LinearModel
     x0: np.ndarray  # [0, v, a, x_w, ẋ_w] (lon axis)
-    lat0: np.ndarray  # lateral wrist [x_w, ẋ_w]
     level: float
     weights: dict[str, float]
     u_lo: float  # command bounds (m/s²), widened so the jerk bound stays feasible
@@ -229,24 +259,11 @@ class StepProblem:
     stop_rel: float  # s_k ≤ stop_rel (hard; +BIG with no stop line)
     s_req_rel: float  # s_N + σ ≥ s_req_rel (−BIG with no checkpoint ahead)
     v_ref: float  # terminal reference speed (m/s)
-    s_lin: np.ndarray  # (N,) linearisation positions of k = 1..N (relative m)
-    env_v: np.ndarray  # (N,) comfort envelope at s_lin (m/s)
-    env_slope: np.ndarray  # (N,) its slope (1/s)
-    lim_v: np.ndarray  # (N,) limit envelope at s_lin (m/s)
-    lim_slope: np.ndarray  # (N,) its slope (1/s)
-    lim_rhs: np.ndarray  # (N,) linear MPC: v_k − lim_slope_k s_k ≤ lim_rhs_k (relaxed)
-    lim_relax: np.ndarray  # (N,) nonlinear MPC: v_k − v_lim(s_k) ≤ lim_relax_k (≥ 0)
-    s_greedy: np.ndarray  # (N,) braking as hard as allowed: positions (relative m)
-    v_greedy: np.ndarray  # (N,) ... and speeds (m/s)
     wake_bound: float  # |wrist accel| ≤ wake_bound (m/s²), soft
     seg_start: np.ndarray  # relative, extended (:func:`extend_segments`)
     seg_end: np.ndarray
     seg_bound: np.ndarray
-    seg_kappa: np.ndarray  # signed curvature (1/m) of the segments as given
-    kappa_start: np.ndarray  # relative, as given (no lookback)
-    kappa_end: np.ndarray
     stop_point: float  # relative nearest stop point (stop line − margin); inf if none
-    curve_transition_m: float
     decel_mps2: float  # comfort envelope's deceleration
     decel_limit_mps2: float  # limit envelope's deceleration
     feasible: bool  # the stop line can be kept (braking as hard as allowed, speed clamped)
@@ -258,22 +275,8 @@ class StepProblem:
     #: the whole horizon: the only plan is to stay, and its QP is degenerate (every position
     #: row active at once), so the controllers hold instead of solving
     pinned: bool
-
-    def envelope_at(
-        self, s_rel: np.ndarray, decel_mps2: float | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Envelope and slope at relative positions (comfort deceleration by default)."""
-        d = self.decel_mps2 if decel_mps2 is None else decel_mps2
-        return speed_envelope(
-            s_rel, self.seg_start, self.seg_end, self.seg_bound, self.stop_point, d
-        )
-
-    def curvature_at(self, s_rel: np.ndarray) -> np.ndarray:
-        """Preview curvature (1/m) at relative positions, as the NLP models it
-        (:func:`curvature_profile`)."""
-        return curvature_profile(
-            s_rel, self.kappa_start, self.kappa_end, self.seg_kappa, self.curve_transition_m
-        )
+    linear: LinearRows
+    nonlinear: NonlinearPreview
 
 
 def greedy_braking(
@@ -367,7 +370,6 @@ def build_step_problem(
     # Relax the hard limit-envelope and gap rows to what braking as hard as allowed achieves.
     greedy = greedy_braking(model, x0, n, u_lo, du_max)
     s_g, v_g = greedy[:, S], greedy[:, V]
-    lim_rhs = limit_row_rhs(lim_v, lim_slope, s_lin, s_g, v_g)
     lim_at_g, _ = speed_envelope(s_g, start, end, bound, np.inf, decel_lim)
     lim_relax = np.maximum(v_g - lim_at_g, 0.0)
     lim_relax = np.where(lim_relax > 0.0, lim_relax + RELAX_TOL, 0.0)
@@ -415,7 +417,6 @@ def build_step_problem(
         dt_s=dt,
         model=model,
         x0=x0,
-        lat0=lat0,
         level=float(ctx.level),
         weights=options.weights_at(ctx.level),
         u_lo=u_lo,
@@ -429,24 +430,11 @@ def build_step_problem(
         stop_rel=stop_rel,
         s_req_rel=float(s_req_rel),
         v_ref=v_ref,
-        s_lin=s_lin,
-        env_v=np.minimum(env_v, BIG),
-        env_slope=env_slope,
-        lim_v=np.minimum(lim_v, BIG),
-        lim_slope=lim_slope,
-        lim_rhs=np.minimum(lim_rhs, BIG),
-        lim_relax=lim_relax,
-        s_greedy=s_g,
-        v_greedy=v_g,
         wake_bound=float(ctx.wake_threshold_mps2) * options.wake_margin,
         seg_start=start,
         seg_end=end,
         seg_bound=bound,
-        seg_kappa=np.asarray(ctx.seg_curvature_1pm, dtype=np.float64),
-        kappa_start=start_abs - s0,
-        kappa_end=end_abs - s0,
         stop_point=stop_point,
-        curve_transition_m=options.curve_transition_m,
         decel_mps2=decel,
         decel_limit_mps2=decel_lim,
         feasible=bool(feasible),
@@ -455,6 +443,23 @@ def build_step_problem(
         stop_on=stop_on,
         vmin_on=vmin_on,
         pinned=bool(pinned),
+        linear=LinearRows(
+            s_lin=s_lin,
+            env_v=np.minimum(env_v, BIG),
+            env_slope=env_slope,
+            lim_v=np.minimum(lim_v, BIG),
+            lim_slope=lim_slope,
+            s_greedy=s_g,
+            v_greedy=v_g,
+        ),
+        nonlinear=NonlinearPreview(
+            lat0=lat0,
+            lim_relax=lim_relax,
+            seg_kappa=np.asarray(ctx.seg_curvature_1pm, dtype=np.float64),
+            kappa_start=start_abs - s0,
+            kappa_end=end_abs - s0,
+            curve_transition_m=options.curve_transition_m,
+        ),
     )
 
 

@@ -1,6 +1,8 @@
-"""What both MPCs share: options, the step problem, warm-start bookkeeping and fallbacks.
+"""The base class of both MPCs: options, the step problem, warm-start bookkeeping, fallbacks.
 
-A subclass implements :meth:`MpcBase._solve`, which returns a :class:`Plan` or ``None``.
+A subclass names its options model (:attr:`MpcBase.options_model`, a
+:class:`controllers.mpc.options.MpcOptions`) and implements :meth:`MpcBase._prepare` and
+:meth:`MpcBase._solve`, which returns a :class:`Plan` or ``None``.
 :meth:`MpcBase.command` never raises for an infeasible or failed solve: it first checks the
 stop line exactly (:attr:`controllers.mpc.problem.StepProblem.feasible`), and when the step is
 infeasible or the solve fails it shifts the last plan (if that plan still keeps the current
@@ -18,7 +20,7 @@ from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass
 from time import perf_counter
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -49,10 +51,20 @@ class MpcBase(ABC):
 
     compiled = False
     #: registry name
-    name: str = ""
+    name: ClassVar[str] = ""
+    #: the options this MPC takes (shared ones plus the solver's own)
+    options_model: ClassVar[type[MpcOptions]] = MpcOptions
 
-    def __init__(self, **options: Any) -> None:
-        self.options = MpcOptions.from_kwargs(**options)
+    def __init__(self, options: MpcOptions | None = None, **kwargs: Any) -> None:
+        """``options`` (validated already) or keyword options (validated here)."""
+        if options is None:
+            options = self.options_model.from_kwargs(**kwargs)
+        elif kwargs or not isinstance(options, self.options_model):
+            raise ValueError(
+                f"{type(self).__name__}: pass a {self.options_model.__name__} or keyword "
+                f"options, not both (got {type(options).__name__} and {sorted(kwargs)})"
+            )
+        self.options = options
         self.period_s = self.options.period_s
         self.horizon_steps = self.options.horizon_steps
         self._model: LinearModel | None = None

@@ -1,13 +1,14 @@
-"""A synthetic but realistic closed loop for the MPCs, until the simulation takes their seat.
+"""A synthetic closed loop for the MPC tests: a small plant with the prediction model's physics.
 
-The plant has the same physics the prediction model assumes (DESIGN.md §3): first-order
+The plant has the same physics the prediction model assumes (``docs/model.md``): first-order
 actuator lag τ from command to acceleration, the infant-wrist mass–spring–damper on the
 longitudinal axis (driven by the car's acceleration) and on the lateral axis (driven by
 v²κ along the path, with 10 m linear curvature transitions at curve ends as clothoids give),
 both stepped exactly (ZOH) at the physics tick, 100 Hz; the speed is
 clamped at standstill (brakes hold, they do not reverse the car). The controller is called
 every ``period_s`` with a :class:`envs.longitudinal.LongitudinalContext` built the way the
-env will build it, and its command is held in between.
+env builds it, and its command is held in between. Its road pieces are :class:`PlantSegment`
+and its trips :class:`PlantScenario` (not the env's ``Segment``/``Scenario``).
 
 :func:`urban_scenario`: a Town07-like stretch — a 40 mph straight, a 35 mph curve of 60 m
 radius, a signal that is red until ``red_until_s`` (its stop line in the 35 mph zone), a
@@ -20,10 +21,13 @@ there).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from controllers.mpc.base import MpcBase
 from controllers.mpc.model import NX, A, S, V, WristParams, linear_model
+from controllers.mpc.problem import StepProblem
 from envs.longitudinal import LongitudinalContext, LongitudinalController
 from envs.profiles import get_profile
 
@@ -32,7 +36,7 @@ PHYSICS_TICK_S = 0.01
 
 
 @dataclass(frozen=True)
-class Segment:
+class PlantSegment:
     """A stretch of road with one posted limit and one curvature."""
 
     start_m: float
@@ -68,10 +72,10 @@ class Lead:
 
 
 @dataclass(frozen=True)
-class Scenario:
+class PlantScenario:
     """Everything a synthetic trip needs (SI units)."""
 
-    segments: tuple[Segment, ...]
+    segments: tuple[PlantSegment, ...]
     signals: tuple[Signal, ...] = ()
     lead: Lead | None = None
     checkpoints_m: tuple[float, ...] = ()
@@ -115,7 +119,7 @@ class Scenario:
         return out
 
 
-def eta_at_limits_s(segments: tuple[Segment, ...], positions_m: tuple[float, ...]) -> tuple:
+def eta_at_limits_s(segments: tuple[PlantSegment, ...], positions_m: tuple[float, ...]) -> tuple:
     """Times (s) to reach ``positions_m`` driving every segment at its posted limit."""
     out = []
     for p in positions_m:
@@ -133,16 +137,16 @@ def urban_scenario(
     with_lead: bool = True,
     lead_speed_mps: float = 5.0,
     lead_rear0_m: float = 660.0,
-) -> Scenario:
+) -> PlantScenario:
     """The closed-loop test scenario of the module docstring (1.5 km, about 2 minutes)."""
     segments = (
-        Segment(0.0, 300.0, 40 * MPH),
-        Segment(300.0, 420.0, 35 * MPH, 1.0 / 60.0),
-        Segment(420.0, 700.0, 35 * MPH),
-        Segment(700.0, 1500.0, 25 * MPH),
+        PlantSegment(0.0, 300.0, 40 * MPH),
+        PlantSegment(300.0, 420.0, 35 * MPH, 1.0 / 60.0),
+        PlantSegment(420.0, 700.0, 35 * MPH),
+        PlantSegment(700.0, 1500.0, 25 * MPH),
     )
     checkpoints = (420.0, 700.0, 1500.0)
-    return Scenario(
+    return PlantScenario(
         segments=segments,
         signals=(Signal(stop_s_m=640.0, red_from_s=0.0, red_until_s=red_until_s),),
         lead=Lead(rear0_m=lead_rear0_m, speed_mps=lead_speed_mps, exit_m=1300.0)
@@ -160,12 +164,12 @@ def straight_scenario(
     start_speed_mps: float = 8.0,
     lead: Lead | None = None,
     eta_factor: float = 1.0,
-) -> Scenario:
+) -> PlantScenario:
     """A straight road at one limit, no signals; optionally a lead. The ETA is the time at
     the posted limit × ``eta_factor``."""
-    segments = (Segment(0.0, length_m, limit_mps),)
+    segments = (PlantSegment(0.0, length_m, limit_mps),)
     eta = tuple(e * eta_factor for e in eta_at_limits_s(segments, (length_m,)))
-    return Scenario(
+    return PlantScenario(
         segments=segments,
         lead=lead,
         checkpoints_m=(length_m,),
@@ -183,7 +187,7 @@ class PlantState:
     lat: np.ndarray  # [x_w, ẋ_w] lateral
 
 
-def make_context(scn: Scenario, st: PlantState, level: float) -> LongitudinalContext:
+def make_context(scn: PlantScenario, st: PlantState, level: float) -> LongitudinalContext:
     """The context the env would give the controller now."""
     params = get_profile(scn.profile).params(level)
     s = float(st.x[S])
@@ -264,7 +268,7 @@ class TripLog:
 
 def run_trip(
     controller: LongitudinalController,
-    scn: Scenario,
+    scn: PlantScenario,
     level: float,
     *,
     start_state: np.ndarray | None = None,
@@ -348,3 +352,33 @@ def run_trip(
         arrival_s=float(arrival),
         checkpoint_arrival_s=tuple(float(c) for c in cp_arrival),
     )
+
+
+def straight_comparison_scenario() -> PlantScenario:
+    """Straight 15 m/s road, a 9 m/s lead 60 m ahead, ETA 10 % tighter than the limit allows."""
+    return straight_scenario(
+        length_m=800.0,
+        limit_mps=15.0,
+        start_speed_mps=10.0,
+        lead=Lead(rear0_m=60.0, speed_mps=9.0, exit_m=450.0),
+        eta_factor=0.9,
+    )
+
+
+def record_problems(
+    ctrl: MpcBase, scn: PlantScenario, level: float, n_steps: int
+) -> list[StepProblem]:
+    """The step problems ``ctrl`` solved on ``scn`` in closed loop (first ``n_steps`` periods)."""
+    problems: list[StepProblem] = []
+    solve = ctrl._solve
+
+    def recording(problem: StepProblem) -> Any:
+        problems.append(problem)
+        return solve(problem)
+
+    ctrl._solve = recording  # type: ignore[method-assign]
+    try:
+        run_trip(ctrl, scn, level, max_time_s=n_steps * ctrl.period_s)
+    finally:
+        del ctrl._solve
+    return problems
