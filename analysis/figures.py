@@ -1,26 +1,34 @@
-"""Every figure of the toolkit, drawn from saved results only (DESIGN.md §2: never simulate).
+"""Every figure of the toolkit, drawn from saved results only (never simulates;
+docs/architecture.md: analysis reads results, it does not produce them).
 
-Paper figures (arXiv 2506.06459): Fig. 2 reward function (:func:`fig_reward`), Fig. 4
-movement-vs-late-rate cloud (:func:`fig_cloud`), Fig. 5 mean late rate
-(:func:`fig_late_rate`), Fig. 6 wake-up rate (:func:`fig_wakeup_rate`). Beyond the
-paper: route map (:func:`fig_route`), one trip's time series
-(:func:`fig_trip_timeseries`) and the controllers' trade-off with confidence crosses
-(:func:`fig_tradeoff`).
+Paper figures (arXiv 2506.06459): Fig. 2 reward function (:func:`draw_reward`), Fig. 3 PPO
+convergence (:func:`draw_convergence`), Fig. 4 movement-vs-late-rate cloud
+(:func:`draw_cloud`), Fig. 5 mean late rate (:func:`draw_late_rate`), Fig. 6 wake-up rate
+(:func:`draw_wakeup_rate`). Beyond the paper: route map (:func:`draw_route`), one trip's
+time series (:func:`draw_trip_timeseries`) and the controllers' trade-off with confidence
+crosses (:func:`draw_tradeoff`).
 
-Each function writes ``<out_stem>.png`` (300 dpi) and ``<out_stem>.pdf``, sized for one
-paper column (3.5 in wide, 8-pt text), and returns their paths. Both files are rendered
-to temporary files in the target folder and only then moved into place with
-:func:`os.replace`, so an interrupted or failed render leaves neither a partial file
-nor a stray temporary one. Controllers appear in :func:`analysis.stats.sorted_controllers`
-order and take colours from the fixed :data:`PALETTE` in that order, so all figures of
-one results table agree.
+Two layers:
+
+* ``draw_*(ax, data, ...)`` draw onto a given matplotlib :class:`~matplotlib.axes.Axes`
+  (the time series onto four) and return it, so a figure can be a panel of a larger one or
+  live in a notebook; wrap them in :func:`paper_style` for the paper's 8-pt look.
+* ``fig_*(data, ..., out_stem)`` are thin savers: a one-column figure (3.5 in wide, 8-pt
+  text) → ``draw_*`` → :func:`save_figure`, which writes ``<out_stem>.png`` (300 dpi) and
+  ``<out_stem>.pdf`` and returns their paths. Both files are rendered to temporary files
+  in the target folder and only then moved into place (``envs.io.atomic_path``), so an
+  interrupted or failed render leaves neither a partial file nor a stray temporary one.
+
+Controllers appear in :func:`analysis.stats.sorted_controllers` order and take colours
+from the fixed :data:`PALETTE` in that order, so all figures of one results table agree.
+Comfort classes come from :func:`analysis.metrics.class_column` (the single definition).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -34,14 +42,15 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
+from analysis.convergence import mean_band, running_mean  # noqa: E402
 from analysis.metrics import (  # noqa: E402
     GOOD_LATE_RATE_BELOW,
     GOOD_MOVEMENT_BELOW,
     POOR_LATE_RATE_ABOVE,
     POOR_MOVEMENT_ABOVE,
-    comfort_class,
+    class_column,
 )
-from analysis.stats import bootstrap_mean_ci, sorted_controllers  # noqa: E402
+from analysis.stats import sorted_controllers  # noqa: E402
 from envs.io import atomic_path  # noqa: E402
 from envs.record import TripRecord  # noqa: E402
 
@@ -106,12 +115,17 @@ def controller_markers(names: Iterable[str]) -> dict[str, str]:
     return {n: MARKERS[(i // len(PALETTE)) % len(MARKERS)] for i, n in enumerate(order)}
 
 
+def paper_style() -> contextlib.AbstractContextManager:
+    """The paper's 8-pt matplotlib style as a context (draw and save inside it)."""
+    return plt.rc_context(_RC)
+
+
 @contextlib.contextmanager
 def _figure(
     height_in: float, nrows: int = 1, sharex: bool = False
 ) -> Iterator[tuple[Figure, list[Axes]]]:
     """A column-wide figure under the 8-pt style; closed on exit, whatever happens."""
-    with plt.rc_context(_RC):
+    with paper_style():
         fig, axes = plt.subplots(nrows, 1, figsize=(COLUMN_WIDTH_IN, height_in),
                                  sharex=sharex, squeeze=False)
         try:
@@ -126,9 +140,9 @@ def _targets(out_stem: str | os.PathLike[str]) -> list[Path]:
     return [stem.parent / f"{stem.name}.png", stem.parent / f"{stem.name}.pdf"]
 
 
-def _save(fig: Figure, out_stem: str | os.PathLike[str]) -> list[Path]:
-    """Render ``fig`` to ``<out_stem>.png`` and ``.pdf``, atomically: both are rendered to
-    temporary files first and moved into place only when both succeeded."""
+def save_figure(fig: Figure, out_stem: str | os.PathLike[str]) -> list[Path]:
+    """Render ``fig`` to ``<out_stem>.png`` (300 dpi) and ``.pdf``, atomically: both are
+    rendered to temporary files first and moved into place only when both succeeded."""
     png, pdf = _targets(out_stem)
     with atomic_path(png) as png_tmp, atomic_path(pdf) as pdf_tmp:
         with open(png_tmp, "wb") as fh:
@@ -144,65 +158,63 @@ def _require(df: pd.DataFrame, cols: Sequence[str], what: str) -> None:
         raise ValueError(f"{what} lacks column(s) {missing}")
 
 
-def _class_column(results_df: pd.DataFrame) -> pd.Series:
-    if "class" in results_df.columns:
-        return results_df["class"].astype(str)
-    return pd.Series(
-        [comfort_class(float(m), float(lr)) for m, lr in
-         zip(results_df["rel_max_movement"], results_df["late_rate"], strict=True)],
-        index=results_df.index,
-    )
-
-
 def _threshold_guides(ax: Axes) -> None:
-    """Dashed lines at the paper's class thresholds (movement 0.4/0.8, late rate 1/2)."""
+    """Dashed lines at the paper's Fig. 4 class thresholds (movement 0.4/0.8, late rate 1/2;
+    the constants of :mod:`analysis.metrics`)."""
     for y in (GOOD_MOVEMENT_BELOW, POOR_MOVEMENT_ABOVE):
         ax.axhline(y, color="0.6", lw=0.5, ls="--", zorder=0)
     for x in (GOOD_LATE_RATE_BELOW, POOR_LATE_RATE_ABOVE):
         ax.axvline(x, color="0.6", lw=0.5, ls="--", zorder=0)
 
 
-def fig_cloud(results_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
-    """Paper Fig. 4: relative maximum movement vs late rate, one bubble per trip.
+# ------------------------------------------------------------------------------ Fig. 4 cloud
+def draw_cloud(ax: Axes, results_df: pd.DataFrame) -> Axes:
+    """Paper Fig. 4 onto ``ax``: relative maximum movement vs late rate, a bubble per trip.
 
     results_df: one row per trip with ``controller``, ``late_rate``, ``rel_max_movement``
-    (ratios) and optionally ``class`` (computed with :func:`comfort_class` if absent).
+    (ratios) and optionally ``class`` (:func:`analysis.metrics.class_column` if absent).
     Colour per controller; bubble area by class (good large, acceptable medium, poor small).
     """
     _require(results_df, ("controller", "late_rate", "rel_max_movement"), "results_df")
-    classes = _class_column(results_df)
+    classes = class_column(results_df)
     names = results_df["controller"].astype(str)
     colors = controller_colors(names)
     markers = controller_markers(names)
+    for name in sorted_controllers(names):
+        sel = names == name
+        g = results_df[sel]
+        sizes = [CLASS_SIZES_PT2[c] for c in classes[sel]]
+        ax.scatter(g["late_rate"], g["rel_max_movement"], s=sizes, c=colors[name],
+                   marker=markers[name], alpha=0.7, edgecolors="white", linewidths=0.4,
+                   label=name, zorder=2)
+    _threshold_guides(ax)
+    ax.set_xlabel("late rate (ratio)")
+    ax.set_ylabel("relative max. movement (ratio)")
+    ax.set_xlim(left=0.0)
+    ax.set_ylim(bottom=0.0)
+    ctrl_handles = [
+        Line2D([], [], ls="", marker=markers[n], color=colors[n], markersize=5, label=n)
+        for n in sorted_controllers(names)
+    ]
+    leg = ax.legend(handles=ctrl_handles, loc="lower left", bbox_to_anchor=(0.0, 1.01),
+                    ncol=4, handletextpad=0.2, columnspacing=0.8, borderaxespad=0.0)
+    ax.add_artist(leg)
+    size_handles = [
+        Line2D([], [], ls="", marker="o", color="0.5", markersize=np.sqrt(s), label=c)
+        for c, s in CLASS_SIZES_PT2.items()
+    ]
+    ax.legend(handles=size_handles, loc="upper right", handletextpad=0.2, labelspacing=0.5)
+    return ax
+
+
+def fig_cloud(results_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
+    """Paper Fig. 4 saved to ``<out_stem>.png/.pdf`` (:func:`draw_cloud`)."""
     with _figure(2.9) as (fig, (ax,)):
-        for name in sorted_controllers(names):
-            sel = names == name
-            g = results_df[sel]
-            sizes = [CLASS_SIZES_PT2[c] for c in classes[sel]]
-            ax.scatter(g["late_rate"], g["rel_max_movement"], s=sizes, c=colors[name],
-                       marker=markers[name], alpha=0.7, edgecolors="white", linewidths=0.4,
-                       label=name, zorder=2)
-        _threshold_guides(ax)
-        ax.set_xlabel("late rate (ratio)")
-        ax.set_ylabel("relative max. movement (ratio)")
-        ax.set_xlim(left=0.0)
-        ax.set_ylim(bottom=0.0)
-        ctrl_handles = [
-            Line2D([], [], ls="", marker=markers[n], color=colors[n], markersize=5, label=n)
-            for n in sorted_controllers(names)
-        ]
-        leg = ax.legend(handles=ctrl_handles, loc="lower left", bbox_to_anchor=(0.0, 1.01),
-                        ncol=4, handletextpad=0.2, columnspacing=0.8, borderaxespad=0.0)
-        ax.add_artist(leg)
-        size_handles = [
-            Line2D([], [], ls="", marker="o", color="0.5", markersize=np.sqrt(s), label=c)
-            for c, s in CLASS_SIZES_PT2.items()
-        ]
-        ax.legend(handles=size_handles, loc="upper right", handletextpad=0.2,
-                  labelspacing=0.5)
-        return _save(fig, out_stem)
+        draw_cloud(ax, results_df)
+        return save_figure(fig, out_stem)
 
 
+# ------------------------------------------------------------------ Figs. 5 and 6: bars + CI
 def _ordered_summary(summary_df: pd.DataFrame) -> pd.DataFrame:
     order = sorted_controllers(summary_df["controller"])
     s = summary_df.assign(controller=summary_df["controller"].astype(str))
@@ -228,23 +240,29 @@ def _bars_with_ci(ax: Axes, s: pd.DataFrame, value: str, lo: str, hi: str,
     ax.grid(axis="y", lw=0.4, color="0.85", zorder=0)
 
 
-def fig_late_rate(summary_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
-    """Paper Fig. 5: mean late rate per controller with its bootstrap confidence interval.
+def draw_late_rate(ax: Axes, summary_df: pd.DataFrame) -> Axes:
+    """Paper Fig. 5 onto ``ax``: mean late rate per controller with its bootstrap CI.
 
     summary_df: :func:`analysis.stats.controller_summary` output (``controller``,
     ``late_rate_mean``, ``late_rate_lo``, ``late_rate_hi``). No bar for a NaN interval.
     """
     _require(summary_df, ("controller", "late_rate_mean", "late_rate_lo", "late_rate_hi"),
              "summary_df")
+    _bars_with_ci(ax, _ordered_summary(summary_df), "late_rate_mean", "late_rate_lo",
+                  "late_rate_hi", 1.0)
+    ax.set_ylabel("mean late rate (ratio)")
+    return ax
+
+
+def fig_late_rate(summary_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
+    """Paper Fig. 5 saved to ``<out_stem>.png/.pdf`` (:func:`draw_late_rate`)."""
     with _figure(2.2) as (fig, (ax,)):
-        _bars_with_ci(ax, _ordered_summary(summary_df), "late_rate_mean", "late_rate_lo",
-                      "late_rate_hi", 1.0)
-        ax.set_ylabel("mean late rate (ratio)")
-        return _save(fig, out_stem)
+        draw_late_rate(ax, summary_df)
+        return save_figure(fig, out_stem)
 
 
-def fig_wakeup_rate(summary_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
-    """Paper Fig. 6: wake-up rate (% of trips) per controller with Clopper–Pearson CI.
+def draw_wakeup_rate(ax: Axes, summary_df: pd.DataFrame) -> Axes:
+    """Paper Fig. 6 onto ``ax``: wake-up rate (% of trips) per controller, Clopper–Pearson CI.
 
     summary_df: :func:`analysis.stats.controller_summary` output (``controller``,
     ``wake_rate``, ``wake_rate_lo``, ``wake_rate_hi`` and, if present, ``n_woke`` and
@@ -253,25 +271,32 @@ def fig_wakeup_rate(summary_df: pd.DataFrame, out_stem: str | os.PathLike[str]) 
     _require(summary_df, ("controller", "wake_rate", "wake_rate_lo", "wake_rate_hi"),
              "summary_df")
     s = _ordered_summary(summary_df)
+    _bars_with_ci(ax, s, "wake_rate", "wake_rate_lo", "wake_rate_hi", 100.0)
+    if {"n_woke", "n_trips"} <= set(s.columns):
+        top = s["wake_rate_hi"].fillna(s["wake_rate"]).to_numpy(float) * 100.0
+        for i, (k, n) in enumerate(zip(s["n_woke"], s["n_trips"], strict=True)):
+            ax.text(i, top[i] + 2.0, f"{int(k)}/{int(n)}", ha="center", va="bottom",
+                    fontsize=6)
+    ax.set_ylim(0.0, 112.0)
+    ax.set_ylabel("wake-up rate (%)")
+    return ax
+
+
+def fig_wakeup_rate(summary_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
+    """Paper Fig. 6 saved to ``<out_stem>.png/.pdf`` (:func:`draw_wakeup_rate`)."""
     with _figure(2.2) as (fig, (ax,)):
-        _bars_with_ci(ax, s, "wake_rate", "wake_rate_lo", "wake_rate_hi", 100.0)
-        if {"n_woke", "n_trips"} <= set(s.columns):
-            top = s["wake_rate_hi"].fillna(s["wake_rate"]).to_numpy(float) * 100.0
-            for i, (k, n) in enumerate(zip(s["n_woke"], s["n_trips"], strict=True)):
-                ax.text(i, top[i] + 2.0, f"{int(k)}/{int(n)}", ha="center", va="bottom",
-                        fontsize=6)
-        ax.set_ylim(0.0, 112.0)
-        ax.set_ylabel("wake-up rate (%)")
-        return _save(fig, out_stem)
+        draw_wakeup_rate(ax, summary_df)
+        return save_figure(fig, out_stem)
 
 
-def fig_reward(
+# ----------------------------------------------------------------------------- Fig. 2 reward
+def draw_reward(
+    ax: Axes,
     eps_threshold: float,
     rise_rate: float,
-    out_stem: str | os.PathLike[str],
     reward_fn: Callable[[np.ndarray], np.ndarray],
-) -> list[Path]:
-    """Paper Fig. 2: the reward R(ε) over ε = ETA/ATA, marking ε_th and ε = 1.
+) -> Axes:
+    """Paper Fig. 2 onto ``ax``: the reward R(ε) over ε = ETA/ATA, marking ε_th and ε = 1.
 
     reward_fn: the env's reward, vectorised (``reward_fn(eps_array) -> array``), passed in
     so this module does not depend on the env; ``eps_threshold`` (ε_th) and ``rise_rate``
@@ -283,28 +308,40 @@ def fig_reward(
     r = np.asarray(reward_fn(eps), dtype=float)
     if r.shape != eps.shape:
         raise ValueError(f"reward_fn returned shape {r.shape} for input shape {eps.shape}")
+    ax.plot(eps, r, color=PALETTE[0], label=f"R(ε), rise rate {rise_rate:g}")
+    ax.axvline(eps_threshold, color="0.4", ls="--", lw=0.7)
+    ax.axvline(1.0, color="0.4", ls=":", lw=0.7)
+    ax.annotate("ε$_{th}$", (eps_threshold, 0.5), xytext=(3, 0),
+                textcoords="offset points", ha="left", va="center")
+    ax.set_xlabel("ε = ETA / ATA")
+    ax.set_ylabel("reward R(ε)")
+    ax.set_xlim(eps[0], eps[-1])
+    ax.set_ylim(-0.05, 1.1)
+    ax.legend(loc="upper left")
+    return ax
+
+
+def fig_reward(
+    eps_threshold: float,
+    rise_rate: float,
+    out_stem: str | os.PathLike[str],
+    reward_fn: Callable[[np.ndarray], np.ndarray],
+) -> list[Path]:
+    """Paper Fig. 2 saved to ``<out_stem>.png/.pdf`` (:func:`draw_reward`)."""
     with _figure(2.0) as (fig, (ax,)):
-        ax.plot(eps, r, color=PALETTE[0], label=f"R(ε), rise rate {rise_rate:g}")
-        ax.axvline(eps_threshold, color="0.4", ls="--", lw=0.7)
-        ax.axvline(1.0, color="0.4", ls=":", lw=0.7)
-        ax.annotate("ε$_{th}$", (eps_threshold, 0.5), xytext=(3, 0),
-                    textcoords="offset points", ha="left", va="center")
-        ax.set_xlabel("ε = ETA / ATA")
-        ax.set_ylabel("reward R(ε)")
-        ax.set_xlim(eps[0], eps[-1])
-        ax.set_ylim(-0.05, 1.1)
-        ax.legend(loc="upper left")
-        return _save(fig, out_stem)
+        draw_reward(ax, eps_threshold, rise_rate, reward_fn)
+        return save_figure(fig, out_stem)
 
 
-def fig_route(
+# -------------------------------------------------------------------------------- route map
+def draw_route(
+    ax: Axes,
     polyline_xy_m: np.ndarray,
     checkpoints_xy_m: np.ndarray,
     junctions_xy_m: np.ndarray,
     junction_controls: Sequence[str],
-    out_stem: str | os.PathLike[str],
-) -> list[Path]:
-    """Route map: the route's polyline (m), numbered checkpoints, junctions by control.
+) -> Axes:
+    """Route map onto ``ax``: the route's polyline (m), numbered checkpoints, junctions.
 
     polyline_xy_m: (n, 2) route geometry; checkpoints_xy_m: (k, 2); junctions_xy_m:
     (j, 2) with ``junction_controls`` (length j) from ``envs.route.CONTROLS``
@@ -319,31 +356,44 @@ def fig_route(
     unknown = sorted(set(controls) - set(CONTROL_MARKERS))
     if unknown:
         raise ValueError(f"unknown junction control(s) {unknown}; known {list(CONTROL_MARKERS)}")
+    ax.plot(line[:, 0], line[:, 1], color="0.35", lw=1.2, zorder=1, label="route")
+    colors = dict(zip(CONTROL_MARKERS, PALETTE[1:], strict=False))
+    for control, (marker, label) in CONTROL_MARKERS.items():
+        sel = np.array([c == control for c in controls], dtype=bool)
+        if sel.any():
+            ax.scatter(jct[sel, 0], jct[sel, 1], marker=marker, s=22,
+                       facecolors="none" if control == "none" else colors[control],
+                       edgecolors=colors[control], linewidths=0.8, zorder=3, label=label)
+    if len(cps):
+        ax.scatter(cps[:, 0], cps[:, 1], marker="o", s=14, color=PALETTE[0], zorder=4,
+                   label="checkpoint")
+        for i, (x, y) in enumerate(cps):
+            ax.annotate(str(i), (x, y), xytext=(2.5, 2.5), textcoords="offset points",
+                        fontsize=6, color=PALETTE[0])
+    if len(line):
+        ax.plot(*line[0], marker=">", color="0.1", ms=5, ls="", zorder=5, label="start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=3, borderaxespad=0.0,
+              handletextpad=0.3, columnspacing=0.8)
+    return ax
+
+
+def fig_route(
+    polyline_xy_m: np.ndarray,
+    checkpoints_xy_m: np.ndarray,
+    junctions_xy_m: np.ndarray,
+    junction_controls: Sequence[str],
+    out_stem: str | os.PathLike[str],
+) -> list[Path]:
+    """Route map saved to ``<out_stem>.png/.pdf`` (:func:`draw_route`)."""
     with _figure(3.3) as (fig, (ax,)):
-        ax.plot(line[:, 0], line[:, 1], color="0.35", lw=1.2, zorder=1, label="route")
-        colors = dict(zip(CONTROL_MARKERS, PALETTE[1:], strict=False))
-        for control, (marker, label) in CONTROL_MARKERS.items():
-            sel = np.array([c == control for c in controls], dtype=bool)
-            if sel.any():
-                ax.scatter(jct[sel, 0], jct[sel, 1], marker=marker, s=22,
-                           facecolors="none" if control == "none" else colors[control],
-                           edgecolors=colors[control], linewidths=0.8, zorder=3, label=label)
-        if len(cps):
-            ax.scatter(cps[:, 0], cps[:, 1], marker="o", s=14, color=PALETTE[0], zorder=4,
-                       label="checkpoint")
-            for i, (x, y) in enumerate(cps):
-                ax.annotate(str(i), (x, y), xytext=(2.5, 2.5), textcoords="offset points",
-                            fontsize=6, color=PALETTE[0])
-        if len(line):
-            ax.plot(*line[0], marker=">", color="0.1", ms=5, ls="", zorder=5, label="start")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=3, borderaxespad=0.0,
-                  handletextpad=0.3, columnspacing=0.8)
-        return _save(fig, out_stem)
+        draw_route(ax, polyline_xy_m, checkpoints_xy_m, junctions_xy_m, junction_controls)
+        return save_figure(fig, out_stem)
 
 
+# ------------------------------------------------------------------------- trip time series
 def _legend_headroom(ax: Axes) -> None:
     """Raise the top of ``ax`` by 45 % and put a one-row legend into that free band."""
     lo, hi = ax.get_ylim()
@@ -362,16 +412,23 @@ def _section_boundaries_s(record: TripRecord, t: np.ndarray) -> np.ndarray:
     return np.array([])
 
 
-def fig_trip_timeseries(
-    record: TripRecord, wake_threshold_mps2: float, out_stem: str | os.PathLike[str]
-) -> list[Path]:
-    """One trip over time: stacked panels sharing the time axis (s).
+#: Panels of :func:`draw_trip_timeseries`, top to bottom.
+TIMESERIES_PANELS = ("speed", "car acceleration", "wrist acceleration", "level")
+
+
+def draw_trip_timeseries(
+    axes: Sequence[Axes], record: TripRecord, wake_threshold_mps2: float
+) -> Sequence[Axes]:
+    """One trip over time onto four stacked ``axes`` (best sharing x; time in s).
 
     1. speed (m/s); 2. car acceleration, longitudinal / lateral / vertical (m/s²);
     3. wrist acceleration magnitude, true and Kalman-estimated, with the wake threshold
     (m/s²); 4. aggressiveness level. Section boundaries are thin vertical lines on every
-    panel; a wake-up is marked in red. Needs the record's ticks.
+    panel; a wake-up is marked in red. Needs the record's ticks. Returns ``axes``.
     """
+    if len(axes) != len(TIMESERIES_PANELS):
+        raise ValueError(f"draw_trip_timeseries needs {len(TIMESERIES_PANELS)} axes, "
+                         f"got {len(axes)}")
     if record.ticks is None:
         raise ValueError("fig_trip_timeseries needs a record with ticks")
     tk = record.ticks
@@ -386,90 +443,167 @@ def fig_trip_timeseries(
     sec = record.sections
     if len(sec) and np.asarray(sec["woke"], dtype=bool).any():
         wake_t = float(sec.loc[np.asarray(sec["woke"], dtype=bool), "wake_time_s"].iloc[0])
-    with _figure(4.6, nrows=4, sharex=True) as (fig, axes):
-        ax_v, ax_a, ax_w, ax_l = axes
-        ax_v.plot(t, tk["speed_mps"], color=PALETTE[0])
-        ax_v.set_ylabel("speed\n(m/s)")
-        for key, label, color in (("accel_long_mps2", "long.", PALETTE[0]),
-                                  ("accel_lat_mps2", "lat.", PALETTE[1]),
-                                  ("accel_vert_mps2", "vert.", PALETTE[2])):
-            ax_a.plot(t, tk[key], color=color, lw=0.7, label=label)
-        ax_a.set_ylabel("car acc.\n(m/s²)")
-        _legend_headroom(ax_a)
-        ax_w.plot(t, tk["wrist_true_mps2"], color="0.2", lw=0.7, label="true")
-        ax_w.plot(t, tk["wrist_sensed_mps2"], color=PALETTE[4], lw=0.7, label="estimated")
-        ax_w.axhline(wake_threshold_mps2, color=PALETTE[1], ls="--", lw=0.8, label="wake thr.")
-        ax_w.set_ylabel("wrist acc.\n(m/s²)")
-        ax_w.set_ylim(bottom=0.0)
-        _legend_headroom(ax_w)
-        ax_l.step(t, tk["level"], where="post", color=PALETTE[3])
-        ax_l.set_ylabel("level")
-        ax_l.set_ylim(-0.5, 10.5)
-        ax_l.set_yticks([0, 5, 10])
-        ax_l.set_xlabel("time (s)")
-        for ax in axes:
-            for b in bounds:
-                ax.axvline(b, color="0.75", lw=0.4, zorder=0)
-            if np.isfinite(wake_t):
-                ax.axvline(wake_t, color=PALETTE[1], lw=0.9, zorder=1)
+    ax_v, ax_a, ax_w, ax_l = axes
+    ax_v.plot(t, tk["speed_mps"], color=PALETTE[0])
+    ax_v.set_ylabel("speed\n(m/s)")
+    for key, label, color in (("accel_long_mps2", "long.", PALETTE[0]),
+                              ("accel_lat_mps2", "lat.", PALETTE[1]),
+                              ("accel_vert_mps2", "vert.", PALETTE[2])):
+        ax_a.plot(t, tk[key], color=color, lw=0.7, label=label)
+    ax_a.set_ylabel("car acc.\n(m/s²)")
+    _legend_headroom(ax_a)
+    ax_w.plot(t, tk["wrist_true_mps2"], color="0.2", lw=0.7, label="true")
+    ax_w.plot(t, tk["wrist_sensed_mps2"], color=PALETTE[4], lw=0.7, label="estimated")
+    ax_w.axhline(wake_threshold_mps2, color=PALETTE[1], ls="--", lw=0.8, label="wake thr.")
+    ax_w.set_ylabel("wrist acc.\n(m/s²)")
+    ax_w.set_ylim(bottom=0.0)
+    _legend_headroom(ax_w)
+    ax_l.step(t, tk["level"], where="post", color=PALETTE[3])
+    ax_l.set_ylabel("level")
+    ax_l.set_ylim(-0.5, 10.5)
+    ax_l.set_yticks([0, 5, 10])
+    ax_l.set_xlabel("time (s)")
+    for ax in axes:
+        for b in bounds:
+            ax.axvline(b, color="0.75", lw=0.4, zorder=0)
         if np.isfinite(wake_t):
-            ax_v.annotate("wake-up", (wake_t, 1.0), xycoords=("data", "axes fraction"),
-                          xytext=(-2, -2), textcoords="offset points", ha="right", va="top",
-                          color=PALETTE[1], fontsize=7)
-        if len(t):
-            ax_l.set_xlim(t[0], t[-1])
-        fig.align_ylabels(axes)
-        return _save(fig, out_stem)
+            ax.axvline(wake_t, color=PALETTE[1], lw=0.9, zorder=1)
+    if np.isfinite(wake_t):
+        ax_v.annotate("wake-up", (wake_t, 1.0), xycoords=("data", "axes fraction"),
+                      xytext=(-2, -2), textcoords="offset points", ha="right", va="top",
+                      color=PALETTE[1], fontsize=7)
+    if len(t):
+        ax_l.set_xlim(t[0], t[-1])
+    ax_v.figure.align_ylabels(list(axes))
+    return axes
 
 
-def fig_tradeoff(
-    results_df: pd.DataFrame,
-    out_stem: str | os.PathLike[str],
-    curves: dict[str, list[str]] | None = None,
-    *,
-    level: float = 0.95,
-    n_boot: int = 10_000,
-    seed: int = 0,
+def fig_trip_timeseries(
+    record: TripRecord, wake_threshold_mps2: float, out_stem: str | os.PathLike[str]
 ) -> list[Path]:
-    """Each controller's mean relative movement vs mean late rate, with CI crosses.
+    """One trip's time series saved to ``<out_stem>.png/.pdf`` (:func:`draw_trip_timeseries`;
+    four panels sharing the time axis)."""
+    if record.ticks is None:
+        raise ValueError("fig_trip_timeseries needs a record with ticks")
+    with _figure(4.6, nrows=4, sharex=True) as (fig, axes):
+        draw_trip_timeseries(axes, record, wake_threshold_mps2)
+        return save_figure(fig, out_stem)
 
-    results_df: one row per trip (``controller``, ``late_rate``, ``rel_max_movement``).
-    The cross arms are percentile-bootstrap intervals of the two means
-    (:func:`analysis.stats.bootstrap_mean_ci`, seeded). ``curves`` names polylines that
-    join controllers' means in the given order (e.g. the fixed levels 0..10); every
-    controller named in a curve must be present in ``results_df``.
+
+# ---------------------------------------------------------------------------------- trade-off
+#: Columns of :func:`analysis.stats.controller_summary` that :func:`draw_tradeoff` reads.
+TRADEOFF_COLUMNS = ("controller", "late_rate_mean", "late_rate_lo", "late_rate_hi",
+                    "rel_max_movement_mean", "rel_max_movement_lo", "rel_max_movement_hi")
+
+
+def draw_tradeoff(
+    ax: Axes, summary_df: pd.DataFrame, curves: Mapping[str, Sequence[str]] | None = None
+) -> Axes:
+    """Each controller's mean relative movement vs mean late rate onto ``ax``, CI crosses.
+
+    summary_df: :func:`analysis.stats.controller_summary` output; the cross arms are its
+    percentile-bootstrap intervals of the two means (``late_rate_lo/_hi``,
+    ``rel_max_movement_lo/_hi``). ``curves`` names polylines that join controllers' means
+    in the given order (e.g. the fixed levels 0..10); every controller named in a curve
+    must be in ``summary_df``.
     """
-    _require(results_df, ("controller", "late_rate", "rel_max_movement"), "results_df")
-    names = results_df["controller"].astype(str)
-    order = sorted_controllers(names)
+    _require(summary_df, TRADEOFF_COLUMNS, "summary_df (analysis.stats.controller_summary)")
+    s = _ordered_summary(summary_df)
+    order = list(s["controller"])
     colors, markers = controller_colors(order), controller_markers(order)
-    pts: dict[str, tuple[float, float, float, float, float, float]] = {}
-    for name in order:
-        g = results_df[names == name]
-        pts[name] = (*bootstrap_mean_ci(g["late_rate"], level, n_boot, seed),
-                     *bootstrap_mean_ci(g["rel_max_movement"], level, n_boot, seed))
-    curves = curves or {}
+    pts: dict[str, tuple[float, ...]] = {
+        r["controller"]: tuple(float(r[c]) for c in TRADEOFF_COLUMNS[1:])
+        for _, r in s.iterrows()
+    }
+    curves = dict(curves or {})
     for cname, members in curves.items():
         missing = [m for m in members if m not in pts]
         if missing:
             raise ValueError(f"curve {cname!r} names controllers without trips: {missing}")
+    for i, (cname, members) in enumerate(curves.items()):
+        xs = [pts[m][0] for m in members]
+        ys = [pts[m][3] for m in members]
+        ax.plot(xs, ys, color="0.55", lw=0.8, ls=("-", "--", ":", "-.")[i % 4], zorder=1,
+                label=cname)
+    for name in order:
+        x, xlo, xhi, y, ylo, yhi = pts[name]
+        xerr = None if np.isnan(xlo) else [[x - xlo], [xhi - x]]
+        yerr = None if np.isnan(ylo) else [[y - ylo], [yhi - y]]
+        ax.errorbar([x], [y], xerr=xerr, yerr=yerr, fmt=markers[name], color=colors[name],
+                    ms=4, elinewidth=0.8, capsize=1.5, label=name, zorder=3)
+    _threshold_guides(ax)
+    ax.set_xlabel("mean late rate (ratio)")
+    ax.set_ylabel("mean rel. max. movement (ratio)")
+    ax.set_xlim(left=0.0)
+    ax.set_ylim(bottom=0.0)
+    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=4, borderaxespad=0.0,
+              handletextpad=0.2, columnspacing=0.8)
+    return ax
+
+
+def fig_tradeoff(
+    summary_df: pd.DataFrame,
+    out_stem: str | os.PathLike[str],
+    curves: Mapping[str, Sequence[str]] | None = None,
+) -> list[Path]:
+    """Trade-off figure saved to ``<out_stem>.png/.pdf`` (:func:`draw_tradeoff`).
+
+    summary_df: :func:`analysis.stats.controller_summary` output (not the per-trip table:
+    the intervals are the summary's, nothing is bootstrapped again here).
+    """
     with _figure(2.9) as (fig, (ax,)):
-        for i, (cname, members) in enumerate(curves.items()):
-            xs = [pts[m][0] for m in members]
-            ys = [pts[m][3] for m in members]
-            ax.plot(xs, ys, color="0.55", lw=0.8, ls=("-", "--", ":", "-.")[i % 4], zorder=1,
-                    label=cname)
-        for name in order:
-            x, xlo, xhi, y, ylo, yhi = pts[name]
-            xerr = None if np.isnan(xlo) else [[x - xlo], [xhi - x]]
-            yerr = None if np.isnan(ylo) else [[y - ylo], [yhi - y]]
-            ax.errorbar([x], [y], xerr=xerr, yerr=yerr, fmt=markers[name], color=colors[name],
-                        ms=4, elinewidth=0.8, capsize=1.5, label=name, zorder=3)
-        _threshold_guides(ax)
-        ax.set_xlabel("mean late rate (ratio)")
-        ax.set_ylabel("mean rel. max. movement (ratio)")
-        ax.set_xlim(left=0.0)
-        ax.set_ylim(bottom=0.0)
-        ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=4, borderaxespad=0.0,
-                  handletextpad=0.2, columnspacing=0.8)
-        return _save(fig, out_stem)
+        draw_tradeoff(ax, summary_df, curves)
+        return save_figure(fig, out_stem)
+
+
+# ---------------------------------------------------------------------- Fig. 3 convergence
+def draw_convergence(
+    ax: Axes,
+    curves: Mapping[str, np.ndarray],
+    conv: Mapping[str, int | None],
+    window: int,
+    labels: Mapping[str, str] | None = None,
+) -> Axes:
+    """Paper Fig. 3 onto ``ax``: running-mean accumulated reward vs training iteration.
+
+    curves: policy → (seeds, iterations) accumulated episode rewards (NaN: no episode ended;
+    :func:`analysis.convergence.reward_curve`); conv: policy → convergence iteration of the
+    mean curve (:func:`analysis.convergence.convergence_iteration`, None: not converged),
+    marked by a dotted line; window: running-mean window (iterations). Per policy the mean
+    over seeds with its 95 % Student-t band (:func:`analysis.convergence.mean_band`), the
+    lower edge clipped at 0 (R(ε) ≥ 0, so the accumulated reward is too).
+    """
+    labels = labels or {}
+    if not curves:
+        raise ValueError("draw_convergence needs at least one policy's curves")
+    for i, (policy, c) in enumerate(curves.items()):
+        color = PALETTE[i % len(PALETTE)]
+        sm = np.vstack([running_mean(row, window) for row in np.atleast_2d(c)])
+        mean, lo, hi = mean_band(sm)
+        lo = np.maximum(lo, 0.0)
+        x = np.arange(1, sm.shape[1] + 1)
+        it = conv.get(policy)
+        label = f"{labels.get(policy, policy)} (n={len(sm)}, conv. {it if it else '—'})"
+        ax.plot(x, mean, color=color, label=label)
+        ax.fill_between(x, lo, hi, color=color, alpha=0.25, lw=0)
+        if it:
+            ax.axvline(it, color=color, ls=":", lw=0.8)
+    ax.set_xlabel("training iteration")
+    ax.set_ylabel(f"accumulated reward\n(running mean, {window} it.)")
+    first = np.atleast_2d(next(iter(curves.values())))
+    ax.set_xlim(1, max(first.shape[1], 2))
+    ax.legend(loc="lower right")
+    return ax
+
+
+def fig_convergence(
+    curves: Mapping[str, np.ndarray],
+    conv: Mapping[str, int | None],
+    window: int,
+    out_stem: str | os.PathLike[str],
+    labels: Mapping[str, str] | None = None,
+) -> list[Path]:
+    """Paper Fig. 3 saved to ``<out_stem>.png/.pdf`` (:func:`draw_convergence`)."""
+    with _figure(2.2) as (fig, (ax,)):
+        draw_convergence(ax, curves, conv, window, labels)
+        return save_figure(fig, out_stem)

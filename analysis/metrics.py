@@ -1,4 +1,4 @@
-"""Per-trip metrics from a :class:`envs.record.TripRecord` (DESIGN.md §4).
+"""Per-trip metrics from a :class:`envs.record.TripRecord` (docs/evaluation.md).
 
 The paper's two measures (arXiv 2506.06459, "Result Discussion"):
 
@@ -11,7 +11,11 @@ The paper's two measures (arXiv 2506.06459, "Result Discussion"):
 Comfort classes of the paper's Fig. 4: *good* if movement < 0.4 and late rate < 1;
 *poor* if movement > 0.8 or late rate > 2; otherwise *acceptable*.
 
-Beyond the paper (DESIGN.md §4): accumulated reward, RMS jerk, ISO 2631-1
+This module is the single source of both: :func:`late_rate` and :func:`comfort_class`
+(vectorised as :func:`comfort_classes` and :func:`class_column`) are what the runner,
+the summaries, the claims and the figures use.
+
+Beyond the paper (docs/evaluation.md): accumulated reward, RMS jerk, ISO 2631-1
 vibration total value, safety (collisions, minimum time-to-collision) and compute
 cost (decision time per checkpoint).
 """
@@ -19,6 +23,7 @@ cost (decision time per checkpoint).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import Literal
 
 import numpy as np
@@ -26,6 +31,7 @@ import pandas as pd
 
 from analysis.iso2631 import overall_vibration_total_mps2
 from envs.record import TripRecord
+from envs.reward import late_rate  # noqa: F401  (the one definition; re-exported here)
 
 ComfortClass = Literal["good", "acceptable", "poor"]
 
@@ -66,13 +72,6 @@ def _nan_reduce(values: np.ndarray | pd.Series, how: str) -> float:
     if arr.size == 0:
         return _NAN
     return float({"min": np.min, "max": np.max, "mean": np.mean}[how](arr))
-
-
-def late_rate(eta_s: float, ata_s: float) -> float:
-    """Paper's late rate ``max((ATA - ETA) / ETA, 0)`` (ratio; times in s from trip start)."""
-    if not eta_s > 0:
-        raise ValueError(f"ETA must be positive, got {eta_s}")
-    return max((ata_s - eta_s) / eta_s, 0.0)
 
 
 def rms_jerk_mps3(accel_long_mps2: np.ndarray, accel_lat_mps2: np.ndarray, dt_s: float) -> float:
@@ -208,6 +207,33 @@ def comfort_class(rel_max_movement: float, late_rate: float) -> ComfortClass:
     return "acceptable"
 
 
+def comfort_classes(
+    rel_max_movement: Iterable[float], late_rate: Iterable[float]
+) -> list[ComfortClass]:
+    """:func:`comfort_class` of each (movement, late rate) pair, in order (ratios)."""
+    return [
+        comfort_class(float(m), float(lr))
+        for m, lr in zip(rel_max_movement, late_rate, strict=True)
+    ]
+
+
+def class_column(results: pd.DataFrame) -> pd.Series:
+    """The paper Fig. 4 class of every trip of a results table (one row per trip).
+
+    The table's own ``class`` column if it has one (as strings), else computed from
+    ``rel_max_movement`` and ``late_rate`` with :func:`comfort_class`; indexed as ``results``.
+    """
+    if "class" in results.columns:
+        return results["class"].astype(str)
+    for col in ("rel_max_movement", "late_rate"):
+        if col not in results.columns:
+            raise ValueError(f"results lack the {col!r} metric")
+    return pd.Series(
+        comfort_classes(results["rel_max_movement"], results["late_rate"]),
+        index=results.index, dtype=object,
+    )
+
+
 def metrics_table(rows: list[dict]) -> pd.DataFrame:
     """One row per trip, as given (metric dicts, possibly with ``controller``, ``setting``,
     ``seed`` and other identifying keys), plus a ``class`` column from :func:`comfort_class`.
@@ -219,8 +245,5 @@ def metrics_table(rows: list[dict]) -> pd.DataFrame:
     for col in ("rel_max_movement", "late_rate"):
         if col not in df.columns:
             raise ValueError(f"rows lack the {col!r} metric")
-    df["class"] = [
-        comfort_class(float(m), float(lr))
-        for m, lr in zip(df["rel_max_movement"], df["late_rate"], strict=True)
-    ]
+    df["class"] = comfort_classes(df["rel_max_movement"], df["late_rate"])
     return df

@@ -1,6 +1,6 @@
 """Statistics over trips: confidence intervals, per-controller summaries, comparisons.
 
-DESIGN.md §4 asks for per-controller mean late rate and wake-up rate with 95 %
+docs/evaluation.md asks for per-controller mean late rate and wake-up rate with 95 %
 confidence intervals over trips and seeds. Methods:
 
 * **Wake-up rate** — a binomial proportion (trips that ended in a wake-up out of all
@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import beta
 
-from analysis.metrics import comfort_class
+from analysis.metrics import class_column
 
 #: Cap on the number of resampled values held in memory at once by the bootstrap.
 _BOOT_CHUNK_VALUES = 2_000_000
@@ -133,16 +133,6 @@ def _require(results: pd.DataFrame, cols: Sequence[str]) -> None:
         raise ValueError(f"results table lacks column(s) {missing}")
 
 
-def _classes(df: pd.DataFrame) -> pd.Series:
-    if "class" in df.columns:
-        return df["class"]
-    return pd.Series(
-        [comfort_class(float(m), float(lr))
-         for m, lr in zip(df["rel_max_movement"], df["late_rate"], strict=True)],
-        index=df.index,
-    )
-
-
 def controller_summary(
     results: pd.DataFrame,
     level: float = DEFAULT_LEVEL,
@@ -178,7 +168,7 @@ def controller_summary(
             values = g[metric] if metric in g.columns else pd.Series([math.nan])
             m, lo, hi = bootstrap_mean_ci(values, level, n_boot, seed)
             row |= {f"{metric}_mean": m, f"{metric}_lo": lo, f"{metric}_hi": hi}
-        counts = _classes(g).value_counts()
+        counts = class_column(g).value_counts()
         row |= {f"n_{c}": int(counts.get(c, 0)) for c in CLASSES}
         for col, how in (("decision_time_ms_mean", "mean"), ("decision_time_ms_max", "max")):
             vals = _clean(g[col]) if col in g.columns else np.array([])

@@ -1,17 +1,14 @@
 """Paper Fig. 4: relative maximum movement vs late rate over sampled trips."""
 
-from analysis.figures import fig_cloud
-from paper_repro.common import ensure_results, figure_stem, parser, sampled_trips, scale
+from pathlib import Path
+
+from paper_repro.common import options, parser, print_paths
+from toolkit import repro
 
 
-def main(argv=None) -> list:
+def main(argv: list[str] | None = None) -> list[Path]:
     args = parser(__doc__).parse_args(argv)
-    df = ensure_results(args)
-    paths = fig_cloud(
-        sampled_trips(df, scale(args.quick)["cloud_trips"]), figure_stem(args, "fig4_cloud")
-    )
-    print("\n".join(map(str, paths)))
-    return paths
+    return print_paths(repro.fig4(options(args)))
 
 
 if __name__ == "__main__":

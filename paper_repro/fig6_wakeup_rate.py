@@ -1,16 +1,14 @@
 """Paper Fig. 6: wake-up rate per controller (95 % Clopper–Pearson CI)."""
 
-from analysis.figures import fig_wakeup_rate
-from analysis.stats import controller_summary
-from paper_repro.common import ensure_results, figure_stem, parser
+from pathlib import Path
+
+from paper_repro.common import options, parser, print_paths
+from toolkit import repro
 
 
-def main(argv=None) -> list:
+def main(argv: list[str] | None = None) -> list[Path]:
     args = parser(__doc__).parse_args(argv)
-    summary = controller_summary(ensure_results(args))
-    paths = fig_wakeup_rate(summary, figure_stem(args, "fig6_wakeup_rate"))
-    print("\n".join(map(str, paths)))
-    return paths
+    return print_paths(repro.fig6(options(args)))
 
 
 if __name__ == "__main__":

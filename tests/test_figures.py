@@ -81,8 +81,7 @@ def all_figure_calls(results: pd.DataFrame, summary: pd.DataFrame):
         "route": lambda stem: figures.fig_route(*route_args(), stem),
         "trip": lambda stem: figures.fig_trip_timeseries(rec, 2.0, stem),
         "tradeoff": lambda stem: figures.fig_tradeoff(
-            results, stem, {"fixed levels": ["fixed0", "Actn2", "Actn8", "fixed10"]},
-            n_boot=300),
+            summary, stem, {"fixed levels": ["fixed0", "Actn2", "Actn8", "fixed10"]}),
     }
 
 
@@ -152,12 +151,14 @@ def test_stable_colours_and_order() -> None:
     assert c1["Actn8"] == figures.PALETTE[0]
 
 
-def test_figure_input_errors(results: pd.DataFrame, tmp_path: Path) -> None:
+def test_figure_input_errors(results: pd.DataFrame, summary: pd.DataFrame,
+                             tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="ticks"):
         figures.fig_trip_timeseries(TripRecord(sections=pd.DataFrame()), 2.0, tmp_path / "t")
     with pytest.raises(ValueError, match="curve"):
-        figures.fig_tradeoff(results, tmp_path / "t", {"levels": ["fixed0", "fixed5"]},
-                             n_boot=100)
+        figures.fig_tradeoff(summary, tmp_path / "t", {"levels": ["fixed0", "fixed5"]})
+    with pytest.raises(ValueError, match="controller_summary"):  # a per-trip table is refused
+        figures.fig_tradeoff(results, tmp_path / "t")
     with pytest.raises(ValueError, match="control"):
         line, cps, jct, _ = route_args()
         figures.fig_route(line, cps, jct, ["signal", "stop", "roundabout", "none"],

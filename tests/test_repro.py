@@ -1,0 +1,110 @@
+"""toolkit.repro orchestration without simulating or training: options, Fig. 3 wiring (with a
+stand-in trainer), trip sampling, refusals; the paper_repro scripts stay thin."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from controllers.ppo.config import make_train_config
+from toolkit import repro
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_options_and_scale(tmp_path: Path) -> None:
+    o = repro.ReproOptions(out=tmp_path, quick=True)
+    assert o.results_dir == tmp_path / "quick"
+    assert o.figure_stem("x") == tmp_path / "quick" / "figures" / "x"
+    assert (tmp_path / "quick" / "figures").is_dir()
+    assert repro.ReproOptions(out=tmp_path).results_dir == tmp_path / "full"
+    assert repro.scale(True)["cloud_trips"] == 6 and len(repro.scale(False)["seeds"]) == 10
+    assert repro.Fig3Options(quick=True).resolved() == (2, 30, 5)
+    assert repro.Fig3Options().resolved() == (3, 2000, 100)
+    assert repro.Fig3Options(iterations=40, window=3).resolved() == (3, 40, 3)
+    with pytest.raises(ValueError, match="must be >= 1"):
+        repro.Fig3Options(seeds=0).resolved()
+
+
+def test_sampled_trips_are_the_same_for_every_controller() -> None:
+    df = pd.DataFrame([{"controller": c, "setting": s, "seed": k}
+                       for c in ("a", "b") for s in (0, 1) for k in range(5)])
+    out = repro.sampled_trips(df, 4)
+    keys = {c: set(map(tuple, g[["setting", "seed"]].to_numpy())) for c, g in
+            out.groupby("controller")}
+    assert len(keys["a"]) == 4 and keys["a"] == keys["b"]
+
+
+def test_run_refuses_unknown_figures(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="unknown figure"):
+        repro.run(repro.ReproOptions(out=tmp_path), ["fig7"])
+
+
+def test_fig3_trains_judges_and_draws(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+
+    def fake_train(config, run, *, resume, progress):
+        iterations, seed = config.iterations, config.seed
+        calls.append((config.policy, seed, config))
+        run = Path(run)
+        (run / "model").mkdir(parents=True)
+        (run / "model" / "model.json").write_text(json.dumps({"iterations": iterations}))
+        it = np.arange(1, iterations + 1)
+        reward = np.r_[np.zeros(10), np.ones(iterations - 10)] * (1 + seed)
+        pd.DataFrame({"iteration": it, "ep_reward_mean": reward}).to_csv(
+            run / "rewards.csv", index=False)
+
+    fake = SimpleNamespace(train=fake_train, make_train_config=make_train_config,
+                           MODEL_DIR="model", MODEL_JSON="model.json",
+                           REWARDS_CSV="rewards.csv", TRAIN_JSON="train.json")
+    monkeypatch.setattr(repro, "_ppo_train", lambda: fake)
+    opts = repro.Fig3Options(out=tmp_path, quick=True, iterations=40, window=1)
+    res = repro.fig3(opts)
+    assert [(p, s) for p, s, _ in calls] == [("lstm", 0), ("lstm", 1),
+                                             ("transformer", 0), ("transformer", 1)]
+    cfg = calls[0][2]
+    assert cfg.env_config.route.length_m == 1500.0 and cfg.setting == 0
+    assert cfg.data_regime == "pool" and cfg.n_steps == 20 and cfg.checkpoint_every == 4
+    assert res["policies"]["lstm"]["convergence_iteration_mean_curve"] == 11
+    assert res["policies"]["lstm"]["within_paper_claim"] is True
+    assert json.loads((tmp_path / "fig3_convergence.json").read_text()) == res
+    assert all(Path(p).stat().st_size > 1000 for p in res["figures"])
+    # finished runs are reused, not retrained; without --reuse an existing run is refused
+    calls.clear()
+    repro.fig3(repro.Fig3Options(out=tmp_path, quick=True, iterations=40, reuse=True))
+    assert calls == []
+    with pytest.raises(SystemExit, match="--reuse"):
+        repro.fig3(opts)
+    # the comparison picks up the seed-0 agents
+    from controllers import registry
+
+    monkeypatch.setattr(registry, "available", lambda: {})
+    specs = repro.controllers([], tmp_path, quick=True)
+    assert specs == ["actn:2", "actn:8", "rand",
+                     f"LSTM=ppo-lstm:{tmp_path / 'fig3_runs' / 'lstm' / 'seed0'}",
+                     f"TF=ppo-transformer:{tmp_path / 'fig3_runs' / 'transformer' / 'seed0'}"]
+
+
+def test_training_is_called_from_one_place_only() -> None:
+    """PPO training (``controllers.ppo.train``) is called only by toolkit/repro.py here."""
+    hits = []
+    for pkg in ("toolkit", "paper_repro", "analysis"):
+        for path in (ROOT / pkg).rglob("*.py"):
+            text = path.read_text()
+            if "ppo.train" in text and path.name not in ("repro.py", "cli.py"):
+                hits.append(str(path.relative_to(ROOT)))
+    assert not hits
+
+
+@pytest.mark.parametrize("script", ["fig3_convergence", "fig4_cloud", "run_all"])
+def test_scripts_help(script: str) -> None:
+    r = subprocess.run([sys.executable, str(ROOT / "paper_repro" / f"{script}.py"), "--help"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0 and "--quick" in r.stdout

@@ -1,0 +1,405 @@
+"""Reproduce the paper (arXiv 2506.06459): its controllers on its trips, its figures, its claims.
+
+The orchestration behind ``sleepcruise repro`` and the ``paper_repro/`` scripts
+(docs/architecture.md: toolkit sits above controllers and analysis and wires them):
+
+* **results** — the paper's baselines (Actn2, Actn8, Rand), every registered optional
+  family (MPCs) and the agents trained for Fig. 3 run on the same trips (traffic setting ×
+  seed) through :func:`toolkit.runner.run_comparison`, which resumes from disk;
+* **Fig. 3** — train (or reuse) PPO agents per network and seed, read their reward logs and
+  judge convergence with :mod:`analysis.convergence` (:func:`fig3`);
+* **figures** — Figs. 2, 4, 5, 6, the route map and trip time series from the saved results,
+  drawn by :mod:`analysis.figures`;
+* **claims** — the paper's §V-B claims with confidence intervals
+  (:func:`analysis.claims.print_claims`).
+
+Outputs go to ``<out>/quick/`` or ``<out>/full/`` (results, ``figures/``, ``fig3_*``).
+PPO training is called in exactly one place, :func:`train_agent`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from analysis import convergence as cv
+from analysis import figures
+from analysis.claims import print_claims
+from analysis.stats import controller_summary
+from envs.io import atomic_write_text
+
+#: The paper's baselines (§V-B): fixed levels 2 and 8 and the random level.
+PAPER_BASELINES = ("actn:2", "actn:8", "rand")
+#: Extra controllers joined when their family is registered: family → (spec, in --quick?).
+#: The nonlinear MPC costs ~3 ms a control step (≈ 30 s a trip), so quick runs leave it out.
+OPTIONAL = {"mpc-osqp": ("mpc-osqp:level=5", True), "mpc-casadi": ("mpc-casadi:level=5", False)}
+#: The trained agents that join the comparison (Fig. 3's seed-0 runs), when on disk,
+#: with their controller labels.
+AGENT_POLICIES = {"lstm": "LSTM", "transformer": "TF"}
+
+#: Fig. 3: the networks trained and their legend labels.
+FIG3_POLICIES = ("lstm", "transformer")
+FIG3_LABELS = {"lstm": "LSTM", "transformer": "Transformer"}
+#: The paper's claim (§V-B): "Both models converge within 500 iterations".
+PAPER_CONVERGENCE_ITERATIONS = 500
+
+
+# ----------------------------------------------------------------------------- set-up, scale
+@dataclass(frozen=True)
+class ReproOptions:
+    """Where and at what scale the reproduction runs.
+
+    out: results and figures folder (a ``quick``/``full`` subfolder is used); quick: the
+    small CI scale instead of the paper's; workers: parallel trip processes;
+    extra_controllers: controller specs joined to the comparison.
+    """
+
+    out: Path = Path("results/paper")
+    quick: bool = False
+    workers: int = 2
+    extra_controllers: tuple[str, ...] = ()
+
+    @property
+    def results_dir(self) -> Path:
+        """``<out>/quick`` or ``<out>/full``: results, records, Fig. 3 runs."""
+        return Path(self.out) / ("quick" if self.quick else "full")
+
+    def figure_stem(self, name: str) -> Path:
+        """``<results_dir>/figures/<name>`` (folder created)."""
+        d = self.results_dir / "figures"
+        d.mkdir(parents=True, exist_ok=True)
+        return d / name
+
+
+def scale(quick: bool) -> dict[str, Any]:
+    """Quick: a small run for CI. Default: the paper's scale (>= 100 trips per controller)."""
+    if quick:
+        return {
+            "settings": [0, 1],
+            "seeds": list(range(3)),
+            "env": {"route": {"length_m": 1500.0}},
+            "cloud_trips": 6,
+        }
+    return {"settings": list(range(10)), "seeds": list(range(10)), "env": None, "cloud_trips": 10}
+
+
+def _ppo_train() -> ModuleType:
+    """``controllers.ppo.train``, imported on first use (it loads torch)."""
+    import importlib
+
+    return importlib.import_module("controllers.ppo.train")
+
+
+def run_dir(results: Path, policy: str, seed: int) -> Path:
+    """Folder of one Fig. 3 training run: ``<results>/fig3_runs/<policy>/seed<seed>``."""
+    return Path(results) / "fig3_runs" / policy / f"seed{seed}"
+
+
+def agent_dir(results: Path, policy: str) -> Path:
+    """The agent that joins the comparison: Fig. 3's seed-0 run of ``policy``."""
+    return run_dir(results, policy, 0)
+
+
+def _model_json(run: Path) -> Path:
+    t = _ppo_train()
+    return run / t.MODEL_DIR / t.MODEL_JSON
+
+
+def controllers(
+    extra: Sequence[str] | None = None, results: Path | None = None, quick: bool = False
+) -> list[str]:
+    """The paper's baselines, every registered optional family, and the agents trained by
+    :func:`fig3` in ``results`` (if any), then ``extra`` specs not already listed."""
+    from controllers.registry import available
+
+    names = available()
+    specs = list(PAPER_BASELINES)
+    for family, (spec, in_quick) in OPTIONAL.items():
+        if family in names and (in_quick or not quick):
+            specs.append(spec)
+    if results is not None:
+        for policy, label in AGENT_POLICIES.items():
+            if _model_json(agent_dir(results, policy)).is_file():
+                specs.append(f"{label}=ppo-{policy}:{agent_dir(results, policy)}")
+    for spec in extra or []:
+        if spec not in specs:
+            specs.append(spec)
+    return specs
+
+
+def ensure_results(opts: ReproOptions) -> pd.DataFrame:
+    """Run (or resume) the comparison of :func:`controllers` on the scale's trips; the
+    results table, one row per trip (:func:`toolkit.runner.run_comparison`)."""
+    from toolkit.runner import run_comparison
+
+    sc = scale(opts.quick)
+    return run_comparison(
+        controllers(list(opts.extra_controllers), opts.results_dir, opts.quick),
+        sc["settings"],
+        sc["seeds"],
+        opts.results_dir,
+        env_config=sc["env"],
+        workers=opts.workers,
+        progress=True,
+    )
+
+
+def sampled_trips(df: pd.DataFrame, n: int) -> pd.DataFrame:
+    """The paper's Fig. 4 sample: the same n trips (setting, seed) for every controller."""
+    trips = df[["setting", "seed"]].drop_duplicates().sort_values(["setting", "seed"])
+    chosen = trips.sample(n=min(n, len(trips)), random_state=0)
+    return df.merge(chosen, on=["setting", "seed"])
+
+
+# ------------------------------------------------------------------------ Figs. 2, 4, 5, 6, …
+def fig4(opts: ReproOptions) -> list[Path]:
+    """Paper Fig. 4: movement vs late rate over the sampled trips."""
+    df = ensure_results(opts)
+    sample = sampled_trips(df, scale(opts.quick)["cloud_trips"])
+    return figures.fig_cloud(sample, opts.figure_stem("fig4_cloud"))
+
+
+def fig5(opts: ReproOptions) -> list[Path]:
+    """Paper Fig. 5: mean late rate per controller (95 % bootstrap CI)."""
+    summary = controller_summary(ensure_results(opts))
+    return figures.fig_late_rate(summary, opts.figure_stem("fig5_late_rate"))
+
+
+def fig6(opts: ReproOptions) -> list[Path]:
+    """Paper Fig. 6: wake-up rate per controller (95 % Clopper–Pearson CI)."""
+    summary = controller_summary(ensure_results(opts))
+    return figures.fig_wakeup_rate(summary, opts.figure_stem("fig6_wakeup_rate"))
+
+
+def fig_reward(opts: ReproOptions) -> list[Path]:
+    """Paper Fig. 2: the reward R(ε) at the configured ε_th and rise rate."""
+    from envs.config import RewardConfig
+    from envs.reward import reward
+
+    cfg = RewardConfig()
+    return figures.fig_reward(
+        cfg.eps_threshold,
+        cfg.rise_rate,
+        opts.figure_stem("fig_reward"),
+        lambda e: reward(e, cfg.eps_threshold, cfg.rise_rate),
+    )
+
+
+def route_geometry(quick: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """The default route of the scale's env config: polyline, checkpoint and junction
+    positions (m, x/y) and junction controls, as :func:`analysis.figures.draw_route` takes."""
+    from envs.config import make_env_config
+    from envs.maps import build_route
+
+    cfg = make_env_config(scale(quick)["env"])
+    _, route = build_route(cfg, 0)
+    poly = route.polyline_xy_m
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
+    ratio = cum[-1] / route.length_m  # the drawn polyline is approximate at junction corners
+
+    def xy(s: Sequence[float]) -> np.ndarray:
+        s = np.asarray(s) * ratio
+        return np.column_stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])])
+
+    return (poly, xy(route.checkpoints_m), xy([j.s_m for j in route.junctions]),
+            [j.control for j in route.junctions])
+
+
+def fig_route(opts: ReproOptions) -> list[Path]:
+    """The default route on its Town07-like map, with checkpoints and junction controls."""
+    return figures.fig_route(*route_geometry(opts.quick), opts.figure_stem("fig_route"))
+
+
+def fig_timeseries(opts: ReproOptions, ctrls: Sequence[str] = ("actn:2", "actn:8")) -> list[Path]:
+    """One trip's time series per baseline (the first trip by setting and seed)."""
+    from envs.record import TripRecord
+    from toolkit.runner import TripKey
+
+    df = ensure_results(opts)
+    first = df.sort_values(["setting", "seed"]).iloc[0]
+    setting = None if first.setting != first.setting else int(first.setting)  # NaN: none
+    paths: list[Path] = []
+    for ctrl in ctrls:
+        key = TripKey(ctrl, setting, int(first.seed))
+        rec = TripRecord.load(opts.results_dir / "records" / key.slug)
+        paths += figures.fig_trip_timeseries(
+            rec,
+            rec.meta["wake_threshold_mps2"],
+            opts.figure_stem(f"fig_timeseries_{ctrl.replace(':', '')}"),
+        )
+    return paths
+
+
+# ---------------------------------------------------------------------- Fig. 3: PPO training
+@dataclass(frozen=True)
+class Fig3Options:
+    """Fig. 3's training set-up (paper §V-A: 2000 iterations × 20 steps, Adam 1e-4, one
+    model per traffic setting, a pool of trips). ``None`` fields take the scale's default:
+    seeds 3 (quick 2), iterations 2000 (quick 30), window max(5, iterations / 20)."""
+
+    out: Path = Path("results/paper")
+    quick: bool = False
+    seeds: int | None = None
+    iterations: int | None = None
+    reuse: bool = False
+    setting: int = 0
+    data_regime: str = "pool"
+    lr: float = 1e-4
+    n_steps: int = 20
+    window: int | None = None
+    policies: tuple[str, ...] = FIG3_POLICIES
+
+    def resolved(self) -> tuple[int, int, int]:
+        """(seeds, iterations, window); ValueError if seeds or iterations < 1."""
+        seeds = self.seeds if self.seeds is not None else (2 if self.quick else 3)
+        iterations = self.iterations if self.iterations is not None else (
+            30 if self.quick else 2000)
+        if seeds < 1 or iterations < 1:
+            raise ValueError("--seeds and --iterations must be >= 1")
+        return seeds, iterations, self.window or cv.default_window(iterations)
+
+
+def train_agent(
+    policy: str, run: Path, *, iterations: int, seed: int, resume: bool, opts: Fig3Options
+) -> None:
+    """Train one PPO agent into ``run`` — the single call of ``controllers.ppo.train.train``."""
+    t = _ppo_train()
+    config = t.make_train_config(
+        policy,
+        iterations=iterations,
+        seed=seed,
+        n_steps=opts.n_steps,
+        setting=opts.setting,
+        lr=opts.lr,
+        data_regime=opts.data_regime,
+        env_config={"route": {"length_m": 1500.0}} if opts.quick else None,
+        checkpoint_every=max(1, iterations // 10),
+    )
+    t.train(config, run, resume=resume, progress=not opts.quick)
+
+
+def train_agents(opts: Fig3Options) -> dict[str, list[Path]]:
+    """Train (or, with ``reuse``, reuse finished and continue unfinished) every (policy,
+    seed) run of Fig. 3; the run folders per policy."""
+    seeds, iterations, _ = opts.resolved()
+    t = _ppo_train()
+    runs: dict[str, list[Path]] = {}
+    for policy in opts.policies:
+        runs[policy] = []
+        for seed in range(seeds):
+            run = run_dir(opts.out, policy, seed)
+            final = run / t.MODEL_DIR / t.MODEL_JSON
+            if run.exists() and not opts.reuse:
+                raise SystemExit(
+                    f"{run} exists: pass --reuse to reuse or continue it, or choose another --out"
+                )
+            if (
+                opts.reuse
+                and final.is_file()
+                and json.loads(final.read_text()).get("iterations") == iterations
+            ):
+                print(f"reuse {policy} seed {seed}: {run}")
+            else:
+                print(f"train {policy} seed {seed} ({iterations} iterations) -> {run}", flush=True)
+                train_agent(policy, run, iterations=iterations, seed=seed,
+                            resume=opts.reuse and (run / t.TRAIN_JSON).is_file(), opts=opts)
+            runs[policy].append(run)
+    return runs
+
+
+def reward_curves(runs: dict[str, list[Path]], iterations: int) -> dict[str, np.ndarray]:
+    """policy → (seeds, iterations) accumulated episode reward, from each run's reward log."""
+    csv = _ppo_train().REWARDS_CSV
+    return {
+        p: np.vstack([cv.reward_curve(pd.read_csv(r / csv), iterations) for r in rs])
+        for p, rs in runs.items()
+    }
+
+
+def fig3(opts: Fig3Options) -> dict[str, Any]:
+    """Paper Fig. 3: train/reuse the agents, judge convergence, draw and save the figure.
+
+    Writes ``<out>/fig3_convergence.png/.pdf`` and ``<out>/fig3_convergence.json`` (the
+    definition, set-up, per-policy convergence and run folders); returns that JSON's dict.
+    """
+    seeds, iterations, window = opts.resolved()
+    runs = train_agents(opts)
+    curves = reward_curves(runs, iterations)
+    per_policy = cv.convergence_summary(curves, window, PAPER_CONVERGENCE_ITERATIONS)
+    for policy, row in per_policy.items():
+        row["runs"] = [str(r) for r in runs[policy]]
+    result: dict[str, Any] = {
+        "definition": cv.definition(window),
+        "iterations": iterations,
+        "seeds": seeds,
+        "window": window,
+        "setting": opts.setting,
+        "data_regime": opts.data_regime,
+        "quick": opts.quick,
+        "paper_claim_iterations": PAPER_CONVERGENCE_ITERATIONS,
+        "policies": per_policy,
+    }
+    conv = {p: r["convergence_iteration_mean_curve"] for p, r in per_policy.items()}
+    out = Path(opts.out)
+    figs = figures.fig_convergence(curves, conv, window, out / "fig3_convergence", FIG3_LABELS)
+    result["figures"] = [str(f) for f in figs]
+    atomic_write_text(out / "fig3_convergence.json", json.dumps(result, indent=2))
+    print_convergence(result)
+    return result
+
+
+def print_convergence(result: dict[str, Any]) -> None:
+    """The Fig. 3 result in a few lines: convergence per policy and the figure paths."""
+    print(f"convergence ({result['definition']}):")
+    for policy, r in result["policies"].items():
+        print(
+            f"  {FIG3_LABELS.get(policy, policy):12s} "
+            f"mean curve: {r['convergence_iteration_mean_curve']}"
+            f"  per seed: {r['convergence_iteration_per_seed']}"
+            f"  (first reached: {r['reach_iteration_mean_curve']})"
+            f"  reward {r['initial_reward']:.3f} -> plateau {r['plateau_reward']:.3f}"
+        )
+    print("figures:", ", ".join(result["figures"]))
+
+
+# ----------------------------------------------------------------------------------- run all
+def _fig3_in_run(opts: ReproOptions) -> list[Path]:
+    result = fig3(Fig3Options(out=opts.results_dir, quick=opts.quick, reuse=True))
+    return [Path(p) for p in result["figures"]]
+
+
+#: Figure name → maker, in the order :func:`run` makes them. fig3 trains (or reuses) the
+#: agents that then join figures 4–6.
+FIGURES: dict[str, Callable[[ReproOptions], list[Path]]] = {
+    "fig3": _fig3_in_run,
+    "fig4": fig4,
+    "fig5": fig5,
+    "fig6": fig6,
+    "reward": fig_reward,
+    "route": fig_route,
+    "timeseries": fig_timeseries,
+}
+
+
+def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
+    """Make the named figures (default: all of :data:`FIGURES`), printing each one's paths
+    (Fig. 3 prints its own report), then print the paper's claims with their CIs."""
+    names = list(names or FIGURES)
+    unknown = [f for f in names if f not in FIGURES]
+    if unknown:
+        raise SystemExit(f"unknown figure(s) {unknown}; available: {list(FIGURES)}")
+    paths: list[Path] = []
+    for name in names:
+        made = FIGURES[name](opts)
+        if name != "fig3":
+            print("\n".join(map(str, made)))
+        paths += made
+    print_claims(ensure_results(opts))
+    return paths
