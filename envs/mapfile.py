@@ -1,7 +1,7 @@
 """Map and route files: human-readable JSON, validated on load, written atomically.
 
-A map file describes a user's own road network (DESIGN.md §3: "a map can also be loaded
-from a file")::
+A map file describes a user's own road network (docs/model.md#map-and-route-files: "a map can
+also be loaded from a file")::
 
     {"format": "sleepcruise-map", "version": 1, "name": "my-town",
      "nodes": [{"id": 0, "x_m": 0.0, "y_m": 0.0, "control": "stop"}, ...],

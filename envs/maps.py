@@ -1,4 +1,4 @@
-"""Road maps and route planning (DESIGN.md §3 "Route and map").
+"""Road maps and route planning (docs/model.md#route-and-map).
 
 A :class:`RoadMap` is an undirected graph: nodes are junctions (with a traffic control) and
 edges are two-way roads, each a circular arc between its two nodes. The default map is
@@ -39,9 +39,9 @@ from envs.units import MPH_TO_MPS
 if TYPE_CHECKING:
     from envs.config import EnvConfig
 
-#: Town07's posted limits (DESIGN.md §3), m/s.
+#: Town07's posted limits (docs/model.md#the-town07-like-map), m/s.
 TOWN07_LIMITS_MPS = (25.0 * MPH_TO_MPS, 35.0 * MPH_TO_MPS, 40.0 * MPH_TO_MPS)
-#: Town07's extent (DESIGN.md §3), m.
+#: Town07's extent (docs/model.md#the-town07-like-map), m.
 TOWN07_SIZE_M = (335.0, 417.0)
 
 #: Junction turn radii (m): right turns are tighter than left turns (they cut the near corner).

@@ -6,7 +6,7 @@ P_u = 1000 − 70a ms, auto lane change P_a = [a ≥ 2], keep right P_r = 100 �
 higher levels raise the acceleration bound and overtake sooner.
 
 In CARLA a *positive* speed difference means *slower* than the limit, so the literal
-mapping makes aggressive levels slower (DESIGN.md §3 Note). Two profiles ship:
+mapping makes aggressive levels slower (docs/model.md#aggressiveness-profiles). Two profiles ship:
 
 * ``carla-literal``: target speed = limit × (1 − P_s/100), as CARLA reads the paper;
 * ``intended`` (default): target speed = limit × (1 + P_s/100), faster with a, as the paper's

@@ -1,8 +1,9 @@
 """Road roughness (ISO 8608) and the quarter-car model that turns it into body acceleration.
 
-DESIGN.md §3 "Ego vehicle": vertical motion comes from optional road roughness (ISO 8608
-classes) through a quarter-car model; gravity is not part of the acceleration the infant model
-sees (the quarter car's output is the sprung mass's acceleration about its static position).
+docs/model.md#road-roughness-and-quarter-car: vertical motion comes from optional road roughness
+(ISO 8608 classes) through a quarter-car model; gravity is not part of the acceleration the
+infant model sees (the quarter car's output is the sprung mass's acceleration about its static
+position).
 
 ISO 8608 describes a road's vertical displacement by its one-sided spatial PSD
 

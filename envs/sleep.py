@@ -1,4 +1,4 @@
-"""Sleep models: when does the infant wake? (paper §V-A; DESIGN.md §3 "Infant wrist").
+"""Sleep models: when does the infant wake? (paper §V-A; docs/model.md#sleep-and-wake).
 
 A sleep model reads the wrist-acceleration magnitude of one section, sample by sample at the
 IMU rate, and says whether (and at which sample) the infant woke. It keeps whatever memory it

@@ -1,6 +1,6 @@
 """The infant wrist: a mass–spring–damper per axis, excited by the car's acceleration.
 
-DESIGN.md §3 "Infant wrist": with x the wrist's displacement relative to the seat (m),
+docs/model.md#infant-wrist: with x the wrist's displacement relative to the seat (m),
 
     m ẍ = −k x − c ẋ − m α_car,
 
@@ -38,7 +38,7 @@ def wrist_feedthrough(cfg: WristConfig) -> float:
 
 
 def wrist_state_space(cfg: WristConfig) -> control.StateSpace:
-    """Continuous wrist model as a python-control ``StateSpace`` (DESIGN.md §3).
+    """Continuous wrist model as a python-control ``StateSpace`` (docs/model.md#infant-wrist).
 
     States ``[x_m, xdot_mps]`` (displacement and velocity relative to the seat), input α_car
     (m/s²), output α_wrist (m/s²) in the form ``cfg.form``.

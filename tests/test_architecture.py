@@ -1,4 +1,5 @@
-"""The package layers only point down, and no module imports a higher one (docs/architecture.md).
+"""The package layers only point down, and no module imports a higher one
+(docs/architecture.md#package-layers).
 
 Runs import-linter's contracts from ``pyproject.toml``; a future upward import or an import
 cycle fails here (and in ``.ci/run``).

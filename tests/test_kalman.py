@@ -1,7 +1,8 @@
 """The compiled wrist Kalman filter against filterpy's own filter and against the truth.
 
-DESIGN.md §3 (wrist IMU, Kalman filter driven by the car IMU) and §6 (gains from filterpy,
-applied in the compiled loop, equal to filterpy sample for sample).
+docs/model.md#imus-and-kalman-filter (wrist IMU, Kalman filter driven by the car IMU) and
+docs/architecture.md#performance-intent (gains from filterpy, applied in the compiled loop,
+equal to filterpy sample for sample).
 """
 
 from __future__ import annotations

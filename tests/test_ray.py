@@ -1,12 +1,13 @@
-"""The Ray path gives the same table as local processes (runs only where Ray is installed:
-``pip install -e ".[ray]"``; CI's dev install skips it)."""
+"""The Ray path gives the same table as local processes.
+
+Ray is an optional extra (``pip install -e ".[ray]"``); the dev install includes it, so this
+test runs in CI rather than skipping.
+"""
 
 import pandas as pd
-import pytest
+import ray
 
 from toolkit import runner
-
-ray = pytest.importorskip("ray")
 
 ENV = {"route": {"length_m": 900.0}}
 COLS = ["controller", "setting", "seed", "late_rate", "woke", "rel_max_movement",

@@ -1,4 +1,5 @@
-"""ISO 8608 road profiles and the quarter car against independent physics (DESIGN.md §3)."""
+"""ISO 8608 road profiles and the quarter car against independent physics
+(docs/model.md#road-roughness-and-quarter-car)."""
 
 from __future__ import annotations
 

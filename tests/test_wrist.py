@@ -1,7 +1,7 @@
 """The ZOH wrist model, stepped as the compiled loop steps it, against independent physics.
 
 The reference is the wrist written directly as a transfer function from m, k, c
-(DESIGN.md §3): physical ((c/m)s + k/m)/(s² + (c/m)s + k/m), paper form that + 1.
+(docs/model.md#wrist-output-form): physical ((c/m)s + k/m)/(s² + (c/m)s + k/m), paper form that + 1.
 """
 
 from __future__ import annotations
