@@ -1,27 +1,39 @@
-"""Statistics over trips: confidence intervals, per-controller summaries, comparisons.
+"""Statistics over trips: confidence intervals, per-controller summaries, paired comparisons.
 
-docs/evaluation.md asks for per-controller mean late rate and wake-up rate with 95 %
-confidence intervals over trips and seeds. Methods:
+The comparison's trips are *crossed*: every controller drives every (traffic setting, trip
+seed) pair, and trips that share a setting share its traffic parameters while trips that
+share a seed share its route, traffic draws and sensor noise. Trips are therefore not
+independent, and an interval that resamples trips is too narrow. Methods:
 
-* **Wake-up rate** — a binomial proportion (trips that ended in a wake-up out of all
-  trips): the exact Clopper–Pearson interval (Clopper & Pearson, Biometrika 26, 1934),
-  from beta quantiles. It guarantees coverage >= the nominal level for every true rate
-  (it is conservative), and stays meaningful at 0 or n wake-ups out of n, where
-  the Wald interval collapses to a point — the paper's rates come from ~10 trips.
-* **Means** (late rate, relative movement, jerk, ISO a_v) — percentile bootstrap of the
-  mean (Efron & Tibshirani, *An Introduction to the Bootstrap*, 1993, ch. 13) with a
-  seeded :class:`numpy.random.Generator`, so a summary is reproducible bit for bit. The
-  late rate is bounded below by 0 and skewed, where a normal/t interval would be
-  symmetric and can cross 0; the bootstrap makes no such assumption.
-* **Differences** between two controllers — trips share (setting, seed) across
-  controllers, so when both controllers ran exactly the same keys the difference is
-  paired (bootstrap of the per-trip differences, which removes the trip-to-trip
-  variation common to both); otherwise it is unpaired (independent bootstrap of each
-  group's mean).
+* **Means** (late rate, relative movement, jerk, ISO a_v, and wake-up rates, which are
+  means of 0/1) — the two-way cluster ("pigeonhole") bootstrap for crossed random effects
+  (A. B. Owen, "The pigeonhole bootstrap", Ann. Appl. Stat. 1(2), 2007; P. McCullagh,
+  "Resampling and exchangeable arrays", Bernoulli 6(2), 2000): settings and seeds are
+  resampled independently with replacement and the replicate is the mean of the cells of
+  every resampled (setting, seed) pair, each counted with multiplicity (times drawn as a
+  setting) × (times drawn as a seed). Percentile interval of the replicates. Owen shows
+  this bootstrap's variance is mildly conservative (it over-counts the cell noise) while
+  resampling trips alone misses the setting and seed variance components. Without trip
+  keys, each row is its own cluster: the ordinary percentile bootstrap (Efron &
+  Tibshirani, *An Introduction to the Bootstrap*, 1993, ch. 13).
+* **Wake-up rates** additionally keep the exact Clopper–Pearson interval (Clopper &
+  Pearson, Biometrika 26, 1934) as a labelled secondary column; it assumes independent
+  trips but stays meaningful at 0/n and n/n, where every bootstrap collapses to a point.
+* **Paired differences** between two controllers on the same trips — the mean per-trip
+  difference with the same two-way cluster bootstrap of the differences; for wake-ups
+  also McNemar's exact test (a binomial test on the discordant pairs, ``scipy.stats.
+  binomtest``).
+* **Bootstrap p-value** of a difference (:func:`bootstrap_p_value`): two-sided,
+  ``p = min(1, 2 · min(P*(d* ≤ 0), P*(d* ≥ 0)))`` with ``+1`` in numerator and
+  denominator (Davison & Hinkley, *Bootstrap Methods and their Application*, 1997, §4.4),
+  so it is never exactly 0. It is below α about exactly when the percentile interval at
+  level 1 − α excludes 0.
+* **Holm's step-down correction** (S. Holm, Scand. J. Stat. 6, 1979) for a family of
+  tests (:func:`holm`); controls the family-wise error rate under any dependence.
 
 Results tables (one row per trip) are expected to carry ``controller``, the metrics
-of :func:`analysis.metrics.trip_metrics` and, for pairing, the trip keys ``setting``
-and ``seed``.
+of :func:`analysis.metrics.trip_metrics` and, for clustering and pairing, the trip keys
+``setting`` and ``seed``.
 """
 
 from __future__ import annotations
@@ -29,10 +41,11 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, fields
 
 import numpy as np
 import pandas as pd
-from scipy.stats import beta
+from scipy.stats import beta, binomtest
 
 from analysis.metrics import class_column
 
@@ -42,6 +55,13 @@ _BOOT_CHUNK_VALUES = 2_000_000
 #: Bootstrap defaults.
 DEFAULT_LEVEL = 0.95
 DEFAULT_N_BOOT = 10_000
+
+#: Trip keys of the crossed design: (traffic setting, trip seed).
+TRIP_KEYS = ("setting", "seed")
+
+#: ``ci_method`` of :func:`controller_summary` with and without the trip keys.
+CLUSTER_METHOD = "two-way cluster bootstrap (setting x seed)"
+IID_METHOD = "percentile bootstrap (trips i.i.d.)"
 
 CLASSES = ("good", "acceptable", "poor")
 
@@ -96,12 +116,12 @@ def bootstrap_mean_ci(
     n_boot: int = DEFAULT_N_BOOT,
     seed: int = 0,
 ) -> tuple[float, float, float]:
-    """Sample mean of ``x`` with a percentile-bootstrap confidence interval.
+    """Sample mean of ``x`` with an i.i.d. percentile-bootstrap confidence interval.
 
-    NaNs are dropped first. Returns ``(mean, lo, hi)``; ``(nan, nan, nan)`` for no
-    values, ``(x0, nan, nan)`` for a single value (one trip gives a mean but no
-    interval — resampling it would give the falsely certain [x0, x0]).
-    The resampling uses ``numpy.random.default_rng(seed)``.
+    Treats the values as independent; for crossed trips use
+    :func:`cluster_bootstrap_mean_ci`. NaNs are dropped first. Returns ``(mean, lo, hi)``;
+    ``(nan, nan, nan)`` for no values, ``(x0, nan, nan)`` for a single value (one trip
+    gives a mean but no interval). The resampling uses ``numpy.random.default_rng(seed)``.
     """
     half_alpha = _check_level(level)
     if n_boot < 1:
@@ -115,6 +135,188 @@ def bootstrap_mean_ci(
     means = _bootstrap_means(arr, n_boot, np.random.default_rng(seed))
     lo, hi = np.quantile(means, [half_alpha, 1.0 - half_alpha])
     return mean, float(lo), float(hi)
+
+
+# ------------------------------------------------------------- two-way cluster bootstrap
+def _codes(keys: Sequence[object] | np.ndarray | pd.Series | None, n: int) -> np.ndarray:
+    """Integer cluster codes 0..K−1 of ``keys`` (sorted levels; NaN/None is one level).
+
+    ``None`` for the whole argument: every row its own cluster.
+    """
+    if keys is None:
+        return np.arange(n)
+    k = pd.Series(np.asarray(keys, dtype=object).ravel())
+    if len(k) != n:
+        raise ValueError(f"{len(k)} cluster keys for {n} values")
+    try:
+        return pd.factorize(k, sort=True, use_na_sentinel=False)[0]
+    except TypeError:  # mixed key types: order by their text
+        return pd.factorize(k.astype(str), sort=True)[0]
+
+
+def _draw_counts(n_levels: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    """(size, n_levels) times each level is drawn in ``n_levels`` draws with replacement.
+
+    One level: always drawn once, without consuming random numbers.
+    """
+    if n_levels == 1:
+        return np.ones((size, 1))
+    idx = rng.integers(0, n_levels, size=(size, n_levels))
+    flat = (idx + n_levels * np.arange(size)[:, None]).ravel()
+    return np.bincount(flat, minlength=size * n_levels).reshape(size, n_levels).astype(float)
+
+
+def cluster_bootstrap_means(
+    x: Sequence[float] | np.ndarray | pd.Series,
+    settings: Sequence[object] | np.ndarray | pd.Series | None,
+    seeds: Sequence[object] | np.ndarray | pd.Series | None,
+    n_boot: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """``n_boot`` two-way cluster ("pigeonhole", Owen 2007) bootstrap replicates of the mean.
+
+    x: one value per trip; settings, seeds: the trip's two crossed cluster keys (``None``:
+    every row its own cluster along that way, so ``seeds=None`` with one setting is the
+    i.i.d. bootstrap). NaN values are dropped. Each replicate draws the R settings and the
+    C seeds independently with replacement (counts w_r, v_c) and returns
+    ``Σ w_r v_c S_rc / Σ w_r v_c N_rc``, S and N the cells' sums and counts — the mean over
+    the cells of all resampled pairs. Vectorised over replicates (``einsum``), in
+    memory-bounded chunks. A replicate whose resampled pairs hold no trip (a very sparse
+    table) is NaN.
+    """
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+    vals = np.asarray(x, dtype=float).ravel()
+    r = _codes(settings, vals.size)
+    c = _codes(seeds, vals.size)
+    keep = ~np.isnan(vals)
+    vals, r, c = vals[keep], r[keep], c[keep]
+    if vals.size == 0:
+        return np.full(n_boot, math.nan)
+    r = pd.factorize(r, sort=True)[0]
+    c = pd.factorize(c, sort=True)[0]
+    n_r, n_c = int(r.max()) + 1, int(c.max()) + 1
+    sums = np.zeros((n_r, n_c))
+    counts = np.zeros((n_r, n_c))
+    np.add.at(sums, (r, c), vals)
+    np.add.at(counts, (r, c), 1.0)
+    out = np.empty(n_boot)
+    per_chunk = max(1, _BOOT_CHUNK_VALUES // max(n_r, n_c, n_r * n_c // 8 + 1))
+    for start in range(0, n_boot, per_chunk):
+        stop = min(n_boot, start + per_chunk)
+        w = _draw_counts(n_r, stop - start, rng)
+        v = _draw_counts(n_c, stop - start, rng)
+        num = np.einsum("br,rc,bc->b", w, sums, v)
+        den = np.einsum("br,rc,bc->b", w, counts, v)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[start:stop] = np.where(den > 0, num / np.where(den > 0, den, 1.0), math.nan)
+    return out
+
+
+def _percentile_ci(boot: np.ndarray, level: float) -> tuple[float, float]:
+    half_alpha = _check_level(level)
+    b = boot[~np.isnan(boot)]
+    if b.size == 0:
+        return math.nan, math.nan
+    lo, hi = np.quantile(b, [half_alpha, 1.0 - half_alpha])
+    return float(lo), float(hi)
+
+
+def cluster_bootstrap_mean_ci(
+    x: Sequence[float] | np.ndarray | pd.Series,
+    settings: Sequence[object] | np.ndarray | pd.Series | None,
+    seeds: Sequence[object] | np.ndarray | pd.Series | None,
+    level: float = DEFAULT_LEVEL,
+    n_boot: int = DEFAULT_N_BOOT,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """Mean of ``x`` with a two-way cluster bootstrap percentile interval (setting × seed).
+
+    See :func:`cluster_bootstrap_means`. Returns ``(mean, lo, hi)``; ``(nan, nan, nan)``
+    without values, ``(x0, nan, nan)`` for a single value. Resampling uses
+    ``numpy.random.default_rng(seed)``.
+    """
+    _check_level(level)
+    vals = np.asarray(x, dtype=float).ravel()
+    ok = vals[~np.isnan(vals)]
+    if ok.size == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(ok.mean())
+    if ok.size == 1:
+        return mean, math.nan, math.nan
+    boot = cluster_bootstrap_means(vals, settings, seeds, n_boot, np.random.default_rng(seed))
+    lo, hi = _percentile_ci(boot, level)
+    return mean, lo, hi
+
+
+def bootstrap_p_value(boot: np.ndarray, null: float = 0.0) -> float:
+    """Two-sided bootstrap p-value of ``H0: parameter = null`` from replicates ``boot``.
+
+    ``p = min(1, 2 · min(#(d* ≤ null) + 1, #(d* ≥ null) + 1) / (B + 1))`` over the B
+    non-NaN replicates (Davison & Hinkley 1997, §4.4): never 0, and 1 when every replicate
+    equals ``null`` (a tie). NaN without replicates.
+    """
+    b = np.asarray(boot, dtype=float)
+    b = b[~np.isnan(b)]
+    if b.size == 0:
+        return math.nan
+    below = int(np.count_nonzero(b <= null)) + 1
+    above = int(np.count_nonzero(b >= null)) + 1
+    return float(min(1.0, 2.0 * min(below, above) / (b.size + 1)))
+
+
+def bootstrap_one_sided_p(boot: np.ndarray, bound: float, alternative: str) -> float:
+    """One-sided bootstrap p-value: ``alternative="greater"`` tests H0 ``θ ≤ bound`` by
+    ``(#(d* ≤ bound) + 1)/(B + 1)``; ``"less"`` tests H0 ``θ ≥ bound`` by
+    ``(#(d* ≥ bound) + 1)/(B + 1)``."""
+    b = np.asarray(boot, dtype=float)
+    b = b[~np.isnan(b)]
+    if b.size == 0:
+        return math.nan
+    if alternative == "greater":
+        k = np.count_nonzero(b <= bound)
+    elif alternative == "less":
+        k = np.count_nonzero(b >= bound)
+    else:
+        raise ValueError(f"alternative must be 'greater' or 'less', got {alternative!r}")
+    return float((int(k) + 1) / (b.size + 1))
+
+
+def mcnemar_exact(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray
+                  ) -> tuple[int, int, float]:
+    """McNemar's exact test for paired 0/1 outcomes ``a``, ``b`` (same trips, same order).
+
+    Returns ``(n10, n01, p)``: trips where only ``a`` is 1, where only ``b`` is 1, and the
+    two-sided exact p-value, ``scipy.stats.binomtest(n10, n10 + n01, 0.5)`` (1 without
+    discordant pairs). It takes the pairs as independent.
+    """
+    xa = np.asarray(a, dtype=bool)
+    xb = np.asarray(b, dtype=bool)
+    if xa.shape != xb.shape:
+        raise ValueError("mcnemar_exact needs paired outcomes of equal length")
+    n10 = int(np.count_nonzero(xa & ~xb))
+    n01 = int(np.count_nonzero(~xa & xb))
+    p = 1.0 if n10 + n01 == 0 else float(binomtest(n10, n10 + n01, 0.5).pvalue)
+    return n10, n01, p
+
+
+def holm(pvalues: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Holm's step-down adjusted p-values (Holm 1979), in the input order.
+
+    Sorted ascending p_(1) ≤ … ≤ p_(m): adjusted p_(i) = max_{j ≤ i} min(1, (m − j + 1)
+    p_(j)). Reject at family-wise level α exactly those with adjusted p ≤ α. NaNs stay NaN
+    and do not count towards m.
+    """
+    p = np.asarray(pvalues, dtype=float)
+    out = np.full(p.shape, math.nan)
+    ok = np.flatnonzero(~np.isnan(p))
+    m = ok.size
+    if m == 0:
+        return out
+    order = ok[np.argsort(p[ok], kind="stable")]
+    scaled = np.minimum(1.0, (m - np.arange(m)) * p[order])
+    out[order] = np.maximum.accumulate(scaled)
+    return out
 
 
 def _natural_key(name: str) -> list[tuple[int, int | str]]:
@@ -133,40 +335,66 @@ def _require(results: pd.DataFrame, cols: Sequence[str]) -> None:
         raise ValueError(f"results table lacks column(s) {missing}")
 
 
+def _cluster_keys(g: pd.DataFrame, keys: Sequence[str]) -> tuple[object, object, str]:
+    """The two crossed cluster keys of ``g`` (``None``, ``None`` and the i.i.d. method when
+    the table lacks them)."""
+    if len(keys) == 2 and all(k in g.columns for k in keys):
+        return g[keys[0]].to_numpy(), g[keys[1]].to_numpy(), CLUSTER_METHOD
+    return None, np.zeros(len(g)), IID_METHOD
+
+
 def controller_summary(
     results: pd.DataFrame,
     level: float = DEFAULT_LEVEL,
     n_boot: int = DEFAULT_N_BOOT,
     seed: int = 0,
+    keys: Sequence[str] = TRIP_KEYS,
 ) -> pd.DataFrame:
     """One row per controller (stable order, :func:`sorted_controllers`).
 
     results: one row per trip with ``controller``, ``late_rate``, ``woke``,
-    ``rel_max_movement`` (required) and optionally ``class``, ``rms_jerk_mps3``,
+    ``rel_max_movement`` (required), the trip ``keys`` (setting, seed; without them
+    trips are taken as independent) and optionally ``class``, ``rms_jerk_mps3``,
     ``iso_awv_mps2``, ``decision_time_ms_mean``, ``decision_time_ms_max``
     (missing optional metrics give NaN).
 
-    Columns: ``controller``, ``n_trips``; ``late_rate_mean/_lo/_hi`` (bootstrap);
-    ``n_woke``, ``wake_rate``, ``wake_rate_lo/_hi`` (Clopper–Pearson);
-    ``rel_max_movement_mean/_lo/_hi``, ``rms_jerk_mps3_mean/_lo/_hi``,
-    ``iso_awv_mps2_mean/_lo/_hi`` (bootstrap); ``n_good``, ``n_acceptable``,
-    ``n_poor`` (paper Fig. 4 classes); ``decision_time_ms_mean`` (mean over trips of
-    the per-trip mean) and ``decision_time_ms_max`` (max over trips), in ms.
+    Columns: ``controller``, ``n_trips``, ``ci_method`` (how the ``_lo/_hi`` intervals of
+    the means were made: :data:`CLUSTER_METHOD` or :data:`IID_METHOD`);
+    ``late_rate_mean/_lo/_hi``; ``n_woke``, ``wake_rate``, ``wake_rate_lo/_hi`` (the
+    union of the cluster-bootstrap interval ``wake_rate_cluster_lo/_hi`` and the exact
+    Clopper–Pearson one ``wake_rate_cp_lo/_hi``, so it neither ignores the clustering nor
+    collapses to a point at 0/n or n/n); ``rel_max_movement_mean/_lo/_hi``,
+    ``rms_jerk_mps3_mean/_lo/_hi``, ``iso_awv_mps2_mean/_lo/_hi``; ``n_good``,
+    ``n_acceptable``, ``n_poor`` (paper Fig. 4 classes); ``decision_time_ms_mean`` (mean
+    over trips of the per-trip mean) and ``decision_time_ms_max`` (max over trips), in ms.
+    Every bootstrap uses ``numpy.random.default_rng(seed)`` afresh.
     """
     _require(results, ("controller", "late_rate", "woke", "rel_max_movement"))
     rows = []
     for name in sorted_controllers(results["controller"]):
         g = results[results["controller"].astype(str) == name]
-        row: dict[str, object] = {"controller": name, "n_trips": len(g)}
-        m, lo, hi = bootstrap_mean_ci(g["late_rate"], level, n_boot, seed)
+        ks, kd, method = _cluster_keys(g, keys)
+        row: dict[str, object] = {"controller": name, "n_trips": len(g), "ci_method": method}
+
+        def ci(values: object, ks: object = ks, kd: object = kd) -> tuple[float, float, float]:
+            return cluster_bootstrap_mean_ci(values, ks, kd, level, n_boot, seed)
+
+        m, lo, hi = ci(g["late_rate"].astype(float))
         row |= {"late_rate_mean": m, "late_rate_lo": lo, "late_rate_hi": hi}
-        n_woke = int(np.asarray(g["woke"], dtype=bool).sum())
-        lo, hi = clopper_pearson_ci(n_woke, len(g), level)
-        row |= {"n_woke": n_woke, "wake_rate": n_woke / len(g), "wake_rate_lo": lo,
-                "wake_rate_hi": hi}
+        woke = np.asarray(g["woke"], dtype=bool)
+        n_woke = int(woke.sum())
+        _, c_lo, c_hi = ci(woke.astype(float))
+        if len(g) == 1:
+            c_lo = c_hi = math.nan
+        cp_lo, cp_hi = clopper_pearson_ci(n_woke, len(g), level)
+        row |= {"n_woke": n_woke, "wake_rate": n_woke / len(g),
+                "wake_rate_lo": float(np.nanmin([c_lo, cp_lo])),
+                "wake_rate_hi": float(np.nanmax([c_hi, cp_hi])),
+                "wake_rate_cluster_lo": c_lo, "wake_rate_cluster_hi": c_hi,
+                "wake_rate_cp_lo": cp_lo, "wake_rate_cp_hi": cp_hi}
         for metric in ("rel_max_movement", "rms_jerk_mps3", "iso_awv_mps2"):
-            values = g[metric] if metric in g.columns else pd.Series([math.nan])
-            m, lo, hi = bootstrap_mean_ci(values, level, n_boot, seed)
+            values = g[metric].astype(float) if metric in g.columns else np.full(len(g), np.nan)
+            m, lo, hi = ci(values)
             row |= {f"{metric}_mean": m, f"{metric}_lo": lo, f"{metric}_hi": hi}
         counts = class_column(g).value_counts()
         row |= {f"n_{c}": int(counts.get(c, 0)) for c in CLASSES}
@@ -177,13 +405,110 @@ def controller_summary(
     return pd.DataFrame(rows)
 
 
+# ------------------------------------------------------------------- paired comparisons
+@dataclass(frozen=True, eq=False)
+class PairedComparison:
+    """``mean(metric | a) − mean(metric | b)`` over the trips both controllers drove.
+
+    ``lo``/``hi``: two-way cluster bootstrap percentile interval of the mean per-trip
+    difference at ``level``; ``p``: the test's two-sided p-value (``p_bootstrap`` from
+    :func:`bootstrap_p_value`; for 0/1 metrics also ``p_mcnemar``, and ``p`` is the larger
+    of the two, valid under either model); ``boot``: the replicates (not in :meth:`row`).
+    """
+
+    metric: str
+    a: str
+    b: str
+    n_pairs: int
+    mean_a: float
+    mean_b: float
+    diff: float
+    lo: float
+    hi: float
+    p: float
+    p_bootstrap: float
+    p_mcnemar: float
+    level: float
+    method: str
+    boot: np.ndarray
+
+    def row(self) -> dict[str, object]:
+        """The comparison as a flat dict (without the replicates)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "boot"}
+
+
+def _paired_values(results: pd.DataFrame, a: str, b: str, metric: str,
+                   keys: Sequence[str]) -> pd.DataFrame:
+    """Per-trip ``metric`` of ``a`` and ``b`` joined on ``keys`` (NaN pairs dropped)."""
+    _require(results, ("controller", metric, *keys))
+    if a == b:
+        raise ValueError("a paired comparison needs two different controllers")
+    parts = []
+    for name in (a, b):
+        g = results[results["controller"].astype(str) == name]
+        if g.empty:
+            raise ValueError(f"no trips for controller {name!r}")
+        if g.duplicated(list(keys)).any():
+            raise ValueError(f"controller {name!r} has repeated trip keys {list(keys)}")
+        parts.append(g.set_index(list(keys))[metric].astype(float).rename(name))
+    joined = pd.concat(parts, axis=1, join="inner").dropna()
+    return joined.reset_index()
+
+
+def paired_comparison(
+    results: pd.DataFrame,
+    a: str,
+    b: str,
+    metric: str,
+    *,
+    keys: Sequence[str] = TRIP_KEYS,
+    level: float = DEFAULT_LEVEL,
+    n_boot: int = DEFAULT_N_BOOT,
+    seed: int = 0,
+) -> PairedComparison:
+    """Paired difference of ``metric`` between controllers ``a`` and ``b`` on shared trips.
+
+    Trips are matched on ``keys`` (both controllers' trips, NaN pairs dropped). The
+    interval and bootstrap p-value come from the two-way cluster bootstrap of the per-trip
+    differences (:func:`cluster_bootstrap_means`, clusters ``keys[0]`` × ``keys[1]``;
+    seeded by ``seed``). Boolean metrics (``woke``) are 0/1: the difference of rates, with
+    McNemar's exact test added (:func:`mcnemar_exact`).
+    """
+    _check_level(level)
+    j = _paired_values(results, a, b, metric, keys)
+    xa, xb = j[a].to_numpy(), j[b].to_numpy()
+    d = xa - xb
+    n = int(d.size)
+    binary = metric == "woke" or results[metric].dtype == bool
+    if n >= 2:
+        k0 = j[keys[0]].to_numpy() if len(keys) > 0 else None
+        k1 = j[keys[1]].to_numpy() if len(keys) > 1 else np.zeros(n)
+        boot = cluster_bootstrap_means(d, k0, k1, n_boot, np.random.default_rng(seed))
+        lo, hi = _percentile_ci(boot, level)
+        p_boot = bootstrap_p_value(boot)
+    else:
+        boot, lo, hi, p_boot = np.array([]), math.nan, math.nan, math.nan
+    p_mc = mcnemar_exact(xa > 0.5, xb > 0.5)[2] if binary else math.nan
+    p = math.nan if math.isnan(p_boot) and math.isnan(p_mc) else float(np.nanmax([p_boot, p_mc]))
+    method = "paired two-way cluster bootstrap of per-trip differences"
+    if binary:
+        method += "; McNemar exact test (p = max of both)"
+    return PairedComparison(
+        metric=metric, a=a, b=b, n_pairs=n,
+        mean_a=float(xa.mean()) if n else math.nan,
+        mean_b=float(xb.mean()) if n else math.nan,
+        diff=float(d.mean()) if n else math.nan, lo=lo, hi=hi, p=p, p_bootstrap=p_boot,
+        p_mcnemar=p_mc, level=level, method=method, boot=boot,
+    )
+
+
 def compare(
     results: pd.DataFrame,
     a: str,
     b: str,
     metric: str,
     *,
-    keys: Sequence[str] = ("setting", "seed"),
+    keys: Sequence[str] = TRIP_KEYS,
     level: float = DEFAULT_LEVEL,
     n_boot: int = DEFAULT_N_BOOT,
     seed: int = 0,
@@ -191,13 +516,13 @@ def compare(
     """Difference ``mean(metric | a) − mean(metric | b)`` with a bootstrap interval.
 
     Paired when both controllers have exactly the same set of trip ``keys`` (each key
-    once per controller): the interval is the percentile bootstrap of the per-trip
-    differences (pairs with a NaN on either side dropped). Otherwise unpaired: each
-    group is resampled independently and the difference of the resampled means taken.
+    once per controller): :func:`paired_comparison` (two-way cluster bootstrap of the
+    per-trip differences). Otherwise unpaired: each group is resampled independently
+    (i.i.d.) and the difference of the resampled means taken.
     Boolean metrics (``woke``) compare as proportions.
 
     Returns ``metric, a, b, paired, n_a, n_b, mean_a, mean_b, diff, lo, hi, level,
-    method``; for a paired comparison ``n_a == n_b`` = number of pairs used.
+    method`` (and ``p`` when paired); for a paired comparison ``n_a == n_b`` = pairs used.
     """
     half_alpha = _check_level(level)
     if a == b:
@@ -215,34 +540,27 @@ def compare(
         kb = pd.MultiIndex.from_frame(gb[list(keys)])
         paired = ka.is_unique and kb.is_unique and set(ka) == set(kb)
 
-    rng = np.random.default_rng(seed)
     if paired:
-        sa = pd.Series(np.asarray(ga[metric], dtype=float), index=ka)
-        sb = pd.Series(np.asarray(gb[metric], dtype=float), index=kb).reindex(ka)
-        both = ~(np.isnan(sa.to_numpy()) | np.isnan(sb.to_numpy()))
-        xa, xb = sa.to_numpy()[both], sb.to_numpy()[both]
-        d = xa - xb
-        diff = float(d.mean()) if d.size else math.nan
-        if d.size >= 2:
-            lo, hi = np.quantile(_bootstrap_means(d, n_boot, rng), [half_alpha, 1 - half_alpha])
-        else:
-            lo = hi = math.nan
-        method = "paired percentile bootstrap of per-trip differences"
+        pc = paired_comparison(results, a, b, metric, keys=keys, level=level, n_boot=n_boot,
+                               seed=seed)
+        return {"metric": metric, "a": a, "b": b, "paired": True, "n_a": pc.n_pairs,
+                "n_b": pc.n_pairs, "mean_a": pc.mean_a, "mean_b": pc.mean_b,
+                "diff": pc.diff, "lo": pc.lo, "hi": pc.hi, "level": level,
+                "method": pc.method, "p": pc.p}
+    rng = np.random.default_rng(seed)
+    xa = _clean(np.asarray(ga[metric], dtype=float))
+    xb = _clean(np.asarray(gb[metric], dtype=float))
+    diff = float(xa.mean() - xb.mean()) if xa.size and xb.size else math.nan
+    if xa.size >= 2 and xb.size >= 2:
+        boot = _bootstrap_means(xa, n_boot, rng) - _bootstrap_means(xb, n_boot, rng)
+        lo, hi = np.quantile(boot, [half_alpha, 1 - half_alpha])
     else:
-        xa = _clean(np.asarray(ga[metric], dtype=float))
-        xb = _clean(np.asarray(gb[metric], dtype=float))
-        diff = float(xa.mean() - xb.mean()) if xa.size and xb.size else math.nan
-        if xa.size >= 2 and xb.size >= 2:
-            boot = _bootstrap_means(xa, n_boot, rng) - _bootstrap_means(xb, n_boot, rng)
-            lo, hi = np.quantile(boot, [half_alpha, 1 - half_alpha])
-        else:
-            lo = hi = math.nan
-        method = "unpaired percentile bootstrap of the difference of means"
+        lo = hi = math.nan
     return {
         "metric": metric,
         "a": a,
         "b": b,
-        "paired": bool(paired),
+        "paired": False,
         "n_a": int(xa.size),
         "n_b": int(xb.size),
         "mean_a": float(xa.mean()) if xa.size else math.nan,
@@ -251,5 +569,5 @@ def compare(
         "lo": float(lo),
         "hi": float(hi),
         "level": level,
-        "method": method,
+        "method": "unpaired percentile bootstrap of the difference of means (trips i.i.d.)",
     }
