@@ -3,8 +3,11 @@
 The paper's two measures (arXiv 2506.06459, "Result Discussion"):
 
 * **late rate** ``max((t_I^A - t_I^E) / t_I^E, 0)`` with I the final checkpoint of the
-  trip — here the last *driven* checkpoint, so a trip ended by a wake-up is judged at
-  the checkpoint where it ended;
+  trip — here the checkpoint that ends the first waking section (where the paper's episode
+  terminates), else the last *driven* checkpoint, so a trip ended by a wake-up is judged at
+  the checkpoint where it ended (``late_rate``). Trips driven on after a wake-up
+  (``sleep.on_wake = "continue"``) also get the whole route's (``late_rate_route``,
+  docs/evaluation.md#whole-route-lateness);
 * **relative maximum movement**: the trip's peak wrist acceleration divided by the
   wake threshold (both m/s²), so 1.0 means "just reached the wake-up level".
 
@@ -44,9 +47,13 @@ POOR_LATE_RATE_ABOVE = 2.0
 #: Keys of :func:`trip_metrics`, in order.
 METRIC_KEYS = (
     "late_rate",
+    "late_rate_route",
     "woke",
     "wake_section",
     "wake_time_s",
+    "wake_count",
+    "first_wake_time_s",
+    "first_wake_section",
     "rel_max_movement",
     "rel_max_movement_sensed",
     "accumulated_reward",
@@ -116,9 +123,15 @@ def trip_metrics(
 
     Returns (units in the key names; ratios otherwise):
 
-    * ``late_rate`` — paper's late rate at the last driven checkpoint;
+    * ``late_rate`` — **paper** late rate: at the checkpoint ending the first waking section
+      (where the paper's episode terminates), else at the last driven checkpoint;
+    * ``late_rate_route`` — **whole-route** late rate: at the last driven checkpoint (the
+      route's end, unless a timeout, a failed controller or a section cap cut the trip);
+      NaN when a wake-up terminated the trip before the route's end (``on_wake="terminate"``);
     * ``woke``, ``wake_section`` (section index of the first wake-up, −1 if none),
-      ``wake_time_s`` (s from trip start, NaN if none);
+      ``wake_time_s`` (s from trip start, NaN if none); the same two as
+      ``first_wake_section`` / ``first_wake_time_s``; ``wake_count`` — sections in which the
+      (asleep at its start) infant woke (docs/model.md#sleep-and-wake; ≤ 1 when terminating);
     * ``rel_max_movement`` / ``rel_max_movement_sensed`` — max over sections of
       ``peak_wrist_true_mps2`` / ``peak_wrist_sensed_mps2`` over the threshold;
     * ``accumulated_reward`` — sum of the per-section rewards;
@@ -143,7 +156,6 @@ def trip_metrics(
     if n == 0:
         raise ValueError("trip record has no driven sections")
 
-    last = sec.iloc[-1]
     woke_mask = np.asarray(sec["woke"], dtype=bool)
     woke = bool(woke_mask.any())
     if woke:
@@ -152,13 +164,20 @@ def trip_metrics(
         wake_time_s = float(first["wake_time_s"])
     else:
         wake_section, wake_time_s = -1, _NAN
+    on_wake = (record.meta.get("config") or {}).get("sleep", {}).get("on_wake", "terminate")
+    cut_by_wake = woke and on_wake == "terminate" and n < n_route
+    late_route = _NAN if cut_by_wake else late_rate(record.end_eta_s, record.end_ata_s)
 
     decision_ms = np.asarray(sec["decision_time_s"], dtype=float) * 1000.0
     out: dict[str, float | int | bool] = {
-        "late_rate": late_rate(float(last["eta_s"]), float(last["ata_s"])),
+        "late_rate": late_rate(record.final_eta_s, record.final_ata_s),
+        "late_rate_route": late_route,
         "woke": woke,
         "wake_section": wake_section,
         "wake_time_s": wake_time_s,
+        "wake_count": int(woke_mask.sum()),
+        "first_wake_time_s": wake_time_s,
+        "first_wake_section": wake_section,
         "rel_max_movement": _nan_reduce(sec["peak_wrist_true_mps2"], "max") / wake_threshold_mps2,
         "rel_max_movement_sensed": _nan_reduce(sec["peak_wrist_sensed_mps2"], "max")
         / wake_threshold_mps2,

@@ -26,6 +26,9 @@ class RandomLevel(Controller):
     """A level drawn uniformly at each checkpoint (paper: Rand).
 
     ``discrete=True`` draws from {0, …, 10} as the paper's action set; otherwise from [0, 10].
+    The draws come from ``numpy.random.default_rng(seed)`` of the seed given to :meth:`reset`;
+    the runner gives it :func:`envs.seeding.controller_seed` of (setting, trip seed, spec), so
+    the sequence differs across settings, seeds and specs and repeats for the same three.
     """
 
     def __init__(self, discrete: bool = True, seed: int | None = None) -> None:

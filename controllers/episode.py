@@ -3,7 +3,9 @@
 Every place that drives a whole trip — the runner, training-time evaluation, the benchmarks,
 ``sleepcruise drive`` and the tests — calls :func:`run_episode`, so a controller is always
 seated the same way: its low-level controller (if any) takes the autopilot's seat *before* the
-reset, the controller is reset with the trip seed, and each section's level comes from
+reset, the controller is reset with its own seed (``controller_seed``; the trip seed when not
+given — the runner passes :func:`envs.seeding.controller_seed` of (setting, seed, spec)), and
+each section's level comes from
 :meth:`controllers.base.Controller.act` on the latest observation.
 """
 
@@ -43,11 +45,14 @@ def run_episode(
     max_sections: int | None = None,
     record_meta: dict[str, Any] | None = None,
     action_dtype: type[np.floating] = np.float32,
+    controller_seed: int | None = None,
 ) -> Episode:
     """Drive one trip of ``env`` (a ``SleepCruiseEnv``, possibly wrapped) with ``controller``.
 
     ``seed`` is the trip seed passed to ``env.reset`` and to ``controller.reset`` (which gets
-    ``options["trip_seed"]`` when ``seed`` is None);
+    ``options["trip_seed"]`` when ``seed`` is None) unless ``controller_seed`` is given, which
+    then seeds ``controller.reset`` instead (independent controller randomness per trip and
+    controller: :func:`envs.seeding.controller_seed`);
     ``max_sections`` stops early (for benchmarks); ``record_meta`` is added to the trip
     record's ``meta``; ``action_dtype`` is the dtype of the action array handed to
     ``env.step`` (float32, the env's action space; float64 passes a level through unrounded).
@@ -56,7 +61,9 @@ def run_episode(
     """
     base = env.unwrapped
     base.set_low_level(controller.low_level())
-    controller.reset(seed=seed if seed is not None else (options or {}).get("trip_seed"))
+    if controller_seed is None:
+        controller_seed = seed if seed is not None else (options or {}).get("trip_seed")
+    controller.reset(seed=controller_seed)
     obs, info = env.reset(seed=seed, options=options)
     total_reward = 0.0
     act_times_s: list[float] = []

@@ -165,12 +165,29 @@ class KalmanConfig(_Model):
 
 
 class SleepConfig(_Model):
-    """Which sleep model wakes the infant, and from which signal."""
+    """Which sleep model wakes the infant, from which signal, and what a wake-up does.
+
+    ``model = "paper"``: max |α_wrist| over ``window_s`` above ``threshold_mps2`` (§V-A).
+    ``model = "vdv"``: the vibration dose value (ISO 2631-1:1997 §6.3, m/s^1.75) of |α_wrist|
+    over the last ``vdv_window_s`` above ``vdv_threshold_mps175`` (docs/model.md#sleep-and-wake).
+    ``on_wake = "terminate"`` ends the episode at the waking section (the paper; training);
+    ``"continue"`` drives on to the route's end, resettling the infant at the next checkpoint.
+    """
 
     model: str = Field("paper", description="registered sleep model (envs.sleep)")
     window_s: float = Field(3.0, gt=0.0, le=60.0, description="sliding window (300 samples)")
     threshold_mps2: float = Field(2.0, gt=0.0, le=50.0, description="wake threshold on |α_wrist|")
     signal: Literal["true", "sensed"] = Field("true", description="which wrist signal wakes")
+    on_wake: Literal["terminate", "continue"] = Field(
+        "terminate",
+        description="terminate: end the episode at a wake-up (paper); continue: drive on",
+    )
+    vdv_window_s: float = Field(
+        30.0, gt=0.0, le=600.0, description="vdv model: sliding window of the dose (s)"
+    )
+    vdv_threshold_mps175: float = Field(
+        3.5, gt=0.0, le=100.0, description="vdv model: wake threshold on the VDV (m/s^1.75)"
+    )
 
 
 class RewardConfig(_Model):

@@ -2,7 +2,8 @@
 
 Paper §III: at checkpoint i the agent picks a level; the car drives section i; the env returns
 the last K state vectors (eq. observation), the reward R(ε_i) with ε_i = ETA_i/ATA_i
-(eq. rewards), terminates when the infant wakes and truncates at the route's end.
+(eq. rewards), terminates when the infant wakes (``sleep.on_wake = "terminate"``, the paper;
+with ``"continue"`` it drives on, counting wake-ups) and truncates at the route's end.
 """
 
 from __future__ import annotations
@@ -102,6 +103,9 @@ class SleepCruiseEnv(gym.Env):
             "rows": [],
             "ticks": [],
             "woke": False,
+            "wake_count": 0,  # sections in which the (asleep) infant woke
+            "first_wake_section": -1,
+            "first_wake_time_s": None,
             "done": False,
         }
         self._scenario = scenario
@@ -153,6 +157,7 @@ class SleepCruiseEnv(gym.Env):
         wake_signal = T["wrist_true_mps2"] if cfg.sleep.signal == "true" else sensed
         wake_idx = self.sleep_model.update(wake_signal, cfg.sim.dt_s)
         woke = wake_idx >= 0
+        cont = cfg.sleep.on_wake == "continue"
         vec, ep["carry"] = state_vector(
             sensed,
             T["command_mps2"],
@@ -192,13 +197,22 @@ class SleepCruiseEnv(gym.Env):
             if res.decision_times_s
             else np.nan,
             "aeb_events": res.aeb_events,
+            "controller_failed": bool(getattr(res, "controller_failed", False)),
             **{name: float(x) for name, x in zip(STATE_FIELDS, vec, strict=True)},
         }
         ep["rows"].append(row)
         if cfg.record_ticks:
             ep["ticks"].append((T, level, i))
-        terminated = woke
-        truncated = (not woke) and (i + 1 >= sc.route.n_sections or timeout)
+        if woke:
+            ep["wake_count"] += 1
+            if ep["first_wake_section"] < 0:
+                ep["first_wake_section"] = i
+                ep["first_wake_time_s"] = row["wake_time_s"]
+            if cont:  # resettled at the checkpoint: asleep again, no memory
+                self.sleep_model.reset()
+        terminated = woke and not cont
+        failed = bool(getattr(res, "controller_failed", False))
+        truncated = (not terminated) and (i + 1 >= sc.route.n_sections or timeout or failed)
         ep["woke"] = woke
         ep["done"] = terminated or truncated
         info = {
@@ -218,6 +232,10 @@ class SleepCruiseEnv(gym.Env):
             "min_ttc_s": res.min_ttc_s,
             "timeout": timeout,
             "fallbacks": res.fallbacks,
+            "controller_failed": failed,
+            "wake_count": ep["wake_count"],
+            "first_wake_section": ep["first_wake_section"],
+            "first_wake_time_s": ep["first_wake_time_s"],
             "n_sections": sc.route.n_sections,
             "state": vec.copy(),
         }

@@ -14,7 +14,7 @@ with a context built from the kernel's own perception (:func:`envs.kernel.percei
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -53,10 +53,23 @@ class LongitudinalContext:
     wrist_mass_kg: float
     wrist_stiffness_npm: float
     wrist_damping_nspm: float
-    wrist_state: np.ndarray  # true wrist [x_m, xdot_mps] per axis, shape (3, 2) — estimator's
+    #: the Kalman filter's wrist estimate [x̂_m, x̂dot_mps] per axis, shape (3, 2) — what the
+    #: PPO agents see too; never the true wrist state
+    wrist_state: np.ndarray
     actuator_lag_s: float
     wake_threshold_mps2: float
     standstill_gap_m: float  # the level's following distance
+    #: the filter's wrist-IMU bias estimate b̂ per axis (m/s²), shape (3,)
+    wrist_bias_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: the TRUE wrist [x_m, xdot_mps] per axis, shape (3, 2): only for a controller that asks
+    #: for it (``wants_true_state``, an oracle); else ``None``
+    wrist_state_true: np.ndarray | None = None
+
+
+class ControllerGaveUp(RuntimeError):
+    """Raised by a low-level controller that cannot go on (e.g. too many consecutive
+    fallbacks): the backend ends the section and the env ends the episode with
+    ``info["controller_failed"] = True``."""
 
 
 @runtime_checkable
@@ -67,6 +80,8 @@ class LongitudinalController(Protocol):
     period_s: float
     #: True only for the built-in autopilot, which the kernel runs compiled
     compiled: bool
+    #: optional attribute ``wants_true_state``: True asks the backend to add the true wrist
+    #: state to the context (``wrist_state_true``; oracle controllers only)
 
     def reset(self, *, seed: int | None = None) -> None:
         """Start of a trip."""

@@ -34,6 +34,7 @@ from envs.roadmap import (  # noqa: F401  (re-exported: the map API lives here t
     wrap_angle_rad,
 )
 from envs.route import Junction, Route, Segment
+from envs.seeding import setting_word
 from envs.units import MPH_TO_MPS
 
 if TYPE_CHECKING:
@@ -383,7 +384,10 @@ def build_route(config: EnvConfig, trip_seed: int) -> tuple[RoadMap, Route]:
     Map: generated from ``config.map.map_seed``, or loaded from ``config.map.path`` when
     ``kind == "file"`` (both cached; a changed file is re-read). Route: loaded from
     ``config.route.path`` if given (the file wins over length and spacing), else planned from
-    ``config.route.route_seed`` (or ``trip_seed`` when that is None) on its own random stream.
+    ``config.route.route_seed`` (a fixed route, the same in every setting) or, when that is
+    None, from (``config.traffic.setting_index``, ``trip_seed``) on its own random stream: the
+    same seed in two settings gives two routes. Without a setting the stream is the one used
+    before settings were mixed in (``[trip_seed, ROUTE_STREAM_KEY]``).
     """
 
     if config.map.kind == "file":
@@ -396,7 +400,12 @@ def build_route(config: EnvConfig, trip_seed: int) -> tuple[RoadMap, Route]:
         road_map = generate_town07_map(int(config.map.map_seed))
     if config.route.path:
         return road_map, load_route(config.route.path)
-    seed = config.route.route_seed if config.route.route_seed is not None else trip_seed
-    rng = np.random.default_rng([int(seed), ROUTE_STREAM_KEY])
+    if config.route.route_seed is not None:
+        words = [int(config.route.route_seed), ROUTE_STREAM_KEY]
+    else:
+        words = [int(trip_seed), ROUTE_STREAM_KEY]
+        if config.traffic.setting_index is not None:
+            words.append(setting_word(config.traffic.setting_index))
+    rng = np.random.default_rng(np.random.SeedSequence(words))
     route = plan_route(road_map, rng, config.route.length_m, config.route.checkpoint_spacing_m)
     return road_map, route

@@ -62,6 +62,7 @@ SECTION_FIELDS = (
     "fallbacks",
     "aeb_events",
     "decision_time_s",
+    "controller_failed",  # the low-level controller gave up in this section (episode ended)
     *STATE_FIELDS,
 )
 
@@ -80,11 +81,30 @@ class TripRecord:
         return bool(self.sections["woke"].any()) if len(self.sections) else False
 
     @property
+    def final_row(self) -> int:
+        """Row of the paper's final checkpoint: the first waking section's (where the paper's
+        episode terminates; ``sleep.on_wake = "continue"`` drives on past it), else the last."""
+        woke = np.asarray(self.sections["woke"], dtype=bool)
+        return int(np.argmax(woke)) if woke.any() else len(self.sections) - 1
+
+    @property
     def final_eta_s(self) -> float:
-        return float(self.sections["eta_s"].iloc[-1])
+        """ETA at the paper's final checkpoint (:attr:`final_row`), s from trip start."""
+        return float(self.sections["eta_s"].iloc[self.final_row])
 
     @property
     def final_ata_s(self) -> float:
+        """ATA at the paper's final checkpoint (:attr:`final_row`), s from trip start."""
+        return float(self.sections["ata_s"].iloc[self.final_row])
+
+    @property
+    def end_eta_s(self) -> float:
+        """ETA at the last driven checkpoint (the route's end for a whole trip), s."""
+        return float(self.sections["eta_s"].iloc[-1])
+
+    @property
+    def end_ata_s(self) -> float:
+        """ATA at the last driven checkpoint (the route's end for a whole trip), s."""
         return float(self.sections["ata_s"].iloc[-1])
 
     def save(self, stem: str | Path) -> None:

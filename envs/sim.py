@@ -25,7 +25,7 @@ from envs.config import EnvConfig
 from envs.eta import checkpoint_etas
 from envs.kalman import KalmanDesign, design_wrist_kalman
 from envs.linear import DiscreteLTI
-from envs.longitudinal import LongitudinalContext, LongitudinalController
+from envs.longitudinal import ControllerGaveUp, LongitudinalContext, LongitudinalController
 from envs.maps import RoadMap, build_route
 from envs.profiles import AutopilotParams, LinearProfile, get_profile
 from envs.roughness import discrete_quarter_car, road_profile
@@ -126,20 +126,30 @@ def _insert_speed_zones(a: RouteArrays, zones: list[tuple[float, float, float]])
 
 
 @functools.lru_cache(maxsize=512)
-def _route_cached(map_json: str, route_json: str, trip_seed: int) -> tuple[RoadMap, Route]:
-    """Planned routes are immutable: a trip seed met again (a training pool) reuses its route."""
-    cfg = EnvConfig.model_validate({"map": json.loads(map_json), "route": json.loads(route_json)})
+def _route_cached(
+    map_json: str, route_json: str, setting_index: int | None, trip_seed: int
+) -> tuple[RoadMap, Route]:
+    """Planned routes are immutable: a (setting, trip seed) met again (a training pool) reuses
+    its route. Keyed by all a route depends on: map, route config, setting and seed."""
+    cfg = EnvConfig.model_validate(
+        {
+            "map": json.loads(map_json),
+            "route": json.loads(route_json),
+            "traffic": {"setting_index": setting_index},
+        }
+    )
     return build_route(cfg, trip_seed)
 
 
 def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
-    """Draw a trip's scenario from ``trip_seed`` (and the config's traffic setting)."""
+    """Draw a trip's scenario from ``trip_seed`` and the config's traffic setting (the route
+    too: :func:`envs.maps.build_route`)."""
     tr = cfg.traffic
     setting = -1 if tr.setting_index is None else tr.setting_index
     streams = np.random.SeedSequence([int(trip_seed), setting + 1, 0x51EE9]).spawn(8)
     rngs = [np.random.default_rng(s) for s in streams]
     road_map, route = _route_cached(
-        cfg.map.model_dump_json(), cfg.route.model_dump_json(), int(trip_seed)
+        cfg.map.model_dump_json(), cfg.route.model_dump_json(), tr.setting_index, int(trip_seed)
     )
     arrays = route.arrays()
     n_j = len(arrays.jct_s_m)
@@ -259,6 +269,9 @@ class SectionResult:
     min_ttc_s: float
     decision_times_s: list[float] = field(default_factory=list)
     fallbacks: int = 0
+    #: the low-level controller gave up (:class:`envs.longitudinal.ControllerGaveUp`): the
+    #: section ended there and the episode ends
+    controller_failed: bool = False
 
 
 @dataclass
@@ -425,15 +438,24 @@ class NumbaBackend:
         ego[K.E_NEXT_DEC] = t_start  # a new level acts at once
         decision_times: list[float] = []
         fallbacks0 = getattr(low_level, "fallbacks", 0)
+        failed = False
         if low_level is None or getattr(low_level, "compiled", False):
             n, reason = self._run(params, stop_s, self._max_ticks, 0, 0, timeout)
         else:
             dt = self.config.sim.dt_s
             period_ticks = max(int(round(low_level.period_s / dt)), 1)
+            oracle = bool(getattr(low_level, "wants_true_state", False))
             n = 0
             while True:
                 t0 = time.perf_counter()
-                ego[K.E_EXT_U] = float(low_level.command(self.context(level)))
+                try:
+                    ego[K.E_EXT_U] = float(low_level.command(self.context(level, oracle)))
+                except ControllerGaveUp:
+                    failed = True
+                    if n == 0:  # nothing driven yet: one period at the command held
+                        n, _ = self._run(params, stop_s, period_ticks, 1, 0, timeout)
+                    reason = K.STOP_PERIOD  # not a timeout: ``controller_failed`` says why
+                    break
                 decision_times.append(time.perf_counter() - t0)
                 k, reason = self._run(params, stop_s, period_ticks, 1, n, timeout)
                 n += k
@@ -454,6 +476,7 @@ class NumbaBackend:
             min_ttc_s=float(ego[K.E_MIN_TTC]) if ego[K.E_MIN_TTC] < K.INF * 0.5 else np.inf,
             decision_times_s=decision_times,
             fallbacks=int(getattr(low_level, "fallbacks", 0) - fallbacks0),
+            controller_failed=failed,
         )
 
     @staticmethod
@@ -473,8 +496,11 @@ class NumbaBackend:
         return float(t0 + (t1 - t0) * (stop_s - s0) / (s1 - s0))
 
     # ---- the seat's context for external controllers -------------------------------------
-    def context(self, level: float) -> LongitudinalContext:
+    def context(self, level: float, oracle: bool = False) -> LongitudinalContext:
         """What the ego's cruise controller knows now (:class:`LongitudinalContext`).
+
+        The wrist is the Kalman filter's estimate (as the agents see it); ``oracle`` adds the
+        true wrist state as ``wrist_state_true`` (for a controller that asks for it).
 
         The lead vehicle and the stop line come from the kernel's own perception
         (:func:`envs.kernel.perceive`), so an external controller sees what the built-in
@@ -521,10 +547,12 @@ class NumbaBackend:
             wrist_mass_kg=cfg.wrist.mass_kg,
             wrist_stiffness_npm=cfg.wrist.stiffness_npm,
             wrist_damping_nspm=cfg.wrist.damping_nspm,
-            wrist_state=st.w_x.copy(),
+            wrist_state=st.kf_x[:, :2].copy(),
             actuator_lag_s=cfg.vehicle.actuator_lag_s,
             wake_threshold_mps2=cfg.sleep.threshold_mps2,
             standstill_gap_m=params.following_distance_m,
+            wrist_bias_mps2=st.kf_x[:, 2].copy(),
+            wrist_state_true=st.w_x.copy() if oracle else None,
         )
 
     # ---- snapshots ------------------------------------------------------------------------

@@ -184,3 +184,35 @@ def test_invalid_inputs() -> None:
         trip_metrics(make_record(sec, 1), 0.0)
     with pytest.raises(ValueError):
         trip_metrics(make_record(sec.iloc[:0], 1), THRESH)
+
+
+def test_paper_and_whole_route_late_rates_of_a_continued_trip() -> None:
+    # continue mode: woke in section 1 and 3 of 4; the paper judges at checkpoint 2 (ETA 200,
+    # ATA 300 → 0.5), the whole route at its end (ETA 400, ATA 500 → 0.25)
+    sec = make_sections([100, 200, 300, 400], [100, 300, 350, 500], woke_at=1, wake_time_s=150.0)
+    sec.loc[3, ["woke", "wake_time_s"]] = [True, 420.0]
+    rec = TripRecord(
+        sections=sec,
+        meta={"n_sections_route": 4, "config": {"sleep": {"on_wake": "continue"}}},
+    )
+    m = trip_metrics(rec, THRESH)
+    assert m["late_rate"] == pytest.approx(0.5)
+    assert m["late_rate_route"] == pytest.approx(0.25)
+    assert m["wake_count"] == 2
+    assert m["first_wake_section"] == m["wake_section"] == 1
+    assert m["first_wake_time_s"] == m["wake_time_s"] == 150.0
+    assert m["completed"] is False  # the infant woke
+
+
+def test_whole_route_late_rate_of_a_terminated_trip_is_unknown() -> None:
+    # terminate mode (no config in meta = the paper's): woke in section 1 of 4 → NaN
+    sec = make_sections([100, 200], [100, 300], woke_at=1, wake_time_s=150.0)
+    m = trip_metrics(make_record(sec, n_route=4), THRESH)
+    assert m["late_rate"] == pytest.approx(0.5) and math.isnan(m["late_rate_route"])
+    assert m["wake_count"] == 1
+    # ... unless the wake-up came in the route's last section: the route was driven
+    m = trip_metrics(make_record(sec, n_route=2), THRESH)
+    assert m["late_rate_route"] == pytest.approx(0.5)
+    # no wake-up: both are the late rate at the end
+    m = trip_metrics(make_record(make_sections([100, 200], [100, 260]), n_route=2), THRESH)
+    assert m["late_rate"] == m["late_rate_route"] == pytest.approx(0.3)

@@ -159,7 +159,9 @@ def test_infeasible_start_falls_back(casadi_mpc: CasadiMPC, solver: str) -> None
     ctrl = OsqpMPC() if solver == "osqp" else casadi_mpc
     log = run_trip(ctrl, _too_fast_before_red(), 5.0, max_time_s=8.0)
     assert ctrl.fallbacks >= 1
-    assert ctrl.fallback_reasons["hard constraints infeasible"] >= 1
+    assert ctrl.fallbacks_by_category["infeasible"] >= 1
+    assert sum(ctrl.fallbacks_by_category.values()) == ctrl.fallbacks
+    assert ctrl.consecutive_fallbacks == 0  # recovered: planning again
     assert log.accel_mps2.min() < -4.0  # the braking law brakes hard
     assert len(ctrl.solve_times_s) > 0  # once past the line, it plans again
     assert len(log.time_s) == 800  # the loop ran to the end

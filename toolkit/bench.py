@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 import platform
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -88,6 +90,47 @@ def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[s
     }
 
 
+def _closed_loop(factory: Callable[[], Controller], seeds: tuple[int, ...], n_sections: int,
+                 progress: bool, desc: str) -> dict[str, Any]:
+    """Drive the first ``n_sections`` of each seed's default trip with a fresh
+    ``factory()`` controller; returns the simulated and wall seconds inside the simulator, the
+    end-to-end decision times and, per trip, the seated low-level controller (or None)."""
+    from tqdm import tqdm
+
+    from controllers.episode import run_episode
+    from envs.env import SleepCruiseEnv
+
+    sim_s = wall_s = 0.0
+    decisions: list[float] = []
+    low_levels: list[Any] = []
+    for seed in tqdm(seeds, desc=desc, disable=not progress):
+        env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
+        backend = env.backend
+        drive = backend.drive_section
+
+        def timed_drive(level, low_level=None, drive=drive, env=env):
+            nonlocal sim_s, wall_s
+            t0 = time.perf_counter()
+            res = drive(level, low_level)
+            wall_s += time.perf_counter() - t0
+            sim_s += res.ticks.n_ticks * env.config.sim.dt_s
+            decisions.extend(res.decision_times_s)
+            return res
+
+        backend.drive_section = timed_drive
+        run_episode(factory(), env, seed=seed, max_sections=n_sections, action_dtype=np.float64)
+        low_levels.append(env.low_level)
+    return {"sim_s": sim_s, "wall_s": wall_s, "decisions": decisions, "low_levels": low_levels}
+
+
+def _ms(times_s: list[float] | np.ndarray) -> dict[str, float]:
+    t = np.asarray(times_s, dtype=float) * 1e3
+    if t.size == 0:
+        return {"median": float("nan"), "p95": float("nan"), "max": float("nan")}
+    return {"median": float(np.median(t)), "p95": float(np.percentile(t, 95)),
+            "max": float(t.max())}
+
+
 def bench_mpc_env(
     solvers: tuple[str, ...] = ("mpc-osqp", "mpc-casadi"),
     n_sections: int = 3,
@@ -96,41 +139,66 @@ def bench_mpc_env(
     horizon_s: float = 5.0,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Closed-loop MPC solve times on default trips of the env (5 s horizon, 0.1 s steps).
+    """Closed-loop MPCs on default trips of the env (5 s horizon, 0.1 s steps).
 
-    Each solver drives the first ``n_sections`` sections of each seed's default trip at
-    ``level``; its per-step solve times (the solver call alone, warm-started) are pooled.
-    Returns per solver ``solve_ms_median``, ``solve_ms_p95``, ``solve_ms_max``, ``solves``,
-    ``fallbacks`` and ``command_ms_median`` (all of ``command``: problem update + solve).
+    Each solver (a fresh controller per trip) drives the first ``n_sections`` sections of
+    each seed's default trip at ``level``; the built-in autopilot drives the same sections
+    as the reference (``autopilot``). Per solver:
+
+    * ``sim_seconds_per_wall_second``: inside the simulator, decisions included;
+    * ``decision_ms``: end to end per control period (context + command + apply): median,
+      p95, max; ``command_ms``: the MPC's ``command`` alone;
+    * ``solve_ms``: the solver call alone, warm-started, each trip's first solve excluded;
+    * ``decisions``, ``solves``, ``holds``, ``fallbacks`` and
+      ``fallbacks_per_1000_decisions`` by category.
+
+    A solver that raises is reported with ``error`` instead.
     """
-    from tqdm import tqdm
-
-    from controllers.episode import run_episode
+    from controllers.baselines import FixedLevel
     from controllers.registry import make
-    from envs.env import SleepCruiseEnv
 
     out: dict[str, Any] = {"benchmark": "mpc", "horizon_s": horizon_s, "period_s": 0.1,
                            "level": level, "sections_per_trip": n_sections,
                            "seeds": list(seeds), **_machine()}
+    # compile / load the kernel and the solvers' code once, outside the timings
+    autopilot = partial(FixedLevel, level)
+    _closed_loop(autopilot, (10_000,), 1, False, "warm-up")
+    ref = _closed_loop(autopilot, seeds, n_sections, progress, "autopilot")
+    out["autopilot"] = {
+        "sim_seconds_per_wall_second": ref["sim_s"] / max(ref["wall_s"], 1e-12),
+        "simulated_s": ref["sim_s"],
+    }
     for name in solvers:
-        times: list[float] = []
+        try:
+            spec = f"{name}:level={level},horizon={horizon_s}"
+            run = _closed_loop(partial(make, spec), seeds, n_sections, progress, name)
+        except Exception as err:  # a broken solver must not hide the others' figures
+            out[name] = {"error": f"{type(err).__name__}: {err}"[:300]}
+            continue
+        solves: list[float] = []
         cmd: list[float] = []
-        fallbacks = 0
-        for seed in tqdm(seeds, desc=name, disable=not progress):
-            ctrl = make(f"{name}:level={level},horizon={horizon_s}")
-            env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
-            run_episode(ctrl, env, seed=seed, max_sections=n_sections, action_dtype=np.float64)
-            mpc = env.low_level
-            times += list(mpc.solve_times_s[1:])  # the first solve includes the build
-            cmd += list(getattr(mpc, "command_times_s", [])[1:])
-            fallbacks += int(mpc.fallbacks)
-        t = np.asarray(times) * 1e3
+        holds = fallbacks = 0
+        by_cat: dict[str, int] = {}
+        for low in run["low_levels"]:
+            solves += list(low.solve_times_s[1:])
+            cmd += list(low.command_times_s[1:])
+            holds += int(low.holds)
+            fallbacks += int(low.fallbacks)
+            for cat, k in getattr(low, "fallbacks_by_category", {}).items():
+                by_cat[cat] = by_cat.get(cat, 0) + int(k)
+        n_dec = len(run["decisions"])
         out[name] = {
-            "solve_ms_median": float(np.median(t)),
-            "solve_ms_p95": float(np.percentile(t, 95)),
-            "solve_ms_max": float(t.max()),
-            "solves": int(t.size),
+            "sim_seconds_per_wall_second": run["sim_s"] / max(run["wall_s"], 1e-12),
+            "simulated_s": run["sim_s"],
+            "decision_ms": _ms(run["decisions"]),
+            "solve_ms": _ms(solves),
+            "command_ms": _ms(cmd),
+            "decisions": n_dec,
+            "solves": len(solves),
+            "holds": holds,
             "fallbacks": fallbacks,
-            "command_ms_median": float(np.median(cmd) * 1e3) if cmd else float("nan"),
+            "fallbacks_per_1000_decisions": {
+                cat: 1000.0 * k / max(n_dec, 1) for cat, k in by_cat.items()
+            },
         }
     return out

@@ -331,6 +331,7 @@ def bench_mpc_cmd(
     sections: Annotated[int, typer.Option(help="sections driven per trip", min=1)] = 3,
     seeds: Annotated[str, typer.Option(help="trip seeds, e.g. 0-1")] = "0-1",
     level: Annotated[float, typer.Option(help="MPC trade-off level 0..10")] = 5.0,
+    solvers: Annotated[str, typer.Option(help="MPCs, comma-separated")] = "mpc-osqp,mpc-casadi",
     replay: Annotated[bool, typer.Option(
         "--replay/--no-replay",
         help="also replay contexts recorded on a default trip through both MPCs: cold and "
@@ -338,13 +339,19 @@ def bench_mpc_cmd(
     ] = True,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """MPC solve times (median, p95) per solver in closed loop on default trips."""
+    """MPCs in closed loop on default trips: sim-s per wall-s (autopilot as reference),
+    decision and solve times (median, p95, max), fallbacks per 1000 decisions by category."""
     from toolkit.bench import bench_mpc_env
 
     if not 0.0 <= level <= 10.0:
         _fail(f"--level = {level}: allowed 0..10")
-    res = bench_mpc_env(n_sections=sections, seeds=tuple(_int_list(seeds, "--seeds")),
-                        level=level, progress=not json_out)
+    names = tuple(x.strip() for x in solvers.split(",") if x.strip())
+    unknown = sorted(set(names) - {"mpc-osqp", "mpc-casadi"})
+    if unknown or not names:
+        _fail(f"--solvers = {solvers!r}: allowed a comma-separated list of mpc-osqp, mpc-casadi")
+    res = bench_mpc_env(solvers=names, n_sections=sections,
+                        seeds=tuple(_int_list(seeds, "--seeds")), level=level,
+                        progress=not json_out)
     if replay:
         from toolkit.mpc_bench import bench_mpc_replay
 
@@ -352,11 +359,19 @@ def bench_mpc_cmd(
     if json_out:
         typer.echo(json.dumps(res, default=float))
         return
-    for name in ("mpc-osqp", "mpc-casadi"):
+    typer.echo(f"{'autopilot':<11} {res['autopilot']['sim_seconds_per_wall_second']:8.0f} "
+               "sim-s/wall-s (reference)")
+    for name in names:
         r = res[name]
-        typer.echo(f"{name:<11} solve median {r['solve_ms_median']:.2f} ms, p95 "
-                   f"{r['solve_ms_p95']:.2f} ms, max {r['solve_ms_max']:.1f} ms over "
-                   f"{r['solves']} solves, fallbacks {r['fallbacks']}")
+        if "error" in r:
+            typer.echo(f"{name:<11} failed: {r['error']}")
+            continue
+        d, sv = r["decision_ms"], r["solve_ms"]
+        fb = ", ".join(f"{k} {v:.1f}" for k, v in r["fallbacks_per_1000_decisions"].items())
+        typer.echo(f"{name:<11} {r['sim_seconds_per_wall_second']:8.1f} sim-s/wall-s; decision "
+                   f"median {d['median']:.3f} ms, p95 {d['p95']:.3f} ms, max {d['max']:.1f} ms; "
+                   f"solve median {sv['median']:.3f} ms, p95 {sv['p95']:.3f} ms over "
+                   f"{r['solves']} solves; fallbacks per 1000 decisions: {fb}")
     if replay:
         fm = res["replay"]["first_move"]
         typer.echo(f"first move |OSQP − CasADi| on recorded trip problems: {fm}")

@@ -122,6 +122,7 @@ def replay(mpc: MpcBase, contexts: list[LongitudinalContext]) -> dict[str, Any]:
     out["iterations_max"] = int(max(mpc.iterations)) if mpc.iterations else 0
     out["fallbacks"] = mpc.fallbacks
     out["fallback_reasons"] = dict(mpc.fallback_reasons)
+    out["fallbacks_by_category"] = dict(getattr(mpc, "fallbacks_by_category", {}))
     out["holds"] = mpc.holds
     out["replay_wall_s"] = wall
     return out

@@ -10,8 +10,8 @@ The orchestration behind ``sleepcruise repro`` and the ``paper_repro/`` scripts
   judge convergence with :mod:`analysis.convergence` (:func:`fig3`);
 * **figures** — Figs. 2, 4, 5, 6, the route map and trip time series from the saved results,
   drawn by :mod:`analysis.figures`;
-* **claims** — the paper's §V-B claims with confidence intervals
-  (:func:`analysis.claims.print_claims`).
+* **claims** — the paper's §V-B claims as paired tests, holds / refuted / undecided with
+  each difference and its interval (:func:`analysis.claims.print_claims`).
 
 Outputs go to ``<out>/quick/`` or ``<out>/full/`` (results, ``figures/``, ``fig3_*``).
 PPO training is called in exactly one place, :func:`train_agent`.
@@ -167,13 +167,13 @@ def fig4(opts: ReproOptions) -> list[Path]:
 
 
 def fig5(opts: ReproOptions) -> list[Path]:
-    """Paper Fig. 5: mean late rate per controller (95 % bootstrap CI)."""
+    """Paper Fig. 5: mean late rate per controller (95 % two-way cluster bootstrap CI)."""
     summary = controller_summary(ensure_results(opts))
     return figures.fig_late_rate(summary, opts.figure_stem("fig5_late_rate"))
 
 
 def fig6(opts: ReproOptions) -> list[Path]:
-    """Paper Fig. 6: wake-up rate per controller (95 % Clopper–Pearson CI)."""
+    """Paper Fig. 6: wake-up rate per controller (95 % CI: cluster bootstrap ∪ Clopper–Pearson)."""
     summary = controller_summary(ensure_results(opts))
     return figures.fig_wakeup_rate(summary, opts.figure_stem("fig6_wakeup_rate"))
 

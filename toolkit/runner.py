@@ -43,6 +43,9 @@ def _env_for(cfg: EnvConfig, setting: int | None) -> EnvConfig:
     data = cfg.model_dump(mode="json")
     data["traffic"]["setting_index"] = setting
     data["record_ticks"] = True  # comfort metrics need the per-tick signals
+    # drive on after a wake-up: the table gets the paper's late rate (at the first wake-up's
+    # checkpoint) and the whole route's (docs/evaluation.md#whole-route-lateness)
+    data["sleep"]["on_wake"] = "continue"
     return make_env_config(data)
 
 
@@ -54,13 +57,21 @@ def run_trip(
     from controllers.episode import run_episode
     from controllers.registry import load_plugins, make, split_label
     from envs.env import SleepCruiseEnv
+    from envs.seeding import controller_seed
 
     load_plugins(list(plugins))
     cfg = _env_for(EnvConfig.model_validate_json(config_json), key.setting)
     ctrl = make(key.controller)
     env = SleepCruiseEnv(cfg)
     t_wall = time.perf_counter()
-    episode = run_episode(ctrl, env, seed=key.seed, record_meta={"controller": key.controller})
+    ctrl_seed = controller_seed(key.setting, key.seed, split_label(key.controller)[1])
+    episode = run_episode(
+        ctrl,
+        env,
+        seed=key.seed,
+        record_meta={"controller": key.controller, "controller_seed": ctrl_seed},
+        controller_seed=ctrl_seed,
+    )
     record = episode.record
     row: dict[str, Any] = {
         "controller": ctrl.label or key.controller,
@@ -81,19 +92,31 @@ def run_trip(
     return row
 
 
-def solver_stats(low_level: Any) -> dict[str, float]:
-    """Solve-time and iteration statistics of an optimising low-level controller (if any)."""
+def solver_stats(low_level: Any) -> dict[str, Any]:
+    """Solve-time, iteration and fallback statistics of an optimising low-level controller
+    (if any): per-trip fallbacks per category (``fallbacks_<category>``), standstill
+    ``holds``, whether it gave up (``controller_failed``) and whether it is an ``oracle``."""
     times = np.asarray(getattr(low_level, "solve_times_s", []) or [], dtype=float)
-    if times.size == 0:
+    by_cat = getattr(low_level, "fallbacks_by_category", None)
+    if times.size == 0 and by_cat is None:
         return {}
     iters = np.asarray(getattr(low_level, "iterations", []) or [np.nan], dtype=float)
-    return {
-        "solve_ms_median": float(np.median(times) * 1e3),
-        "solve_ms_p95": float(np.percentile(times, 95) * 1e3),
-        "solve_ms_max": float(times.max() * 1e3),
-        "solver_iterations_mean": float(np.nanmean(iters)),
+    nan = float("nan")
+    limit = getattr(getattr(low_level, "options", None), "max_consecutive_fallbacks", None)
+    consecutive = int(getattr(low_level, "consecutive_fallbacks", 0))
+    row: dict[str, Any] = {
+        "solve_ms_median": float(np.median(times) * 1e3) if times.size else nan,
+        "solve_ms_p95": float(np.percentile(times, 95) * 1e3) if times.size else nan,
+        "solve_ms_max": float(times.max() * 1e3) if times.size else nan,
+        "solver_iterations_mean": float(np.nanmean(iters)) if np.isfinite(iters).any() else nan,
         "solves": int(times.size),
+        "holds": int(getattr(low_level, "holds", 0)),
+        "controller_failed": bool(limit is not None and consecutive >= limit),
+        "oracle": bool(getattr(low_level, "wants_true_state", False)),
     }
+    for cat, count in (by_cat or {}).items():
+        row[f"fallbacks_{cat}"] = int(count)
+    return row
 
 
 def config_id(config_json: str) -> str:

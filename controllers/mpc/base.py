@@ -11,7 +11,10 @@ stop bound from the current state) or else applies
 ``fallback_reasons``) and records ``solve_times_s`` (the solver call alone),
 ``command_times_s`` (all of ``command``), ``iterations`` and ``statuses``. A car pinned at
 standstill before a stop bound (:attr:`controllers.mpc.problem.StepProblem.pinned`) is held
-with the braking law without a solve (``holds``; not a fallback).
+with the braking law without a solve (``holds``; not a fallback). Fallbacks are counted by
+category (``fallbacks_by_category``: infeasible, iteration_limit, time_limit, numerical), and
+after ``max_consecutive_fallbacks`` in a row the MPC raises
+:class:`envs.longitudinal.ControllerGaveUp`.
 """
 
 from __future__ import annotations
@@ -27,11 +30,20 @@ import numpy as np
 from controllers.mpc.model import LinearModel, S, WristParams, linear_model
 from controllers.mpc.options import MpcOptions
 from controllers.mpc.problem import StepProblem, build_step_problem, safe_braking_command
-from envs.longitudinal import LongitudinalContext
+from envs.longitudinal import ControllerGaveUp, LongitudinalContext
 
 #: brake command (m/s²) that holds a car pinned at standstill (the brakes hold; a stopped car
 #: does not reverse)
 HOLD_DECEL_MPS2 = 0.5
+#: the categories a fallback is counted under (``fallbacks_by_category``)
+FALLBACK_CATEGORIES: tuple[str, ...] = ("infeasible", "iteration_limit", "time_limit", "numerical")
+
+
+def failure_category(reason: str) -> str:
+    """The category of a failure text ``"<category>: <detail>"`` (see :class:`MpcBase`);
+    a text that does not start with a known category counts as ``numerical``."""
+    head = reason.split(":", 1)[0].strip()
+    return head if head in FALLBACK_CATEGORIES else "numerical"
 
 
 @dataclass
@@ -47,9 +59,22 @@ class Plan:
 
 
 class MpcBase(ABC):
-    """Shared machinery of :class:`OsqpMPC` and :class:`CasadiMPC` (see module docstring)."""
+    """Shared machinery of :class:`OsqpMPC` and :class:`CasadiMPC` (see module docstring).
+
+    Failure protocol: a subclass's :meth:`_solve` that fails returns ``None`` and sets
+    ``self._last_failure = "<category>: <detail>"``, the category one of
+    :data:`FALLBACK_CATEGORIES`; fallbacks are counted per category
+    (``fallbacks_by_category``) and per full text (``fallback_reasons``).
+
+    Snapshots: pickling or deep-copying an MPC drops the attributes named in
+    :attr:`_unpicklable_attrs` (built solvers; they are set to ``None`` on restore, and the
+    subclass rebuilds them on the next solve when its solver attribute is ``None``).
+    """
 
     compiled = False
+    #: attributes that cannot be pickled (built solver objects): dropped by ``__getstate__``,
+    #: set to ``None`` by ``__setstate__``; subclasses extend this tuple
+    _unpicklable_attrs: ClassVar[tuple[str, ...]] = ()
     #: registry name
     name: ClassVar[str] = ""
     #: the options this MPC takes (shared ones plus the solver's own)
@@ -70,13 +95,37 @@ class MpcBase(ABC):
         self._model: LinearModel | None = None
         self.reset()
 
+    @property
+    def wants_true_state(self) -> bool:
+        """True for an oracle MPC: the backend then adds the true wrist state to the context."""
+        return bool(self.options.oracle)
+
+    @property
+    def label(self) -> str:
+        """Registry name, with " (oracle)" when it plans from the true wrist state."""
+        return f"{self.name} (oracle)" if self.options.oracle else self.name
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        for name in self._unpicklable_attrs:
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        for name in self._unpicklable_attrs:
+            setattr(self, name, None)
+
     # -- bookkeeping -------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None) -> None:
-        """Start of a trip: forget the plan and the counters (the solver stays built)."""
+        """Start of a trip: forget the plan, the counters and all solver warm-start state
+        (:meth:`_reset_solver`), so the same trip comes out the same with a reused object."""
         self._plan: Plan | None = None
         self.fallbacks = 0
         self.holds = 0
+        self.consecutive_fallbacks = 0
         self.fallback_reasons: Counter[str] = Counter()
+        self.fallbacks_by_category: Counter[str] = Counter({c: 0 for c in FALLBACK_CATEGORIES})
         self.solve_times_s: list[float] = []
         self.command_times_s: list[float] = []
         self.iterations: list[int] = []
@@ -84,9 +133,14 @@ class MpcBase(ABC):
         self.last_problem: StepProblem | None = None
         self._last_failure = ""
         self._reset_warm_start()
+        self._reset_solver()
 
     def _reset_warm_start(self) -> None:
         """Forget solver warm-start data (subclasses)."""
+
+    def _reset_solver(self) -> None:
+        """Start of a trip: forget any state a built solver carries between solves
+        (subclasses; e.g. drop the solver so the next solve builds it afresh)."""
 
     def model_for(self, ctx: LongitudinalContext) -> LinearModel:
         """The ZOH model at ``period_s`` for the context's lag and wrist (cached)."""
@@ -137,6 +191,7 @@ class MpcBase(ABC):
         problem = build_step_problem(ctx, self.options, model, s_lin)
         self.last_problem = problem
         u: float | None = None
+        reason = ""
         if problem.pinned:
             # standstill hold (not a fallback): brake to stay, no solve
             self.holds += 1
@@ -144,7 +199,7 @@ class MpcBase(ABC):
             self._reset_warm_start()
             u = min(safe_braking_command(problem, self.options.max_decel_mps2), -HOLD_DECEL_MPS2)
         elif not problem.feasible:
-            reason = "hard constraints infeasible"
+            reason = "infeasible: stop line closer than the braking distance"
         else:
             self._prepare(problem)  # builds the solver once; a failure here is a bug: raise
             t_solve = perf_counter()
@@ -152,27 +207,36 @@ class MpcBase(ABC):
                 plan = self._solve(problem)
             except (RuntimeError, ValueError, ArithmeticError) as err:
                 plan = None
-                self._last_failure = f"solver error: {type(err).__name__}: {err}"[:200]
+                self._last_failure = f"numerical: {type(err).__name__}: {err}"[:200]
             self.solve_times_s.append(perf_counter() - t_solve)
             if plan is not None:
                 self.iterations.append(plan.iterations)
                 self.statuses[plan.status] += 1
                 if np.all(np.isfinite(plan.u_mps2)):
                     self._plan = plan
+                    self.consecutive_fallbacks = 0
                     u = float(np.clip(plan.u_mps2[0], problem.u_lo, problem.u_hi))
                 else:
-                    reason = "non-finite plan"
+                    reason = "numerical: non-finite plan"
             else:
                 reason = self._last_failure
         if u is None:
             u = self._fallback(problem, reason)
         self.command_times_s.append(perf_counter() - t0)
+        limit = self.options.max_consecutive_fallbacks
+        if self.consecutive_fallbacks >= limit:
+            raise ControllerGaveUp(
+                f"{self.label}: {self.consecutive_fallbacks} fallbacks in a row (limit "
+                f"max_consecutive_fallbacks = {limit}) at t = {ctx.time_s:.1f} s, last: {reason}"
+            )
         return u
 
     def _fallback(self, problem: StepProblem, reason: str) -> float:
         """Shift the last plan if it still keeps the stop bound; else brake safely."""
         self.fallbacks += 1
+        self.consecutive_fallbacks += 1
         self.fallback_reasons[reason] += 1
+        self.fallbacks_by_category[failure_category(reason)] += 1
         self._reset_warm_start()
         plan = self._plan
         if plan is not None:

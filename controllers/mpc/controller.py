@@ -27,6 +27,18 @@ class MpcController(Controller):
         self._level = mpc.options.level if level is None else check_level(level)
 
     @property
+    def label(self) -> str:
+        """Display label; an oracle MPC's always says "(oracle)" (set by the registry)."""
+        return getattr(self, "_label", "")
+
+    @label.setter
+    def label(self, value: str | None) -> None:
+        text = value or ""
+        if text and self.mpc.options.oracle and "oracle" not in text.lower():
+            text = f"{text} (oracle)"
+        self._label = text
+
+    @property
     def level(self) -> float:
         """The level ``act`` returns (0 … 10)."""
         return self._level

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+from numba import njit
 
 from envs.linear import discretize_zoh
 
@@ -147,10 +148,9 @@ class LinearModel:
 
     def rollout(self, x0: np.ndarray, u_mps2: np.ndarray) -> np.ndarray:
         """States x_0..x_N (shape (N+1, 5)) under the command sequence ``u_mps2`` (N,)."""
-        out = np.empty((len(u_mps2) + 1, NX))
-        out[0] = x0
-        for k, u in enumerate(u_mps2):
-            out[k + 1] = self.a_d @ out[k] + self.b_d * u
+        u = np.ascontiguousarray(u_mps2, dtype=np.float64).reshape(-1)
+        out = np.empty((u.shape[0] + 1, NX))
+        rollout_into(self.a_d, self.b_d, np.asarray(x0, dtype=np.float64), u, out)
         return out
 
     def jerk(self, accel_mps2: np.ndarray | float, u_mps2: np.ndarray | float) -> np.ndarray:
@@ -199,3 +199,19 @@ def linear_model(
         lat_row=wrist_accel_row(wrist),
         lat_feedthrough=feed,
     )
+
+
+@njit(cache=True)
+def rollout_into(
+    a_d: np.ndarray, b_d: np.ndarray, x0: np.ndarray, u: np.ndarray, out: np.ndarray
+) -> None:
+    """x_{k+1} = A_d x_k + B_d u_k into ``out`` (N+1, nx), compiled (no per-step allocation)."""
+    nx = x0.shape[0]
+    for i in range(nx):
+        out[0, i] = x0[i]
+    for k in range(u.shape[0]):
+        for i in range(nx):
+            acc = 0.0
+            for j in range(nx):
+                acc += a_d[i, j] * out[k, j]
+            out[k + 1, i] = acc + b_d[i] * u[k]

@@ -95,6 +95,12 @@ class MpcOptions(BaseModel):
     ``max_accel_mps2`` bounds the other side). ``wrist_form``: "physical" or "paper"
     (:mod:`controllers.mpc.model`). ``curve_transition_m``: length of the linear curvature
     ramp the nonlinear MPC assumes at each curvature step of the preview (match the env's).
+    ``oracle``: plan from the TRUE wrist state (``ctx.wrist_state_true``) instead of the Kalman
+    estimate every other controller sees — a reference, not a fair competitor; its label says
+    so. ``time_budget_s``: wall-clock limit of one solve (s; 0 = none); a solve that runs out
+    is a ``time_limit`` fallback. ``max_consecutive_fallbacks``: after this many fallbacks in a
+    row the MPC gives up (:class:`envs.longitudinal.ControllerGaveUp`) and the trip ends,
+    flagged ``controller_failed``.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -112,6 +118,9 @@ class MpcOptions(BaseModel):
     jerk_max_mps3: float = Field(10.0, ge=0.5, le=100.0)
     wrist_form: WristFormName = "physical"
     curve_transition_m: float = Field(10.0, ge=0.5, le=100.0)
+    oracle: bool = False
+    time_budget_s: float = Field(0.0, ge=0.0, le=10.0)
+    max_consecutive_fallbacks: int = Field(50, ge=1, le=1_000_000)
 
     @model_validator(mode="before")
     @classmethod

@@ -69,6 +69,16 @@ DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
     "scaling": 10,
 }
 OK_STATUSES = ("solved", "solved inaccurate")
+#: OSQP status → fallback category (:data:`controllers.mpc.base.FALLBACK_CATEGORIES`); any
+#: other failed status counts as ``numerical``
+STATUS_CATEGORY: dict[str, str] = {
+    "primal infeasible": "infeasible",
+    "primal infeasible inaccurate": "infeasible",
+    "dual infeasible": "infeasible",
+    "dual infeasible inaccurate": "infeasible",
+    "maximum iterations reached": "iteration_limit",
+    "run time limit reached": "time_limit",
+}
 #: envelope slopes (1/s) in the matrix are renewed only when one moved by more than this:
 #: each renewal makes OSQP refactor its KKT matrix
 SLOPE_TOL = 0.05
@@ -124,6 +134,7 @@ class OsqpMPC(MpcBase):
 
     name = "mpc-osqp"
     options_model = OsqpOptions
+    _unpicklable_attrs = ("_solver",)
 
     def __init__(self, options: OsqpOptions | None = None, **kwargs: Any) -> None:
         self._solver: osqp.OSQP | None = None
@@ -133,6 +144,16 @@ class OsqpMPC(MpcBase):
         super().__init__(options, **kwargs)
         assert isinstance(self.options, OsqpOptions)
         self.osqp_settings = {**DEFAULT_OSQP_SETTINGS, **self.options.osqp_settings}
+        if self.options.time_budget_s > 0.0:
+            self.osqp_settings["time_limit"] = self.options.time_budget_s
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        self._built_key = None  # rebuilt on the next solve
+
+    def _reset_solver(self) -> None:
+        self._solver = None
+        self._built_key = None
 
     def _reset_warm_start(self) -> None:
         self._last_z: np.ndarray | None = None
@@ -358,7 +379,7 @@ class OsqpMPC(MpcBase):
         res = solver.solve(raise_error=False)
         status = str(res.info.status)
         if status not in OK_STATUSES:
-            self._last_failure = f"osqp: {status}"
+            self._last_failure = f"{STATUS_CATEGORY.get(status, 'numerical')}: osqp {status}"
             self._reset_warm_start()
             return None
         z = np.array(res.x, copy=True) * self.d

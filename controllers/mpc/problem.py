@@ -49,8 +49,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from controllers.mpc.model import NX, A, LinearModel, S, V
+from controllers.mpc.model import NX, A, LinearModel, S, V, rollout_into
 from controllers.mpc.options import MpcOptions
 from envs.longitudinal import LongitudinalContext
 
@@ -121,32 +122,63 @@ def speed_envelope(
     line's own hard row, so it stays smooth and gently sloped where the car stops (a curve
     that ends at 0 with an unbounded slope makes an active-set QP solver cycle there).
     """
-    q = np.asarray(s_m, dtype=np.float64)[:, None]
-    d2 = 2.0 * decel_mps2
-    finite = np.isfinite(bound_mps)
-    b2 = np.where(finite, bound_mps, 0.0) ** 2
-    inside = (q >= start_m) & (q < end_m)
-    v_in = np.where(inside, bound_mps, np.inf)
-    ahead = (start_m > q) & finite
-    root = np.sqrt(b2 + d2 * np.maximum(start_m - q, 0.0))
-    v_b = np.where(ahead, root, np.inf)
-    g_b = -decel_mps2 / np.maximum(root, 1e-9)
-    parts = [v_in, v_b]
-    slopes = [np.zeros_like(v_in), g_b]
-    if np.isfinite(stop_point_m):
-        vc = STOP_CRAWL_SPEED_MPS
-        x = stop_point_m - q
-        root_s = np.sqrt(d2 * softplus_m(x) + vc * vc)
-        parts.append(root_s)
-        sigmoid = 0.5 * (1.0 + np.tanh(0.5 * x / STOP_SMOOTH_M))
-        slopes.append(-decel_mps2 * sigmoid / root_s)
-    v_all = np.concatenate(parts, axis=1)
-    g_all = np.concatenate(slopes, axis=1)
-    idx = np.argmin(v_all, axis=1)
-    rows = np.arange(q.shape[0])
-    v_env = v_all[rows, idx]
-    slope = np.where(np.isfinite(v_env), g_all[rows, idx], 0.0)
+    q = np.ascontiguousarray(s_m, dtype=np.float64).reshape(-1)
+    v_env = np.empty(q.shape[0])
+    slope = np.empty(q.shape[0])
+    _envelope_into(
+        q,
+        np.ascontiguousarray(start_m, dtype=np.float64),
+        np.ascontiguousarray(end_m, dtype=np.float64),
+        np.ascontiguousarray(bound_mps, dtype=np.float64),
+        float(stop_point_m),
+        float(decel_mps2),
+        v_env,
+        slope,
+    )
     return v_env, slope
+
+
+@njit(cache=True)
+def _envelope_into(
+    q: np.ndarray,
+    start: np.ndarray,
+    end: np.ndarray,
+    bound: np.ndarray,
+    stop_point: float,
+    decel: float,
+    v_out: np.ndarray,
+    g_out: np.ndarray,
+) -> None:
+    """:func:`speed_envelope` compiled: per position the least of the segment bound it lies
+    in, the braking curves toward the finite bounds ahead and toward the stop point (the
+    first least in that order, as ``argmin``), and that part's slope (0 where unbounded)."""
+    d2 = 2.0 * decel
+    vc = STOP_CRAWL_SPEED_MPS
+    w = STOP_SMOOTH_M
+    has_stop = np.isfinite(stop_point)
+    for m in range(q.shape[0]):
+        qm = q[m]
+        best = np.inf
+        g = 0.0
+        for k in range(bound.shape[0]):  # inside a segment
+            if qm >= start[k] and qm < end[k] and bound[k] < best:
+                best = bound[k]
+                g = 0.0
+        for k in range(bound.shape[0]):  # braking toward a finite bound ahead
+            if start[k] > qm and np.isfinite(bound[k]):
+                root = np.sqrt(bound[k] * bound[k] + d2 * max(start[k] - qm, 0.0))
+                if root < best:
+                    best = root
+                    g = -decel / max(root, 1e-9)
+        if has_stop:
+            x = stop_point - qm
+            sp = max(x, 0.0) + w * np.log1p(np.exp(-abs(x) / w))
+            root_s = np.sqrt(d2 * sp + vc * vc)
+            if root_s < best:
+                best = root_s
+                g = -decel * 0.5 * (1.0 + np.tanh(0.5 * x / w)) / root_s
+        v_out[m] = best
+        g_out[m] = g if np.isfinite(best) else 0.0
 
 
 def extend_segments(
@@ -288,13 +320,24 @@ def greedy_braking(
     past command, and the jerk bound's lower limit rises with the acceleration, so this is
     the least s, v and a reachable at every step (no speed clamp: the prediction model's).
     """
-    e = model.a_d[A, A]
-    a = float(x0[A])
+    out = np.empty((n + 1, NX))
+    _greedy_into(model.a_d, model.b_d, np.asarray(x0, dtype=np.float64), n, u_lo, du_max, out)
+    return out[1:]
+
+
+@njit(cache=True)
+def _greedy_into(
+    a_d: np.ndarray, b_d: np.ndarray, x0: np.ndarray, n: int, u_lo: float, du_max: float,
+    out: np.ndarray,
+) -> None:
+    """:func:`greedy_braking`'s commands and rollout, compiled, into ``out`` (N+1, 5)."""
+    e = a_d[A, A]
+    a = x0[A]
     u = np.empty(n)
     for k in range(n):
         u[k] = max(u_lo, a - du_max)
         a = e * a + (1.0 - e) * u[k]
-    return model.rollout(x0, u)[1:]
+    rollout_into(a_d, b_d, x0, u, out)
 
 
 def limit_row_rhs(
@@ -322,7 +365,15 @@ def build_step_problem(
     s0 = float(ctx.position_m)
     v0 = float(ctx.speed_mps)
     a0 = float(ctx.accel_mps2)
-    wrist_state = np.asarray(ctx.wrist_state, dtype=np.float64)
+    if options.oracle:
+        if ctx.wrist_state_true is None:
+            raise ValueError(
+                "oracle = True: the context carries no true wrist state (wrist_state_true); "
+                "seat the MPC through a backend that honours wants_true_state"
+            )
+        wrist_state = np.asarray(ctx.wrist_state_true, dtype=np.float64)
+    else:  # the Kalman estimate, as every other controller sees it
+        wrist_state = np.asarray(ctx.wrist_state, dtype=np.float64)
     x0 = np.zeros(NX)
     x0[V] = v0
     x0[A] = a0
