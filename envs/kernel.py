@@ -532,26 +532,7 @@ def perceive_lead(veh, order, rank, n_active, s, lane, veh_len, lookahead_m):
 
 
 @njit(cache=True, _nrt=False)
-def perceive(
-    veh,
-    order,
-    rank,
-    n_active,
-    s,
-    v,
-    t,
-    lane,
-    seg,
-    b_comf,
-    veh_len,
-    lookahead_m,
-    seg_start_m,
-    seg_lanes,
-    jct_s_m,
-    jct_control,
-    signals,
-    dwell_s,
-):
+def perceive(veh, order, rank, n_active, s, v, t, lane, seg, b_comf, g, route, trip):
     """What the ego perceives at s (m), speed v (m/s), time t (s), in ``lane``, segment ``seg``.
 
     The one perception of the ego, used by the loop and (through :func:`perceive_on`) by the
@@ -565,14 +546,15 @@ def perceive(
     none)).
     """
     lead, lead_gap, lead_v = perceive_lead(
-        veh, order, rank, n_active, s, lane, veh_len, lookahead_m
+        veh, order, rank, n_active, s, lane, g.vehicle_length_m, g.lookahead_m
     )
     j_ego = int(veh[0, V_JCT])
     stop_line = junction_stop_line(
-        s, v, t, j_ego, veh[0, V_CLEARED], jct_s_m, jct_control, signals, dwell_s, b_comf
+        s, v, t, j_ego, veh[0, V_CLEARED], route.jct_s_m, route.jct_control, trip.signals,
+        trip.dwell_s, b_comf,
     )
     if lane > 0.5:
-        end = lanes_end_s(s, seg, seg_start_m, seg_lanes, LANE_END_PERCEPTION_M)
+        end = lanes_end_s(s, seg, route.seg_start_m, route.seg_lanes, LANE_END_PERCEPTION_M)
         if end < stop_line:
             stop_line = end
     return lead, lead_gap, lead_v, stop_line
@@ -587,24 +569,8 @@ def perceive_on(veh, order, rank, n_active, ego, params, g, route, trip):
     s = ego[E_S]
     seg = seg_at(s, route.seg_start_m, route.seg_end_m, ego[E_SEG])
     lead, gap, lead_v, stop_line = perceive(
-        veh,
-        order,
-        rank,
-        n_active,
-        s,
-        ego[E_V],
-        ego[E_T],
-        ego[E_LANE],
-        seg,
-        params[P_B],
-        g.vehicle_length_m,
-        g.lookahead_m,
-        route.seg_start_m,
-        route.seg_lanes,
-        route.jct_s_m,
-        route.jct_control,
-        trip.signals,
-        trip.dwell_s,
+        veh, order, rank, n_active, s, ego[E_V], ego[E_T], ego[E_LANE], seg, params[P_B], g,
+        route, trip,
     )
     return seg, lead, gap, lead_v, stop_line
 
@@ -1030,9 +996,7 @@ def run(
     seg_curvature_1pm = route.seg_curvature_1pm
     seg_lanes = route.seg_lanes
     jct_s = route.jct_s_m
-    jct_control = route.jct_control
     jct_maneuver = route.jct_maneuver
-    signals = trip.signals
     road_z = trip.road_z_m
     imu_bias = trip.imu_bias_mps2
     kf_gains = kalman.gains
@@ -1095,24 +1059,7 @@ def run(
 
         # ---- ego: lead vehicle, stop line -------------------------------------------------
         lead, lead_gap, lead_v, stop_line = perceive(
-            veh,
-            order,
-            rank,
-            n_active,
-            s,
-            v,
-            t,
-            lane,
-            seg,
-            params[P_B],
-            veh_len,
-            g.lookahead_m,
-            seg_start_m,
-            seg_lanes,
-            jct_s,
-            jct_control,
-            signals,
-            dwell,
+            veh, order, rank, n_active, s, v, t, lane, seg, params[P_B], g, route, trip
         )
         j_ego = int(veh[0, V_JCT])
 
