@@ -607,3 +607,52 @@ def fig_convergence(
     with _figure(2.2) as (fig, (ax,)):
         draw_convergence(ax, curves, conv, window, labels)
         return save_figure(fig, out_stem)
+
+
+#: Verdict → cell colour of the sensitivity grid (n/a and unknown: white).
+VERDICT_COLORS = {"holds": "#4daf4a", "refuted": "#e41a1c", "undecided": "#bdbdbd",
+                  "n/a": "#ffffff"}
+
+
+def draw_sensitivity(ax: Axes, table: pd.DataFrame) -> Axes:
+    """The claims' sensitivity grid onto ``ax``: one row per claim (``table``'s index), one
+    column per variant, each cell coloured and labelled by its verdict (holds / refuted /
+    undecided / n/a; ``toolkit.sensitivity.run_sensitivity``)."""
+    import textwrap
+
+    from matplotlib.patches import Rectangle
+
+    if table.empty:
+        raise ValueError("draw_sensitivity needs at least one claim and one variant")
+    n_rows, n_cols = table.shape
+    for i, claim in enumerate(table.index):
+        for j, variant in enumerate(table.columns):
+            verdict = str(table.loc[claim, variant])
+            ax.add_patch(Rectangle((j, i), 1, 1, facecolor=VERDICT_COLORS.get(verdict, "#ffffff"),
+                                   edgecolor="white", lw=1.0))
+            ax.text(j + 0.5, i + 0.5, verdict, ha="center", va="center", fontsize=6)
+    ax.set_xlim(0, n_cols)
+    ax.set_ylim(n_rows, 0)
+    ax.set_xticks(np.arange(n_cols) + 0.5)
+    ax.set_xticklabels(list(table.columns), rotation=40, ha="right")
+    ax.set_yticks(np.arange(n_rows) + 0.5)
+    ax.set_yticklabels([textwrap.fill(str(c), 28) for c in table.index])
+    ax.tick_params(length=0)
+    for side in ax.spines.values():
+        side.set_visible(False)
+    ax.set_xlabel("variant (one invented part changed)")
+    return ax
+
+
+def fig_sensitivity(table: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
+    """The sensitivity grid (:func:`draw_sensitivity`) saved to ``<out_stem>.png/.pdf``."""
+    n_rows, n_cols = table.shape
+    with paper_style():
+        fig, ax = plt.subplots(figsize=(max(COLUMN_WIDTH_IN, 2.0 + 0.6 * n_cols),
+                                        1.2 + 0.45 * n_rows))
+        try:
+            draw_sensitivity(ax, table)
+            fig.tight_layout()
+            return save_figure(fig, out_stem)
+        finally:
+            plt.close(fig)

@@ -155,10 +155,16 @@ def evaluate(
         str, typer.Option(help="controller specs, comma-separated (see `sleepcruise controllers`)")
     ] = "actn:2,actn:8,rand",
     settings: Annotated[
-        str,
-        typer.Option(help="traffic condition settings, e.g. 0-9 or 0,3 ('none': the config's own)"),
-    ] = "0-4",
-    seeds: Annotated[str, typer.Option(help="trip seeds, e.g. 0-19")] = "0-9",
+        str | None,
+        typer.Option(help="traffic condition settings, e.g. 0-9 or 0,3 ('none': the config's "
+                     "own); default 0-4"),
+    ] = None,
+    seeds: Annotated[str | None, typer.Option(help="trip seeds, e.g. 0-19; default 0-9")] = None,
+    split: Annotated[
+        str | None,
+        typer.Option(help="protocol split train | validation | test (`sleepcruise splits`): "
+                     "its settings × seeds instead of --settings/--seeds"),
+    ] = None,
     out: Annotated[Path, typer.Option(help="results folder (re-running resumes)")] = Path(
         "results/evaluate"
     ),
@@ -178,12 +184,26 @@ def evaluate(
     from toolkit.runner import run_comparison
 
     specs = split_specs(controllers)
-    sets: list[int | None] = [None] if settings == "none" else _int_list(settings, "--settings")
+    if split is not None:
+        from toolkit.protocol import get_split
+
+        if settings is not None or seeds is not None:
+            _fail("--split is an alternative to --settings/--seeds: give one or the other")
+        try:
+            sp = get_split(split)
+        except ValueError as err:
+            _fail(f"--split: {err}")
+        sets: list[int | None] = list(sp.settings)
+        seed_list = list(sp.seeds)
+    else:
+        settings = settings or "0-4"
+        sets = [None] if settings == "none" else _int_list(settings, "--settings")
+        seed_list = _int_list(seeds or "0-9", "--seeds")
     try:
         df = run_comparison(
             specs,
             sets,
-            _int_list(seeds, "--seeds"),
+            seed_list,
             out,
             env_config=_env_config(config),
             workers=workers,
@@ -194,6 +214,59 @@ def evaluate(
         _fail(str(err))
     print_claims(df)
     typer.echo(f"\nresults: {out}/results.parquet, {out}/results.csv, {out}/summary.csv")
+
+
+@app.command()
+def sensitivity(
+    quick: Annotated[bool, typer.Option(
+        "--quick", help="small run: 2 held-out settings × 2 seeds on 1.5 km routes")] = False,
+    out: Annotated[Path, typer.Option(help="results folder, one subfolder per variant "
+                                      "(re-running resumes)")] = Path("results/sensitivity"),
+    settings: Annotated[str | None, typer.Option(
+        help="traffic settings, e.g. 0-9 (default: the held-out test split's)")] = None,
+    seeds: Annotated[str | None, typer.Option(
+        help="trip seeds, e.g. 1000-1009 (default: the test split's)")] = None,
+    variants: Annotated[str | None, typer.Option(
+        help="comma-separated variants (default: all): default, wake-1.5, wake-2.5, "
+             "accel-0.5-1.5, lat-1.0-1.8, ramps-below-wake, ramps-steep, wrist-paper, "
+             "sleep-vdv")] = None,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="base env config file (JSON or TOML), varied by each variant; "
+        "replaces --quick's short routes")] = None,
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+    n_boot: Annotated[int, typer.Option(help="bootstrap resamples per claim test",
+                                        min=100)] = 2000,
+) -> None:
+    """Rerun the baseline claims (Actn8 wakes most, Actn2 latest, Rand between) with each
+    invented part varied in turn; print claim × variant verdicts, write CSV, Markdown, figure."""
+    from toolkit.sensitivity import SensitivityOptions, default_trips, run_sensitivity
+
+    sets, seed_list, env = default_trips(quick)
+    if settings is not None:
+        sets = tuple(_int_list(settings, "--settings"))
+    if seeds is not None:
+        seed_list = tuple(_int_list(seeds, "--seeds"))
+    if config is not None:
+        env = _env_config(config).model_dump(mode="json")
+    names = None if variants is None else tuple(v.strip() for v in variants.split(",")
+                                                if v.strip())
+    try:
+        run_sensitivity(SensitivityOptions(
+            out=out, settings=tuple(sets), seeds=tuple(seed_list), env=env, variants=names,
+            workers=workers, n_boot=n_boot))
+    except ValueError as err:
+        _fail(str(err))
+    typer.echo("\n" + (out / "sensitivity.md").read_text())
+    typer.echo(f"table: {out}/sensitivity.csv, {out}/sensitivity.md; "
+               f"figure: {out}/fig_sensitivity.png/.pdf")
+
+
+@app.command("splits")
+def splits_cmd() -> None:
+    """Print the protocol's splits (train, validation, held-out test): settings, seeds, strata."""
+    from toolkit.protocol import format_splits
+
+    typer.echo(format_splits())
 
 
 @app.command()

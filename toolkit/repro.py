@@ -3,9 +3,11 @@
 The orchestration behind ``sleepcruise repro`` and the ``paper_repro/`` scripts
 (docs/architecture.md: toolkit sits above controllers and analysis and wires them):
 
-* **results** — the paper's baselines (Actn2, Actn8, Rand), every registered optional
-  family (MPCs) and the agents trained for Fig. 3 run on the same trips (traffic setting ×
-  seed) through :func:`toolkit.runner.run_comparison`, which resumes from disk;
+* **results** — the paper's baselines (Actn2, Actn8, Rand), the tuned constant baseline
+  (``BestFixed<k>``: the fixed level with the best mean reward on the protocol's ``train``
+  split, :func:`toolkit.protocol.tune_fixed_level`), every registered optional family (MPCs)
+  and the agents trained for Fig. 3 run on the same held-out trips (the protocol's ``test``
+  split, :func:`scale`) through :func:`toolkit.runner.run_comparison`, which resumes from disk;
 * **Fig. 3** — train (or reuse) PPO agents per network and seed, read their reward logs and
   judge convergence with :mod:`analysis.convergence` (:func:`fig3`);
 * **figures** — Figs. 2, 4, 5, 6, the route map and trip time series from the saved results,
@@ -79,15 +81,24 @@ class ReproOptions:
 
 
 def scale(quick: bool) -> dict[str, Any]:
-    """Quick: a small run for CI. Default: the paper's scale (>= 100 trips per controller)."""
+    """Quick: a small run for CI. Default: the paper's scale (>= 100 trips per controller).
+
+    Results are on the protocol's held-out ``test`` split (quick: its first 2 settings × 3
+    seeds); ``tune``: the ``train`` trips the constant baseline is tuned on (quick: 2 × 2).
+    """
+    from toolkit.protocol import get_split
+
+    test, train = get_split("test"), get_split("train")
     if quick:
         return {
-            "settings": [0, 1],
-            "seeds": list(range(3)),
+            "settings": list(test.settings[:2]),
+            "seeds": list(test.seeds[:3]),
             "env": {"route": {"length_m": 1500.0}},
             "cloud_trips": 6,
+            "tune": train.subset(2, 2),
         }
-    return {"settings": list(range(10)), "seeds": list(range(10)), "env": None, "cloud_trips": 10}
+    return {"settings": list(test.settings), "seeds": list(test.seeds), "env": None,
+            "cloud_trips": 10, "tune": train}
 
 
 def _ppo_train() -> ModuleType:
@@ -113,14 +124,20 @@ def _model_json(run: Path) -> Path:
 
 
 def controllers(
-    extra: Sequence[str] | None = None, results: Path | None = None, quick: bool = False
+    extra: Sequence[str] | None = None,
+    results: Path | None = None,
+    quick: bool = False,
+    best_fixed: str | None = None,
 ) -> list[str]:
-    """The paper's baselines, every registered optional family, and the agents trained by
-    :func:`fig3` in ``results`` (if any), then ``extra`` specs not already listed."""
+    """The paper's baselines, the tuned constant baseline ``best_fixed`` (a spec, from
+    :func:`best_fixed_spec`) if given, every registered optional family, and the agents
+    trained by :func:`fig3` in ``results`` (if any), then ``extra`` specs not already listed."""
     from controllers.registry import available
 
     names = available()
     specs = list(PAPER_BASELINES)
+    if best_fixed is not None:
+        specs.append(best_fixed)
     for family, (spec, in_quick) in OPTIONAL.items():
         if family in names and (in_quick or not quick):
             specs.append(spec)
@@ -134,14 +151,29 @@ def controllers(
     return specs
 
 
+def best_fixed_spec(opts: ReproOptions) -> str:
+    """Tune (or reuse, from ``<results_dir>/tune_fixed``) the constant baseline on the scale's
+    ``train`` trips; its labelled spec ``BestFixed<k>=actn:<k>``. Writes ``tune_fixed.csv``."""
+    from toolkit import protocol
+
+    sc = scale(opts.quick)
+    level, table = protocol.tune_fixed_level(
+        sc["tune"], opts.results_dir / "tune_fixed", env_config=sc["env"],
+        workers=opts.workers, progress=True)
+    atomic_write_text(opts.results_dir / "tune_fixed.csv", table.to_csv(index=False))
+    return protocol.best_fixed_spec(level)
+
+
 def ensure_results(opts: ReproOptions) -> pd.DataFrame:
-    """Run (or resume) the comparison of :func:`controllers` on the scale's trips; the
-    results table, one row per trip (:func:`toolkit.runner.run_comparison`)."""
+    """Run (or resume) the comparison of :func:`controllers` (with the tuned constant
+    baseline, :func:`best_fixed_spec`) on the scale's trips; the results table, one row per
+    trip (:func:`toolkit.runner.run_comparison`)."""
     from toolkit.runner import run_comparison
 
     sc = scale(opts.quick)
     return run_comparison(
-        controllers(list(opts.extra_controllers), opts.results_dir, opts.quick),
+        controllers(list(opts.extra_controllers), opts.results_dir, opts.quick,
+                    best_fixed=best_fixed_spec(opts)),
         sc["settings"],
         sc["seeds"],
         opts.results_dir,
