@@ -56,7 +56,9 @@ METRIC_KEYS = (
     "first_wake_section",
     "rel_max_movement",
     "rel_max_movement_sensed",
+    "rel_max_movement_route",
     "accumulated_reward",
+    "accumulated_reward_route",
     "n_sections",
     "completed",
     "collisions",
@@ -110,6 +112,20 @@ def _check_tick(ticks: dict[str, np.ndarray], dt_s: float) -> None:
         )
 
 
+def paper_episode_length(sections: pd.DataFrame) -> int:
+    """Sections of the paper's episode: up to and including the first section in which the
+    infant woke (where the paper's episode terminates, §III-F), else every driven section."""
+    woke = np.asarray(sections["woke"], dtype=bool)
+    return int(np.argmax(woke)) + 1 if woke.any() else len(woke)
+
+
+def episode_return(sections: pd.DataFrame) -> float:
+    """The paper's episode return (§III-D): the sum of the section rewards over the paper's
+    episode (:func:`paper_episode_length`), so driving on after a wake-up earns nothing."""
+    end = paper_episode_length(sections)
+    return float(np.sum(np.asarray(sections["reward"], dtype=float)[:end]))
+
+
 def trip_metrics(
     record: TripRecord, wake_threshold_mps2: float, dt_s: float = 0.01
 ) -> dict[str, float | int | bool]:
@@ -132,9 +148,13 @@ def trip_metrics(
       ``wake_time_s`` (s from trip start, NaN if none); the same two as
       ``first_wake_section`` / ``first_wake_time_s``; ``wake_count`` — sections in which the
       (asleep at its start) infant woke (docs/model.md#sleep-and-wake; ≤ 1 when terminating);
-    * ``rel_max_movement`` / ``rel_max_movement_sensed`` — max over sections of
-      ``peak_wrist_true_mps2`` / ``peak_wrist_sensed_mps2`` over the threshold;
-    * ``accumulated_reward`` — sum of the per-section rewards;
+    * ``rel_max_movement`` / ``rel_max_movement_sensed`` — **paper**: max over the paper's
+      episode (:func:`paper_episode_length`) of ``peak_wrist_true_mps2`` /
+      ``peak_wrist_sensed_mps2`` over the threshold; ``rel_max_movement_route`` over every
+      driven section;
+    * ``accumulated_reward`` — **paper** episode return (:func:`episode_return`: rewards up to
+      and including the first waking section); ``accumulated_reward_route`` — every driven
+      section's reward;
     * ``n_sections`` driven; ``completed`` — every route section driven without wake-up;
     * ``collisions`` (sum), ``aeb_events`` (sum of automatic emergency braking events;
       NaN for records without that column), ``min_ttc_s`` (min, NaN-ignoring),
@@ -168,6 +188,7 @@ def trip_metrics(
     cut_by_wake = woke and on_wake == "terminate" and n < n_route
     late_route = _NAN if cut_by_wake else late_rate(record.end_eta_s, record.end_ata_s)
 
+    paper = sec.iloc[: paper_episode_length(sec)]
     decision_ms = np.asarray(sec["decision_time_s"], dtype=float) * 1000.0
     out: dict[str, float | int | bool] = {
         "late_rate": late_rate(record.final_eta_s, record.final_ata_s),
@@ -178,10 +199,14 @@ def trip_metrics(
         "wake_count": int(woke_mask.sum()),
         "first_wake_time_s": wake_time_s,
         "first_wake_section": wake_section,
-        "rel_max_movement": _nan_reduce(sec["peak_wrist_true_mps2"], "max") / wake_threshold_mps2,
-        "rel_max_movement_sensed": _nan_reduce(sec["peak_wrist_sensed_mps2"], "max")
+        "rel_max_movement": _nan_reduce(paper["peak_wrist_true_mps2"], "max")
         / wake_threshold_mps2,
-        "accumulated_reward": float(np.sum(np.asarray(sec["reward"], dtype=float))),
+        "rel_max_movement_sensed": _nan_reduce(paper["peak_wrist_sensed_mps2"], "max")
+        / wake_threshold_mps2,
+        "rel_max_movement_route": _nan_reduce(sec["peak_wrist_true_mps2"], "max")
+        / wake_threshold_mps2,
+        "accumulated_reward": episode_return(sec),
+        "accumulated_reward_route": float(np.sum(np.asarray(sec["reward"], dtype=float))),
         "n_sections": n,
         "completed": bool(n >= n_route and not woke),
         "collisions": int(np.sum(np.asarray(sec["collisions"], dtype=np.int64))),

@@ -79,7 +79,7 @@ def test_repro_runs_on_held_out_trips_with_the_tuned_baseline(monkeypatch, tmp_p
 def test_episode_return_stops_at_the_first_wake_up() -> None:
     import pandas as pd
 
-    from toolkit.protocol import episode_return
+    from analysis.metrics import episode_return
 
     sec = pd.DataFrame({"reward": [0.1, 0.2, 0.3, 0.4], "woke": [False, True, False, True]})
     assert episode_return(sec) == pytest.approx(0.3)

@@ -138,23 +138,12 @@ def format_splits() -> str:
 
 #: The fixed levels :func:`tune_fixed_level` chooses among.
 FIXED_LEVELS = tuple(range(11))
-#: Trips per runner call while tuning (bounds the disk the per-tick records take at once).
-TUNE_TRIPS_PER_CALL = 100
 
 
 def best_fixed_spec(level: int) -> str:
     """The labelled spec of the tuned constant baseline: ``BestFixed<k>=actn:<k>`` (labels may
     not hold ``(`` or ``:``, ``controllers.registry.split_label``)."""
     return f"BestFixed{int(level)}=actn:{int(level)}"
-
-
-def episode_return(sections: pd.DataFrame) -> float:
-    """The paper's episode return (§III-C): the sum of the section rewards up to and including
-    the first section in which the infant woke (where the paper's episode terminates), else
-    over every driven section."""
-    woke = np.asarray(sections["woke"], dtype=bool)
-    end = int(np.argmax(woke)) + 1 if woke.any() else len(woke)
-    return float(np.sum(np.asarray(sections["reward"], dtype=float)[:end]))
 
 
 def tune_fixed_level(
@@ -168,52 +157,36 @@ def tune_fixed_level(
     workers: int = 1,
     progress: bool = True,
 ) -> tuple[int, pd.DataFrame]:
-    """The fixed level with the highest mean episode return (the paper's objective, §III-C:
-    rewards until the first wake-up, :func:`episode_return`) on ``split``'s trips (or
-    ``settings`` × ``seeds`` if given), and the table behind it.
+    """The fixed level with the highest mean episode return (the paper's objective, §III-D:
+    rewards until the first wake-up, the runner's ``accumulated_reward``,
+    :func:`analysis.metrics.episode_return`) on ``split``'s trips (or ``settings`` × ``seeds``
+    if given), and the table behind it.
 
     Runs ``actn:<k>`` for every k in ``levels`` through :func:`toolkit.runner.run_comparison`
-    into ``<out_dir>/config-<id>/`` (resumable; one folder per env config), a few levels
-    at a time. The runner drives on after a wake-up
-    and its ``accumulated_reward`` covers the whole route, so the return is read from each
-    trip's section record (kept; the bulky per-tick arrays are deleted). Table: one row per
+    into ``<out_dir>/config-<id>/`` (resumable; one folder per env config). Table: one row per
     level with ``spec``, ``level``, ``n_trips``, ``reward_mean`` / ``reward_std`` (episode
     return), ``reward_route_mean`` (whole route), ``wake_rate``, ``late_rate_mean``; ties go
     to the lower (gentler) level.
     """
     from envs.config import make_env_config
-    from toolkit.runner import TripKey, config_id, run_comparison
+    from toolkit.runner import config_id, run_comparison
 
     sp = get_split(split) if isinstance(split, str) else split
     sets = [int(s) for s in (settings if settings is not None else sp.settings)]
     seed_list = [int(s) for s in (seeds if seeds is not None else sp.seeds)]
-    # records are not keyed by config: one subfolder per env config keeps returns consistent
     env_config = make_env_config(env_config)
     out = Path(out_dir) / f"config-{config_id(env_config.model_dump_json())}"
     specs = [f"actn:{int(k)}" for k in levels]
-    per_call = max(1, TUNE_TRIPS_PER_CALL // max(1, len(sets) * len(seed_list)))
-    for i in range(0, len(specs), per_call):  # bounded disk: ticks are pruned after each call
-        run_comparison(specs[i:i + per_call], list(sets), seed_list, out, env_config=env_config,
-                       workers=workers, progress=progress, keep_records=len(seed_list))
-        for spec in specs[i:i + per_call]:
-            for s in sets:
-                for seed in seed_list:
-                    stem = out / "records" / TripKey(spec, s, seed).slug
-                    stem.with_suffix(".ticks.npz").unlink(missing_ok=True)
-    # every level's trips are on disk: one last (resumed) call writes the whole table
     df = run_comparison(specs, list(sets), seed_list, out, env_config=env_config,
-                        workers=workers, progress=False, keep_records=0)
+                        workers=workers, progress=progress, keep_records=0)
     rows = []
     for spec, k in zip(specs, levels, strict=True):
-        returns = [episode_return(pd.read_parquet(
-            (out / "records" / TripKey(spec, s, seed).slug).with_suffix(".sections.parquet")))
-            for s in sets for seed in seed_list]
-        r = np.asarray(returns, dtype=float)
         g = df[df["spec"] == spec]
+        r = np.asarray(g["accumulated_reward"], dtype=float)
         rows.append({"spec": spec, "level": int(k), "n_trips": len(r),
                      "reward_mean": float(r.mean()),
                      "reward_std": float(r.std(ddof=1)) if len(r) > 1 else float("nan"),
-                     "reward_route_mean": float(g["accumulated_reward"].mean()),
+                     "reward_route_mean": float(g["accumulated_reward_route"].mean()),
                      "wake_rate": float(g["woke"].mean()),
                      "late_rate_mean": float(g["late_rate"].mean())})
     table = pd.DataFrame(rows)
@@ -222,4 +195,4 @@ def tune_fixed_level(
 
 
 __all__ = ["Split", "get_split", "split_names", "setting_stratum", "density_band",
-           "format_splits", "tune_fixed_level", "best_fixed_spec", "episode_return"]
+           "format_splits", "tune_fixed_level", "best_fixed_spec"]
