@@ -311,12 +311,20 @@ def repro(
     ] = False,
     out: Annotated[Path, typer.Option(help="results and figures folder")] = Path("results/paper"),
     workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+    protocol: Annotated[str, typer.Option(
+        help="agent protocol(s): generalisation (one model across the train settings, tested "
+        "on the held-out test settings; joins the main table), paper (one model per setting, "
+        "tested on other trips of it; its own table), both, or none")] = "generalisation",
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
-    from toolkit.repro import ReproOptions, run
+    from toolkit.repro import PROTOCOLS, ReproOptions, run
 
+    choices = {"none": (), "both": tuple(PROTOCOLS), **{p: (p,) for p in PROTOCOLS}}
+    if protocol not in choices:
+        _fail(f"--protocol {protocol!r}: allowed {', '.join(choices)}")
     try:
-        run(ReproOptions(out=out, quick=quick, workers=workers), figure or None)
+        run(ReproOptions(out=out, quick=quick, workers=workers, protocols=choices[protocol]),
+            figure or None)
     except SystemExit as err:
         if err.code not in (0, None):
             _fail(str(err.code))
@@ -333,6 +341,9 @@ def train_cmd(
     setting: Annotated[int | None, typer.Option(help="traffic setting (one model per setting, "
                                                 "the paper); default: the config's", min=0)
                        ] = None,
+    settings: Annotated[str | None, typer.Option(
+        help="multi-setting pool: comma-separated traffic settings, one drawn per episode "
+        "(instead of --setting)")] = None,
     seed: Annotated[int, typer.Option(help="training seed", min=0)] = 0,
     lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 1e-4)")] = 1e-4,
     gamma: Annotated[float, typer.Option(help="discount (paper: 0.99)")] = 0.99,
@@ -365,8 +376,14 @@ def train_cmd(
     from controllers.ppo.train import train
 
     try:
+        setting_list = (None if settings is None else
+                        [int(k) for k in settings.replace(" ", "").split(",") if k])
+    except ValueError:
+        _fail(f"--settings {settings!r}: expected comma-separated integers, e.g. 0,5,7")
+    try:
         train_config = make_train_config(
-            policy=policy, iterations=iterations, n_steps=n_steps, setting=setting, seed=seed,
+            policy=policy, iterations=iterations, n_steps=n_steps, setting=setting,
+            settings=setting_list, seed=seed,
             lr=lr, gamma=gamma, data_regime=data_regime, pool_size=pool_size,
             pool_seed=pool_seed, n_envs=n_envs, n_epochs=n_epochs, batch_size=batch_size,
             checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints,

@@ -13,7 +13,13 @@ The orchestration behind ``sleepcruise repro`` and the ``paper_repro/`` scripts
 * **figures** — Figs. 2, 4, 5, 6, the route map and trip time series from the saved results,
   drawn by :mod:`analysis.figures`;
 * **claims** — the paper's §V-B claims as paired tests, holds / refuted / undecided with
-  each difference and its interval (:func:`analysis.claims.print_claims`).
+  each difference and its interval (:func:`analysis.claims.print_claims`);
+* **agent protocols** (:data:`PROTOCOLS`, :func:`protocol_agents`) — ``generalisation``: one
+  model per network on a pool spanning the ``train`` split's settings × seeds, tested on the
+  held-out ``test`` settings (it joins the main table, labels ``LSTM-gen``/``TF-gen``);
+  ``paper``: one model per network and setting (a few ``train`` settings of different strata,
+  :func:`paper_settings`), on that setting's pool of 100 trips, tested on the ``test`` seeds
+  of that setting (``protocol_paper.csv``, labels ``LSTM-s<k>``/``TF-s<k>``).
 
 Outputs go to ``<out>/quick/`` or ``<out>/full/`` (results, ``figures/``, ``fig3_*``).
 PPO training is called in exactly one place, :func:`train_agent`.
@@ -60,13 +66,20 @@ class ReproOptions:
 
     out: results and figures folder (a ``quick``/``full`` subfolder is used); quick: the
     small CI scale instead of the paper's; workers: parallel trip processes;
-    extra_controllers: controller specs joined to the comparison.
+    extra_controllers: controller specs joined to the comparison; protocols: the agent
+    protocols (:func:`protocol_agents`) whose agents are trained (or reused) and evaluated.
     """
 
     out: Path = Path("results/paper")
     quick: bool = False
     workers: int = 2
     extra_controllers: tuple[str, ...] = ()
+    #: agent protocols trained and evaluated (:data:`PROTOCOLS`); () leaves them out
+    protocols: tuple[str, ...] = ("generalisation",)
+    #: PPO iterations of the protocol agents; None: Fig. 3's (quick 30, else 2000)
+    agent_iterations: int | None = None
+    #: networks trained per protocol
+    agent_policies: tuple[str, ...] = FIG3_POLICIES
 
     @property
     def results_dir(self) -> Path:
@@ -166,13 +179,16 @@ def best_fixed_spec(opts: ReproOptions) -> str:
 
 def ensure_results(opts: ReproOptions) -> pd.DataFrame:
     """Run (or resume) the comparison of :func:`controllers` (with the tuned constant
-    baseline, :func:`best_fixed_spec`) on the scale's trips; the results table, one row per
-    trip (:func:`toolkit.runner.run_comparison`)."""
+    baseline, :func:`best_fixed_spec`, and the ``generalisation`` protocol's agents when
+    ``opts.protocols`` holds it, trained or reused) on the scale's trips; the results table,
+    one row per trip (:func:`toolkit.runner.run_comparison`)."""
     from toolkit.runner import run_comparison
 
     sc = scale(opts.quick)
+    agents = ([a.spec for a in ensure_protocol_agents(opts, "generalisation")]
+              if "generalisation" in opts.protocols else [])
     return run_comparison(
-        controllers(list(opts.extra_controllers), opts.results_dir, opts.quick,
+        controllers(list(opts.extra_controllers) + agents, opts.results_dir, opts.quick,
                     best_fixed=best_fixed_spec(opts)),
         sc["settings"],
         sc["seeds"],
@@ -299,21 +315,25 @@ class Fig3Options:
 
 
 def train_agent(
-    policy: str, run: Path, *, iterations: int, seed: int, resume: bool, opts: Fig3Options
+    policy: str, run: Path, *, iterations: int, seed: int, resume: bool, opts: Fig3Options,
+    **overrides: Any,
 ) -> None:
-    """Train one PPO agent into ``run`` — the single call of ``controllers.ppo.train.train``."""
+    """Train one PPO agent into ``run`` — the single call of ``controllers.ppo.train.train``.
+
+    ``overrides``: :class:`controllers.ppo.config.TrainConfig` fields replacing those taken
+    from ``opts`` (a protocol's ``setting``/``settings``/``seeds``)."""
     t = _ppo_train()
-    config = t.make_train_config(
-        policy,
-        iterations=iterations,
-        seed=seed,
-        n_steps=opts.n_steps,
-        setting=opts.setting,
-        lr=opts.lr,
-        data_regime=opts.data_regime,
-        env_config={"route": {"length_m": 1500.0}} if opts.quick else None,
-        checkpoint_every=max(1, iterations // 10),
-    )
+    fields: dict[str, Any] = {
+        "iterations": iterations,
+        "seed": seed,
+        "n_steps": opts.n_steps,
+        "setting": opts.setting,
+        "lr": opts.lr,
+        "data_regime": opts.data_regime,
+        "env_config": {"route": {"length_m": 1500.0}} if opts.quick else None,
+        "checkpoint_every": max(1, iterations // 10),
+    }
+    config = t.make_train_config(policy, **{**fields, **overrides})
     t.train(config, run, resume=resume, progress=not opts.quick)
 
 
@@ -401,6 +421,150 @@ def print_convergence(result: dict[str, Any]) -> None:
     print("figures:", ", ".join(result["figures"]))
 
 
+# ------------------------------------------------------------------------- agent protocols
+#: The agent protocols: name → label tag pattern (``{k}``: the paper protocol's setting).
+PROTOCOLS = {"generalisation": "gen", "paper": "s{k}"}
+#: Settings the paper protocol trains on (one model per network and setting).
+PAPER_N_SETTINGS = 3
+#: Trips in the paper protocol's per-setting pool (paper: 100).
+PAPER_POOL_SIZE = 100
+
+
+def paper_settings(n: int = PAPER_N_SETTINGS) -> list[int]:
+    """``n`` settings of the ``train`` split for the paper protocol, chosen greedily (in the
+    split's order) to cover distinct roughness classes and density bands first."""
+    from toolkit.protocol import get_split, setting_stratum
+
+    train = list(get_split("train").settings)
+    chosen: list[int] = []
+    for strict in (True, False):
+        for k in train:
+            if len(chosen) >= n or k in chosen:
+                continue
+            klass, band = setting_stratum(k)
+            seen = [setting_stratum(c) for c in chosen]
+            if not strict or all(klass != c and band != b for c, b in seen):
+                chosen.append(k)
+    return chosen
+
+
+@dataclass(frozen=True)
+class ProtocolAgent:
+    """One agent of a protocol: what it trains on, what it is tested on, where it lives."""
+
+    protocol: str
+    policy: str
+    label: str
+    run: Path
+    overrides: dict[str, Any]
+    train_settings: tuple[int, ...]
+    test_settings: tuple[int, ...]
+    test_seeds: tuple[int, ...]
+
+    @property
+    def spec(self) -> str:
+        """The labelled controller spec, ``<label>=ppo-<policy>:<run>``."""
+        return f"{self.label}=ppo-{self.policy}:{self.run}"
+
+    def train_trips(self) -> set[tuple[int, int]]:
+        """Every (setting, trip seed) of the agent's training pool."""
+        from controllers.ppo.config import make_train_config
+
+        seeds = make_train_config(self.policy, data_regime="pool",
+                                  **{k: v for k, v in self.overrides.items()
+                                     if k in ("seeds", "pool_size", "pool_seed")}).pool_seeds()
+        return {(int(k), int(s)) for k in self.train_settings for s in seeds}
+
+
+def protocol_agents(protocol: str, results: Path, quick: bool = False,
+                    policies: Sequence[str] = FIG3_POLICIES) -> list[ProtocolAgent]:
+    """The agents of ``protocol`` (:data:`PROTOCOLS`) and their train/test trips.
+
+    ``generalisation``: per network, one model on the pool ``train`` settings × ``train``
+    seeds (one pair per episode), tested on the scale's ``test`` trips (settings it never
+    saw). ``paper``: per network and :func:`paper_settings` setting (quick: 2), one model on
+    a pool of :data:`PAPER_POOL_SIZE` trip seeds (the test seeds excluded), tested on the
+    scale's ``test`` seeds of that setting. Run folders: ``<results>/protocols/<protocol>/``.
+    """
+    from controllers.ppo.data import trip_pool
+    from toolkit.protocol import get_split
+
+    if protocol not in PROTOCOLS:
+        raise SystemExit(f"protocol {protocol!r}: unknown; available: {list(PROTOCOLS)}")
+    sc = scale(quick)
+    test_settings, test_seeds = tuple(sc["settings"]), tuple(int(s) for s in sc["seeds"])
+    root = Path(results) / "protocols" / protocol
+    agents: list[ProtocolAgent] = []
+    if protocol == "generalisation":
+        train = get_split("train")
+        for policy in policies:
+            label = f"{AGENT_POLICIES.get(policy, policy.upper())}-{PROTOCOLS[protocol]}"
+            overrides = {"setting": None, "settings": tuple(train.settings),
+                         "seeds": tuple(train.seeds), "data_regime": "pool"}
+            agents.append(ProtocolAgent(protocol, policy, label, root / policy, overrides,
+                                        tuple(train.settings), test_settings, test_seeds))
+        return agents
+    all_test = tuple(get_split("test").seeds)
+    seeds = tuple(int(s) for s in trip_pool(PAPER_POOL_SIZE, 0, exclude=all_test))
+    for k in paper_settings(2 if quick else PAPER_N_SETTINGS):
+        for policy in policies:
+            tag = PROTOCOLS[protocol].format(k=k)
+            label = f"{AGENT_POLICIES.get(policy, policy.upper())}-{tag}"
+            overrides = {"setting": k, "settings": None, "seeds": seeds, "data_regime": "pool"}
+            agents.append(ProtocolAgent(protocol, policy, label, root / f"setting{k}" / policy,
+                                        overrides, (k,), (k,), test_seeds))
+    return agents
+
+
+def ensure_protocol_agents(opts: ReproOptions, protocol: str) -> list[ProtocolAgent]:
+    """Train (or reuse, or continue) every agent of ``protocol`` through :func:`train_agent`;
+    the agents."""
+    iterations = opts.agent_iterations or Fig3Options(quick=opts.quick).resolved()[1]
+    fig3_opts = Fig3Options(quick=opts.quick)
+    agents = protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies)
+    for a in agents:
+        if not _model_json(a.run).is_file() or json.loads(
+                _model_json(a.run).read_text()).get("iterations") != iterations:
+            print(f"train {a.label} ({iterations} iterations) -> {a.run}", flush=True)
+            train_agent(a.policy, a.run, iterations=iterations, seed=0, resume=True,
+                        opts=fig3_opts, **a.overrides)
+    return agents
+
+
+def ensure_protocol_results(opts: ReproOptions, protocol: str) -> pd.DataFrame:
+    """Run (or resume) ``protocol``'s agents with the paper's baselines and the tuned constant
+    baseline on the protocol's test trips (one runner call per test-settings group, into
+    ``<results_dir>/protocol_<protocol>/``); the table, with a ``protocol`` column, also
+    written to ``<results_dir>/protocol_<protocol>.csv``."""
+    from toolkit.runner import run_comparison
+
+    agents = ensure_protocol_agents(opts, protocol)
+    baselines = [*PAPER_BASELINES, best_fixed_spec(opts)]
+    groups: dict[tuple[tuple[int, ...], tuple[int, ...]], list[str]] = {}
+    for a in agents:
+        groups.setdefault((a.test_settings, a.test_seeds), []).append(a.spec)
+    frames = [run_comparison(baselines + specs, list(sets), list(seeds),
+                             opts.results_dir / f"protocol_{protocol}",
+                             env_config=scale(opts.quick)["env"], workers=opts.workers,
+                             progress=True)
+              for (sets, seeds), specs in groups.items()]
+    df = pd.concat(frames, ignore_index=True).assign(protocol=protocol)
+    atomic_write_text(opts.results_dir / f"protocol_{protocol}.csv", df.to_csv(index=False))
+    return df
+
+
+def print_protocol(df: pd.DataFrame) -> None:
+    """Trips, mean reward, wake-up rate and late rate per controller of a protocol table
+    (a baseline's row pools every test setting; an agent's, its own)."""
+    cols = {"accumulated_reward": "reward", "woke": "wake_rate", "late_rate": "late_rate"}
+    have = {k: v for k, v in cols.items() if k in df.columns}
+    groups = df.groupby("controller", sort=False)
+    table = groups[list(have)].mean().rename(columns=have)
+    table.insert(0, "trips", groups.size())
+    print(f"protocol {df['protocol'].iloc[0]}:")
+    print(table.to_string(float_format=lambda x: f"{x:.3f}"))
+
+
 # ----------------------------------------------------------------------------------- run all
 def _fig3_in_run(opts: ReproOptions) -> list[Path]:
     result = fig3(Fig3Options(out=opts.results_dir, quick=opts.quick, reuse=True))
@@ -422,11 +586,16 @@ FIGURES: dict[str, Callable[[ReproOptions], list[Path]]] = {
 
 def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
     """Make the named figures (default: all of :data:`FIGURES`), printing each one's paths
-    (Fig. 3 prints its own report), then print the paper's claims with their CIs."""
+    (Fig. 3 prints its own report), print the paper's claims with their CIs, then each of
+    ``opts.protocols`` other than ``generalisation`` (which joins the main table) as its own
+    table (:func:`ensure_protocol_results`)."""
     names = list(names or FIGURES)
     unknown = [f for f in names if f not in FIGURES]
     if unknown:
         raise SystemExit(f"unknown figure(s) {unknown}; available: {list(FIGURES)}")
+    bad = [p for p in opts.protocols if p not in PROTOCOLS]
+    if bad:
+        raise SystemExit(f"unknown protocol(s) {bad}; available: {list(PROTOCOLS)}")
     paths: list[Path] = []
     for name in names:
         made = FIGURES[name](opts)
@@ -434,4 +603,7 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
             print("\n".join(map(str, made)))
         paths += made
     print_claims(ensure_results(opts))
+    for protocol in opts.protocols:
+        if protocol != "generalisation":
+            print_protocol(ensure_protocol_results(opts, protocol))
     return paths

@@ -60,6 +60,10 @@ class TrainConfig(BaseModel):
         None, ge=0, description="traffic setting index (one model per setting); None: the env "
         "config's own"
     )
+    settings: tuple[int, ...] | None = Field(
+        None, description="a multi-setting pool: each episode draws one of these traffic "
+        "settings (with its trip); None: the one setting of `setting` / the env config"
+    )
     seed: int = Field(0, ge=0, description="seeds the weights, the action noise and the trip draw")
     lr: float = Field(1e-4, gt=0.0, lt=1.0, description="Adam learning rate (paper: 1e-4)")
     gamma: float = Field(0.99, gt=0.0, le=1.0, description="discount γ (paper: 0.99)")
@@ -69,6 +73,10 @@ class TrainConfig(BaseModel):
     pool_size: int = Field(100, ge=1, description="trips in the pool (paper: 100)")
     pool_seed: int = Field(
         0, ge=0, description="which pool (controllers.ppo.data.trip_pool); independent of seed"
+    )
+    seeds: tuple[int, ...] | None = Field(
+        None, description="the pool's trip seeds, given explicitly (data_regime 'pool'); None: "
+        "the pool_size seeds of pool pool_seed"
     )
     n_envs: int = Field(1, ge=1, description="parallel training envs")
     n_epochs: int = Field(10, ge=1, description="passes over each rollout per update")
@@ -106,6 +114,28 @@ class TrainConfig(BaseModel):
             return int(value)
         return value
 
+    @field_validator("settings", "seeds", mode="before")
+    @classmethod
+    def _int_list(cls, value: Any) -> Any:
+        """None, or a non-empty list of distinct integers >= 0 (bools refused)."""
+        if value is None:
+            return None
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+            raise ValueError("must be None or a list of integers >= 0")
+        items = list(value)
+        if not items:
+            raise ValueError("must be None or a non-empty list")
+        out = []
+        for v in items:
+            if hasattr(v, "dtype") and getattr(v.dtype, "kind", "") in "iu":
+                v = int(v)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{v!r} is not an integer >= 0")
+            out.append(v)
+        if len(set(out)) != len(out):
+            raise ValueError("must not repeat an entry")
+        return tuple(out)
+
     @field_validator("lr", "gamma", "log_std_init")
     @classmethod
     def _finite(cls, value: float) -> float:
@@ -120,6 +150,12 @@ class TrainConfig(BaseModel):
             raise ValueError(
                 f"batch_size = {self.batch_size}: must be None or 1..n_steps*n_envs = {rollout}"
             )
+        if self.settings is not None and self.setting is not None:
+            raise ValueError(f"setting = {self.setting} and settings = {list(self.settings)}: "
+                             "give one setting or a multi-setting pool, not both")
+        if self.seeds is not None and self.data_regime != "pool":
+            raise ValueError(f"seeds = {list(self.seeds)}: an explicit trip pool needs "
+                             "data_regime = 'pool'")
         if self.setting is not None and self.env_config.traffic.setting_index != self.setting:
             env = make_env_config(self.env_config, traffic__setting_index=self.setting)
             object.__setattr__(self, "env_config", env)  # the effective env config
@@ -142,9 +178,22 @@ class TrainConfig(BaseModel):
         resolved."""
         key = self.model_dump(mode="json", exclude=set(EXECUTION_FIELDS))
         key["batch_size"] = self.resolved_batch_size
-        if self.data_regime != "pool":
+        if self.data_regime != "pool" or self.seeds is not None:
             key["pool_size"] = key["pool_seed"] = None
         return key
+
+    def pool_seeds(self) -> Any:
+        """The pool's trip seeds (int64 array; for every setting of ``settings``), or None for
+        the fresh regime."""
+        import numpy as np
+
+        from controllers.ppo.data import trip_pool
+
+        if self.data_regime != "pool":
+            return None
+        if self.seeds is not None:
+            return np.asarray(self.seeds, dtype=np.int64)
+        return trip_pool(self.pool_size, self.pool_seed)
 
     def to_json(self) -> str:
         """The whole config as indented JSON (what ``train.json`` holds)."""

@@ -35,7 +35,6 @@ from controllers.ppo.config import (
     make_train_config,
     resolve_env_config,
 )
-from controllers.ppo.data import trip_pool
 from controllers.ppo.model import make_model, model_from_config
 from controllers.ppo.persistence import (
     CHECKPOINT_DIR,
@@ -129,12 +128,13 @@ def train(config: TrainConfig | dict | str, out_dir: str | Path, *, resume: bool
         return out / MODEL_DIR
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
-    pool = trip_pool(cfg.pool_size, cfg.pool_seed) if cfg.data_regime == "pool" else None
+    pool = cfg.pool_seeds()
     out.mkdir(parents=True, exist_ok=True)
     write_train_config(out, cfg)
     truncate_rewards(out / REWARDS_CSV, start_iteration)
 
-    env = make_vec_env(cfg.env_config, cfg.n_envs, cfg.data_regime, pool, cfg.seed, cfg.vec_env)
+    env = make_vec_env(cfg.env_config, cfg.n_envs, cfg.data_regime, pool, cfg.seed, cfg.vec_env,
+                       settings=cfg.settings)
     try:
         if ckpt is not None:
             model = load_checkpoint(ckpt, env, device=cfg.device)
@@ -156,6 +156,7 @@ def train(config: TrainConfig | dict | str, out_dir: str | Path, *, resume: bool
         wall_s = time.perf_counter() - t0
         mdir = save_agent(model, out / MODEL_DIR, cfg.env_config, cfg.policy, {
             "setting": cfg.setting,
+            "settings": None if cfg.settings is None else list(cfg.settings),
             "seed": cfg.seed,
             "iterations": cfg.iterations,
             "train_args": {**cfg.run_key(), "iterations": cfg.iterations},

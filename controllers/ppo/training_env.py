@@ -1,9 +1,15 @@
-"""The vectorised training env: env → trip draw → level action → Monitor, ``n_envs`` times."""
+"""The vectorised training env: env → trip draw → level action → Monitor, ``n_envs`` times.
+
+A multi-setting pool (``settings``) trains on :class:`MultiSettingEnv`: one
+:class:`envs.env.SleepCruiseEnv` per traffic setting (built on first use; a setting changes
+traffic, signals and the vehicle's road roughness, so each keeps its own config and backend),
+the episode's setting chosen by ``reset(options={"setting": k})``.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Literal
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -11,17 +17,68 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from controllers.ppo.data import LevelAction, TripSeedWrapper
-from envs.config import EnvConfig
+from envs.config import EnvConfig, make_env_config
 from envs.env import SleepCruiseEnv
 
 
+class MultiSettingEnv(gym.Env):
+    """Several traffic settings behind one env: ``reset(options={"setting": k, ...})`` drives
+    the episode in setting ``k`` (one of ``settings``); ``info["setting"]`` reports it."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, env_config: EnvConfig, settings: Sequence[int]) -> None:
+        super().__init__()
+        if len(settings) == 0:
+            raise ValueError("settings: must be a non-empty list of setting indices")
+        self.base_config = make_env_config(env_config)
+        self.settings = tuple(int(k) for k in settings)
+        self._envs: dict[int, SleepCruiseEnv] = {}
+        first = self._env(self.settings[0])
+        self.observation_space = first.observation_space
+        self.action_space = first.action_space
+        self.config = first.config
+        self.setting = self.settings[0]
+
+    def _env(self, setting: int) -> SleepCruiseEnv:
+        if setting not in self._envs:
+            cfg = make_env_config(self.base_config, traffic__setting_index=int(setting))
+            self._envs[setting] = SleepCruiseEnv(config=cfg)
+        return self._envs[setting]
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        opts = dict(options or {})
+        setting = int(opts.pop("setting", self.setting))
+        if setting not in self.settings:
+            raise ValueError(f"setting = {setting}: not one of this env's {list(self.settings)}")
+        self.setting = setting
+        env = self._env(setting)
+        self.config = env.config
+        obs, info = env.reset(seed=seed, options=opts)
+        return obs, {**info, "setting": setting}
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self._envs[self.setting].step(action)
+        return obs, reward, terminated, truncated, {**info, "setting": self.setting}
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+
+
 def make_env_fn(env_config: EnvConfig, data_regime: str = "fresh",
-                pool: np.ndarray | None = None, seed: int = 0) -> Callable[[], gym.Env]:
-    """A picklable thunk building one training env: env → trip draw → level action → Monitor."""
+                pool: np.ndarray | None = None, seed: int = 0,
+                settings: Sequence[int] | None = None) -> Callable[[], gym.Env]:
+    """A picklable thunk building one training env: env → trip draw → level action → Monitor
+    (env: :class:`MultiSettingEnv` over ``settings`` when given)."""
+    sets = None if settings is None else tuple(int(k) for k in settings)
 
     def _make() -> gym.Env:
-        env: gym.Env = SleepCruiseEnv(config=env_config)
-        env = TripSeedWrapper(env, data_regime, pool=pool, seed=seed)  # type: ignore[arg-type]
+        env: gym.Env = (SleepCruiseEnv(config=env_config) if sets is None
+                        else MultiSettingEnv(env_config, sets))
+        env = TripSeedWrapper(env, data_regime, pool=pool, seed=seed,  # type: ignore[arg-type]
+                              settings=sets)
         if env_config.action_type == "continuous":
             env = LevelAction(env)
         return Monitor(env, info_keywords=("woke", "late_rate"))
@@ -31,10 +88,12 @@ def make_env_fn(env_config: EnvConfig, data_regime: str = "fresh",
 
 def make_vec_env(env_config: EnvConfig, n_envs: int = 1, data_regime: str = "fresh",
                  pool: np.ndarray | None = None, seed: int = 0,
-                 vec_env: Literal["dummy", "subproc"] = "dummy") -> VecEnv:
+                 vec_env: Literal["dummy", "subproc"] = "dummy",
+                 settings: Sequence[int] | None = None) -> VecEnv:
     """``n_envs`` training envs in a DummyVecEnv (one process) or SubprocVecEnv (one worker
-    process each; a script using it needs the ``if __name__ == "__main__":`` guard)."""
-    fns = [make_env_fn(env_config, data_regime, pool, seed) for _ in range(n_envs)]
+    process each; a script using it needs the ``if __name__ == "__main__":`` guard);
+    ``settings``: a multi-setting pool (:class:`MultiSettingEnv`)."""
+    fns = [make_env_fn(env_config, data_regime, pool, seed, settings) for _ in range(n_envs)]
     if vec_env == "subproc":
         return SubprocVecEnv(fns)
     if vec_env != "dummy":
