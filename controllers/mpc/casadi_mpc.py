@@ -21,20 +21,33 @@ once per controller) as an SX expression graph; every step only the parameter ve
 bounds change, and the solve is warm-started from the previous primal/dual solution shifted
 one period.
 
-Solver (chosen by measurement; the figures are in the README's benchmark table,
-``sleepcruise bench mpc``): CasADi ``sqpmethod`` with its ``qrqp`` active-set QP solver, at
-most 4 SQP iterations, warm-started. A Gauss–Newton-type Hessian (``hess_lag``) keeps every
-QP convex: the cost's own (constant) Hessian plus the curvature of the convex constraint rows
-(envelopes, wake bound) plus a proximal 1e-3·I; the v²κ dynamics' curvature, of either sign,
-is left out. ``solver="ipopt"`` (warm-started interior point) and ``solver="sqp-osqp"`` are
-slower on the same trips, and CasADi's JIT code generation does not speed up sqp-qrqp (the
-QP dominates). When the car comes to rest before a stop line the QPs become degenerate and
-qrqp can cycle; its iterations are capped (:data:`QRQP_MAX_ITER`) and an SQP iterate that
-did not converge is used only if it meets every constraint to 1e-3.
+Solver (chosen by measurement, ``sleepcruise bench mpc`` and closed-loop trips): CasADi
+``sqpmethod`` with the ``osqp`` QP plugin (tolerances 1e-4, no polishing), at most
+``max_sqp_iter`` SQP iterations, warm-started. qrqp (``solver="sqp-qrqp"``) is faster per
+QP, but when it hits its iteration cap it returns steps that break even the slacks' bounds,
+so the SQP stalls (the car stays at rest at high levels); fatrop (the same NLP in stage
+order) and ipopt converge but need tens of interior-point iterations per step; CasADi's JIT
+takes minutes to compile this NLP and barely shortens a solve. A Gauss–Newton-type Hessian
+(``hess_lag``) keeps every QP convex: the cost's own (constant) Hessian plus the curvature
+of the convex constraint rows (envelopes, wake bound) plus a proximal 1e-3·I; the v²κ
+dynamics' curvature, of either sign, is left out. An SQP iterate that did not converge is
+used only if it meets every constraint to 1e-3.
+
+Restarts: at a trip's start and after a fallback or a standstill hold the solve starts from
+a consistent point, not from a stale iterate: the linear MPC's plan for the same step
+(:class:`controllers.mpc.osqp_mpc.OsqpMPC`, option ``restart="linear"``; or the last plan
+shifted, ``restart="hold"``) rolled out from the current state through the NLP's own model,
+both axes, with the slacks set so the soft rows hold. Failures are reported as
+``"<category>: <detail>"`` (``infeasible``, ``iteration_limit``, ``time_limit``,
+``numerical``); a solve over the shared ``time_budget_s`` is a ``time_limit`` failure
+(sqpmethod has no time limit of its own: the budget is checked when it returns).
+Snapshots drop the built CasADi functions (``_unpicklable_attrs``); they are rebuilt on the
+next solve.
 """
 
 from __future__ import annotations
 
+from time import perf_counter
 from typing import Any, Literal
 
 import casadi as ca
@@ -44,7 +57,14 @@ from pydantic import Field
 from controllers.mpc.base import MpcBase, Plan
 from controllers.mpc.model import NX, A, LinearModel, S, V
 from controllers.mpc.options import MpcOptions
-from controllers.mpc.problem import BIG, STOP_CRAWL_SPEED_MPS, STOP_SMOOTH_M, StepProblem
+from controllers.mpc.osqp_mpc import OsqpMPC, OsqpOptions
+from controllers.mpc.problem import (
+    BIG,
+    STOP_CRAWL_SPEED_MPS,
+    STOP_SMOOTH_M,
+    StepProblem,
+    curvature_profile,
+)
 
 NXC = NX + 2  # longitudinal states + lateral wrist [y_w, ẏ_w]
 NV = 1 + NXC + 3  # per stage: u, x_{k+1}, σ_c, σ_0, σ_w
@@ -119,7 +139,8 @@ class CasadiOptions(MpcOptions):
     sees individually; farther ones are merged conservatively) and ``solver_options`` (CasADi
     ``nlpsol`` options merged over the chosen ones; not settable from a spec string)."""
 
-    solver: SolverName = "sqp-qrqp"
+    solver: SolverName = "sqp-osqp"
+    restart: Literal["linear", "hold"] = "linear"
     max_sqp_iter: int = Field(4, ge=1, le=100)
     segment_slots: int = Field(8, ge=2, le=32)
     solver_options: dict[str, Any] = Field(default_factory=dict)
@@ -130,9 +151,11 @@ class CasadiMPC(MpcBase):
 
     name = "mpc-casadi"
     options_model = CasadiOptions
+    _unpicklable_attrs = ("_solvers", "_linear")
 
     def __init__(self, options: CasadiOptions | None = None, **kwargs: Any) -> None:
-        self._solvers: dict[tuple, ca.Function] = {}
+        self._solvers: dict[tuple, ca.Function] | None = {}
+        self._linear: OsqpMPC | None = None
         super().__init__(options, **kwargs)
         opts = self.options
         assert isinstance(opts, CasadiOptions)
@@ -316,10 +339,10 @@ class CasadiMPC(MpcBase):
             opts["qpsol_options"] = {
                 "osqp": {
                     "verbose": False,
-                    "eps_abs": 1e-5,
-                    "eps_rel": 1e-5,
-                    "polish": True,
-                    "max_iter": 10000,
+                    "eps_abs": 1e-4,
+                    "eps_rel": 1e-4,
+                    "polish": False,
+                    "max_iter": 4000,
                 },
                 "error_on_fail": False,
                 "warm_start_primal": True,
@@ -394,8 +417,8 @@ class CasadiMPC(MpcBase):
         return lbx, ubx, lbg, ubg
 
     def _initial_guess(self, problem: StepProblem) -> np.ndarray:
-        """Previous solution shifted one period, or a rollout holding the acceleration."""
-        n = self.horizon_steps
+        """The last solve's solution shifted one period (after a success), else the
+        consistent restart point of :meth:`_rollout_guess`."""
         w0 = np.zeros(self.nw)
         if self._last_w is not None:
             old = self._last_w
@@ -411,10 +434,63 @@ class CasadiMPC(MpcBase):
                 w0[cols[-1]] = old[cols[-1]]
             w0[self.ise] = old[self.ise]
             return w0
-        u = np.clip(problem.x0[A], problem.u_lo, problem.u_hi)
-        roll = problem.model.rollout(problem.x0, np.full(n, u))
-        w0[self.ix[:, :NX]] = roll[1:]
+        return self._rollout_guess(problem)
+
+    def _command_guess(self, problem: StepProblem) -> np.ndarray:
+        """Commands u_0..u_{N−1} (m/s²) to restart from: the linear MPC's plan for the same
+        step (option ``restart="linear"``), else the last applied plan shifted to now (its
+        last command held) or, without one, holding the current acceleration; clipped
+        in turn to the command and jerk bounds along the lag's response."""
+        n = self.horizon_steps
+        u = np.full(n, float(problem.x0[A]))
+        plan = self._plan
+        if self._linear is not None:
+            # the linear MPC's plan on the same step: robust, and close to the NLP's
+            self._linear._prepare(problem)
+            lin = self._linear._solve(problem)
+            if lin is not None and np.all(np.isfinite(lin.u_mps2)):
+                plan = lin
+        if plan is not None:
+            i = int(round((problem.time_s - plan.time_s) / self.period_s))
+            if 0 <= i < n:
+                rest = plan.u_mps2[i:]
+                u[: rest.size] = rest
+                u[rest.size :] = rest[-1]
+        e = float(problem.model.a_d[A, A])
+        a = float(problem.x0[A])
+        du = problem.du_max
+        for k in range(n):
+            u[k] = min(max(u[k], problem.u_lo, a - du), problem.u_hi, a + du)
+            a = e * a + (1.0 - e) * u[k]
+        return u
+
+    def _rollout_guess(self, problem: StepProblem) -> np.ndarray:
+        """A consistent start (after a fallback, a hold or at a trip's start): the command
+        guess rolled out from the current state through the NLP's own model, both axes, and
+        the soft rows' slacks set so they hold — never a stale, possibly infeasible iterate."""
+        n = self.horizon_steps
+        model = problem.model
+        nl = problem.nonlinear
+        u = self._command_guess(problem)
+        lon = model.rollout(problem.x0, u)  # x_0..x_N
+        kappa = curvature_profile(
+            lon[:, S], nl.kappa_start, nl.kappa_end, nl.seg_kappa, nl.curve_transition_m
+        )
+        a_lat = lon[:, V] ** 2 * kappa
+        lat = np.empty((n + 1, 2))
+        lat[0] = nl.lat0
+        for k in range(n):
+            lat[k + 1] = model.lat_a_d @ lat[k] + model.lat_b_d * a_lat[k]
+        w0 = np.zeros(self.nw)
         w0[self.iu] = u
+        w0[self.ix[:, :NX]] = lon[1:]
+        w0[self.ix[:, NX:]] = lat[1:]
+        alpha = lon[1:] @ model.wrist_row
+        alpha_lat = lat[1:] @ model.lat_row + model.lat_feedthrough * a_lat[1:]
+        mag = np.sqrt(alpha**2 + alpha_lat**2 + WAKE_EPS_MPS2**2)
+        w0[self.isw] = np.maximum(mag - problem.wake_bound, 0.0)
+        w0[self.is0] = np.maximum(-lon[1:, V], 0.0)
+        w0[self.ise] = max(problem.s_req_rel - lon[-1, S], 0.0)
         return w0
 
     def _shift_duals(self, lam: np.ndarray, blocks: list[np.ndarray]) -> np.ndarray:
@@ -423,8 +499,41 @@ class CasadiMPC(MpcBase):
             out[rows[:-1]] = lam[rows[1:]]
         return out
 
+    def _time_budget_s(self) -> float | None:
+        """The shared option ``time_budget_s`` (s; 0 or absent: none)."""
+        budget = getattr(self.options, "time_budget_s", None)
+        return float(budget) if budget else None
+
+    def _classify(self, status: str, elapsed_s: float) -> str:
+        """Failure category of a solver exit: ``time_limit`` (over the budget),
+        ``iteration_limit``, ``infeasible`` or ``numerical``."""
+        budget = self._time_budget_s()
+        low = status.lower()
+        if budget is not None and elapsed_s > budget:
+            return "time_limit"
+        if "infeasib" in low:
+            return "infeasible"
+        if "maximum_iter" in low or "max_iter" in low:
+            return "iteration_limit"
+        if "time" in low or "cpu" in low:
+            return "time_limit"
+        return "numerical"
+
+    def _reset_solver(self) -> None:
+        """Start of a trip: drop the built CasADi solvers (CasADi's sqpmethod keeps memory
+        between calls, so a reused object would not repeat a trip bit for bit); they are
+        rebuilt on the first solve."""
+        self._solvers = None
+        if self._linear is not None:
+            self._linear.reset()
+
     def _prepare(self, problem: StepProblem) -> None:
         key = problem.model.key
+        if self._solvers is None:  # dropped by a snapshot: rebuilt here
+            self._solvers = {}
+        if self.options.restart == "linear" and self._linear is None:
+            shared = {k: getattr(self.options, k) for k in MpcOptions.model_fields}
+            self._linear = OsqpMPC(OsqpOptions(**shared))
         if key not in self._solvers:
             self._solvers[key] = self._build(problem.model)
             self._reset_warm_start()
@@ -455,7 +564,9 @@ class CasadiMPC(MpcBase):
             x_blocks = [self.ix, self.iu, self.isc, self.is0, self.isw]
             args["lam_g0"] = self._shift_duals(self._last_lam_g, g_blocks)
             args["lam_x0"] = self._shift_duals(self._last_lam_x, x_blocks)
+        t0 = perf_counter()
         res = solver(**args)
+        elapsed = perf_counter() - t0
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
         w_opt = np.asarray(res["x"]).ravel()
@@ -465,8 +576,12 @@ class CasadiMPC(MpcBase):
             viol = np.max(np.maximum(np.maximum(lbg - g_val, g_val - ubg), 0.0))
             ok = bool(viol <= ACCEPT_VIOLATION)
             status = f"{status} (accepted)" if ok else status
+        budget = self._time_budget_s()
+        if budget is not None and elapsed > budget:
+            ok = False
         if not ok:
-            self._last_failure = f"casadi {self.solver_name}: {status}"
+            category = self._classify(status, elapsed)
+            self._last_failure = f"{category}: casadi {self.solver_name}: {status}"
             self._reset_warm_start()
             return None
         self._last_w = w_opt
