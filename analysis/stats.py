@@ -363,7 +363,8 @@ def controller_summary(
     ``late_rate_mean/_lo/_hi``; ``n_woke``, ``wake_rate``, ``wake_rate_lo/_hi`` (the
     union of the cluster-bootstrap interval ``wake_rate_cluster_lo/_hi`` and the exact
     Clopper–Pearson one ``wake_rate_cp_lo/_hi``, so it neither ignores the clustering nor
-    collapses to a point at 0/n or n/n); ``rel_max_movement_mean/_lo/_hi``,
+    collapses to a point at 0/n or n/n); ``late_rate_route_mean/_lo/_hi`` (whole route),
+    ``rel_max_movement_mean/_lo/_hi``, ``accumulated_reward_mean/_lo/_hi`` (paper return),
     ``rms_jerk_mps3_mean/_lo/_hi``, ``iso_awv_mps2_mean/_lo/_hi``; ``n_good``,
     ``n_acceptable``, ``n_poor`` (paper Fig. 4 classes); ``decision_time_ms_mean`` (mean
     over trips of the per-trip mean) and ``decision_time_ms_max`` (max over trips), in ms.
@@ -392,7 +393,8 @@ def controller_summary(
                 "wake_rate_hi": float(np.nanmax([c_hi, cp_hi])),
                 "wake_rate_cluster_lo": c_lo, "wake_rate_cluster_hi": c_hi,
                 "wake_rate_cp_lo": cp_lo, "wake_rate_cp_hi": cp_hi}
-        for metric in ("rel_max_movement", "rms_jerk_mps3", "iso_awv_mps2"):
+        for metric in ("late_rate_route", "rel_max_movement", "accumulated_reward",
+                       "rms_jerk_mps3", "iso_awv_mps2"):
             values = g[metric].astype(float) if metric in g.columns else np.full(len(g), np.nan)
             m, lo, hi = ci(values)
             row |= {f"{metric}_mean": m, f"{metric}_lo": lo, f"{metric}_hi": hi}
