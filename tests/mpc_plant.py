@@ -21,7 +21,6 @@ there).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -30,6 +29,7 @@ from controllers.mpc.model import NX, A, S, V, WristParams, linear_model
 from controllers.mpc.problem import StepProblem
 from envs.longitudinal import LongitudinalContext, LongitudinalController
 from envs.profiles import get_profile
+from toolkit.mpc_bench import recorded_problems
 
 MPH = 0.44704  # m/s per mile per hour
 PHYSICS_TICK_S = 0.01
@@ -369,16 +369,6 @@ def record_problems(
     ctrl: MpcBase, scn: PlantScenario, level: float, n_steps: int
 ) -> list[StepProblem]:
     """The step problems ``ctrl`` solved on ``scn`` in closed loop (first ``n_steps`` periods)."""
-    problems: list[StepProblem] = []
-    solve = ctrl._solve
-
-    def recording(problem: StepProblem) -> Any:
-        problems.append(problem)
-        return solve(problem)
-
-    ctrl._solve = recording  # type: ignore[method-assign]
-    try:
+    with recorded_problems(ctrl) as problems:
         run_trip(ctrl, scn, level, max_time_s=n_steps * ctrl.period_s)
-    finally:
-        del ctrl._solve
     return problems

@@ -18,9 +18,11 @@ from ``sleepcruise bench mpc``. Measured figures belong in the README's benchmar
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -128,9 +130,9 @@ def replay(mpc: MpcBase, contexts: list[LongitudinalContext]) -> dict[str, Any]:
     return out
 
 
-def problems_of(mpc: MpcBase, contexts: list[LongitudinalContext]) -> list[StepProblem]:
-    """The step problems ``mpc`` solves when fed ``contexts`` in order (holds and infeasible
-    steps have none)."""
+@contextlib.contextmanager
+def recorded_problems(mpc: MpcBase) -> Iterator[list[StepProblem]]:
+    """Collect, while the block runs, every step problem ``mpc`` hands to its solver."""
     problems: list[StepProblem] = []
     solve = mpc._solve
 
@@ -140,11 +142,18 @@ def problems_of(mpc: MpcBase, contexts: list[LongitudinalContext]) -> list[StepP
 
     mpc._solve = recording  # type: ignore[method-assign]
     try:
+        yield problems
+    finally:
+        del mpc._solve
+
+
+def problems_of(mpc: MpcBase, contexts: list[LongitudinalContext]) -> list[StepProblem]:
+    """The step problems ``mpc`` solves when fed ``contexts`` in order (holds and infeasible
+    steps have none)."""
+    with recorded_problems(mpc) as problems:
         mpc.reset()
         for ctx in contexts:
             mpc.command(ctx)
-    finally:
-        del mpc._solve
     return problems
 
 
