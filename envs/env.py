@@ -158,6 +158,7 @@ class SleepCruiseEnv(gym.Env):
         wake_idx = self.sleep_model.update(wake_signal, cfg.sim.dt_s)
         woke = wake_idx >= 0
         cont = cfg.sleep.on_wake == "continue"
+        failed = bool(res.controller_failed)
         vec, ep["carry"] = state_vector(
             sensed,
             T["command_mps2"],
@@ -197,7 +198,7 @@ class SleepCruiseEnv(gym.Env):
             if res.decision_times_s
             else np.nan,
             "aeb_events": res.aeb_events,
-            "controller_failed": bool(getattr(res, "controller_failed", False)),
+            "controller_failed": failed,
             **{name: float(x) for name, x in zip(STATE_FIELDS, vec, strict=True)},
         }
         ep["rows"].append(row)
@@ -211,7 +212,6 @@ class SleepCruiseEnv(gym.Env):
             if cont:  # resettled at the checkpoint: asleep again, no memory
                 self.sleep_model.reset()
         terminated = woke and not cont
-        failed = bool(getattr(res, "controller_failed", False))
         truncated = (not terminated) and (i + 1 >= sc.route.n_sections or timeout or failed)
         ep["woke"] = woke
         ep["done"] = terminated or truncated
