@@ -22,9 +22,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError
+
+from envs.config import ConfigError, format_validation_error, read_text_file
 
 LEVEL_MIN = 0.0
 LEVEL_MAX = 10.0
@@ -71,25 +74,38 @@ class AutopilotParams:
 Pair = tuple[float, float]
 
 
+def _pair(ge: float, le: float, gt: float | None = None) -> object:
+    """A (level 0, level 10) pair type: finite numbers (not strings or bools) in [ge, le]
+    (or (gt, le]); a JSON list is accepted for the pair."""
+    bound = Field(gt=gt, le=le) if gt is not None else Field(ge=ge, le=le)
+    one = Annotated[float, Strict(), bound]
+    return Annotated[tuple[one, one], Field(strict=False)]
+
+
 class LinearProfile(BaseModel):
-    """Each numeric parameter as (value at level 0, value at level 10), linear in between."""
+    """Each numeric parameter as (value at level 0, value at level 10), linear in between.
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    Bounds (both ends): speed_factor (0, 2]; following_distance_m [0, 100]; decision_period_s
+    [0, 10]; keep_right_prob and politeness [0, 1]; accelerations [0, 10] m/s²; time_headway_s
+    [0, 10]; lane_change_duration_s [0, 30].
+    """
 
-    name: str
-    description: str = ""
-    speed_factor: Pair = Field(..., description="target speed / limit")
-    following_distance_m: Pair = (6.0, 2.0)
-    decision_period_s: Pair = (1.0, 0.3)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+    name: str = Field(..., min_length=1, max_length=200)
+    description: str = Field("", max_length=10_000)
+    speed_factor: _pair(0.0, 2.0, gt=0.0) = Field(..., description="target speed / limit")
+    following_distance_m: _pair(0.0, 100.0) = (6.0, 2.0)
+    decision_period_s: _pair(0.0, 10.0) = (1.0, 0.3)
     auto_lane_change_min_level: float = Field(2.0, ge=0.0, le=11.0)
-    keep_right_prob: Pair = (1.0, 0.0)
-    max_accel_mps2: Pair = (0.5, 2.5)
-    comfort_decel_mps2: Pair = (0.6, 2.6)
-    curve_lat_accel_mps2: Pair = (1.0, 2.6)
-    time_headway_s: Pair = (2.0, 0.8)
-    overtake_threshold_mps2: Pair = (1.0, 0.05)
-    politeness: Pair = (0.5, 0.0)
-    lane_change_duration_s: Pair = (6.0, 3.0)
+    keep_right_prob: _pair(0.0, 1.0) = (1.0, 0.0)
+    max_accel_mps2: _pair(0.0, 10.0) = (0.5, 2.5)
+    comfort_decel_mps2: _pair(0.0, 10.0) = (0.6, 2.6)
+    curve_lat_accel_mps2: _pair(0.0, 10.0) = (1.0, 2.6)
+    time_headway_s: _pair(0.0, 10.0) = (2.0, 0.8)
+    overtake_threshold_mps2: _pair(0.0, 10.0) = (1.0, 0.05)
+    politeness: _pair(0.0, 1.0) = (0.5, 0.0)
+    lane_change_duration_s: _pair(0.0, 30.0) = (6.0, 3.0)
 
     def params(self, level: float) -> AutopilotParams:
         """Parameters at ``level`` (clipped to [0, 10])."""
@@ -145,15 +161,25 @@ def get_profile(name: str) -> LinearProfile:
     if name.endswith(".json"):
         path = Path(name)
         if not path.is_file():
-            raise ValueError(f"autopilot.profile = {name!r}: file does not exist")
+            raise ConfigError(f"autopilot.profile = {name!r}: file does not exist")
+        text = read_text_file(path, "profile")
         try:
-            return LinearProfile.model_validate(json.loads(path.read_text()))
-        except (json.JSONDecodeError, ValidationError) as err:
-            raise ValueError(f"autopilot.profile = {name!r}: invalid profile file: {err}") from None
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ConfigError(
+                f"autopilot.profile = {name!r}: profile file is not valid JSON: {err}"
+            ) from None
+        try:
+            return LinearProfile.model_validate(data)
+        except ValidationError as err:
+            msg = format_validation_error(err, LinearProfile).replace(
+                "invalid configuration:", "invalid profile file:"
+            )
+            raise ConfigError(f"autopilot.profile = {name!r}: {msg}") from None
     try:
         return _REGISTRY[name]
     except KeyError:
-        raise ValueError(
+        raise ConfigError(
             f"autopilot.profile = {name!r}: unknown; available: {available_profiles()} "
             "or a path to a .json profile"
         ) from None

@@ -19,6 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
+from envs import limits as L
 from envs.route import CONTROLS
 
 
@@ -185,19 +186,30 @@ def validate_road_map(road_map: RoadMap) -> None:
     """Raise ValueError (naming the field, value and what is allowed) if the map is unusable.
 
     Routes are random walks without U-turns, so every node needs at least two edges and the
-    graph must be connected.
+    graph must be connected. Bounds (:mod:`envs.limits`): at most 100 000 nodes and 200 000
+    edges; |x_m|, |y_m| ≤ 1000 km; chords 1 m … 100 km; speed limits in (0, 70] m/s; arc
+    curvature ≤ 1/3 m⁻¹ (turn radius ≥ 3 m).
     """
     if len(road_map.nodes) < 2:
         raise ValueError(f"nodes: {len(road_map.nodes)} node(s), a map needs at least 2")
+    if len(road_map.nodes) > L.MAX_MAP_NODES:
+        raise ValueError(f"nodes: {len(road_map.nodes)} nodes, allowed at most {L.MAX_MAP_NODES}")
     if not road_map.edges:
         raise ValueError("edges: empty, a map needs at least one edge")
+    if len(road_map.edges) > L.MAX_MAP_EDGES:
+        raise ValueError(f"edges: {len(road_map.edges)} edges, allowed at most {L.MAX_MAP_EDGES}")
     ids: set[int] = set()
     for i, n in enumerate(road_map.nodes):
         if n.id in ids:
             raise ValueError(f"nodes[{i}].id = {n.id}: duplicate node id")
         ids.add(n.id)
-        if not (math.isfinite(n.x_m) and math.isfinite(n.y_m)):
-            raise ValueError(f"nodes[{i}] position = ({n.x_m}, {n.y_m}): must be finite")
+        for name in ("x_m", "y_m"):
+            x = getattr(n, name)
+            if not (math.isfinite(x) and abs(x) <= L.MAP_COORD_MAX_M):
+                raise ValueError(
+                    f"nodes[{i}].{name} = {x}: allowed a finite number in "
+                    f"[-{L.MAP_COORD_MAX_M:g}, {L.MAP_COORD_MAX_M:g}] m"
+                )
         if n.control not in CONTROLS:
             raise ValueError(f"nodes[{i}].control = {n.control!r}: allowed {CONTROLS}")
     edge_ids: set[int] = set()
@@ -215,17 +227,34 @@ def validate_road_map(road_map: RoadMap) -> None:
             raise ValueError(f"edges[{i}].v = {e.v}: equals u, an edge needs two distinct nodes")
         if e.lanes not in (1, 2):
             raise ValueError(f"edges[{i}].lanes = {e.lanes}: allowed 1 or 2")
-        if not (math.isfinite(e.speed_limit_mps) and e.speed_limit_mps > 0):
-            raise ValueError(f"edges[{i}].speed_limit_mps = {e.speed_limit_mps}: must be > 0")
+        if not (
+            math.isfinite(e.speed_limit_mps) and 0 < e.speed_limit_mps <= L.SPEED_LIMIT_MAX_MPS
+        ):
+            raise ValueError(
+                f"edges[{i}].speed_limit_mps = {e.speed_limit_mps}: allowed "
+                f"(0, {L.SPEED_LIMIT_MAX_MPS:g}] m/s"
+            )
         chord_m = road_map.edge_chord_m(e)
-        if chord_m < 1.0:
+        if chord_m < L.EDGE_CHORD_MIN_M:
             raise ValueError(
                 f"edges[{i}] chord = {chord_m:.3f} m: nodes {e.u} and {e.v} must be ≥ 1 m apart"
+            )
+        if chord_m > L.EDGE_CHORD_MAX_M:
+            raise ValueError(
+                f"edges[{i}] chord = {chord_m:.3f} m: nodes {e.u} and {e.v} may be at most "
+                f"{L.EDGE_CHORD_MAX_M:g} m apart"
             )
         if not (math.isfinite(e.bulge_m) and abs(e.bulge_m) < chord_m / 2.0):
             raise ValueError(
                 f"edges[{i}].bulge_m = {e.bulge_m}: allowed |bulge_m| < chord/2 = "
                 f"{chord_m / 2.0:.3f} m"
+            )
+        curvature_1pm = arc_length_curvature(chord_m, e.bulge_m)[1]
+        if curvature_1pm > L.CURVATURE_MAX_1PM:
+            raise ValueError(
+                f"edges[{i}].bulge_m = {e.bulge_m}: the arc's radius {1.0 / curvature_1pm:.3f} m "
+                f"is below the {L.MIN_TURN_RADIUS_M:g} m minimum turn radius (curvature "
+                f"{curvature_1pm:.4g} > {L.CURVATURE_MAX_1PM:.4g} 1/m); use a smaller |bulge_m|"
             )
     for i, n in enumerate(road_map.nodes):
         if road_map.degree(n.id) < 2:

@@ -8,10 +8,13 @@ generator (``envs.maps``) builds routes; the kernel reads :meth:`Route.arrays`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
+
+from envs import limits as L
 
 CONTROLS = ("none", "signal", "stop", "yield")
 MANEUVERS = ("straight", "left", "right")
@@ -85,34 +88,81 @@ class Route:
         return len(self.checkpoints_m) - 1
 
     def validate(self) -> None:
-        """Raise ValueError if segments do not tile the route or values are out of range."""
+        """Raise ValueError if segments do not tile the route or values are out of range.
+
+        Bounds (:mod:`envs.limits`): route length ≤ 100 km; speed limits in (0, 70] m/s;
+        |curvature| ≤ 1/3 m⁻¹ (3 m turn radius); at most 100 000 segments and junctions and
+        2000 sections, each section ≥ 1 m; all numbers finite.
+        """
         if not self.segments:
-            raise ValueError("route has no segments")
+            raise ValueError("segments: empty, a route needs at least one segment")
+        if len(self.segments) > L.MAX_ROUTE_SEGMENTS:
+            raise ValueError(
+                f"segments: {len(self.segments)} segments, allowed at most {L.MAX_ROUTE_SEGMENTS}"
+            )
+        if len(self.junctions) > L.MAX_ROUTE_JUNCTIONS:
+            raise ValueError(
+                f"junctions: {len(self.junctions)} junctions, allowed at most "
+                f"{L.MAX_ROUTE_JUNCTIONS}"
+            )
         s = 0.0
         for i, seg in enumerate(self.segments):
+            w = f"segments[{i}]"
+            for name in ("s_start_m", "length_m", "curvature_1pm", "speed_limit_mps"):
+                if not math.isfinite(getattr(seg, name)):
+                    raise ValueError(f"{w}.{name} = {getattr(seg, name)}: must be finite")
             if abs(seg.s_start_m - s) > 1e-6:
-                raise ValueError(f"segment {i} starts at {seg.s_start_m} m, expected {s} m")
-            if seg.length_m <= 0:
-                raise ValueError(f"segment {i} length_m = {seg.length_m}: must be > 0")
-            if seg.speed_limit_mps <= 0:
                 raise ValueError(
-                    f"segment {i} speed_limit_mps = {seg.speed_limit_mps}: must be > 0"
+                    f"{w}.s_start_m = {seg.s_start_m}: expected {s} (where segment {i - 1} ends)"
+                )
+            if seg.length_m <= 0:
+                raise ValueError(f"{w}.length_m = {seg.length_m}: must be > 0")
+            if not 0.0 < seg.speed_limit_mps <= L.SPEED_LIMIT_MAX_MPS:
+                raise ValueError(
+                    f"{w}.speed_limit_mps = {seg.speed_limit_mps}: allowed "
+                    f"(0, {L.SPEED_LIMIT_MAX_MPS:g}] m/s"
+                )
+            if abs(seg.curvature_1pm) > L.CURVATURE_MAX_1PM:
+                raise ValueError(
+                    f"{w}.curvature_1pm = {seg.curvature_1pm}: allowed |curvature| <= "
+                    f"{L.CURVATURE_MAX_1PM:.6g} 1/m (turn radius >= {L.MIN_TURN_RADIUS_M:g} m)"
                 )
             if seg.lanes not in (1, 2):
-                raise ValueError(f"segment {i} lanes = {seg.lanes}: allowed 1 or 2")
+                raise ValueError(f"{w}.lanes = {seg.lanes}: allowed 1 or 2")
             s = seg.s_end_m
+        if s > L.ROUTE_LENGTH_MAX_M:
+            raise ValueError(
+                f"length_m = {s}: the segments end at {s} m; allowed at most "
+                f"{L.ROUTE_LENGTH_MAX_M:g} m"
+            )
         cps = np.asarray(self.checkpoints_m, dtype=float)
         if cps.ndim != 1 or len(cps) < 2 or cps[0] != 0.0 or abs(cps[-1] - s) > 1e-6:
-            raise ValueError("checkpoints_m must start at 0 and end at the route length")
-        if np.any(np.diff(cps) <= 0):
-            raise ValueError("checkpoints_m must be strictly increasing")
-        for j in self.junctions:
+            raise ValueError(
+                f"checkpoints_m must start at 0 and end at the route length {s} m "
+                f"(got {len(cps)} values)"
+            )
+        if not np.all(np.isfinite(cps)):
+            raise ValueError("checkpoints_m: all values must be finite")
+        if len(cps) - 1 > L.MAX_SECTIONS:
+            raise ValueError(
+                f"checkpoints_m: {len(cps) - 1} sections, allowed at most {L.MAX_SECTIONS}"
+            )
+        gaps = np.diff(cps)
+        if np.any(gaps < L.SECTION_MIN_M):
+            k = int(np.argmax(gaps < L.SECTION_MIN_M))
+            raise ValueError(
+                f"checkpoints_m[{k + 1}] = {cps[k + 1]}: sections must be at least "
+                f"{L.SECTION_MIN_M:g} m long (checkpoints strictly increasing); this one is "
+                f"{gaps[k]} m"
+            )
+        for i, j in enumerate(self.junctions):
+            w = f"junctions[{i}]"
             if j.control not in CONTROLS:
-                raise ValueError(f"junction control = {j.control!r}: allowed {CONTROLS}")
+                raise ValueError(f"{w}.control = {j.control!r}: allowed {CONTROLS}")
             if j.maneuver not in MANEUVERS:
-                raise ValueError(f"junction maneuver = {j.maneuver!r}: allowed {MANEUVERS}")
+                raise ValueError(f"{w}.maneuver = {j.maneuver!r}: allowed {MANEUVERS}")
             if not (0.0 <= j.s_m <= s):
-                raise ValueError(f"junction s_m = {j.s_m}: must lie on the route [0, {s}]")
+                raise ValueError(f"{w}.s_m = {j.s_m}: must lie on the route [0, {s}]")
         if any(b.s_m < a.s_m for a, b in zip(self.junctions, self.junctions[1:], strict=False)):
             raise ValueError("junctions must be ordered by s_m")
 

@@ -19,8 +19,8 @@ ROUGHNESS_CHOICES = ("none", "A", "A", "B")
 
 def traffic_setting(index: int) -> dict[str, Any]:
     """Config overrides (nested dict) of traffic condition setting ``index`` (≥ 0)."""
-    if index < 0:
-        raise ValueError(f"traffic.setting_index = {index}: must be >= 0")
+    if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
+        raise ValueError(f"traffic.setting_index = {index!r}: allowed an integer >= 0")
     rng = np.random.default_rng([SETTINGS_SEED, int(index)])
     green = float(rng.uniform(12.0, 30.0))
     red = float(rng.uniform(12.0, 30.0))

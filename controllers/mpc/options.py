@@ -163,7 +163,14 @@ class MpcOptions(BaseModel):
             if key.startswith("w_"):
                 weights[key[2:]] = text
             else:
-                kw[cls.ALIASES.get(key, key)] = text
+                field = cls.ALIASES.get(key, key)
+                if field in kw:  # e.g. horizon=5,horizon_s=6: one option given twice
+                    raise ValueError(
+                        f"{name}: option {field!r} given twice ({key}={text!r} repeats it; "
+                        f"{', '.join(f'{a}' for a, f in cls.ALIASES.items() if f == field)} "
+                        f"is short for {field}): give it once"
+                    )
+                kw[field] = text
         if weights:
             kw["weights"] = weights
         try:
