@@ -90,6 +90,19 @@ GLOBAL_FIELDS = (
     "car_noise_mps2",  # car IMU white noise σ
     "safe_decel_mps2",  # MOBIL safety criterion
     "timeout_s",  # absolute trip time at which the current call must stop
+    # wearable faults (envs.faults.kernel_globals); faults_on = 0 runs the fault-free path
+    "faults_on",
+    "fault_wrist_latency_ticks",  # wrist IMU stream delay (ticks)
+    "fault_car_latency_ticks",  # car IMU delay (ticks)
+    "fault_dropout_rate_hz",  # dropout bursts per second (Poisson)
+    "fault_dropout_burst_s",  # length of a burst (≥ one tick)
+    "fault_bias_drift_mps2_per_sqrt_s",  # wrist IMU bias random walk
+    "fault_saturation_mps2",  # wrist IMU range per axis
+    "fault_disconnect_start_s",  # wearable disconnected from (trip time)
+    "fault_disconnect_end_s",  # until (−1: never)
+    # 1: traffic is driven from outside (envs.sumo_backend): no spawning, no traffic
+    # accelerations or bookkeeping; rows keep their given acceleration (kinematics only)
+    "external_traffic",
 )
 GLOBALS_DTYPE = np.dtype([(name, np.float64) for name in GLOBAL_FIELDS], align=True)
 
@@ -212,6 +225,7 @@ O_GAP = TICK_COLUMN["lead_gap_m"]
 O_STEER = TICK_COLUMN["steering_wheel_rad"]
 O_TURNSIG = TICK_COLUMN["turn_signal"]
 O_WTRUE_X = TICK_COLUMN["wrist_true_x_mps2"]  # y and z follow in the next two columns
+O_WAGE = TICK_COLUMN["wrist_sample_age_s"]
 N_OUT = len(KERNEL_TICK_FIELDS)
 assert TICK_COLUMN["wrist_true_z_mps2"] == O_WTRUE_X + 2
 
@@ -227,6 +241,9 @@ class KernelState(NamedTuple):
     qc_x: np.ndarray  # quarter-car state
     w_x: np.ndarray  # (3, 2): true wrist [x_m, xdot_mps] per axis
     kf_x: np.ndarray  # (3, 3): Kalman estimate [x̂, x̂dot, b̂] per axis
+    fault_buf: np.ndarray  # (n, 6): delay line of wrist IMU (3) and car IMU (3) samples
+    fault_x: np.ndarray  # (N_FAULT,) float64, columns F_*: fault state
+    fault_rng: np.ndarray  # (1,) uint64: the fault stream
 
 
 class TripArrays(NamedTuple):
@@ -238,6 +255,20 @@ class TripArrays(NamedTuple):
     road_z_m: np.ndarray  # road height on a road_dx_m grid
     imu_bias_mps2: np.ndarray  # (3,): wrist IMU bias per axis
 
+
+# fault state (KernelState.fault_x)
+FAULT_FIELDS = (
+    "bias_drift_x_mps2",  # the wrist IMU bias's drift per axis (y, z follow)
+    "bias_drift_y_mps2",
+    "bias_drift_z_mps2",
+    "wrist_sample_age_s",  # age of the last wrist sample the filter used
+    "dropout_until_s",  # a dropout burst lasts until this trip time
+)
+FAULT = {name: i for i, name in enumerate(FAULT_FIELDS)}
+F_DRIFT_X = FAULT["bias_drift_x_mps2"]
+F_AGE = FAULT["wrist_sample_age_s"]
+F_DROP_UNTIL = FAULT["dropout_until_s"]
+N_FAULT = len(FAULT_FIELDS)
 
 # stop reasons
 STOP_CHECKPOINT = 0
@@ -258,7 +289,7 @@ R_SENSOR = 1
 R_EGO = 2
 
 INF = 1.0e9
-TRAFFIC_SUBSTEPS = 10  # traffic decides every 10 ticks (0.1 s), moves every tick
+TRAFFIC_DECISION_S = 0.1  # traffic decides every floor(0.1 s / dt) ticks (at most 0.1 s)
 STOP_MARGIN_M = 0.5  # stop this far before the line (the line is the obstacle's rear)
 TURN_SIGNAL_BEFORE_M = 30.0
 TURN_SIGNAL_AFTER_M = 15.0
@@ -268,6 +299,8 @@ STOP_TAPER_MPS = 1.5  # below this speed the stopping deceleration tapers (m/s)
 CURVE_EASING_M = 4.0  # path-curvature relaxation length (m)
 LANE_END_PERCEPTION_M = 200.0  # a vehicle in the left lane sees the lane's end this far ahead
 LANE_END_LC_M = 150.0  # no lane change to the left this close before its end (m)
+SAFE_MARGIN_M = 1.0  # bumper gap kept beyond the braking-distance difference (m)
+TRAFFIC_REACTION_S = 0.1  # longest that traffic holds a command (TRAFFIC_DECISION_S)
 
 
 # ============================================================================================
@@ -311,6 +344,15 @@ def idm_accel(v, v0, gap, dv, T, s0, amax, b):
     s_star = s0 + max(0.0, v * T + v * dv / (2.0 * math.sqrt(amax * b)))
     g = max(gap, 0.1)
     return amax * (free - (s_star / g) ** 2)
+
+
+@njit(cache=True, _nrt=False)
+def braking_gap_m(v_follow, v_lead, max_brake, reaction_s):
+    """Bumper gap (m) a follower at ``v_follow`` (m/s) needs behind a lead at ``v_lead`` so
+    that, reacting after ``reaction_s`` (s) and both braking at ``max_brake`` (m/s²), it stops
+    behind the lead (the lead brakes at most that hard: every vehicle shares the limit)."""
+    d = v_follow * reaction_s + (v_follow * v_follow - v_lead * v_lead) / (2.0 * max_brake)
+    return d if d > 0.0 else 0.0
 
 
 @njit(cache=True, _nrt=False)
@@ -484,11 +526,16 @@ def mobil_gain(veh, order, rank, n_active, i, target, v0_i, polite, g, route):
     lead_new = leader_of(veh, order, rank, n_active, i, target)
     fol_cur = follower_of(veh, order, rank, i, cur)
     fol_new = follower_of(veh, order, rank, i, target)
-    # physical room in the target lane
-    if lead_new >= 0 and gap_between(veh, i, lead_new, veh_len) < 2.0:
-        return -INF
-    if fol_new >= 0 and gap_between(veh, fol_new, i, veh_len) < 2.0:
-        return -INF
+    # physical room in the target lane: 2 m, plus what braking from the speed difference needs
+    B = g.max_brake_mps2
+    if lead_new >= 0:
+        need = 2.0 + braking_gap_m(veh[i, V_V], veh[lead_new, V_V], B, TRAFFIC_REACTION_S)
+        if gap_between(veh, i, lead_new, veh_len) < need:
+            return -INF
+    if fol_new >= 0:
+        need = 2.0 + braking_gap_m(veh[fol_new, V_V], veh[i, V_V], B, TRAFFIC_REACTION_S)
+        if gap_between(veh, fol_new, i, veh_len) < need:
+            return -INF
     a_c = accel_behind(veh, i, lead_cur, veh_len, v0_i)
     a_c_new = accel_behind(veh, i, lead_new, veh_len, v0_i)
     gain = a_c_new - a_c
@@ -717,6 +764,99 @@ def wrist_axis_step(w_x, kf_x, ax, ucar, imu_error, car_error, c, k0, k1, k2):
     return wtrue, west, z
 
 
+@njit(cache=True, _nrt=False)
+def wrist_fault_tick(
+    w_x, kf_x, buf, fx, frng, rng, imu_bias, c, gains, gi, u_x, u_y, u_z, g, t, tick, out, row
+):
+    """One tick of the wrist, both IMUs and the filter with wearable faults (envs.faults).
+
+    The true wrist moves as in :func:`wrist_axis_step` and the sensor noise is drawn from the
+    same stream in the same order. The wrist IMU reading (bias + drift + noise, clipped at the
+    saturation) and the car IMU reading enter a delay line; the filter predicts with the car
+    reading ``fault_car_latency_ticks`` old and updates with the wrist reading
+    ``fault_wrist_latency_ticks`` old, unless that sample is lost (a dropout burst or the
+    disconnect window) or not yet arrived: then it only predicts, and the age of its last
+    wrist sample (``fx[F_AGE]``, s) grows. Gain ``gains[gi]`` is used for an update.
+    Writes the true per-axis wrist accelerations to ``out[row]``. Returns (|true α_wrist|,
+    |estimated α_wrist|, |wrist IMU reading|, whether the filter updated).
+    """
+    dt = g.dt_s
+    n_buf = buf.shape[0]
+    lat_w = int(g.fault_wrist_latency_ticks)
+    lat_c = int(g.fault_car_latency_ticks)
+    if t >= fx[F_DROP_UNTIL] and g.fault_dropout_rate_hz > 0.0:
+        if rng_uniform(frng, 0) < 1.0 - math.exp(-g.fault_dropout_rate_hz * dt):
+            fx[F_DROP_UNTIL] = t + g.fault_dropout_burst_s
+    t1 = t + dt
+    lost = t < fx[F_DROP_UNTIL]
+    if g.fault_disconnect_end_s > 0.0:
+        if g.fault_disconnect_start_s < t1 <= g.fault_disconnect_end_s:
+            lost = True
+    update = (not lost) and tick >= lat_w
+    slot = tick % n_buf
+    zslot = (tick - lat_w) % n_buf
+    uslot = (tick - lat_c) % n_buf
+    sat = g.fault_saturation_mps2
+    drift = g.fault_bias_drift_mps2_per_sqrt_s * math.sqrt(dt)
+    k0 = gains[gi, 0]
+    k1 = gains[gi, 1]
+    k2 = gains[gi, 2]
+    D = c[24]
+    wt2 = 0.0
+    ws2 = 0.0
+    wi2 = 0.0
+    for ax in range(3):
+        if ax == 0:
+            ucar = u_x
+        elif ax == 1:
+            ucar = u_y
+        else:
+            ucar = u_z
+        n_imu, n_car = rng_normal_pair(rng, R_SENSOR)
+        x0 = w_x[ax, 0]
+        x1 = w_x[ax, 1]
+        n0 = c[0] * x0 + c[1] * x1 + c[4] * ucar
+        n1 = c[2] * x0 + c[3] * x1 + c[5] * ucar
+        w_x[ax, 0] = n0
+        w_x[ax, 1] = n1
+        wtrue = c[6] * n0 + c[7] * n1 + c[8] * ucar
+        if drift > 0.0:
+            d0, _ = rng_normal_pair(frng, 0)
+            fx[F_DRIFT_X + ax] += drift * d0
+        zr = wtrue + imu_bias[ax] + fx[F_DRIFT_X + ax] + g.imu_noise_mps2 * n_imu
+        if zr > sat:
+            zr = sat
+        elif zr < -sat:
+            zr = -sat
+        buf[slot, ax] = zr
+        buf[slot, 3 + ax] = ucar + g.car_noise_mps2 * n_car
+        u = buf[uslot, 3 + ax] if tick >= lat_c else 0.0
+        e0 = kf_x[ax, 0]
+        e1 = kf_x[ax, 1]
+        e2 = kf_x[ax, 2]
+        p0 = c[9] * e0 + c[10] * e1 + c[11] * e2 + c[18] * u
+        p1 = c[12] * e0 + c[13] * e1 + c[14] * e2 + c[19] * u
+        p2 = c[15] * e0 + c[16] * e1 + c[17] * e2 + c[20] * u
+        if update:
+            innov = buf[zslot, ax] - D * u - (c[21] * p0 + c[22] * p1 + c[23] * p2)
+            p0 += k0 * innov
+            p1 += k1 * innov
+            p2 += k2 * innov
+        kf_x[ax, 0] = p0
+        kf_x[ax, 1] = p1
+        kf_x[ax, 2] = p2
+        west = D * u + c[21] * p0 + c[22] * p1
+        out[row, O_WTRUE_X + ax] = wtrue
+        wt2 += wtrue * wtrue
+        ws2 += west * west
+        wi2 += zr * zr
+    if update:
+        fx[F_AGE] = lat_w * dt
+    else:
+        fx[F_AGE] += dt
+    return math.sqrt(wt2), math.sqrt(ws2), math.sqrt(wi2), update
+
+
 # ============================================================================================
 # traffic
 # ============================================================================================
@@ -764,12 +904,15 @@ def try_spawn(veh, g, rng, route, drivers, ego_s, t):
     lane = 0.0
     if route.seg_lanes[seg] == 2 and rng_uniform(rng, R_TRAFFIC) < 0.4:
         lane = 1.0
+        end = lanes_end_s(s_new, seg, route.seg_start_m, route.seg_lanes, LANE_END_PERCEPTION_M)
+        if end < INF * 0.5:
+            lane = 0.0  # not in a left lane that ends before it could merge
     # safe gap to neighbours in that lane
     near_v = -1.0
     for k in range(veh.shape[0]):
         if veh[k, V_ACTIVE] > 0.5 and veh[k, V_LANE] == lane:
             d = veh[k, V_S] - s_new
-            if abs(d) < 30.0:
+            if abs(d) < 30.0 or abs(d) < g.vehicle_length_m + 10.0:
                 return
             if 0.0 < d < 80.0:
                 near_v = veh[k, V_V]
@@ -788,7 +931,23 @@ def try_spawn(veh, g, rng, route, drivers, ego_s, t):
     )
     if near_v >= 0.0 and near_v < v0:
         v0 = near_v
-    veh[slot, V_V] = 0.8 * v0
+    v_new = 0.8 * v0
+    # both it and the vehicles around it must be able to stop behind their leads
+    B = g.max_brake_mps2
+    for k in range(veh.shape[0]):
+        if k != slot and veh[k, V_ACTIVE] > 0.5 and veh[k, V_LANE] == lane:
+            d = veh[k, V_S] - s_new
+            if d > 0.0:
+                need = braking_gap_m(v_new, veh[k, V_V], B, TRAFFIC_REACTION_S)
+                if d - g.vehicle_length_m < need + SAFE_MARGIN_M:
+                    veh[slot, V_ACTIVE] = 0.0
+                    return
+            else:
+                need = braking_gap_m(veh[k, V_V], v_new, B, TRAFFIC_REACTION_S)
+                if -d - g.vehicle_length_m < need + SAFE_MARGIN_M:
+                    veh[slot, V_ACTIVE] = 0.0
+                    return
+    veh[slot, V_V] = v_new
     veh[slot, V_A] = 0.0
     jct_s = route.jct_s_m
     j = 0
@@ -814,6 +973,11 @@ def traffic_accel(veh, k, order, rank, n_active, g, t, route, trip):
     v0 = segment_speed_bound(seg, seg_limit_mps, seg_curvature_1pm, veh[k, V_V0F], alat)
     lead = leader_of(veh, order, rank, n_active, k, veh[k, V_LANE])
     acc = accel_behind(veh, k, lead, g.vehicle_length_m, v0)
+    emergency = False
+    if lead >= 0:
+        gap = veh[lead, V_S] - s - g.vehicle_length_m
+        need = braking_gap_m(v, veh[lead, V_V], g.max_brake_mps2, TRAFFIC_REACTION_S)
+        emergency = gap < need + SAFE_MARGIN_M and v > 0.0
     j = int(veh[k, V_JCT])
     stop_s = junction_stop_line(
         s,
@@ -847,8 +1011,8 @@ def traffic_accel(veh, k, order, rank, n_active, g, t, route, trip):
             need = (v * v - vb * vb) / (2.0 * d)
             if need > 0.5 * veh[k, V_B] and -need < acc:
                 acc = -need
-    if acc < -9.0:
-        acc = -9.0
+    if emergency or acc < -g.max_brake_mps2:
+        acc = -g.max_brake_mps2  # every vehicle brakes at most as hard as the ego can
     return acc
 
 
@@ -989,6 +1153,10 @@ def run(
     qc_x = state.qc_x
     w_x = state.w_x
     kf_x = state.kf_x
+    fault_buf = state.fault_buf
+    fault_x = state.fault_x
+    fault_rng = state.fault_rng
+    faults_on = g.faults_on > 0.5
     # route and trip arrays as locals: each read of a NamedTuple member costs a reference count
     seg_start_m = route.seg_start_m
     seg_end_m = route.seg_end_m
@@ -1009,6 +1177,8 @@ def run(
     dt = g.dt_s
     tau = g.actuator_lag_s
     ed = math.exp(-dt / tau)
+    # traffic's decision period: ten ticks at 100 Hz, never longer than TRAFFIC_DECISION_S
+    substeps = max(1, int(TRAFFIC_DECISION_S / dt + 1e-9))
     veh_len = g.vehicle_length_m
     route_len = route.length_m
     n_jct = jct_s.shape[0]
@@ -1047,7 +1217,7 @@ def run(
         veh[0, V_B] = params[P_B]
 
         # ---- traffic: spawn/despawn every 0.5 s --------------------------------------------
-        if t >= ego[E_NEXT_SPAWN]:
+        if t >= ego[E_NEXT_SPAWN] and g.external_traffic < 0.5:
             ego[E_NEXT_SPAWN] = t + 0.5
             for k in range(1, veh.shape[0]):
                 if veh[k, V_ACTIVE] > 0.5:
@@ -1144,13 +1314,27 @@ def run(
 
         # ---- safety layer: AEB on time-to-collision ------------------------------------
         ttc = INF
-        if lead_gap < INF * 0.5:
+        # braking distance: can the ego, its brake building up through the actuator lag
+        # (effective speed v + (a + B)τ), still stop behind the lead braking at B?
+        too_close = False
+        if lead >= 0 and v > 0.0:
+            B = g.max_brake_mps2
+            v_eff = v + (ego[E_A] + B) * tau
+            gap_true = veh[lead, V_S] - s - veh_len
+            need = braking_gap_m(v_eff, veh[lead, V_V], B, dt) + 0.3 * params[P_GAP]
+            too_close = gap_true < need
+        if too_close and lead_gap >= INF * 0.5:
+            u = -g.max_brake_mps2  # beyond the preview, the AEB's own sensor sees it
+            if ego[E_IN_AEB] < 0.5:
+                ego[E_AEB] += 1.0
+                ego[E_IN_AEB] = 1.0
+        elif lead_gap < INF * 0.5:
             closing = v - lead_v
             if closing > 0.01:
                 ttc = max(lead_gap, 0.0) / closing
             if ttc < ego[E_MIN_TTC]:
                 ego[E_MIN_TTC] = ttc
-            if ttc < g.aeb_ttc_s or lead_gap < 0.3 * params[P_GAP]:
+            if ttc < g.aeb_ttc_s or lead_gap < 0.3 * params[P_GAP] or too_close:
                 u = -g.max_brake_mps2
                 if ego[E_IN_AEB] < 0.5:
                     ego[E_AEB] += 1.0
@@ -1171,6 +1355,10 @@ def run(
             s1 = s + 0.5 * v * dt
             v1 = 0.0
             a1 = 0.0
+        elif s1 < s:
+            # the speed dipped below zero within the tick and came back (a lagged brake
+            # released at standstill): the brakes hold the car there instead
+            s1 = s
         a_long = a1
         # the wrist sees the tick's mean acceleration (exact Δv/dt): its ZOH input then errs
         # only to second order in the tick for the smooth lagged acceleration
@@ -1216,12 +1404,25 @@ def run(
 
         # ---- wrist (true), IMUs and Kalman filter, per axis ------------------------------
         kstep = int(ego[E_KF_STEP])
-        ego[E_KF_STEP] = kstep + 1
         gi = kstep if kstep < kf_gains.shape[0] else kf_gains.shape[0] - 1
         wt2 = 0.0
         ws2 = 0.0
         wi2 = 0.0
-        for ax in range(3):
+        if faults_on:
+            w_true, w_sensed, w_imu, updated = wrist_fault_tick(
+                w_x, kf_x, fault_buf, fault_x, fault_rng, rng, imu_bias, wk, kf_gains, gi,
+                a_mean, a_lat, a_vert, g, t, int(ego[E_TICK]), out, n_out,
+            )
+            if updated:  # the gain sequence advances with the filter's updates
+                ego[E_KF_STEP] = kstep + 1
+            wt2 = w_true * w_true
+            ws2 = w_sensed * w_sensed
+            wi2 = w_imu * w_imu
+            out[n_out, O_WAGE] = fault_x[F_AGE]
+        else:
+            ego[E_KF_STEP] = kstep + 1
+            out[n_out, O_WAGE] = 0.0
+        for ax in range(3 if not faults_on else 0):
             if ax == 0:
                 ucar = a_mean
             elif ax == 1:
@@ -1251,7 +1452,7 @@ def run(
         veh[0, V_V] = v1
         veh[0, V_A] = a1
         veh[0, V_LANE] = ego[E_LANE]
-        traffic_tick = int(ego[E_TICK]) % TRAFFIC_SUBSTEPS == 0
+        traffic_tick = int(ego[E_TICK]) % substeps == 0 and g.external_traffic < 0.5
         if traffic_tick:
             for q in range(n_active):
                 k = order[q]
@@ -1290,7 +1491,7 @@ def run(
                 n_active,
                 g,
                 t,
-                dt * TRAFFIC_SUBSTEPS,
+                dt * substeps,
                 route,
                 trip,
             )

@@ -64,6 +64,9 @@ class LongitudinalContext:
     #: the TRUE wrist [x_m, xdot_mps] per axis, shape (3, 2): only for a controller that asks
     #: for it (``wants_true_state``, an oracle); else ``None``
     wrist_state_true: np.ndarray | None = None
+    #: age (s) of the last wrist sample the filter used: 0 without wearable faults; it grows
+    #: through a dropout or a disconnect (envs.faults), and the estimate is then a prediction
+    wrist_sample_age_s: float = 0.0
 
 
 class ControllerGaveUp(RuntimeError):

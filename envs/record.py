@@ -57,6 +57,7 @@ SECTION_FIELDS = (
     "peak_wrist_true_mps2",
     "peak_wrist_sensed_mps2",
     "collisions",
+    "traffic_collisions",
     "min_ttc_s",
     "timeout",
     "fallbacks",

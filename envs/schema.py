@@ -37,6 +37,7 @@ KERNEL_TICK_FIELDS = (
     "wrist_true_x_mps2",  # true wrist acceleration per axis (longitudinal, lateral, vertical)
     "wrist_true_y_mps2",
     "wrist_true_z_mps2",
+    "wrist_sample_age_s",  # age of the last wrist sample the filter used (0 without faults)
 )
 
 #: Kernel columns that trip records do not save.

@@ -21,8 +21,11 @@ from typing import Protocol
 import numpy as np
 
 from envs import kernel as K
-from envs.config import EnvConfig
+from envs.config import EnvConfig, ImuConfig, KalmanConfig, VehicleConfig, WristConfig
 from envs.eta import checkpoint_etas
+from envs.faults import buffer_length as fault_buffer_length
+from envs.faults import draw_wrist_params
+from envs.faults import kernel_globals as fault_globals
 from envs.kalman import KalmanDesign, design_wrist_kalman
 from envs.linear import DiscreteLTI
 from envs.longitudinal import ControllerGaveUp, LongitudinalContext, LongitudinalController
@@ -55,19 +58,34 @@ class WorldModels:
 
 
 @functools.lru_cache(maxsize=16)
-def _models_cached(config_json: str) -> WorldModels:
-    cfg = EnvConfig.model_validate_json(config_json)
-    dt = cfg.sim.dt_s
-    return WorldModels(
-        wrist=discrete_wrist(cfg.wrist, dt),
-        kalman=design_wrist_kalman(cfg.wrist, cfg.imu, cfg.kalman, dt),
-        quarter_car=discrete_quarter_car(cfg.vehicle, dt),
-        profile=get_profile(cfg.autopilot.profile),
-    )
+def _wrist_models_cached(
+    dt_s: float, wrist_json: str, imu_json: str, kalman_json: str
+) -> tuple[DiscreteLTI, KalmanDesign]:
+    wrist = WristConfig.model_validate_json(wrist_json)
+    imu = ImuConfig.model_validate_json(imu_json)
+    kalman = KalmanConfig.model_validate_json(kalman_json)
+    return discrete_wrist(wrist, dt_s), design_wrist_kalman(wrist, imu, kalman, dt_s)
+
+
+@functools.lru_cache(maxsize=16)
+def _quarter_car_cached(dt_s: float, vehicle_json: str) -> DiscreteLTI:
+    return discrete_quarter_car(VehicleConfig.model_validate_json(vehicle_json), dt_s)
 
 
 def world_models(cfg: EnvConfig) -> WorldModels:
-    return _models_cached(cfg.model_dump_json())
+    """The models of a configuration, each keyed by only what it depends on (the tick and the
+    wrist, IMU and filter settings; the tick and the vehicle): trips that differ in traffic
+    share them, and the filter design (up to 0.4 s) is not redone for a new vehicle."""
+    dt = float(cfg.sim.dt_s)
+    wrist, kalman = _wrist_models_cached(
+        dt, cfg.wrist.model_dump_json(), cfg.imu.model_dump_json(), cfg.kalman.model_dump_json()
+    )
+    return WorldModels(
+        wrist=wrist,
+        kalman=kalman,
+        quarter_car=_quarter_car_cached(dt, cfg.vehicle.model_dump_json()),
+        profile=get_profile(cfg.autopilot.profile),
+    )
 
 
 # ============================================================================================
@@ -89,6 +107,11 @@ class Scenario:
     rng_state: np.ndarray  # uint64 (3,): traffic, sensor, ego streams
     eta_s: np.ndarray  # ETA at each checkpoint (s from trip start)
     initial_vehicles: np.ndarray
+    #: uint64 (1,): the wearable-fault stream (envs.faults), its own so that faults leave
+    #: every other draw of the trip as it is
+    fault_rng_state: np.ndarray = field(default_factory=lambda: np.ones(1, dtype=np.uint64))
+    #: the infant's true wrist (m kg, k N/m, c N·s/m); the filter keeps the config's nominal
+    wrist_params: tuple[float, float, float] | None = None
 
 
 def _insert_speed_zones(a: RouteArrays, zones: list[tuple[float, float, float]]) -> RouteArrays:
@@ -204,6 +227,11 @@ def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
     bias = rngs[5].normal(0.0, cfg.imu.bias_std_mps2, 3)
     rng_state = rngs[6].integers(1, 2**63 - 1, size=3, dtype=np.uint64)
     eta = checkpoint_etas(route, cfg.eta.method, cfg.eta.curve_lat_accel_mps2, tr.stop_wait_s)
+    fault_rng = rngs[7].integers(1, 2**63 - 1, size=1, dtype=np.uint64)
+    w = cfg.wrist
+    wrist_params = (w.mass_kg, w.stiffness_npm, w.damping_nspm)
+    if cfg.faults.wrist_param_spread > 0.0:
+        wrist_params = draw_wrist_params(*wrist_params, cfg.faults.wrist_param_spread, rngs[7])
     return Scenario(
         int(trip_seed),
         road_map,
@@ -217,6 +245,8 @@ def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
         rng_state,
         np.asarray(eta, dtype=float),
         initial,
+        fault_rng,
+        wrist_params,
     )
 
 
@@ -237,6 +267,8 @@ def _initial_vehicles(
         k = min(k, len(a.seg_end_m) - 1)
         d = drivers[int(rng.integers(len(drivers)))]
         lane = 1.0 if a.seg_lanes[k] == 2 and rng.uniform() < 0.4 else 0.0
+        if lane > 0.5 and _lanes_end_m(a, k, s) < K.LANE_END_PERCEPTION_M:
+            lane = 0.0  # not in a left lane that ends before the vehicle could merge
         veh[slot, [K.V_ACTIVE, K.V_S, K.V_LANE, K.V_V0F, K.V_T, K.V_S0, K.V_AMAX, K.V_B]] = (
             1.0,
             s,
@@ -244,13 +276,42 @@ def _initial_vehicles(
             *d,
         )
         vb = min(a.seg_limit_mps[k] * d[0], 15.0)
-        veh[slot, K.V_V] = 0.7 * vb
+        # slow enough to stop comfortably (at its b) before the next junction's line
+        j = int(np.searchsorted(a.jct_s_m, s, side="left"))
+        room = (a.jct_s_m[j] - s - K.STOP_ZONE_M) if j < len(a.jct_s_m) else np.inf
+        veh[slot, K.V_V] = min(0.7 * vb, float(np.sqrt(2.0 * d[4] * max(room, 0.0))))
         veh[slot, K.V_SEG] = k
         veh[slot, K.V_JCT] = int(np.searchsorted(a.jct_s_m, s, side="left"))
         veh[slot, K.V_NEXT_LC] = rng.uniform()
         slot += 1
         s += max(rng.exponential(mean_gap), 25.0)
+    _slow_behind_leads(veh, cfg.vehicle.length_m)
     return veh
+
+
+def _slow_behind_leads(veh: np.ndarray, length_m: float) -> None:
+    """Cap each placed vehicle's speed (m/s) so that it can stop at its comfortable
+    deceleration behind its lead in the same lane (front to back, in place)."""
+    rows = [k for k in range(1, len(veh)) if veh[k, K.V_ACTIVE] > 0.5]
+    rows.sort(key=lambda k: -veh[k, K.V_S])
+    lead_of_lane: dict[float, int] = {}
+    for k in rows:
+        lane = float(veh[k, K.V_LANE])
+        lead = lead_of_lane.get(lane)
+        if lead is not None:
+            gap = veh[lead, K.V_S] - veh[k, K.V_S] - length_m - veh[k, K.V_S0]
+            v_max = np.sqrt(veh[lead, K.V_V] ** 2 + 2.0 * veh[k, K.V_B] * max(gap, 0.0))
+            veh[k, K.V_V] = min(veh[k, K.V_V], float(v_max))
+        lead_of_lane[lane] = k
+
+
+def _lanes_end_m(a: RouteArrays, k: int, s: float) -> float:
+    """Distance (m) from s in segment k to where its 2-lane stretch ends (inf: the route's
+    end comes first)."""
+    for i in range(k, len(a.seg_lanes)):
+        if a.seg_lanes[i] < 2:
+            return float(a.seg_start_m[i] - s)
+    return np.inf
 
 
 # ============================================================================================
@@ -267,6 +328,8 @@ class SectionResult:
     collisions: int
     aeb_events: int
     min_ttc_s: float
+    #: collisions between two traffic vehicles in this section (count)
+    traffic_collisions: int = 0
     decision_times_s: list[float] = field(default_factory=list)
     fallbacks: int = 0
     #: the low-level controller gave up (:class:`envs.longitudinal.ControllerGaveUp`): the
@@ -283,6 +346,17 @@ class BackendState:
     w_x: np.ndarray
     kf_x: np.ndarray
     section: int
+    fault_buf: np.ndarray = field(default_factory=lambda: np.zeros((1, 6)))
+    fault_x: np.ndarray = field(default_factory=lambda: np.zeros(K.N_FAULT))
+    fault_rng: np.ndarray = field(default_factory=lambda: np.ones(1, dtype=np.uint64))
+
+
+@dataclass(frozen=True)
+class BackendSnapshot:
+    """A backend's state and the trip (scenario) it belongs to."""
+
+    state: BackendState | None
+    scenario: Scenario | None
 
 
 class SimulationBackend(Protocol):
@@ -316,6 +390,8 @@ class NumbaBackend:
         self._out = np.zeros((self._max_ticks, K.N_OUT))  # one row per tick
         self.scenario: Scenario | None = None
         self.state: BackendState | None = None
+        #: the last section driven (its ticks are the kernel's; read, do not keep)
+        self.last_result: SectionResult | None = None
 
     # ---- set-up -------------------------------------------------------------------------
     def _globals(self) -> np.void:
@@ -348,6 +424,8 @@ class NumbaBackend:
             "car_noise_mps2": cfg.imu.car_noise_std_mps2,
             "safe_decel_mps2": SAFE_DECEL_MPS2,
             "timeout_s": 0.0,  # set before each call
+            "external_traffic": 0.0,  # the kernel's own traffic (envs.sumo_backend sets 1)
+            **fault_globals(cfg.faults, cfg.sim.dt_s),
         }
         missing = set(K.GLOBAL_FIELDS) ^ set(values)
         if missing:
@@ -360,14 +438,15 @@ class NumbaBackend:
     def reset(self, trip_seed: int) -> Scenario:
         sc = build_scenario(self.config, trip_seed)
         self.scenario = sc
+        self._wrist = self.models.wrist.arrays
+        if self.config.faults.wrist_param_spread > 0.0:  # this infant's own wrist
+            m, k, c = sc.wrist_params
+            true_wrist = self.config.wrist.model_copy(
+                update={"mass_kg": m, "stiffness_npm": k, "damping_nspm": c}
+            )
+            self._wrist = discrete_wrist(true_wrist, self.config.sim.dt_s).arrays
         self._g = self._globals()
-        self._trip = K.TripArrays(
-            signals=sc.signals,
-            dwell_s=sc.dwell_s,
-            drivers=sc.drivers,
-            road_z_m=sc.road_z_m,
-            imu_bias_mps2=sc.imu_bias_mps2,
-        )
+        self._trip = _trip_arrays(sc)
         ego = np.zeros(K.N_EGO)
         ego[K.E_MIN_TTC] = K.INF
         kf = self.models.kalman
@@ -379,6 +458,9 @@ class NumbaBackend:
             w_x=np.zeros((3, 2)),
             kf_x=np.tile(np.asarray(kf.x0, dtype=np.float64), (3, 1)),
             section=0,
+            fault_buf=np.zeros((fault_buffer_length(self.config.faults, self.config.sim.dt_s), 6)),
+            fault_x=np.zeros(K.N_FAULT),
+            fault_rng=sc.fault_rng_state.copy(),
         )
         self._order = np.zeros(self.config.traffic.max_vehicles + 1, dtype=np.int64)
         self._rank = np.full(self.config.traffic.max_vehicles + 1, -1, dtype=np.int64)
@@ -400,7 +482,8 @@ class NumbaBackend:
         st = self.state
         self._g["timeout_s"] = timeout_s
         state = K.KernelState(
-            st.ego, st.veh, st.rng, self._order, self._rank, st.qc_x, st.w_x, st.kf_x
+            st.ego, st.veh, st.rng, self._order, self._rank, st.qc_x, st.w_x, st.kf_x,
+            st.fault_buf, st.fault_x, st.fault_rng,
         )
         return K.run(
             state,
@@ -433,7 +516,7 @@ class NumbaBackend:
         ego = st.ego
         t_start, s_start = ego[K.E_T], ego[K.E_S]
         timeout = t_start + self.config.sim.max_section_time_s
-        coll0, aeb0 = ego[K.E_COLL], ego[K.E_AEB]
+        coll0, aeb0, tr_coll0 = ego[K.E_COLL], ego[K.E_AEB], ego[K.E_TR_COLL]
         ego[K.E_MIN_TTC] = K.INF
         ego[K.E_NEXT_DEC] = t_start  # a new level acts at once
         decision_times: list[float] = []
@@ -466,7 +549,7 @@ class NumbaBackend:
         ticks = SectionTicks.from_columns(np.ascontiguousarray(self._out[:n].T))
         ata = self._crossing_time(ticks, stop_s, t_start, s_start)
         st.section = i + 1
-        return SectionResult(
+        self.last_result = SectionResult(
             index=i,
             ticks=ticks,
             ata_s=ata,
@@ -474,10 +557,12 @@ class NumbaBackend:
             collisions=int(ego[K.E_COLL] - coll0),
             aeb_events=int(ego[K.E_AEB] - aeb0),
             min_ttc_s=float(ego[K.E_MIN_TTC]) if ego[K.E_MIN_TTC] < K.INF * 0.5 else np.inf,
+            traffic_collisions=int(ego[K.E_TR_COLL] - tr_coll0),
             decision_times_s=decision_times,
             fallbacks=int(getattr(low_level, "fallbacks", 0) - fallbacks0),
             controller_failed=failed,
         )
+        return self.last_result
 
     @staticmethod
     def _crossing_time(ticks: SectionTicks, stop_s: float, t_start: float, s_start: float) -> float:
@@ -510,12 +595,18 @@ class NumbaBackend:
         a = sc.arrays
         ego, veh = st.ego, st.veh
         s, v, lane = ego[K.E_S], ego[K.E_V], ego[K.E_LANE]
-        params = self.params_at(level)
+        # the level's parameters (frozen) and their array, memoised per (profile, level):
+        # an external controller asks every period, the level changes once per section
+        memo = getattr(self, "_context_params", None)
+        if memo is None or memo[0] is not self.profile or memo[1] != level:
+            p = self.params_at(level)
+            memo = self._context_params = (self.profile, level, p, p.as_array())
+        params, params_arr = memo[2], memo[3]
         # the kernel sorts the vehicles on entry; sort copies the same way here
         order, rank = self._order.copy(), self._rank.copy()
         n_active = K.rebuild_order(veh, order, rank)
         _, lead, gap, lv, stop_line = K.perceive_on(
-            veh, order, rank, n_active, ego, params.as_array(), self._g, a, self._trip
+            veh, order, rank, n_active, ego, params_arr, self._g, a, self._trip
         )
         la = 0.0
         if gap < K.INF * 0.5:
@@ -553,11 +644,41 @@ class NumbaBackend:
             standstill_gap_m=params.following_distance_m,
             wrist_bias_mps2=st.kf_x[:, 2].copy(),
             wrist_state_true=st.w_x.copy() if oracle else None,
+            wrist_sample_age_s=float(st.fault_x[K.F_AGE]),
         )
 
     # ---- snapshots ------------------------------------------------------------------------
-    def snapshot(self) -> BackendState:
-        return copy.deepcopy(self.state)
+    def snapshot(self) -> BackendSnapshot:
+        """The simulation state with the trip it belongs to (its scenario, shared: scenarios
+        are never modified), so that :meth:`restore` can bring back that trip whatever trip
+        the backend drives by then."""
+        return BackendSnapshot(copy.deepcopy(self.state), self.scenario)
 
-    def restore(self, snapshot: BackendState) -> None:
-        self.state = copy.deepcopy(snapshot)
+    def restore(self, snapshot: BackendSnapshot) -> None:
+        """Back to a snapshot's state *and* its trip (route, signals, drivers, road, bias)."""
+        if not isinstance(snapshot, BackendSnapshot):
+            raise TypeError(
+                f"snapshot = {type(snapshot).__name__}: expected a BackendSnapshot from "
+                "NumbaBackend.snapshot()"
+            )
+        sc = snapshot.scenario
+        if sc is not None and sc is not self.scenario:
+            if self.scenario is None:
+                self._g = self._globals()
+                n = self.config.traffic.max_vehicles + 1
+                self._order = np.zeros(n, dtype=np.int64)
+                self._rank = np.full(n, -1, dtype=np.int64)
+            self.scenario = sc
+            self._trip = _trip_arrays(sc)
+        self.state = copy.deepcopy(snapshot.state)
+
+
+def _trip_arrays(sc: Scenario) -> K.TripArrays:
+    """The kernel's per-trip arrays of a scenario."""
+    return K.TripArrays(
+        signals=sc.signals,
+        dwell_s=sc.dwell_s,
+        drivers=sc.drivers,
+        road_z_m=sc.road_z_m,
+        imu_bias_mps2=sc.imu_bias_mps2,
+    )

@@ -1,0 +1,123 @@
+"""Wearable and car-IMU faults as settings (docs/robustness.md#wearable-faults).
+
+The paper leaves sensor latency as future work. :class:`FaultsConfig` (``faults`` in the
+env config) sets what can go wrong between the infant's wrist and the Kalman filter, all off
+by default (and then the trip is bit for bit the fault-free one):
+
+* **dropout**: bursts of lost wrist samples start as a Poisson process
+  (``dropout_rate_hz``), each lasting ``dropout_burst_s``;
+* **latency** of the wrist IMU stream (``wrist_latency_s``, 0–500 ms) and of the car's own
+  IMU (``car_latency_s``): the filter receives samples that old;
+* **bias drift**: the wrist IMU's bias walks randomly (``bias_drift_mps2_per_sqrt_s``) on top
+  of its per-trip constant bias;
+* **saturation**: each wrist-IMU axis reads at most ± ``saturation_mps2``;
+* **disconnect**: no wrist samples at all from ``disconnect_start_s`` for
+  ``disconnect_duration_s`` (trip time);
+* **model mismatch** (``wrist_param_spread``): the infant's true wrist mass, stiffness and
+  damping are drawn per trip around the nominal values the filter is designed with.
+
+Through a gap the filter predicts from the car IMU alone and the age of the last wrist sample
+it used grows (the per-tick column ``wrist_sample_age_s``); an estimate older than
+``stale_after_s`` is stale (:func:`stale`). Every draw comes from the trip's own fault stream
+(seeded from the trip seed).
+
+This module sits below :mod:`envs.config` (which imports it), so it imports nothing of envs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class FaultsConfig(BaseModel):
+    """Wearable and car-IMU faults (all off by default). Times in s, accelerations in m/s²."""
+
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, strict=True, allow_inf_nan=False
+    )
+
+    dropout_rate_hz: float = Field(
+        0.0, ge=0.0, le=10.0, description="dropout bursts per second of trip (Poisson)"
+    )
+    dropout_burst_s: float = Field(
+        0.0, ge=0.0, le=60.0, description="length of each dropout burst (at least one tick)"
+    )
+    wrist_latency_s: float = Field(0.0, ge=0.0, le=0.5, description="wrist IMU stream delay")
+    car_latency_s: float = Field(0.0, ge=0.0, le=0.5, description="car IMU delay")
+    bias_drift_mps2_per_sqrt_s: float = Field(
+        0.0, ge=0.0, le=1.0, description="random walk of the wrist IMU bias per axis"
+    )
+    saturation_mps2: float | None = Field(
+        None, gt=0.0, le=500.0, description="wrist IMU range per axis (None: unlimited)"
+    )
+    disconnect_start_s: float = Field(
+        0.0, ge=0.0, le=86_400.0, description="wearable disconnected from (trip time)"
+    )
+    disconnect_duration_s: float = Field(
+        0.0, ge=0.0, le=86_400.0, description="for this long (0: never disconnected)"
+    )
+    wrist_param_spread: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="per trip, the true wrist's m, k, c are the nominal ones (the filter's) "
+        "× exp(N(0, spread²)) each; 0: nominal",
+    )
+    stale_after_s: float = Field(
+        0.5, gt=0.0, le=60.0, description="an estimate whose last wrist sample is older is stale"
+    )
+
+    @property
+    def active(self) -> bool:
+        """True when any fault is on (the kernel then runs its fault path)."""
+        return bool(
+            (self.dropout_rate_hz > 0.0)
+            or self.wrist_latency_s > 0.0
+            or self.car_latency_s > 0.0
+            or self.bias_drift_mps2_per_sqrt_s > 0.0
+            or self.saturation_mps2 is not None
+            or self.disconnect_duration_s > 0.0
+        )
+
+
+def draw_wrist_params(
+    mass_kg: float, stiffness_npm: float, damping_nspm: float, spread: float,
+    rng: np.random.Generator,
+) -> tuple[float, float, float]:
+    """The trip's true wrist (m kg, k N/m, c N·s/m): each nominal value × exp(N(0, spread²))."""
+    f = np.exp(rng.normal(0.0, spread, 3))
+    return float(mass_kg * f[0]), float(stiffness_npm * f[1]), float(damping_nspm * f[2])
+
+
+def latency_ticks(latency_s: float, dt_s: float) -> int:
+    """A latency (s) in whole ticks of ``dt_s`` (s), rounded to the nearest."""
+    return int(math.floor(latency_s / dt_s + 0.5))
+
+
+def buffer_length(cfg: FaultsConfig, dt_s: float) -> int:
+    """Rows of the delay line that holds the latest wrist and car IMU samples."""
+    return max(latency_ticks(cfg.wrist_latency_s, dt_s), latency_ticks(cfg.car_latency_s, dt_s)) + 1
+
+
+def kernel_globals(cfg: FaultsConfig, dt_s: float) -> dict[str, float]:
+    """The fault settings as the kernel's globals (``envs.kernel.GLOBAL_FIELDS``)."""
+    end = cfg.disconnect_start_s + cfg.disconnect_duration_s
+    return {
+        "faults_on": 1.0 if cfg.active else 0.0,
+        "fault_wrist_latency_ticks": float(latency_ticks(cfg.wrist_latency_s, dt_s)),
+        "fault_car_latency_ticks": float(latency_ticks(cfg.car_latency_s, dt_s)),
+        "fault_dropout_rate_hz": cfg.dropout_rate_hz,
+        "fault_dropout_burst_s": max(cfg.dropout_burst_s, dt_s),
+        "fault_bias_drift_mps2_per_sqrt_s": cfg.bias_drift_mps2_per_sqrt_s,
+        "fault_saturation_mps2": 1.0e9 if cfg.saturation_mps2 is None else cfg.saturation_mps2,
+        "fault_disconnect_start_s": cfg.disconnect_start_s,
+        "fault_disconnect_end_s": end if cfg.disconnect_duration_s > 0.0 else -1.0,
+    }
+
+
+def stale(age_s: np.ndarray, cfg: FaultsConfig) -> np.ndarray:
+    """Per tick: True where the estimate's last wrist sample is older than ``stale_after_s``."""
+    return np.asarray(age_s) > cfg.stale_after_s
