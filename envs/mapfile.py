@@ -9,9 +9,14 @@ also be loaded from a file")::
                 "bulge_m": 0.0}, ...]}
 
 An edge may give ``speed_limit_mph`` instead of ``speed_limit_mps``; ``bulge_m`` defaults to 0.
+A version-2 map (``"version": 2``) carries measured lane geometry, junction movements and
+per-approach controls instead of arcs (:mod:`envs.lanemap`; written by ``sleepcruise maps
+import`` from OpenDRIVE, :mod:`envs.opendrive`); it loads as a :class:`envs.lanemap.LaneMap`.
 A route file holds a planned :class:`envs.route.Route` exactly (floats round-trip bit for bit).
-Bad content is refused with a ValueError naming the field (``edges[3].lanes``), its value and
-what is allowed.
+Bad content is refused with a :class:`envs.config.ConfigError` (a ValueError) naming the file,
+the field (``edges[3].lanes``), its value and what is allowed. Files get the bounds of
+:mod:`envs.limits` (the config's): speed limits ≤ 70 m/s, curvature ≤ 1/3 m⁻¹, a route at most
+100 km long with at most 2000 sections, bounded counts of nodes, edges, segments and points.
 """
 
 from __future__ import annotations
@@ -23,7 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from envs import limits as L
+from envs.config import ConfigError, read_text_file
 from envs.io import atomic_write_text
+from envs.lanemap import LANE_MAP_VERSION, LaneMap, lane_map_from_dict, lane_map_to_dict
 from envs.roadmap import Edge, Node, RoadMap, validate_road_map
 from envs.route import CONTROLS, MANEUVERS, Junction, Route, Segment
 from envs.units import MPH_TO_MPS
@@ -49,7 +57,7 @@ def _get(obj: dict[str, Any], key: str, where: str, default: Any = _MISSING) -> 
 
 def _check_keys(obj: Any, where: str, allowed: tuple[str, ...]) -> dict[str, Any]:
     if not isinstance(obj, dict):
-        raise ValueError(f"{where} = {obj!r}: expected an object with fields {allowed}")
+        raise ValueError(f"{where} = {_short(obj)}: expected an object with fields {allowed}")
     unknown = sorted(set(obj) - set(allowed))
     if unknown:
         raise ValueError(f"{where}.{unknown[0]}: unknown field (allowed fields: {allowed})")
@@ -58,43 +66,58 @@ def _check_keys(obj: Any, where: str, allowed: tuple[str, ...]) -> dict[str, Any
 
 def _int(value: Any, where: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{where} = {value!r}: expected an integer")
+        raise ValueError(f"{where} = {_short(value)}: expected an integer")
+    if abs(value) > L.SEED_MAX:
+        raise ValueError(
+            f"{where} = {_short(value)}: allowed an integer of magnitude <= {L.SEED_MAX}"
+        )
     return value
 
 
 def _float(value: Any, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{where} = {value!r}: expected a finite number")
+        raise ValueError(f"{where} = {_short(value)}: expected a finite number")
     return float(value)
 
 
-def _positive(value: Any, where: str) -> float:
+def _bounded(value: Any, where: str, top: float, unit: str) -> float:
+    """A finite number in (0, top]."""
     x = _float(value, where)
-    if not x > 0:
-        raise ValueError(f"{where} = {value!r}: must be > 0")
+    if not 0.0 < x <= top:
+        raise ValueError(f"{where} = {value!r}: allowed (0, {top:.6g}] {unit}")
     return x
 
 
 def _choice(value: Any, where: str, allowed: tuple[str, ...]) -> str:
     if value not in allowed or not isinstance(value, str):
-        raise ValueError(f"{where} = {value!r}: allowed {allowed}")
+        raise ValueError(f"{where} = {_short(value)}: allowed {allowed}")
     return value
 
 
-def _list(value: Any, where: str) -> list[Any]:
+def _list(value: Any, where: str, max_len: int | None = None) -> list[Any]:
     if not isinstance(value, list):
-        raise ValueError(f"{where} = {value!r}: expected a list")
+        raise ValueError(f"{where} = {_short(value)}: expected a list")
+    if max_len is not None and len(value) > max_len:
+        raise ValueError(f"{where}: {len(value)} entries, allowed at most {max_len}")
     return value
+
+
+def _short(value: Any, n: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
 
 
 def _read_json(path: str | Path, kind: str) -> dict[str, Any]:
     p = Path(path)
+    text = read_text_file(p, kind)
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(text)
     except json.JSONDecodeError as err:
-        raise ValueError(f"{kind} file {str(p)!r} is not valid JSON: {err}") from None
+        raise ConfigError(f"{kind} file {str(p)!r} is not valid JSON: {err}") from None
+    except RecursionError:
+        raise ConfigError(f"{kind} file {str(p)!r}: JSON nested too deeply") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{kind} file {str(p)!r}: expected a JSON object at the top level")
+        raise ConfigError(f"{kind} file {str(p)!r}: expected a JSON object at the top level")
     return data
 
 
@@ -149,14 +172,17 @@ def map_to_dict(road_map: RoadMap) -> dict[str, Any]:
 
 
 def map_from_dict(data: dict[str, Any]) -> RoadMap:
-    """Parse and validate a map dict (see the module docstring); ValueError on bad content."""
+    """Parse and validate a map dict (see the module docstring); ValueError on bad content.
+    A version-2 map (lane geometry, turns: :mod:`envs.lanemap`) gives a LaneMap."""
+    if isinstance(data, dict) and data.get("version") == LANE_MAP_VERSION:
+        return lane_map_from_dict(data)
     _check_keys(data, "map", ("format", "version", "name", "nodes", "edges"))
     _check_header(data, MAP_FORMAT, "map")
     name = _get(data, "name", "map")
     if not isinstance(name, str):
         raise ValueError(f"name = {name!r}: expected a string")
     nodes = []
-    for i, raw in enumerate(_list(_get(data, "nodes", "map"), "nodes")):
+    for i, raw in enumerate(_list(_get(data, "nodes", "map"), "nodes", L.MAX_MAP_NODES)):
         w = f"nodes[{i}]"
         _check_keys(raw, w, _NODE_FIELDS)
         nodes.append(
@@ -168,7 +194,7 @@ def map_from_dict(data: dict[str, Any]) -> RoadMap:
             )
         )
     edges = []
-    for i, raw in enumerate(_list(_get(data, "edges", "map"), "edges")):
+    for i, raw in enumerate(_list(_get(data, "edges", "map"), "edges", L.MAX_MAP_EDGES)):
         w = f"edges[{i}]"
         _check_keys(raw, w, _EDGE_FIELDS)
         lanes = _int(_get(raw, "lanes", w), f"{w}.lanes")
@@ -181,9 +207,15 @@ def map_from_dict(data: dict[str, Any]) -> RoadMap:
                 "give exactly one of speed_limit_mps or speed_limit_mph"
             )
         if has_mps:
-            limit_mps = _positive(raw["speed_limit_mps"], f"{w}.speed_limit_mps")
+            limit_mps = _bounded(
+                raw["speed_limit_mps"], f"{w}.speed_limit_mps", L.SPEED_LIMIT_MAX_MPS, "m/s"
+            )
         else:
-            limit_mps = _positive(raw["speed_limit_mph"], f"{w}.speed_limit_mph") * MPH_TO_MPS
+            max_mph = L.SPEED_LIMIT_MAX_MPS / MPH_TO_MPS
+            limit_mps = (
+                _bounded(raw["speed_limit_mph"], f"{w}.speed_limit_mph", max_mph, "mph")
+                * MPH_TO_MPS
+            )
         edges.append(
             Edge(
                 id=_int(_get(raw, "id", w), f"{w}.id"),
@@ -200,12 +232,14 @@ def map_from_dict(data: dict[str, Any]) -> RoadMap:
 
 
 def save_map(road_map: RoadMap, path: str | Path) -> None:
-    """Write a map as JSON (one node / edge per line), atomically."""
-    d = map_to_dict(road_map)
+    """Write a map as JSON (one node / edge / turn per line), atomically; a LaneMap as
+    version 2."""
+    d = lane_map_to_dict(road_map) if isinstance(road_map, LaneMap) else map_to_dict(road_map)
+    lists = [k for k in d if isinstance(d[k], list)]
     lines = ["{"]
-    lines += [f'  "{k}": {json.dumps(d[k])},' for k in ("format", "version", "name")]
-    lines += _dump_records("nodes", d["nodes"])
-    lines += _dump_records("edges", d["edges"], last=True)
+    lines += [f'  "{k}": {json.dumps(d[k])},' for k in d if k not in lists]
+    for i, k in enumerate(lists):
+        lines += _dump_records(k, d[k], last=i == len(lists) - 1)
     lines.append("}")
     atomic_write_text(path, "\n".join(lines) + "\n")
 
@@ -216,7 +250,7 @@ def load_map(path: str | Path) -> RoadMap:
     try:
         return map_from_dict(data)
     except ValueError as err:
-        raise ValueError(f"map file {str(path)!r}: {err}") from None
+        raise ConfigError(f"map file {str(path)!r}: {err}") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,7 +316,9 @@ def route_from_dict(data: dict[str, Any]) -> Route:
     if not isinstance(map_name, str):
         raise ValueError(f"map_name = {map_name!r}: expected a string")
     segments = []
-    for i, raw in enumerate(_list(_get(data, "segments", "route"), "segments")):
+    for i, raw in enumerate(
+        _list(_get(data, "segments", "route"), "segments", L.MAX_ROUTE_SEGMENTS)
+    ):
         w = f"segments[{i}]"
         _check_keys(raw, w, _SEGMENT_FIELDS)
         lanes = _int(_get(raw, "lanes", w), f"{w}.lanes")
@@ -294,16 +330,25 @@ def route_from_dict(data: dict[str, Any]) -> Route:
         segments.append(
             Segment(
                 s_start_m=_float(_get(raw, "s_start_m", w), f"{w}.s_start_m"),
-                length_m=_positive(_get(raw, "length_m", w), f"{w}.length_m"),
+                length_m=_bounded(
+                    _get(raw, "length_m", w), f"{w}.length_m", L.ROUTE_LENGTH_MAX_M, "m"
+                ),
                 curvature_1pm=_float(_get(raw, "curvature_1pm", w), f"{w}.curvature_1pm"),
-                speed_limit_mps=_positive(_get(raw, "speed_limit_mps", w), f"{w}.speed_limit_mps"),
+                speed_limit_mps=_bounded(
+                    _get(raw, "speed_limit_mps", w),
+                    f"{w}.speed_limit_mps",
+                    L.SPEED_LIMIT_MAX_MPS,
+                    "m/s",
+                ),
                 lanes=lanes,
                 edge_id=_int(_get(raw, "edge_id", w, -1), f"{w}.edge_id"),
                 is_junction_turn=turn,
             )
         )
     junctions = []
-    for i, raw in enumerate(_list(_get(data, "junctions", "route", []), "junctions")):
+    for i, raw in enumerate(
+        _list(_get(data, "junctions", "route", []), "junctions", L.MAX_ROUTE_JUNCTIONS)
+    ):
         w = f"junctions[{i}]"
         _check_keys(raw, w, _JUNCTION_FIELDS)
         junctions.append(
@@ -314,14 +359,23 @@ def route_from_dict(data: dict[str, Any]) -> Route:
                 node_id=_int(_get(raw, "node_id", w, -1), f"{w}.node_id"),
             )
         )
-    cps_raw = _list(_get(data, "checkpoints_m", "route"), "checkpoints_m")
+    cps_raw = _list(_get(data, "checkpoints_m", "route"), "checkpoints_m", L.MAX_SECTIONS + 1)
     cps = np.array([_float(x, f"checkpoints_m[{i}]") for i, x in enumerate(cps_raw)], float)
-    poly_raw = _list(_get(data, "polyline_xy_m", "route", []), "polyline_xy_m")
+    poly_raw = _list(
+        _get(data, "polyline_xy_m", "route", []), "polyline_xy_m", L.MAX_POLYLINE_POINTS
+    )
     poly = np.zeros((len(poly_raw), 2))
     for i, pt in enumerate(poly_raw):
         if not (isinstance(pt, list) and len(pt) == 2):
-            raise ValueError(f"polyline_xy_m[{i}] = {pt!r}: expected [x_m, y_m]")
-        poly[i] = (_float(pt[0], f"polyline_xy_m[{i}][0]"), _float(pt[1], f"polyline_xy_m[{i}][1]"))
+            raise ValueError(f"polyline_xy_m[{i}] = {_short(pt)}: expected [x_m, y_m]")
+        for k in (0, 1):
+            x = _float(pt[k], f"polyline_xy_m[{i}][{k}]")
+            if abs(x) > L.MAP_COORD_MAX_M:
+                raise ValueError(
+                    f"polyline_xy_m[{i}][{k}] = {x!r}: allowed "
+                    f"[-{L.MAP_COORD_MAX_M:g}, {L.MAP_COORD_MAX_M:g}] m"
+                )
+            poly[i, k] = x
     route = Route(tuple(segments), tuple(junctions), cps, poly, map_name)
     route.validate()
     if "length_m" in data:
@@ -354,7 +408,7 @@ def load_route(path: str | Path) -> Route:
     try:
         return route_from_dict(data)
     except ValueError as err:
-        raise ValueError(f"route file {str(path)!r}: {err}") from None
+        raise ConfigError(f"route file {str(path)!r}: {err}") from None
 
 
 def routes_equal(a: Route, b: Route) -> bool:

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from envs.lanemap import LaneMap, LanePath, Turn, strongly_connected_core
 from envs.mapfile import load_map, load_route
 from envs.roadmap import (  # noqa: F401  (re-exported: the map API lives here too)
     Edge,
@@ -371,6 +372,166 @@ def _route_polyline(
     return np.vstack(chunks)
 
 
+# ---------------------------------------------------------------------------------------------
+# CARLA Town07 (converted from OpenDRIVE, shipped as package data) and navigation routes
+
+#: ``map.kind`` of the converted CARLA Town07 (the generated Town07-like map stays "town07").
+CARLA_TOWN07_KIND = "carla-town07"
+#: The shipped map: envs/data/town07/town07.json (from Town07.xodr by ``sleepcruise maps import``).
+CARLA_TOWN07_FILE = ("data", "town07", "town07.json")
+#: Draws of a new destination before a route gives up (each differs from the current edge
+#: with probability ≥ 1/2, so this is never reached on a valid map).
+MAX_DESTINATION_DRAWS = 64
+
+
+@functools.lru_cache(maxsize=1)
+def carla_town07_map() -> LaneMap:
+    """CARLA's Town07 (CC-BY, CVC / the CARLA team; envs/data/town07/ATTRIBUTION.md) as a
+    :class:`envs.lanemap.LaneMap`, read from the package data (no CARLA needed)."""
+    from importlib.resources import as_file, files
+
+    with as_file(files("envs").joinpath(*CARLA_TOWN07_FILE)) as path:
+        road_map = load_map(path)
+    if not isinstance(road_map, LaneMap):
+        raise TypeError(f"{'/'.join(CARLA_TOWN07_FILE)} is not a version-2 map")
+    return road_map
+
+
+def _nav_graph(lane_map: LaneMap, objective: str):  # noqa: ANN202 (networkx.DiGraph)
+    """The directed-edge graph of a lane map (its strongly connected core), arcs via turns,
+    weighted by the time (``"fastest"``, s at the posted limits) or length (``"shortest"``, m)
+    of the turn and the edge it leads to."""
+    import networkx as nx
+
+    core = strongly_connected_core(lane_map)
+    in_core = set(core)
+    g = nx.DiGraph()
+    g.add_nodes_from(core)
+    for t in lane_map.turns:
+        pair = (t.from_edge, t.to_edge)
+        if t.from_edge in in_core and t.to_edge in in_core and not g.has_edge(*pair):
+            e_in, e_out = lane_map.edge_by_id(t.from_edge[0]), lane_map.edge_by_id(t.to_edge[0])
+            len_out = lane_map.lane_path(t.to_edge).length_m  # type: ignore[union-attr]
+            if objective == "fastest":
+                w = t.path.length_m / e_in.speed_limit_mps + len_out / e_out.speed_limit_mps
+            else:
+                w = t.path.length_m + len_out
+            g.add_edge(t.from_edge, t.to_edge, weight=w, turn=t)
+    return g, core
+
+
+def plan_nav_route(
+    lane_map: LaneMap,
+    rng: np.random.Generator,
+    length_m: float,
+    checkpoint_spacing_m: float,
+    objective: str = "fastest",
+) -> Route:
+    """A route of exactly ``length_m`` metres planned the way a navigation app would.
+
+    Origin and destinations are directed edges drawn uniformly (``rng``) from the map's
+    strongly connected core; each leg is the fastest (or shortest) path to the destination
+    (networkx Dijkstra over the allowed turns); legs are chained, a new destination drawn on
+    arrival, until the length is reached, then the route is cut exactly at ``length_m``. Each
+    edge piece and each turn piece is one segment (the map's measured curvature); a turn
+    through a junction starts at its stop line with the approach's own control.
+    """
+    import networkx as nx
+
+    if not length_m > 0:
+        raise ValueError(f"length_m = {length_m}: must be > 0")
+    if objective not in ("fastest", "shortest"):
+        raise ValueError(f"objective = {objective!r}: allowed 'fastest' or 'shortest'")
+    g, core = _nav_graph(lane_map, objective)
+    current = core[int(rng.integers(len(core)))]
+    legs: list[tuple[Turn | None, tuple[int, bool]]] = [(None, current)]
+    total_m = lane_map.lane_path(current).length_m  # type: ignore[union-attr]
+    while total_m < length_m:
+        for _ in range(MAX_DESTINATION_DRAWS):
+            dest = core[int(rng.integers(len(core)))]
+            if dest != current:
+                break
+        else:
+            raise ValueError(f"map {lane_map.name!r}: no destination other than {current}")
+        path = nx.dijkstra_path(g, current, dest, weight="weight")
+        for a, b in zip(path, path[1:], strict=False):
+            turn = g.edges[a, b]["turn"]
+            legs.append((turn, b))
+            total_m += turn.path.length_m + lane_map.lane_path(b).length_m  # type: ignore[union-attr]
+            if total_m >= length_m:
+                break
+        current = path[-1] if total_m < length_m else legs[-1][1]
+    return _route_from_legs(lane_map, legs, length_m, checkpoint_spacing_m)
+
+
+def _route_from_legs(
+    lane_map: LaneMap,
+    legs: list[tuple[Turn | None, tuple[int, bool]]],
+    length_m: float,
+    checkpoint_spacing_m: float,
+) -> Route:
+    """Segments, junctions and polyline of a chain of (turn into, directed edge), cut exactly
+    at ``length_m`` (a tail shorter than MIN_SEGMENT_M is absorbed by the piece before it)."""
+    segments: list[Segment] = []
+    junctions: list[Junction] = []
+    points: list[np.ndarray] = []
+    s_m = 0.0
+    done = False
+    for turn, directed in legs:
+        edge = lane_map.edge_by_id(directed[0])
+        epath = lane_map.lane_path(directed)
+        parts: list[tuple[LanePath, int, int, bool]] = []
+        if turn is not None and turn.path.pieces:
+            parts.append((turn.path, -1, 1, True))
+        parts.append((epath, edge.id, epath.lanes, False))  # type: ignore[arg-type]
+        limit_in = edge.speed_limit_mps if turn is None else lane_map.edge_by_id(
+            turn.from_edge[0]
+        ).speed_limit_mps
+        for path, edge_id, lanes, is_turn in parts:
+            if is_turn:
+                junctions.append(Junction(s_m, turn.control, turn.maneuver, turn.node))  # type: ignore[union-attr]
+            limit = limit_in if is_turn else edge.speed_limit_mps
+            start_m = s_m
+            for piece_m, kappa in path.pieces:
+                remaining_m = length_m - s_m
+                seg_m = min(piece_m, remaining_m)
+                if remaining_m - seg_m < MIN_SEGMENT_M:
+                    seg_m = remaining_m
+                segments.append(Segment(s_m, seg_m, kappa, limit, lanes, edge_id, is_turn))
+                s_m += seg_m
+                if s_m >= length_m - 1e-9:
+                    done = True
+                    break
+            points.append(_cut_points(path.points_xy_m, s_m - start_m, first=not points))
+            if done:
+                break
+        if done:
+            break
+    last = segments[-1]
+    segments[-1] = Segment(
+        last.s_start_m, length_m - last.s_start_m, last.curvature_1pm, last.speed_limit_mps,
+        last.lanes, last.edge_id, last.is_junction_turn,
+    )  # fmt: skip
+    route = Route(
+        segments=tuple(segments),
+        junctions=tuple(junctions),
+        checkpoints_m=checkpoint_positions_m(length_m, checkpoint_spacing_m),
+        polyline_xy_m=np.vstack(points),
+        map_name=lane_map.name,
+    )
+    route.validate()
+    return route
+
+
+def _cut_points(points_xy_m: tuple, upto_m: float, first: bool) -> np.ndarray:
+    """A path's points up to ``upto_m`` along it (the first point dropped unless ``first``:
+    it repeats the previous path's last)."""
+    pts = np.asarray(points_xy_m, dtype=float).reshape(-1, 2)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    pts = pts[: max(1, int(np.searchsorted(s, upto_m + 1e-6, side="right")))]
+    return pts if first else pts[1:]
+
+
 @functools.lru_cache(maxsize=8)
 def _load_map_cached(path: str, mtime_ns: int, size: int) -> RoadMap:
     """A map file's content, re-read when the file changes (keyed by mtime and size)."""
@@ -396,6 +557,8 @@ def build_route(config: EnvConfig, trip_seed: int) -> tuple[RoadMap, Route]:
         road_map = _load_map_cached(
             str(path), stat.st_mtime_ns if stat else -1, stat.st_size if stat else -1
         )
+    elif config.map.kind == CARLA_TOWN07_KIND:
+        road_map = carla_town07_map()
     else:
         road_map = generate_town07_map(int(config.map.map_seed))
     if config.route.path:
@@ -407,5 +570,6 @@ def build_route(config: EnvConfig, trip_seed: int) -> tuple[RoadMap, Route]:
         if config.traffic.setting_index is not None:
             words.append(setting_word(config.traffic.setting_index))
     rng = np.random.default_rng(np.random.SeedSequence(words))
-    route = plan_route(road_map, rng, config.route.length_m, config.route.checkpoint_spacing_m)
+    planner = plan_nav_route if isinstance(road_map, LaneMap) else plan_route
+    route = planner(road_map, rng, config.route.length_m, config.route.checkpoint_spacing_m)
     return road_map, route
