@@ -44,16 +44,33 @@ class SleepCruiseEnv(gym.Env):
     NaN actions are refused.
     """
 
-    metadata = {"render_modes": []}
+    #: gymnasium's render modes (``envs.render``): one frame per step, the state at its end
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 2}
 
     def __init__(
         self,
         config: EnvConfig | dict | None = None,
         backend: SimulationBackend | None = None,
+        render_mode: str | None = None,
         **overrides: Any,
     ) -> None:
         super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode = {render_mode!r}: allowed None, "
+                + ", ".join(repr(m) for m in self.metadata["render_modes"])
+            )
+        self.render_mode = render_mode
         self.config: EnvConfig = make_env_config(config, **overrides)
+        self._renderer = None
+        if render_mode is not None:
+            from envs.render import EnvRenderer
+
+            self._renderer = EnvRenderer(self.config)
+        if backend is None and self.config.sim.backend == "sumo":
+            from envs.sumo_backend import SumoBackend  # optional extra [sumo]
+
+            backend = SumoBackend(self.config)
         self.backend = backend if backend is not None else NumbaBackend(self.config)
         K_hist = self.config.history_length
         self.observation_space = spaces.Box(0.0, np.inf, shape=(K_hist, N_STATE), dtype=np.float32)
@@ -90,8 +107,9 @@ class SleepCruiseEnv(gym.Env):
         trip_seed = options.get("trip_seed", seed)
         if trip_seed is None:
             trip_seed = int(self.np_random.integers(0, 2**31 - 1))
-        if not isinstance(trip_seed, (int, np.integer)) or trip_seed < 0:
-            raise ValueError(f"trip_seed = {trip_seed!r}: must be an int >= 0")
+        if (isinstance(trip_seed, (bool, np.bool_))
+                or not isinstance(trip_seed, (int, np.integer)) or trip_seed < 0):
+            raise ValueError(f"trip_seed = {trip_seed!r}: must be an int >= 0 (not a bool)")
         scenario = self.backend.reset(int(trip_seed))
         self.sleep_model.reset()
         if self.low_level is not None:
@@ -109,6 +127,10 @@ class SleepCruiseEnv(gym.Env):
             "done": False,
         }
         self._scenario = scenario
+        if self._renderer is not None:
+            self._renderer.reset(scenario)
+            if self.render_mode == "human":
+                self.render()
         return self._ep["history"].copy(), self._info_reset(scenario)
 
     def _info_reset(self, sc) -> dict[str, Any]:
@@ -121,11 +143,28 @@ class SleepCruiseEnv(gym.Env):
         }
 
     def _level(self, action: Any) -> tuple[float, float, bool]:
-        """(level, requested level, clipped?) from an action; refuses NaN and junk."""
+        """(level, requested level, clipped?) from an action; refuses NaN and junk.
+
+        An action is one real number: a Python int/float, a numpy integer/floating scalar or a
+        1-element list/array of them (SB3 and ``controllers.episode`` pass ``(1,)`` arrays).
+        Strings, bools, None and objects are refused, not coerced (``'3'`` is not a level)."""
+        allowed = (
+            "integers 0..10" if self.config.action_type == "discrete" else "a number in [0, 10]"
+        )
+        if isinstance(action, (str, bytes, bool, np.bool_)) or action is None:
+            raise ValueError(
+                f"action = {action!r} ({type(action).__name__}): not a number; allowed {allowed}"
+            )
         try:
-            arr = np.asarray(action, dtype=np.float64).reshape(-1)
+            arr = np.asarray(action)
         except (TypeError, ValueError):
             raise ValueError(f"action = {action!r}: must be a number in [0, 10]") from None
+        if arr.dtype.kind not in "iuf":
+            raise ValueError(
+                f"action = {action!r}: dtype {arr.dtype} is not a real number "
+                f"(bool, string, complex and object actions are refused); allowed {allowed}"
+            )
+        arr = arr.astype(np.float64).reshape(-1)
         if arr.size != 1:
             raise ValueError(
                 f"action = {action!r}: must be one number (shape (1,)), got {arr.size} values"
@@ -191,6 +230,7 @@ class SleepCruiseEnv(gym.Env):
             "peak_wrist_true_mps2": float(T["wrist_true_mps2"].max()) if n_ticks else 0.0,
             "peak_wrist_sensed_mps2": float(sensed.max()) if n_ticks else 0.0,
             "collisions": res.collisions,
+            "traffic_collisions": res.traffic_collisions,
             "min_ttc_s": res.min_ttc_s,
             "timeout": timeout,
             "fallbacks": res.fallbacks,
@@ -228,20 +268,48 @@ class SleepCruiseEnv(gym.Env):
             "late_rate": late_rate(eta, res.ata_s) if eta > 0 else 0.0,
             "peak_wrist_true_mps2": row["peak_wrist_true_mps2"],
             "collisions": res.collisions,
+            "traffic_collisions": res.traffic_collisions,
             "aeb_events": res.aeb_events,
             "min_ttc_s": res.min_ttc_s,
             "timeout": timeout,
             "fallbacks": res.fallbacks,
             "controller_failed": failed,
             "wake_count": ep["wake_count"],
+            # what a real system knows of its wearable: the age of the last wrist sample the
+            # Kalman filter used (0 without faults; grows through dropouts and disconnects)
+            "wrist_sample_age_s": float(T["wrist_sample_age_s"][-1]) if n_ticks else 0.0,
+            "wrist_sample_age_max_s": float(T["wrist_sample_age_s"].max()) if n_ticks else 0.0,
             "first_wake_section": ep["first_wake_section"],
             "first_wake_time_s": ep["first_wake_time_s"],
             "n_sections": sc.route.n_sections,
             "state": vec.copy(),
         }
+        if self._renderer is not None:
+            self._renderer.observe(T, level, i, woke)
+            if self.render_mode == "human":
+                self.render()
         return hist.copy(), r, terminated, truncated, info
 
     # ------------------------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        """The state at the end of the last step (``envs.render``): an ``(H, W, 3)`` uint8
+        frame for ``render_mode="rgb_array"``; ``"human"`` shows it in a matplotlib window
+        (and returns None); without a render mode, None."""
+        if self._renderer is None:
+            return None
+        if self._ep is None:
+            raise RuntimeError("call reset() before render()")
+        frame = self._renderer.frame(self.backend, self._scenario)
+        if self.render_mode == "human":
+            self._renderer.show(frame, self.metadata["render_fps"])
+            return None
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+        super().close()
+
     def trip_record(self, extra_meta: dict[str, Any] | None = None) -> TripRecord:
         """The trip so far as a :class:`envs.record.TripRecord`."""
         ep = self._ep
@@ -272,17 +340,42 @@ class SleepCruiseEnv(gym.Env):
         return TripRecord(sections=sections, ticks=ticks, meta=meta)
 
     def snapshot(self) -> dict[str, Any]:
-        """The whole trip state (simulation + env), to branch trips from a checkpoint."""
+        """The whole trip state (simulation + env), to branch trips from a checkpoint.
+
+        It carries its own trip (the scenario: route, signals, drivers; the trip's metadata
+        and sections so far), so :meth:`restore` brings that trip back even after a
+        ``reset()`` to another seed."""
         return {
             "backend": self.backend.snapshot(),
             "env": copy.deepcopy(self._ep),
+            "scenario": self._scenario,  # shared, never modified
+            "config": self.config,
             "sleep": copy.deepcopy(self.sleep_model),
             "low_level": copy.deepcopy(self.low_level),
         }
 
     def restore(self, snap: dict[str, Any]) -> None:
+        """Back to a :meth:`snapshot`: its trip, simulation state, sleep model and low level.
+        A snapshot of an env with another configuration is refused (ValueError)."""
+        if not isinstance(snap, dict) or not {"backend", "env", "scenario", "config"} <= set(snap):
+            raise ValueError(
+                "snapshot: expected the dict SleepCruiseEnv.snapshot() returns (keys backend, "
+                "env, scenario, config, sleep, low_level)"
+            )
+        if snap["config"] != self.config:
+            raise ValueError(
+                "snapshot: taken from an env with another configuration; restore it into an "
+                "env built with the same EnvConfig"
+            )
         self.backend.restore(snap["backend"])
+        if getattr(self.backend, "scenario", snap["scenario"]) is not snap["scenario"]:
+            self._ep = None  # the backend's state is no longer this trip's: reset() first
+            raise ValueError(
+                f"snapshot: the backend {type(self.backend).__name__} did not bring back the "
+                "snapshot's trip; restore it only into the trip it was taken from"
+            )
         self._ep = copy.deepcopy(snap["env"])
+        self._scenario = snap["scenario"]
         self.sleep_model = copy.deepcopy(snap["sleep"])
         self.low_level = copy.deepcopy(snap["low_level"])
 

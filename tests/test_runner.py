@@ -44,6 +44,18 @@ def test_identical_tables_serial_and_parallel(tmp_path):
         assert (tmp_path / "serial" / f).is_file()
     man = json.loads((tmp_path / "serial" / "manifest.json").read_text())
     assert man["seeds"] == [0, 1] and "numpy" in man["versions"] and "traffic" in man["env_config"]
+    cfg_id = runner.config_id(runner.make_env_config(ENV))
+    assert man["config_id"] == cfg_id and man["config_files"] == {}  # no file named
+    assert man["trips_dir"] == f"trips/{cfg_id}" and man["records_dir"] == f"records/{cfg_id}"
+    assert man["config_id_version"] == man["versions"]["sleepcruise"]
+    # one checked trip file per trip, under the config id, holding its own key
+    files = sorted((tmp_path / "serial" / "trips" / cfg_id).glob("*.json"))
+    assert len(files) == 12
+    doc = json.loads(files[0].read_text())
+    assert doc["format"] == "sleepcruise-trip" and doc["config_id"] == cfg_id
+    assert len(doc["row_sha256"]) == 64 and doc["row"]["seed"] == doc["seed"]
+    kept = sorted(p.name for p in (tmp_path / "serial" / "records" / cfg_id).glob("*.meta.json"))
+    assert len(kept) == 12  # keep_records=2 covers both seeds
 
 
 def test_same_trip_for_every_controller(tmp_path):
