@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import re
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -77,24 +78,55 @@ def parse_spec(spec: str) -> tuple[str, str | None, dict[str, str]]:
     opts: dict[str, str] = {}
     for part in rest.split(","):
         key, eq, value = part.partition("=")
-        if not eq or not key:
+        if not eq or not key.strip():
             raise ValueError(f"controller spec {spec!r}: option {part!r} is not key=value")
-        opts[key.strip()] = value.strip()
+        key = key.strip()
+        if key in opts:
+            raise ValueError(
+                f"controller spec {spec!r}: option {key!r} is given twice "
+                f"({key}={opts[key]!r} and {key}={value.strip()!r}); give each option once"
+            )
+        opts[key] = value.strip()
     return name, None, opts
 
 
 def load_plugins(modules: list[str] | None = None) -> None:
     """Import user modules (and the ``sleepcruise.controllers`` entry points) that register."""
-    global _PLUGINS_LOADED
     for mod in modules or []:
         try:
             importlib.import_module(mod)
         except ImportError as err:
             raise ValueError(f"--plugin {mod!r}: cannot import: {err}") from None
-    if not _PLUGINS_LOADED:
-        _PLUGINS_LOADED = True
-        for ep in entry_points(group="sleepcruise.controllers"):
-            ep.load()
+    _load_entry_points()
+
+
+#: installed packages register controllers under this entry-point group (docs/plugins.md)
+ENTRY_POINT_GROUP = "sleepcruise.controllers"
+
+
+def _load_entry_points() -> None:
+    """Load every installed ``sleepcruise.controllers`` entry point, once, when the registry
+    is first used. An entry point naming a module imports it (its import registers); one
+    naming a callable registers it as the factory under the entry point's name. A plugin that
+    fails to load is refused with the entry point's name, value and distribution."""
+    global _PLUGINS_LOADED
+    if _PLUGINS_LOADED:
+        return
+    _PLUGINS_LOADED = True  # a plugin that uses the registry while loading does not recurse
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            obj = ep.load()
+        except Exception as err:
+            _PLUGINS_LOADED = False
+            dist = getattr(getattr(ep, "dist", None), "name", None) or "unknown distribution"
+            raise ValueError(
+                f"controller plugin entry point {ep.name!r} = {ep.value!r} (group "
+                f"{ENTRY_POINT_GROUP!r}, from {dist}) failed to load: "
+                f"{type(err).__name__}: {err}"
+            ) from err
+        if callable(obj) and not isinstance(obj, types.ModuleType) and ep.name not in _REGISTRY:
+            doc = (getattr(obj, "__doc__", None) or "").strip().splitlines()
+            register(ep.name, obj, doc[0] if doc else f"plugin {ep.value}")
 
 
 def available() -> dict[str, str]:
@@ -157,6 +189,7 @@ _BUILTINS_DONE = False
 def _ensure_builtins() -> None:
     global _BUILTINS_DONE
     if _BUILTINS_DONE:
+        _load_entry_points()
         return
     _BUILTINS_DONE = True
     register(
@@ -171,9 +204,19 @@ def _ensure_builtins() -> None:
         "uniform random level each checkpoint (paper Rand); rand:discrete=false for [0,10]",
         overwrite=True,
     )
+    from controllers.oracle import make_oracle
+
+    register(
+        "oracle",
+        make_oracle,
+        "CLAIRVOYANT bound (sees the trip's future; not a real controller): best level "
+        "sequence by beam search, oracle:beam=16,levels=11,objective=reward|late",
+        overwrite=True,
+    )
     for module in ("controllers.mpc.registration", "controllers.ppo.registration"):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as err:
             if err.name != module:  # a real missing dependency must not pass silently
                 raise
+    _load_entry_points()
