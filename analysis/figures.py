@@ -19,8 +19,12 @@ Two layers:
   in the target folder and only then moved into place (``envs.io.atomic_path``), so an
   interrupted or failed render leaves neither a partial file nor a stray temporary one.
 
-Controllers appear in :func:`analysis.stats.sorted_controllers` order and take colours
-from the fixed :data:`PALETTE` in that order, so all figures of one results table agree.
+Controllers appear in :func:`analysis.stats.sorted_controllers` order and take their style
+from :func:`controller_styles`: fixed-level controllers (``actn:<level>``) a colour of the
+sequential :data:`FIXED_LEVEL_CMAP` by level (0 light … 10 dark) and a circle, every other
+controller a colour of the fixed :data:`PALETTE` in that order and a non-circle marker, so
+every entry of a figure has its own (colour, marker) pair and all figures of one results
+table agree.
 Comfort classes come from :func:`analysis.metrics.class_column` (the single definition).
 """
 
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
@@ -73,6 +78,14 @@ PALETTE = (
 )
 #: Markers cycle once the palette is used up, so >10 controllers stay distinguishable.
 MARKERS = ("o", "s", "^", "D", "v", "P", "X")
+#: Sequential colormap of the fixed levels: ``actn:<level>`` coloured by level over
+#: :data:`FIXED_LEVEL_RANGE` of the map (its palest end left out: too pale on white).
+FIXED_LEVEL_CMAP = "viridis_r"
+FIXED_LEVEL_RANGE = (0.12, 1.0)
+#: Marker of the fixed levels (other controllers never get it).
+FIXED_LEVEL_MARKER = "o"
+#: A fixed-level controller's name: the spec ``actn:<level>`` (level 0..10).
+_FIXED_LEVEL = re.compile(r"actn:(?:level=)?(\d+(?:\.\d*)?)")
 
 #: Bubble areas (pt²) of the paper's Fig. 4 classes: good large, acceptable medium, poor small.
 CLASS_SIZES_PT2 = {"good": 70.0, "acceptable": 30.0, "poor": 9.0}
@@ -103,16 +116,60 @@ _RC = {
 }
 
 
+def fixed_level(name: str) -> float | None:
+    """The level of a fixed-level controller name (``actn:<level>``, 0..10), else None."""
+    m = _FIXED_LEVEL.fullmatch(str(name).strip())
+    if m is None:
+        return None
+    level = float(m.group(1))
+    return level if 0.0 <= level <= 10.0 else None
+
+
+def controller_styles(names: Iterable[str]) -> dict[str, tuple[str, str]]:
+    """(colour hex, marker) of each controller, in sorted-controller order; every pair is
+    distinct.
+
+    Fixed levels (:func:`fixed_level`): :data:`FIXED_LEVEL_CMAP` at their level, marker
+    :data:`FIXED_LEVEL_MARKER`. Others: :data:`PALETTE` in order, with the markers other
+    than the fixed levels' (the next one each time the palette wraps). A pair already taken
+    (e.g. ``actn:5`` and ``actn:5.0``) moves on to the next marker.
+    """
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    cmap = colormaps[FIXED_LEVEL_CMAP]
+    lo, hi = FIXED_LEVEL_RANGE
+    other_markers = [m for m in MARKERS if m != FIXED_LEVEL_MARKER]
+    styles: dict[str, tuple[str, str]] = {}
+    taken: set[tuple[str, str]] = set()
+    n_other = 0
+    for name in sorted_controllers(names):
+        level = fixed_level(name)
+        if level is not None:
+            color, k = to_hex(cmap(lo + (hi - lo) * level / 10.0)), 0
+            ring = [FIXED_LEVEL_MARKER, *other_markers]
+        else:
+            color = PALETTE[n_other % len(PALETTE)]
+            k = (n_other // len(PALETTE)) % len(other_markers)
+            ring = other_markers
+            n_other += 1
+        for step in range(len(ring)):
+            marker = ring[(k + step) % len(ring)]
+            if (color, marker) not in taken:
+                break
+        styles[name] = (color, marker)
+        taken.add((color, marker))
+    return styles
+
+
 def controller_colors(names: Iterable[str]) -> dict[str, str]:
-    """Colour of each controller: :data:`PALETTE` in sorted-controller order (cycling)."""
-    order = sorted_controllers(names)
-    return {n: PALETTE[i % len(PALETTE)] for i, n in enumerate(order)}
+    """Colour of each controller (:func:`controller_styles`)."""
+    return {n: c for n, (c, _) in controller_styles(names).items()}
 
 
 def controller_markers(names: Iterable[str]) -> dict[str, str]:
-    """Marker of each controller: changes each time the palette wraps around."""
-    order = sorted_controllers(names)
-    return {n: MARKERS[(i // len(PALETTE)) % len(MARKERS)] for i, n in enumerate(order)}
+    """Marker of each controller (:func:`controller_styles`)."""
+    return {n: m for n, (_, m) in controller_styles(names).items()}
 
 
 def paper_style() -> contextlib.AbstractContextManager:
@@ -158,13 +215,32 @@ def _require(df: pd.DataFrame, cols: Sequence[str], what: str) -> None:
         raise ValueError(f"{what} lacks column(s) {missing}")
 
 
+#: Axis labels of the movement / late-rate plane (Figs. 4 and the trade-off): both are
+#: ratios, movement to the wake threshold, lateness to the ETA (docs/evaluation.md).
+MOVEMENT_LABEL = "rel. max. movement\n(peak wrist accel. / wake threshold)"
+LATE_LABEL = "late rate ((ATA − ETA) / ETA)"
+#: Legend entry of the class-bound guide lines.
+GUIDE_LABEL = "class bounds"
+
+
 def _threshold_guides(ax: Axes) -> None:
     """Dashed lines at the paper's Fig. 4 class thresholds (movement 0.4/0.8, late rate 1/2;
-    the constants of :mod:`analysis.metrics`)."""
-    for y in (GOOD_MOVEMENT_BELOW, POOR_MOVEMENT_ABOVE):
-        ax.axhline(y, color="0.6", lw=0.5, ls="--", zorder=0)
-    for x in (GOOD_LATE_RATE_BELOW, POOR_LATE_RATE_ABOVE):
-        ax.axvline(x, color="0.6", lw=0.5, ls="--", zorder=0)
+    the constants of :mod:`analysis.metrics`), each labelled with what it bounds: a trip is
+    *good* below both good bounds, *poor* above either poor bound, else *acceptable*."""
+    style = {"color": "0.6", "lw": 0.5, "ls": "--", "zorder": 0}
+    text = {"color": "0.4", "fontsize": 5.5, "zorder": 1}
+    for y, word in ((GOOD_MOVEMENT_BELOW, "good <"), (POOR_MOVEMENT_ABOVE, "poor >")):
+        ax.axhline(y, **style)
+        ax.text(0.995, y, f"{word} {y:g}", transform=ax.get_yaxis_transform(), ha="right",
+                va="bottom", **text)
+    for x, word in ((GOOD_LATE_RATE_BELOW, "good <"), (POOR_LATE_RATE_ABOVE, "poor >")):
+        ax.axvline(x, **style)
+        ax.text(x, 0.01, f"{word} {x:g}", transform=ax.get_xaxis_transform(), ha="right",
+                va="bottom", rotation=90, **text)
+
+
+def _guide_handle() -> Line2D:
+    return Line2D([], [], color="0.6", lw=0.5, ls="--", label=GUIDE_LABEL)
 
 
 # ------------------------------------------------------------------------------ Fig. 4 cloud
@@ -188,8 +264,8 @@ def draw_cloud(ax: Axes, results_df: pd.DataFrame) -> Axes:
                    marker=markers[name], alpha=0.7, edgecolors="white", linewidths=0.4,
                    label=name, zorder=2)
     _threshold_guides(ax)
-    ax.set_xlabel("late rate (ratio)")
-    ax.set_ylabel("relative max. movement (ratio)")
+    ax.set_xlabel(LATE_LABEL)
+    ax.set_ylabel(MOVEMENT_LABEL)
     ax.set_xlim(left=0.0)
     ax.set_ylim(bottom=0.0)
     ctrl_handles = [
@@ -202,7 +278,7 @@ def draw_cloud(ax: Axes, results_df: pd.DataFrame) -> Axes:
     size_handles = [
         Line2D([], [], ls="", marker="o", color="0.5", markersize=np.sqrt(s), label=c)
         for c, s in CLASS_SIZES_PT2.items()
-    ]
+    ] + [_guide_handle()]
     ax.legend(handles=size_handles, loc="upper right", handletextpad=0.2, labelspacing=0.5)
     return ax
 
@@ -532,8 +608,9 @@ def draw_tradeoff(
         ax.errorbar([x], [y], xerr=xerr, yerr=yerr, fmt=markers[name], color=colors[name],
                     ms=4, elinewidth=0.8, capsize=1.5, label=name, zorder=3)
     _threshold_guides(ax)
-    ax.set_xlabel("mean late rate (ratio)")
-    ax.set_ylabel("mean rel. max. movement (ratio)")
+    ax.plot([], [], color="0.6", lw=0.5, ls="--", label=GUIDE_LABEL)
+    ax.set_xlabel(f"mean {LATE_LABEL}")
+    ax.set_ylabel(f"mean {MOVEMENT_LABEL}")
     ax.set_xlim(left=0.0)
     ax.set_ylim(bottom=0.0)
     ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=4, borderaxespad=0.0,
@@ -652,6 +729,39 @@ def fig_sensitivity(table: pd.DataFrame, out_stem: str | os.PathLike[str]) -> li
                                         1.2 + 0.45 * n_rows))
         try:
             draw_sensitivity(ax, table)
+            fig.tight_layout()
+            return save_figure(fig, out_stem)
+        finally:
+            plt.close(fig)
+
+
+def draw_regret(ax: Axes, regret_df: pd.DataFrame, column: str = "reward_regret") -> Axes:
+    """Regret against the clairvoyant bound onto ``ax``: one horizontal bar per controller
+    with its paired cluster-bootstrap interval (:func:`analysis.regret.regret_table` output;
+    ``column`` is ``reward_regret`` or ``late_gap``)."""
+    _require(regret_df, ("controller", column, f"{column}_lo", f"{column}_hi"), "regret_df")
+    df = regret_df.sort_values(column).reset_index(drop=True)
+    y = np.arange(len(df))
+    val = df[column].to_numpy(float)
+    err = np.vstack([val - df[f"{column}_lo"].to_numpy(float),
+                     df[f"{column}_hi"].to_numpy(float) - val])
+    ax.barh(y, val, xerr=np.clip(err, 0.0, None), color="#4c72b0", capsize=2, height=0.6)
+    ax.axvline(0.0, color="black", lw=0.6)
+    ax.set_yticks(y)
+    ax.set_yticklabels(df["controller"].astype(str))
+    ax.set_xlabel("reward regret R(bound) − R(controller)" if column == "reward_regret"
+                  else "late-rate gap late(controller) − late(bound)")
+    return ax
+
+
+def fig_regret(regret_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
+    """Both regrets side by side (:func:`draw_regret`) saved to ``<out_stem>.png/.pdf``."""
+    with paper_style():
+        fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN_WIDTH_IN,
+                                                1.0 + 0.28 * len(regret_df)), sharey=False)
+        try:
+            draw_regret(axes[0], regret_df, "reward_regret")
+            draw_regret(axes[1], regret_df, "late_gap")
             fig.tight_layout()
             return save_figure(fig, out_stem)
         finally:

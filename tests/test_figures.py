@@ -164,3 +164,45 @@ def test_figure_input_errors(results: pd.DataFrame, summary: pd.DataFrame,
         figures.fig_route(line, cps, jct, ["signal", "stop", "roundabout", "none"],
                           tmp_path / "t")
     assert list(tmp_path.iterdir()) == []
+
+
+def _summary_of(names: list[str]) -> pd.DataFrame:
+    rows = [{"controller": c, "setting": s, "seed": k, "late_rate": 2.0 - 0.15 * i + 0.05 * k,
+             "rel_max_movement": 0.1 + 0.07 * i + 0.02 * s, "woke": False}
+            for i, c in enumerate(names) for s in (0, 1) for k in range(3)]
+    return controller_summary(pd.DataFrame(rows), n_boot=100)
+
+
+def test_tradeoff_gives_every_entry_its_own_colour_and_marker() -> None:
+    """13 entries (fixed levels 0..10, rand, an MPC): 13 distinct (colour, marker) pairs in
+    the drawn figure; the fixed levels run along the sequential colormap by level."""
+    from matplotlib.colors import to_hex
+
+    levels = [f"actn:{k}" for k in range(11)]
+    names = [*levels, "rand", "mpc-osqp:level=5"]
+    styles = figures.controller_styles(names)
+    assert len(set(styles.values())) == 13
+    assert styles["actn:0"][0] != styles["actn:10"][0]
+    assert all(styles[n][1] == figures.FIXED_LEVEL_MARKER for n in levels)
+    assert all(styles[n][1] != figures.FIXED_LEVEL_MARKER for n in ("rand", "mpc-osqp:level=5"))
+    with figures.paper_style():
+        fig = Figure()
+        ax = fig.add_subplot()
+        figures.draw_tradeoff(ax, _summary_of(names), {"fixed levels": levels})
+    drawn = {(to_hex(c.lines[0].get_color()), c.lines[0].get_marker()) for c in ax.containers}
+    assert len(drawn) == 13 and drawn == {(c.lower(), m) for c, m in styles.values()}
+    # many other controllers and a repeated level stay distinct too
+    many = [f"ctrl{i}" for i in range(25)] + ["actn:5", "actn:5.0"]
+    assert len(set(figures.controller_styles(many).values())) == len(many)
+
+
+def test_fig4_guides_are_explained(results: pd.DataFrame) -> None:
+    with figures.paper_style():
+        fig = Figure()
+        ax = fig.add_subplot()
+        figures.draw_cloud(ax, results)
+    texts = {t.get_text() for t in ax.texts}
+    assert {"good < 0.4", "poor > 0.8", "good < 1", "poor > 2"} <= texts
+    legend_labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert figures.GUIDE_LABEL in legend_labels
+    assert "wake threshold" in ax.get_ylabel() and "ETA" in ax.get_xlabel()

@@ -108,3 +108,51 @@ def test_scripts_help(script: str) -> None:
     r = subprocess.run([sys.executable, str(ROOT / "paper_repro" / f"{script}.py"), "--help"],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0 and "--quick" in r.stdout
+
+
+def test_each_stage_does_only_its_work(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """reward/route/fig3 alone run no evaluation and return only what they wrote; a results
+    stage builds the table once per run and prints the claims."""
+    built = []
+
+    def no_eval(opts):
+        raise AssertionError("evaluation ran")
+
+    monkeypatch.setattr(repro, "_build_results", no_eval)
+    opts = repro.ReproOptions(out=tmp_path, quick=True, protocols=())
+    paths = repro.run(opts, ["reward", "route"])
+    assert sorted(p.name for p in paths) == ["fig_reward.pdf", "fig_reward.png",
+                                             "fig_route.pdf", "fig_route.png"]
+    assert all(p.is_file() for p in paths)
+    assert "Actn8" not in capsys.readouterr().out  # no claims printed
+
+    fig3_files = [tmp_path / "quick" / "fig3_convergence.png"]
+    monkeypatch.setattr(repro, "fig3", lambda o: {"figures": [str(f) for f in fig3_files]})
+    assert repro.run(opts, ["fig3"]) == [*fig3_files, tmp_path / "quick" / "fig3_convergence.json"]
+
+    table = pd.DataFrame({"controller": ["actn:2"], "setting": [0], "seed": [0]})
+
+    def build(o):
+        built.append(o)
+        return table
+
+    monkeypatch.setattr(repro, "_build_results", build)
+    monkeypatch.setattr(repro, "print_claims", lambda df: print("CLAIMS", len(df)))
+    monkeypatch.setattr(repro, "fig5", lambda o: [repro.ensure_results(o) is table and
+                                                  tmp_path / "f5.png"])
+    monkeypatch.setattr(repro, "FIGURES", {**repro.FIGURES, "fig5": repro.fig5})
+    assert repro.run(opts, ["fig5", "claims"]) == [tmp_path / "f5.png"]
+    assert len(built) == 1 and "CLAIMS 1" in capsys.readouterr().out
+
+
+def test_check_request_refuses_before_work() -> None:
+    assert repro.check_request(None, ()) == repro.stage_names()
+    assert "fig3" in repro.stage_names() and "claims" in repro.stage_names()
+    with pytest.raises(ValueError, match="unknown figure"):
+        repro.check_request(["fig3", "fig9"], ())
+    with pytest.raises(ValueError, match="unknown protocol"):
+        repro.check_request(["fig3"], ("nope",))
+    with pytest.raises(ValueError, match="more than once"):
+        repro.check_request(["fig4", "fig4"], ())
+    assert "1.5 km" in repro.quick_description()

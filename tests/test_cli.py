@@ -1,0 +1,180 @@
+"""The CLI speaks to people: each user error is one ``error:`` line on stderr and a non-zero
+exit, no traceback (``--debug`` shows it); ``--version``; integer-list flags; train flags
+and ``--train-config`` reach the saved ``train.json``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from importlib.metadata import version
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from toolkit import cli, repro
+
+SHORT_ENV = {"route": {"length_m": 1500.0}}
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(cli.app, [str(a) for a in args], prog_name="sleepcruise")
+
+
+def assert_one_line_error(result, *needles: str) -> str:
+    """Non-zero exit, exactly one stderr line starting ``error:``, no traceback."""
+    assert result.exit_code != 0, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("error: ") and "Traceback" not in result.output
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+def test_version() -> None:
+    r = invoke("--version")
+    assert r.exit_code == 0 and r.stdout.strip() == f"sleepcruise {version('sleepcruise')}"
+
+
+def test_missing_ppo_model_is_one_line(tmp_path: Path) -> None:
+    r = invoke("evaluate", "--controllers", f"ppo-lstm:{tmp_path / 'none'}", "--settings", "0",
+               "--seeds", "0", "--out", tmp_path / "out")
+    assert_one_line_error(r, "--controllers", "no PPO model")
+    assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_debug_shows_the_exception(tmp_path: Path) -> None:
+    r = invoke("--debug", "evaluate", "--controllers", f"ppo-lstm:{tmp_path / 'none'}",
+               "--settings", "0", "--seeds", "0", "--out", tmp_path / "out")
+    assert r.exit_code != 0 and r.exception is not None  # propagated, typer prints it
+
+
+def test_ray_missing_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray → ImportError
+    r = invoke("evaluate", "--controllers", "actn:2", "--settings", "0", "--seeds", "0",
+               "--ray", "local", "--out", tmp_path / "out")
+    assert_one_line_error(r, "--ray", "pip install 'sleepcruise[ray]'")
+
+
+@pytest.mark.parametrize(("flag", "value", "needles"), [
+    ("--settings", "0,5-2", ("--settings = '0,5-2'", "descending", "2-5")),
+    ("--settings", "3-1", ("descending",)),
+    ("--seeds", "0-99999999", ("--seeds", "100000000 entries", "at most 10000")),
+    ("--seeds", "1,2,1", ("--seeds = '1,2,1'", "1 repeated")),
+    ("--seeds", "0-3,2-3", ("2, 3 repeated",)),
+    ("--seeds", "a", ("--seeds = 'a'", "not an integer")),
+    ("--seeds", ",", ("--seeds", "empty")),
+    ("--settings", "10000", ("--settings", "10000", "allowed 0..9999")),
+])
+def test_int_list_flags(flag: str, value: str, needles: tuple[str, ...], tmp_path: Path) -> None:
+    r = invoke("evaluate", "--controllers", "actn:2", flag, value, "--out", tmp_path / "o")
+    assert_one_line_error(r, *needles)
+
+
+def test_int_list_parser_accepts_ranges() -> None:
+    assert cli._int_list("0-4,7", "--seeds") == [0, 1, 2, 3, 4, 7]
+    assert cli._int_list(" 3 ", "--seeds") == [3]
+
+
+@pytest.mark.parametrize(("args", "needles"), [
+    (("evaluate", "--controllers", "bogus:3"), ("--controllers = 'bogus:3'", "unknown",
+                                                "available: actn")),
+    (("evaluate", "--controllers", "actn:11"), ("actn level = 11.0", "[0.0, 10.0]")),
+    (("evaluate", "--split", "nope"), ("--split", "nope")),
+    (("evaluate", "--plugin", "no_such_module_xyz"), ("no_such_module_xyz",)),
+    (("evaluate", "--experiment", "/no/such/file.toml"), ("does not exist",)),
+    (("drive", "--level", "12"), ("--level = 12.0", "0..10")),
+    (("figures", "/no/such/results"), ("no results in",)),
+    (("repro", "fig7"), ("unknown figure", "fig3")),
+    (("repro", "--protocol", "x"), ("--protocol = 'x'", "generalisation")),
+    (("bench", "mpc", "--solvers", "foo"), ("--solvers",)),
+    (("train", "--out", "/tmp/never-made-by-test"), ("--policy is required",)),
+    (("train", "--policy", "cnn", "--out", "/tmp/never"), ("policy = 'cnn'", "'lstm'")),
+    (("train", "--policy", "mlp", "--ent-coef", "3", "--out", "/tmp/never"),
+     ("ent_coef = 3.0", "0.0 <= ent_coef <= 1.0")),
+    (("train", "--policy", "mlp", "--device", "tpu", "--out", "/tmp/never"),
+     ("--device = 'tpu'", "cpu, cuda")),
+    (("train", "--policy", "mlp", "--settings", "0,0", "--out", "/tmp/never"),
+     ("--settings = '0,0'", "repeated")),
+    (("drive", "--setting", "10000"), ("--setting = 10000", "9999")),
+    (("bench", "train", "--policies", "cnn"), ("cnn", "lstm")),
+    # flag parsing (typer/click usage errors) is one line too
+    (("evaluate", "--workers", "0"), ("'--workers'", "greater than or equal to 1",
+                                      "sleepcruise evaluate --help")),
+    (("train", "--policy", "mlp"), ("Missing option '--out'",)),
+    (("evaluate", "--bogus"), ("No such option: --bogus",)),
+    (("--bogus",), ("No such option: --bogus", "sleepcruise --help")),
+    (("nocmd",), ("No such command 'nocmd'",)),
+])
+def test_user_errors_are_one_line(args: tuple[str, ...], needles: tuple[str, ...]) -> None:
+    assert_one_line_error(invoke(*args), *needles)
+
+
+def test_bad_config_files_are_one_line(tmp_path: Path) -> None:
+    bad_key = tmp_path / "env.json"
+    bad_key.write_text(json.dumps({"route": {"lenght_m": 900}}))
+    assert_one_line_error(invoke("evaluate", "--config", bad_key),
+                          str(bad_key), "route.lenght_m", "unknown key", "allowed keys: length_m")
+    bad_value = tmp_path / "env.toml"
+    bad_value.write_text("[route]\nlength_m = 5\n")
+    assert_one_line_error(invoke("drive", "--config", bad_value), "route.length_m = 5", "200")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("route = [\n")
+    assert_one_line_error(invoke("drive", "--config", broken), "not valid TOML")
+
+
+def test_repro_help_names_every_stage_and_the_quick_scale() -> None:
+    assert list(cli.REPRO_STAGES) == repro.stage_names()
+    assert cli.REPRO_QUICK_HELP.endswith(repro.quick_description())
+    r = invoke("repro", "--help")
+    text = " ".join(r.stdout.replace("│", " ").split())  # help panels wrap in boxes
+    assert r.exit_code == 0 and "fig3" in text and "1.5 km" in text and "seconds" not in text
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2-iteration mlp run trained through the CLI: hyper-parameters from a TOML file,
+    some overridden by flags."""
+    root = tmp_path_factory.mktemp("train")
+    tc = root / "ppo.toml"
+    tc.write_text("policy = 'mlp'\nn_epochs = 3\nent_coef = 0.01\nclip_range = 0.25\n"
+                  "iterations = 5\nn_steps = 4\n")
+    env = root / "env.json"
+    env.write_text(json.dumps(SHORT_ENV))
+    run = root / "run"
+    r = invoke("train", "--train-config", tc, "--out", run, "--config", env, "--iterations", "2",
+               "--clip-range", "0.3", "--batch-size", "2", "--log-std-init", "-1.0",
+               "--device", "cpu", "--checkpoint-every", "1")
+    assert r.exit_code == 0, r.output
+    return run
+
+
+def test_train_config_file_and_flags(trained: Path) -> None:
+    cfg = json.loads((trained / "train.json").read_text())
+    assert cfg["policy"] == "mlp" and cfg["n_epochs"] == 3 and cfg["ent_coef"] == 0.01  # file
+    assert cfg["iterations"] == 2 and cfg["clip_range"] == 0.3  # flags override the file
+    assert cfg["batch_size"] == 2 and cfg["log_std_init"] == -1.0 and cfg["n_steps"] == 4
+    assert cfg["env_config"]["route"]["length_m"] == 1500.0
+    assert (trained / "model" / "model.json").is_file()
+    assert any((trained / "logs").rglob("events.out.tfevents.*"))  # TensorBoard
+
+
+def test_train_into_existing_run_says_the_flag(trained: Path) -> None:
+    r = invoke("train", "--policy", "mlp", "--out", trained, "--iterations", "2")
+    err = assert_one_line_error(r, "--resume", "--out")
+    assert "resume=True" not in err
+
+
+def test_train_config_file_errors(tmp_path: Path) -> None:
+    typo = tmp_path / "t.toml"
+    typo.write_text("n_epoch = 3\n")
+    assert_one_line_error(invoke("train", "--policy", "mlp", "--train-config", typo,
+                                 "--out", tmp_path / "r"), str(typo), "n_epoch", "unknown")
+    no_policy = tmp_path / "p.json"
+    no_policy.write_text("{}")
+    assert_one_line_error(invoke("train", "--train-config", no_policy, "--out", tmp_path / "r"),
+                          "policy")
+    assert_one_line_error(invoke("train", "--train-config", tmp_path / "missing.toml",
+                                 "--out", tmp_path / "r"), "does not exist")
