@@ -324,6 +324,8 @@ def test_bench_train_reports_rates() -> None:
     assert r["iterations_per_second"] > 0
     assert r["seconds_for_paper_schedule"] > 0
     assert res["_machine"]["cpu_count"] >= 1
+    assert res["_machine"]["env_s_for_paper_schedule"] == pytest.approx(
+        res["_machine"]["env_step_s"] * 2000 * 20)
     with pytest.raises(ValueError, match="policies"):
         bench_train(("gru",))
 

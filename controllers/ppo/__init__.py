@@ -9,7 +9,8 @@ Public API::
     level = agent.act(observation, info)
 
 Modules: ``config`` (TrainConfig), ``training_env``, ``model``, ``callbacks``, ``persistence``
-(files of a run), ``agent`` (PPOController, load_agent), ``evaluation``, ``train`` (the driver).
+(files of a run), ``safe_zip`` (model zips that load without un-pickling), ``agent``
+(PPOController, load_agent), ``evaluation``, ``train`` (the driver).
 
 ``bench_train`` lives in :mod:`controllers.ppo.bench` (imports torch and runs training).
 """

@@ -140,12 +140,15 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
             "n_envs": n_envs,
             "vec_env": vec_env,
         }
+    env_step = env_step_seconds(cfg)
     result["_machine"] = {
         "cpu_count": os.cpu_count(),
         "load_average": list(os.getloadavg()),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
-        "env_step_s": env_step_seconds(cfg),
+        "env_step_s": env_step,
+        # the env alone at a fixed level (no policy, no PPO): the floor of any policy's figure
+        "env_s_for_paper_schedule": env_step * PAPER_ITERATIONS * PAPER_N_STEPS,
         "target_s": TARGET_SECONDS,
         "paper_schedule": f"{PAPER_ITERATIONS} iterations x {PAPER_N_STEPS} steps",
     }

@@ -17,7 +17,6 @@ This module imports neither torch nor stable-baselines3.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any, Literal
@@ -26,7 +25,7 @@ from annotated_types import Ge, Gt, Le, Lt
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from controllers.ppo.data import DataRegime
-from envs.config import ConfigError, EnvConfig, make_env_config
+from envs.config import ConfigError, EnvConfig, load_config_file, make_env_config
 from envs.record import STATE_FIELDS
 
 PolicyKind = Literal["lstm", "transformer", "mlp"]
@@ -90,6 +89,21 @@ class TrainConfig(BaseModel):
         DEFAULT_LOG_STD_INIT, ge=-20.0, le=5.0,
         description="initial log σ of the Gaussian policy, normalised action units",
     )
+    ent_coef: float = Field(
+        0.0, ge=0.0, le=1.0, description="entropy bonus coefficient of the PPO loss (sb3: 0.0)"
+    )
+    clip_range: float = Field(
+        0.2, gt=0.0, le=1.0, description="PPO clipping range of the probability ratio (sb3: 0.2)"
+    )
+    gae_lambda: float = Field(
+        0.95, ge=0.0, le=1.0, description="GAE λ of the advantage estimate (sb3: 0.95)"
+    )
+    vf_coef: float = Field(
+        0.5, ge=0.0, le=10.0, description="value-loss coefficient of the PPO loss (sb3: 0.5)"
+    )
+    max_grad_norm: float = Field(
+        0.5, gt=0.0, le=1e6, description="gradient-norm clip of each update step (sb3: 0.5)"
+    )
     env_config: EnvConfig = Field(
         default_factory=EnvConfig,
         description="the training env's config; its traffic setting is `setting` when given",
@@ -136,7 +150,8 @@ class TrainConfig(BaseModel):
             raise ValueError("must not repeat an entry")
         return tuple(out)
 
-    @field_validator("lr", "gamma", "log_std_init")
+    @field_validator("lr", "gamma", "log_std_init", "ent_coef", "clip_range", "gae_lambda",
+                     "vf_coef", "max_grad_norm")
     @classmethod
     def _finite(cls, value: float) -> float:
         if not math.isfinite(value):
@@ -194,6 +209,15 @@ class TrainConfig(BaseModel):
         if self.seeds is not None:
             return np.asarray(self.seeds, dtype=np.int64)
         return trip_pool(self.pool_size, self.pool_seed)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> TrainConfig:
+        """Read a TOML or JSON file (by its suffix; ``train.json`` files of older runs too).
+
+        Raises :class:`envs.config.ConfigError` naming the file and every bad field, its value
+        and what is allowed (unknown keys too).
+        """
+        return load_train_config(path)
 
     def to_json(self) -> str:
         """The whole config as indented JSON (what ``train.json`` holds)."""
@@ -287,13 +311,23 @@ def make_train_config(config: TrainConfig | dict | str | None = None,
 
 
 def load_train_config(path: str | Path) -> TrainConfig:
-    """Read a ``train.json``, also one written before :class:`TrainConfig` existed.
+    """Read a training config file: TOML (``.toml``) or JSON (anything else, e.g. a run's
+    ``train.json``, also one written before :class:`TrainConfig` existed).
 
     Older files hold only the run fields, with ``pool_size``/``pool_seed`` None for the fresh
-    regime and ``batch_size`` resolved; the execution fields then take their defaults.
+    regime and ``batch_size`` resolved; the execution fields and the PPO coefficients added
+    later (``ent_coef``, ``clip_range``, …) then take their defaults, which are what those runs
+    used. Raises :class:`envs.config.ConfigError` naming the file, each bad field, its value
+    and what is allowed.
     """
-    data = json.loads(Path(path).read_text())
+    data = load_config_file(path)
+    if not isinstance(data, dict):
+        raise ConfigError(f"training config file {str(path)!r}: expected a table / JSON object "
+                          f"of TrainConfig fields, found {type(data).__name__}")
     for key in ("pool_size", "pool_seed"):
         if key in data and data[key] is None:
             del data[key]
-    return make_train_config(data)
+    try:
+        return make_train_config(data)
+    except ConfigError as err:
+        raise ConfigError(f"training config file {str(path)!r}: {err}") from None

@@ -10,25 +10,56 @@ A run directory (``out_dir`` of :func:`controllers.ppo.train.train`)::
 
 A directory with a ``model.json`` always holds a complete model: ``model.json`` is removed
 first and written last. A checkpoint counts only once its ``.json`` side file exists.
+
+Safe loading (issue 14): the zips are :mod:`controllers.ppo.safe_zip` files — tensors and
+plain JSON, nothing pickled. Loading rebuilds the network from the validated
+:class:`~controllers.ppo.config.TrainConfig` (``model.json``'s ``train_config``, or the run's
+``train.json`` for a checkpoint) and reads only the tensors (``torch.load(weights_only=True)``);
+stable-baselines3's ``PPO.load``, which un-pickles the zip's ``data`` entry, is never called.
+Models of format ``sleepcruise-ppo/1`` (plain sb3 zips) are refused;
+:func:`convert_legacy_model` rewrites a trusted one without un-pickling it.
 """
 
 from __future__ import annotations
 
 import json
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
+import numpy as np
 from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from controllers.ppo.config import POLICIES, TrainConfig, load_train_config, observation_shape
+from controllers.ppo.config import (
+    POLICIES,
+    TrainConfig,
+    load_train_config,
+    make_train_config,
+    observation_shape,
+)
 from controllers.ppo.extractors import FEATURE_SCALES
-from envs.config import EnvConfig, make_env_config
+from controllers.ppo.model import model_from_config
+from controllers.ppo.safe_zip import (
+    OPTIMIZER,
+    POLICY,
+    UnsafeModelError,
+    load_into,
+    read_model_zip,
+    read_tensors,
+    write_model_zip,
+)
+from envs.config import ConfigError, EnvConfig, make_env_config
 from envs.env import package_versions
-from envs.io import atomic_path, atomic_write_text
+from envs.io import atomic_write_text
+from envs.profiles import LEVEL_MAX
 from envs.record import STATE_FIELDS
 
-MODEL_FORMAT = "sleepcruise-ppo/1"
+MODEL_FORMAT = "sleepcruise-ppo/2"
+#: the format before safe loading: ``model.zip`` was a plain sb3 zip (pickles inside)
+LEGACY_MODEL_FORMAT = "sleepcruise-ppo/1"
 MODEL_DIR = "model"
 MODEL_ZIP = "model.zip"
 MODEL_JSON = "model.json"
@@ -51,9 +82,38 @@ def ml_versions() -> dict[str, str]:
 
 
 def atomic_save_model(model: PPO, path: Path) -> None:
-    """``model.save(path)`` through a temporary file renamed into place."""
-    with atomic_path(path) as tmp:
-        model.save(tmp)
+    """Write ``model``'s safe zip (:func:`controllers.ppo.safe_zip.write_model_zip`; atomic)."""
+    write_model_zip(model, path)
+
+
+class _SpacesEnv(gym.Env):
+    """An env that only carries the spaces a network is built for (never stepped)."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        raise RuntimeError("a loaded PPO agent has no training env; pass one to train it")
+
+    def step(self, action: Any):
+        raise RuntimeError("a loaded PPO agent has no training env; pass one to train it")
+
+
+def spaces_env(env_config: EnvConfig, n_envs: int = 1) -> VecEnv:
+    """A placeholder VecEnv with the training env's spaces (observation (K, 14) in [0, ∞);
+    action ``Box(-1, 1, (1,))`` for the continuous level, ``Discrete(11)`` for the discrete)."""
+    obs = gym.spaces.Box(0.0, np.inf, shape=observation_shape(env_config), dtype=np.float32)
+    act: gym.Space = (gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+                      if env_config.action_type == "continuous"
+                      else gym.spaces.Discrete(int(LEVEL_MAX) + 1))
+    return DummyVecEnv([lambda: _SpacesEnv(obs, act)] * n_envs)
+
+
+def build_model(config: TrainConfig, env: VecEnv | None = None) -> PPO:
+    """The untrained network of ``config`` on ``env`` (None: a placeholder with its spaces)."""
+    return model_from_config(config, env if env is not None
+                             else spaces_env(config.env_config, config.n_envs))
 
 
 # ------------------------------------------------------------------------------ train.json
@@ -99,11 +159,24 @@ def save_checkpoint(model: PPO, out_dir: str | Path, iteration: int, keep: int) 
     return zip_path
 
 
-def load_checkpoint(zip_path: Path, env: Any, device: str = "cpu") -> PPO:
-    """Load a checkpoint onto ``env`` and restore each env's trip-draw state."""
-    model = PPO.load(zip_path, env=env, device=device)
-    side = json.loads(zip_path.with_suffix(".json").read_text())
-    for i, state in enumerate(side["rng_states"]):
+def load_checkpoint(zip_path: Path, env: VecEnv, config: TrainConfig) -> PPO:
+    """The checkpoint's model on ``env``: the network rebuilt from ``config``, its weights,
+    optimiser state and counters read without un-pickling; each env's trip-draw state
+    restored (and the pending reset seeds the model's construction set cleared, so that the
+    first reset continues the stored draw)."""
+    data, params = read_model_zip(zip_path, device=config.device)
+    model = load_into(build_model(config, env), zip_path, params, data)
+    side_path = zip_path.with_suffix(".json")
+    side = json.loads(side_path.read_text())
+    states = side.get("rng_states")
+    if not isinstance(states, list) or len(states) != env.num_envs:
+        raise ValueError(f"checkpoint {str(side_path)!r}: expected {env.num_envs} trip-draw "
+                         f"states (rng_states), found {states!r:.200}")
+    if int(side.get("num_timesteps", model.num_timesteps)) != model.num_timesteps:
+        raise ValueError(f"checkpoint {str(zip_path)!r}: num_timesteps {model.num_timesteps} "
+                         f"disagrees with {side_path.name}'s {side.get('num_timesteps')}")
+    env._reset_seeds()  # the model's constructor seeded the envs' next reset: drop that
+    for i, state in enumerate(states):
         env.env_method("set_rng_state", state, indices=[i])
     return model
 
@@ -130,6 +203,7 @@ def save_agent(model: PPO, model_dir: str | Path, env_config: EnvConfig | dict |
         "action_mapping": ("level = 5 + 5*clip(a, -1, 1)" if cfg.action_type == "continuous"
                            else "level = a (Discrete(11))"),
         "env_config": cfg.model_dump(mode="json"),
+        "share_features_extractor": bool(model.policy.share_features_extractor),
         "num_timesteps": int(model.num_timesteps),
         "versions": ml_versions(),
         **(extra or {}),
@@ -206,19 +280,107 @@ def load_model(path: str | Path, env_config: EnvConfig | dict | None = None, *,
 
     Raises:
         FileNotFoundError: no model at ``path``.
+        controllers.ppo.safe_zip.UnsafeModelError (a ValueError): a zip that holds serialized
+            (pickled) objects or anything but tensors and JSON, or a legacy
+            ``sleepcruise-ppo/1`` model (see :func:`convert_legacy_model`); names the file.
         ValueError: an unknown format, or the model does not fit (each mismatch named).
     """
     zip_path, json_path = find_model(Path(path))
-    meta = json.loads(json_path.read_text())
-    if meta.get("format") != MODEL_FORMAT:
-        raise ValueError(f"model {str(json_path)!r}: format expected {MODEL_FORMAT!r}, "
-                         f"found {meta.get('format')!r}")
+    meta = _read_meta(json_path)
     problems = fit_problems(meta, env_config, policy=policy, strict=strict)
     if problems:
         raise ValueError(f"model {str(zip_path.parent)!r} does not fit the env:\n  "
                          + "\n  ".join(problems))
-    model = PPO.load(zip_path, device=device)
-    if tuple(model.observation_space.shape) != tuple(meta["observation_shape"]):
-        raise ValueError(f"model {str(zip_path)!r}: observation space {model.observation_space} "
-                         f"disagrees with {MODEL_JSON}'s {meta['observation_shape']}")
+    config = config_from_meta(meta, json_path, device=device)
+    data, params = read_model_zip(zip_path, device=device)
+    model = load_into(build_model(config), zip_path, params, data)
     return model, meta
+
+
+def _read_meta(json_path: Path) -> dict[str, Any]:
+    """``model.json`` as a dict; a legacy (pickling) or unknown format is refused."""
+    try:
+        meta = json.loads(json_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"model {str(json_path)!r}: not JSON ({err})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"model {str(json_path)!r}: expected a JSON object")
+    if meta.get("format") == LEGACY_MODEL_FORMAT:
+        raise UnsafeModelError(
+            f"model {str(json_path)!r}: format {LEGACY_MODEL_FORMAT!r} stores the agent as a "
+            "stable-baselines3 zip with pickled Python objects, which this version does not "
+            "load (un-pickling can run code); if you trust the folder, convert it once with "
+            "controllers.ppo.persistence.convert_legacy_model(PATH) (reads only its tensors)")
+    if meta.get("format") != MODEL_FORMAT:
+        raise ValueError(f"model {str(json_path)!r}: format expected {MODEL_FORMAT!r}, "
+                         f"found {meta.get('format')!r}")
+    missing = [k for k in ("policy", "observation_shape", "state_fields", "action_type")
+               if k not in meta]
+    if missing:
+        raise ValueError(f"model {str(json_path)!r}: missing fields {missing}")
+    return meta
+
+
+def config_from_meta(meta: dict[str, Any], json_path: Path, device: str = "cpu") -> TrainConfig:
+    """The validated :class:`TrainConfig` a model was trained with (``model.json``'s
+    ``train_config``; for a model saved outside :func:`train`, its policy, env config and
+    extractor sharing). Raises ConfigError naming the file."""
+    if meta.get("policy") not in POLICIES:
+        raise ValueError(f"model {str(json_path)!r}: policy = {meta.get('policy')!r}: "
+                         f"allowed {POLICIES}")
+    stored = meta.get("train_config")
+    data: dict[str, Any] = dict(stored) if isinstance(stored, dict) else {
+        "policy": meta["policy"], "env_config": meta.get("env_config"),
+        "share_features_extractor": meta.get("share_features_extractor", True)}
+    try:
+        config = make_train_config(data, device=device)
+    except ConfigError as err:
+        raise ConfigError(f"model {str(json_path)!r}: {err}") from None
+    if config.policy != meta["policy"]:
+        raise ValueError(f"model {str(json_path)!r}: policy {meta['policy']!r} disagrees with "
+                         f"its train_config's {config.policy!r}")
+    shape = list(observation_shape(config.env_config))
+    if list(meta.get("observation_shape", shape)) != shape:
+        raise ValueError(f"model {str(json_path)!r}: observation_shape "
+                         f"{meta.get('observation_shape')} disagrees with its env config's "
+                         f"{shape}")
+    return config
+
+
+def convert_legacy_model(path: str | Path) -> Path:
+    """Rewrite a trusted ``sleepcruise-ppo/1`` model (or run) folder in the safe format.
+
+    Only the zip's tensor entries are read (``torch.load(weights_only=True)``); its pickled
+    ``data`` entry is never un-pickled (the counters come from ``model.json`` and the
+    checkpoints' side files; the last-100-episodes statistics start empty). In a run folder,
+    its checkpoints are converted too. Returns the model directory.
+    """
+    p = Path(path)
+    mdir = p / MODEL_DIR if (p / MODEL_DIR / MODEL_JSON).is_file() else p
+    meta = json.loads((mdir / MODEL_JSON).read_text())
+    if meta.get("format") != LEGACY_MODEL_FORMAT:
+        raise ValueError(f"model {str(mdir / MODEL_JSON)!r}: format {meta.get('format')!r}, "
+                         f"not the legacy {LEGACY_MODEL_FORMAT!r}: nothing to convert")
+    config = config_from_meta(meta, mdir / MODEL_JSON)
+    _convert_zip(mdir / MODEL_ZIP, config, int(meta.get("num_timesteps", 0)))
+    run = mdir.parent if mdir.name == MODEL_DIR else None
+    stored = read_train_config(run) if run is not None else None
+    if stored is not None:
+        for _, ckpt in checkpoints(run):
+            side = json.loads(ckpt.with_suffix(".json").read_text())
+            _convert_zip(ckpt, stored, int(side["num_timesteps"]))
+    meta["format"] = MODEL_FORMAT
+    meta.setdefault("share_features_extractor", config.share_features_extractor)
+    atomic_write_text(mdir / MODEL_JSON, json.dumps(meta, indent=2))
+    return mdir
+
+
+def _convert_zip(zip_path: Path, config: TrainConfig, num_timesteps: int) -> None:
+    """An sb3 zip rewritten as a safe zip from its tensor entries only."""
+    with zipfile.ZipFile(zip_path) as z:
+        params = {"policy": read_tensors(zip_path, z, POLICY)}
+        if OPTIMIZER in z.namelist():
+            params["policy.optimizer"] = read_tensors(zip_path, z, OPTIMIZER)
+    model = load_into(build_model(config), zip_path, params)
+    model.num_timesteps = num_timesteps
+    write_model_zip(model, zip_path)

@@ -137,7 +137,7 @@ def train(config: TrainConfig | dict | str, out_dir: str | Path, *, resume: bool
                        settings=cfg.settings)
     try:
         if ckpt is not None:
-            model = load_checkpoint(ckpt, env, device=cfg.device)
+            model = load_checkpoint(ckpt, env, cfg)
             set_random_seed(cfg.seed + start_iteration)
             model.action_space.seed(cfg.seed + start_iteration)
         else:
