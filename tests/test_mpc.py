@@ -27,7 +27,6 @@ from controllers.mpc.model import A, V, WristParams, linear_model, longitudinal_
 from controllers.mpc.registration import MPCS
 from controllers.registry import make
 from envs.longitudinal import LongitudinalController
-from toolkit.mpc_bench import first_move_differences
 
 LIMIT_TOL_MPS = 0.02  # speed above the limit profile tolerated (solver tolerance, sampling)
 GAP_TOL_M = 0.01  # gap below the required gap tolerated
@@ -122,24 +121,75 @@ def test_higher_level_arrives_earlier_and_moves_wrist_more() -> None:
 
 
 # -- solver agreement --------------------------------------------------------------------------
+#: the graded input grid's first move may differ from the period-by-period problem's: on
+#: straight road by at most the car IMU's noise (measured max 0.011 m/s², the README)
+GRADED_FIRST_MOVE_TOL_MPS2 = 0.02
+
+
+def _first_moves(mpc: OsqpMPC | CasadiMPC, problems: list) -> np.ndarray:
+    """u₀ of each problem solved in sequence (warm-starting from its own last solution)."""
+    out = np.full(len(problems), np.nan)
+    for i, prob in enumerate(problems):
+        mpc._prepare(prob)
+        plan = mpc._solve(prob)
+        if plan is not None:
+            out[i] = plan.u_mps2[0]
+    return out
+
+
 def test_first_moves_agree_on_straight_road(casadi_mpc: CasadiMPC) -> None:
     """Straight road, constant limit, slower lead, tight ETA: the NLP's lateral axis is idle,
-    its envelope constant, so both solve the same convex QP. Both are run to tight
-    tolerances (OSQP polished to 1e-7, SQP/qrqp active-set to 1e-8); the wake bound, whose
-    NLP form is smoothed by < 1e-3 m/s², stays inactive. 1e-3 m/s² is far above the solver
-    error and far below anything a car or a wrist could notice."""
+    its envelope constant, so the period-by-period QP (``blocking="full"``) and the NLP are
+    the same convex problem. Both are run to tight tolerances (OSQP polished to 1e-7,
+    SQP/qrqp active-set to 1e-8); the wake bound, whose NLP form is smoothed by < 1e-3 m/s²,
+    stays inactive. 1e-3 m/s² is far above the solver error and far below anything a car or
+    a wrist could notice. The default graded input grid (fewer, longer blocks further out)
+    is a smaller QP: its first move stays within :data:`GRADED_FIRST_MOVE_TOL_MPS2`."""
     recorder = OsqpMPC(osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4})
     problems = record_problems(recorder, straight_comparison_scenario(), 5.0, 120)
     assert all(np.all(p.nonlinear.seg_kappa == 0.0) for p in problems)
-    tight_osqp = OsqpMPC(
-        osqp_settings={"eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True, "max_iter": 100000}
-    )
-    tight_casadi = CasadiMPC(solver_options={"tol_pr": 1e-8, "tol_du": 1e-7})
-    diff = first_move_differences(problems, tight_osqp, tight_casadi)
-    assert np.all(np.isfinite(diff))
-    assert np.max(diff) <= 1e-3
+    tight = {"eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True, "max_iter": 100000}
+    u_full = _first_moves(OsqpMPC(blocking="full", osqp_settings=tight), problems)
+    u_graded = _first_moves(OsqpMPC(osqp_settings=tight), problems)
+    u_nlp = _first_moves(CasadiMPC(solver_options={"tol_pr": 1e-8, "tol_du": 1e-7}), problems)
+    assert np.all(np.isfinite(u_full)) and np.all(np.isfinite(u_nlp))
+    assert np.max(np.abs(u_full - u_nlp)) <= 1e-3
+    graded = np.abs(u_graded - u_nlp)
+    assert np.all(np.isfinite(graded))
+    assert np.max(graded) <= GRADED_FIRST_MOVE_TOL_MPS2
+    assert np.max(graded) > 1e-6  # a different (smaller) QP, not the same one
     gap_active = [p for p in problems if p.gap_rhs[0] < 1e8]
     assert gap_active, "the comparison should include following the lead"
+
+
+def test_graded_and_full_grids_share_the_exact_model_and_cost() -> None:
+    """The graded grid: the first periods single, blocks summing to the horizon; its plan,
+    rolled out through the exact ZOH model, lands on the QP's own node states; ``"full"``
+    is one block per period."""
+    from controllers.mpc.osqp_mpc import FINE_STEPS, input_blocks
+
+    for n in (5, 10, 50, 200):
+        blocks = input_blocks(n, "graded")
+        assert blocks.sum() == n and np.all(blocks[: min(FINE_STEPS, n)] == 1)
+        assert np.all(np.diff(blocks) >= 0)
+        assert np.all(input_blocks(n, "full") == 1)
+    assert len(input_blocks(50, "graded")) <= 15
+    with pytest.raises(ValueError, match="blocking"):
+        input_blocks(50, "coarse")
+    scn = straight_scenario()
+    ctrl = OsqpMPC(osqp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 100000})
+    ctrl.reset()
+    st = PlantState(time_s=0.0, x=np.array([0.0, 8.0, 0.0, 0.0, 0.0]), lat=np.zeros(2))
+    ctrl.command(make_context(scn, st, 5.0))
+    plan = ctrl._plan
+    assert plan is not None and plan.u_mps2.shape == (50,) and plan.x.shape == (51, 5)
+    z = ctrl._last_z * ctrl.d
+    nodes = np.concatenate([[0], np.cumsum(ctrl.blocks)])
+    np.testing.assert_allclose(plan.x[nodes], z[ctrl.ix], rtol=1e-6, atol=1e-5)
+    # commands are held over each block
+    starts = nodes[:-1]
+    for j, (k0, k1) in enumerate(zip(starts, nodes[1:], strict=True)):
+        assert np.all(plan.u_mps2[k0:k1] == plan.u_mps2[k0]), j
 
 
 # -- fallbacks ---------------------------------------------------------------------------------
@@ -169,7 +219,7 @@ def test_infeasible_start_falls_back(casadi_mpc: CasadiMPC, solver: str) -> None
 
 def test_failed_solve_shifts_previous_plan() -> None:
     scn = straight_scenario()
-    ctrl = OsqpMPC()
+    ctrl = OsqpMPC(osqp_settings={"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 100000})
     ctrl.reset()
     st = PlantState(time_s=0.0, x=np.array([0.0, 8.0, 0.0, 0.0, 0.0]), lat=np.zeros(2))
     ctrl.command(make_context(scn, st, 5.0))

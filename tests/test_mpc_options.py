@@ -27,9 +27,10 @@ from controllers.registry import make
         ("mpc-osqp:level=nan", ("level", "'nan'", "[0, 10]")),
         # the solvers' own options
         ("mpc-casadi:max_sqp_iter=0", ("max_sqp_iter", "'0'", "an integer in [1, 100]")),
-        ("mpc-casadi:solver=bogus", ("solver", "'bogus'", "'sqp-qrqp'")),
+        ("mpc-casadi:solver=bogus", ("solver", "'bogus'", "'ipopt'")),
         ("mpc-osqp:solver=ipopt", ("solver", "unknown option")),  # CasADi's, not OSQP's
         ("mpc-osqp:wrist_form=double", ("wrist_form", "'double'", "'physical'", "'paper'")),
+        ("mpc-osqp:blocking=coarse", ("blocking", "'coarse'", "'graded'", "'full'")),
         ("mpc-osqp:w_jerk=-1", ("weights['jerk']", "'-1'", "[0, 1e+06]")),
     ],
 )

@@ -144,19 +144,20 @@ class MpcBase(ABC):
 
     def model_for(self, ctx: LongitudinalContext) -> LinearModel:
         """The ZOH model at ``period_s`` for the context's lag and wrist (cached)."""
-        wrist = WristParams(ctx.wrist_mass_kg, ctx.wrist_stiffness_npm, ctx.wrist_damping_nspm)
-        m = self._model
         key = (
             self.period_s,
             float(ctx.actuator_lag_s),
-            wrist.mass_kg,
-            wrist.stiffness_npm,
-            wrist.damping_nspm,
+            float(ctx.wrist_mass_kg),
+            float(ctx.wrist_stiffness_npm),
+            float(ctx.wrist_damping_nspm),
             self.options.wrist_form,
         )
-        if m is None or m.key != key:
+        m = self._model
+        if m is None or getattr(self, "_model_key", None) != key:
+            wrist = WristParams(ctx.wrist_mass_kg, ctx.wrist_stiffness_npm, ctx.wrist_damping_nspm)
             m = linear_model(self.period_s, ctx.actuator_lag_s, wrist, self.options.wrist_form)
             self._model = m
+            self._model_key = key
         return m
 
     def _steps_since_plan(self, time_s: float) -> int:

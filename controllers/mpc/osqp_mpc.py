@@ -1,60 +1,78 @@
 """Linear MPC of the longitudinal axis as a sparse QP solved by OSQP (registry: ``mpc-osqp``).
 
-Decision variables (sparse, non-condensed), N = horizon_s / period_s::
+The horizon's N = horizon_s / period_s periods are grouped into M *input blocks* of L_j
+periods each (option ``blocking``: ``"graded"``, the default, keeps the first
+:data:`FINE_STEPS` periods single and lengthens the blocks further out, M = 13 for N = 50;
+``"full"`` is one period per block, M = N). The command is held over a block. Decision
+variables (sparse, non-condensed), at the block boundaries (nodes) j = 0..M::
 
-    x_0..x_N   states [s, v, a, x_w, ẋ_w] (s relative to the ego's position now)
-    u_0..u_{N−1}   acceleration commands (m/s²)
-    σ_c, σ_0, σ_w (k = 1..N)   slacks of the comfort envelope, v ≥ 0, wake bound
+    X_0..X_M   states [s, v, a, x_w, ẋ_w] at the nodes (s relative to the ego's position now)
+    U_1..U_M   acceleration command held over block j (m/s²)
+    σ_c, σ_0, σ_w (j = 1..M)   slacks of the comfort envelope, v ≥ 0, wake bound
     σ_e   ETA slack (m)
+
+The node dynamics are the exact ZOH model over L_j periods (X_j = A_d^L X_{j−1} + Σ_{i<L}
+A_d^i B_d U_j), so the prediction equals the simulated lag + wrist response at every period.
 
 Cost (½ zᵀPz + qᵀz), with τ the lag and C the wrist row of :mod:`controllers.mpc.model`::
 
-    Σ_k w_jerk · j_k² · τ(1 − e^{−2Δt/τ})/2     the jerk² integrated exactly over each period,
-                                                 j_k = (u_k − a_k)/τ (it decays as e^{−t/τ})
-  + Σ_k w_wrist · Δt · (C x_{k+1})²              predicted wrist acceleration²
-  + w_eta · σ_e²  +  w_term · (v_N − v_ref)²     schedule: ETA shortfall, terminal speed
-  + Σ_k l1 · σ + l2 · σ²                         exact (L1) penalties of the soft constraints
+    Σ_j w_jerk · j_j² · τ(1 − e^{−2 L_j Δt/τ})/2    the jerk² integrated exactly over block j,
+                                                  j_j = (U_j − a_{j−1})/τ (it decays as e^{−t/τ})
+  + Σ_k w_wrist · Δt · (C x_k)²   k = 1..N            predicted wrist acceleration² at EVERY
+                                                  period (inside a block x_k is A^i X + Γ_i U)
+  + w_eta · σ_e²  +  w_term · (v_N − v_ref)²        schedule: ETA shortfall, terminal speed
+  + Σ_j L_j (l1 · σ + l2 · σ²)                      exact (L1) penalties of the soft rows, each
+                                                  node's weighted by the periods it stands for
 
-Constraints::
+Constraints, at the nodes (each period for the first :data:`FINE_STEPS`)::
 
-    x_0 = measured;  x_{k+1} = A_d x_k + B_d u_k                    (exact ZOH, hard)
-    u_lo ≤ u_k ≤ u_hi;  |u_k − a_k| ≤ j_max τ                       (accel and jerk, hard)
-    s_k ≤ stop bound                                                 (stop lines, hard)
-    v_k − h_k s_k ≤ v_lim(ŝ_k) − h_k ŝ_k                             (limit envelope, hard*)
-    s_k + T_h v_k ≤ s_lead,k − g_0                                   (gap to lead, hard*)
-    v_k − g_k s_k − σ_c ≤ v_env(ŝ_k) − g_k ŝ_k                       (comfort envelope, soft)
-    v_k + σ_0 ≥ 0                                                    (soft)
-    |C x_k| ≤ wake threshold × margin + σ_w                          (soft)
-    s_N + σ_e ≥ s_req;  σ ≥ 0
+    X_0 = measured;  node dynamics (exact ZOH, hard)
+    u_lo ≤ U_j ≤ u_hi;  |U_j − a_{j−1}| ≤ j_max τ                  (accel and jerk, hard; with
+                                                                  U held, |u − a| only shrinks
+                                                                  inside a block: exact)
+    s_j ≤ stop bound                                              (stop lines, hard)
+    v_j − h_j s_j ≤ v_lim(ŝ_j) − h_j ŝ_j                          (limit envelope, hard*)
+    s_j + T_h v_j ≤ s_lead,j − g_0                                (gap to lead, hard*)
+    v_j − g_j s_j − σ_c ≤ v_env(ŝ_j) − g_j ŝ_j                    (comfort envelope, soft)
+    v_j + σ_0 ≥ 0                                                 (soft)
+    |C X_j| ≤ wake threshold × margin + σ_w                       (soft)
+    s_M + σ_e ≥ s_req;  σ ≥ 0
     (* relaxed to what braking as hard as allowed achieves where nothing can keep them)
 
-Both envelopes are linearised at the previous plan's shifted positions ŝ_k (tangent slopes
-g_k, h_k ≤ 0), so the QP keeps them to first order in the position error. The problem is set
-up once; each step updates q, l, u and the changed matrix values in place (``OSQP.update``:
-the envelope slopes when one has moved by more than :data:`SLOPE_TOL`, headway and
-level-dependent weights when the level changes) and warm-starts from the previous
-primal/dual solution shifted by one period.
+With ``blocking="full"`` this is exactly the period-by-period QP (every row at every period).
+
+Both envelopes are linearised at the previous plan's shifted positions ŝ (tangent slopes
+g, h ≤ 0), so the QP keeps them to first order in the position error. The problem is set up
+once per trip; each step writes q, l and u in place (compiled, :func:`_fill_vectors`) and
+hands them to OSQP (its compiled solver object directly, no per-call wrapping); the matrices
+change only when an envelope slope of a row that is on has moved by more than
+:data:`SLOPE_TOL`, the headway or the level's weights change (each a KKT refactorisation).
+Each solve warm-starts from the previous primal/dual solution moved on by the time elapsed.
+The returned :class:`controllers.mpc.base.Plan` is on the period grid (commands held over
+their blocks, states rolled out through the exact model).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from numba import njit
 from pydantic import Field
 
 from controllers.mpc.base import MpcBase, Plan
-from controllers.mpc.model import NX, XW, A, LinearModel, S, V
+from controllers.mpc.model import NX, VW, XW, A, LinearModel, S, V
 from controllers.mpc.options import MpcOptions
-from controllers.mpc.problem import BIG, StepProblem, limit_row_rhs
+from controllers.mpc.problem import BIG, RELAX_TOL, StepProblem, warm_up_kernels
 
 #: OSQP settings: absolute and relative tolerance 1e-3 keep the first move's error below the
-#: car IMU's noise (0.02 m/s²) and the p95 solve time under the 2 ms target in the env
-#: (measurements: the README's benchmark table, ``sleepcruise bench mpc``); pass
-#: ``osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4}`` for a tighter solve. No polishing
-#: (it rarely pays here); warm start shifted.
+#: car IMU's noise (0.02 m/s²) (measurements: the README's benchmark table,
+#: ``sleepcruise bench mpc``); pass ``osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4}`` for
+#: a tighter solve. No polishing (it rarely pays here); warm start moved on in time.
+#: ``check_termination`` 5 ends a warm-started solve early; the ρ adaptation runs on OSQP's
+#: own schedule (each adaptation refactors the small KKT matrix).
 DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
     "eps_abs": 1e-3,
     "eps_rel": 1e-3,
@@ -63,7 +81,7 @@ DEFAULT_OSQP_SETTINGS: dict[str, Any] = {
     "max_iter": 4000,
     "polishing": False,
     "warm_starting": True,
-    "check_termination": 10,
+    "check_termination": 5,
     "adaptive_rho": True,
     "verbose": False,
     "scaling": 10,
@@ -79,18 +97,49 @@ STATUS_CATEGORY: dict[str, str] = {
     "maximum iterations reached": "iteration_limit",
     "run time limit reached": "time_limit",
 }
-#: envelope slopes (1/s) in the matrix are renewed only when one moved by more than this:
-#: each renewal makes OSQP refactor its KKT matrix
+#: envelope slopes (1/s) in the matrix are renewed only when one moved by more than this
+#: (at nodes up to :data:`SLOPE_TOL_TIME_S` ahead; proportionally more further out, where the
+#: plan is re-made many times before it is driven): each renewal makes OSQP refactor its KKT
+#: matrix
 SLOPE_TOL = 0.05
+SLOPE_TOL_TIME_S = 1.0
 #: state magnitudes used to scale the QP's variables (s, v, a, x_w, ẋ_w)
 STATE_SCALE = np.array([10.0, 10.0, 1.0, 0.01, 0.1])
+#: OSQP's infinity (its ``OSQP_INFTY``)
+OSQP_INF = 1e30
+#: ``blocking="graded"``: this many single periods first (the first second of the plan that
+#: the next decisions act on), then blocks growing by :data:`BLOCK_GROWTH` per block
+FINE_STEPS = 5
+BLOCK_GROWTH = 1.3
+BlockingName = Literal["graded", "full"]
+
+
+def input_blocks(n: int, blocking: str) -> np.ndarray:
+    """Block lengths L_1..L_M (periods, sum n): ``"full"`` all 1; ``"graded"``
+    :data:`FINE_STEPS` ones, then lengths 2, 2.6, 3.4 … (rounded; ×:data:`BLOCK_GROWTH`),
+    the last block taking the rest if less than half a block would be left."""
+    if blocking == "full":
+        return np.ones(n, dtype=np.int64)
+    if blocking != "graded":
+        raise ValueError(f"blocking = {blocking!r}: allowed one of ('graded', 'full')")
+    out = [1] * min(FINE_STEPS, n)
+    rest = n - len(out)
+    length = 2.0
+    while rest > 0:
+        b = min(max(int(round(length)), 1), rest)
+        if rest - b < 0.5 * b * BLOCK_GROWTH:
+            b = rest
+        out.append(b)
+        rest -= b
+        length *= BLOCK_GROWTH
+    return np.asarray(out, dtype=np.int64)
 
 
 class _Pattern:
     """Sparse matrix entries keyed by (row, col), accumulated, with positions in CSC data.
 
     Entries are stored for the scaled variables z = D z̃: a column c is multiplied by D_c
-    (and, for a Hessian, row r by D_r too).
+    (and, for a Hessian, row r by D_r too). A Hessian keeps its upper triangle (r ≤ c).
     """
 
     def __init__(
@@ -102,10 +151,19 @@ class _Pattern:
         self.entries: dict[tuple[int, int], float] = {}
 
     def add(self, r: int, c: int, v: float) -> None:
+        r, c = int(r), int(c)
         v = float(v) * self.col_scale[c]
         if self.hessian:
             v *= self.col_scale[r]
+            r, c = min(r, c), max(r, c)
         self.entries[(r, c)] = self.entries.get((r, c), 0.0) + v
+
+    def add_square(self, cols: np.ndarray, row: np.ndarray, coef: float) -> None:
+        """Hessian of coef · (row · z[cols])² (upper triangle: 2·coef·row_p·row_q)."""
+        for p in range(len(cols)):
+            for q in range(p, len(cols)):
+                if row[p] != 0.0 and row[q] != 0.0:
+                    self.add(cols[p], cols[q], 2.0 * coef * row[p] * row[q])
 
     def csc(self) -> tuple[sp.csc_matrix, dict[tuple[int, int], int]]:
         keys = list(self.entries)
@@ -123,10 +181,197 @@ class _Pattern:
 
 
 class OsqpOptions(MpcOptions):
-    """:class:`MpcOptions` plus ``osqp_settings``, OSQP settings merged over
-    :data:`DEFAULT_OSQP_SETTINGS` (not settable from a spec string)."""
+    """:class:`MpcOptions` plus ``blocking`` (the input grid, :func:`input_blocks`) and
+    ``osqp_settings``, OSQP settings merged over :data:`DEFAULT_OSQP_SETTINGS` (not settable
+    from a spec string)."""
 
+    blocking: BlockingName = "graded"
     osqp_settings: dict[str, Any] = Field(default_factory=dict)
+
+
+@njit(cache=True)
+def _fill_vectors(
+    q, lo, up, m_blocks, node_k, x0, du_max, u_lo, u_hi, lim_v, lim_slope, s_lin, s_g, v_g,
+    limit_on, env_v, env_slope, comfort_on, vmin_on, gap_rhs, stop_on, stop_rel, wake_bound,
+    s_req_rel, q_v_index, q_v_value, lim_h, env_g, renew, slope_tol,
+):  # pragma: no cover - compiled
+    """Bounds l, u of one step in place (row order of :meth:`OsqpMPC._layout`) and the
+    terminal-speed entry of q; ``node_k`` the period index (0-based, of the problem's (N,)
+    arrays) of each node. ``lim_h``/``env_g`` (per node) are the slopes in the matrix: they
+    are first renewed from ``lim_slope``/``env_slope`` if ``renew`` or if one moved by more
+    than its node's ``slope_tol`` in a row that is on (an off row has infinite bounds, so its
+    coefficient does not matter); returns True when they were (the matrix must change)."""
+    inf = OSQP_INF
+    mb = m_blocks
+    changed = renew
+    if not changed:  # only rows that are on count: an off row's coefficient is irrelevant
+        for j in range(mb):
+            k = node_k[j]
+            lim_row = limit_on[k] and lim_v[k] < BIG
+            env_row = comfort_on[k] and env_v[k] < BIG
+            tol = slope_tol[j]
+            if (lim_row and abs(lim_slope[k] - lim_h[j]) > tol) or (
+                env_row and abs(env_slope[k] - env_g[j]) > tol
+            ):
+                changed = True
+                break
+    if changed:
+        for j in range(mb):
+            lim_h[j] = lim_slope[node_k[j]]
+            env_g[j] = env_slope[node_k[j]]
+    for i in range(NX):
+        lo[i] = x0[i]
+        up[i] = x0[i]
+    r = NX + NX * mb
+    for j in range(mb):
+        lo[r + j] = -du_max  # jerk
+        up[r + j] = du_max
+        lo[r + mb + j] = u_lo  # command box
+        up[r + mb + j] = u_hi
+    r += 2 * mb
+    for j in range(mb):
+        k = node_k[j]
+        # limit envelope (relaxed to hard braking), limit_row_rhs
+        if limit_on[k] and lim_v[k] < BIG:
+            h = lim_h[j]
+            up[r + j] = max(lim_v[k] - h * s_lin[k], v_g[k] - h * s_g[k] + RELAX_TOL)
+        else:
+            up[r + j] = inf
+        lo[r + j] = -inf
+        # comfort envelope
+        c = r + mb + j
+        lo[c] = -inf
+        up[c] = env_v[k] - env_g[j] * s_lin[k] if comfort_on[k] and env_v[k] < BIG else inf
+        # v ≥ 0 (soft)
+        c = r + 2 * mb + j
+        lo[c] = 0.0 if vmin_on[k] else -inf
+        up[c] = inf
+        # gap
+        c = r + 3 * mb + j
+        lo[c] = -inf
+        up[c] = inf if gap_rhs[k] >= BIG else gap_rhs[k]
+        # stop line
+        c = r + 4 * mb + j
+        lo[c] = -inf
+        up[c] = stop_rel if stop_on[k] else inf
+        # wake bound (two rows)
+        c = r + 5 * mb + j
+        lo[c] = -wake_bound
+        up[c] = inf
+        c = r + 6 * mb + j
+        lo[c] = -inf
+        up[c] = wake_bound
+    r += 7 * mb + 3 * mb + 1  # slack rows are constant
+    lo[r] = -inf if s_req_rel <= -BIG else s_req_rel
+    up[r] = inf
+    q[q_v_index] = q_v_value
+    return changed
+
+
+@njit(cache=True)
+def _expand_plan(
+    a_d, b_d, x0, u_blocks, lengths, u_out, x_out
+):  # pragma: no cover - compiled
+    """Commands held over their blocks (N,) and the exact rollout x_0..x_N (N+1, 5)."""
+    k = 0
+    for j in range(u_blocks.shape[0]):
+        for _ in range(lengths[j]):
+            u_out[k] = u_blocks[j]
+            k += 1
+    for i in range(NX):
+        x_out[0, i] = x0[i]
+    for k in range(u_out.shape[0]):
+        for i in range(NX):
+            acc = 0.0
+            for j in range(NX):
+                acc += a_d[i, j] * x_out[k, j]
+            x_out[k + 1, i] = acc + b_d[i] * u_out[k]
+
+
+@njit(cache=True)
+def _shift_warm_start(
+    z_prev, node_t, shift_s, ds_m, ix, block_cols, d, x0, z_out
+):  # pragma: no cover - compiled
+    """The previous scaled primal solution moved ``shift_s`` on in time (clamped to the
+    horizon): node states interpolated linearly at t_j + shift (the last node held past the
+    end), s re-based by the distance ``ds_m`` travelled, X_0 the measured state; block values
+    (commands, slacks) taken from the old block that contains t_j + shift."""
+    for c in range(z_prev.shape[0]):
+        z_out[c] = z_prev[c]
+    m = node_t.shape[0] - 1
+    shift = min(max(shift_s, 0.0), node_t[m])
+    for j in range(1, m + 1):
+        t = node_t[j] + shift
+        for i in range(NX):
+            if t >= node_t[m]:
+                val = z_prev[ix[m, i]]
+            else:
+                p = 0
+                while node_t[p + 1] <= t:
+                    p += 1
+                w = (t - node_t[p]) / (node_t[p + 1] - node_t[p])
+                a = z_prev[ix[p, i]]
+                val = a + w * (z_prev[ix[p + 1, i]] - a)
+            z_out[ix[j, i]] = val
+        z_out[ix[j, S]] -= ds_m / d[ix[j, S]]
+    for i in range(NX):
+        z_out[ix[0, i]] = x0[i] / d[ix[0, i]]
+    for g in range(block_cols.shape[0]):
+        for j in range(m):
+            t = node_t[j] + shift
+            p = j
+            while p < m - 1 and node_t[p + 1] <= t:
+                p += 1
+            z_out[block_cols[g, j]] = z_prev[block_cols[g, p]]
+
+
+@njit(cache=True)
+def _shift_dual(y_prev, node_t, shift_s, block_rows, y_out):  # pragma: no cover - compiled
+    """The previous dual solution moved ``shift_s`` on: each block's rows take the
+    multipliers of the old block that contains t_j + shift (others kept)."""
+    for c in range(y_prev.shape[0]):
+        y_out[c] = y_prev[c]
+    m = node_t.shape[0] - 1
+    shift = min(max(shift_s, 0.0), node_t[m])
+    for j in range(m):
+        t = node_t[j] + shift
+        p = j
+        while p < m - 1 and node_t[p + 1] <= t:
+            p += 1
+        if p != j:
+            for g in range(block_rows.shape[0]):
+                y_out[block_rows[g, j]] = y_prev[block_rows[g, p]]
+
+
+_WARM = [False]
+
+
+def _warm_up_once() -> None:
+    """Load (or compile) this module's and :mod:`controllers.mpc.problem`'s kernels once per
+    process, when the first MPC is made, so no decision pays for it."""
+    if _WARM[0]:
+        return
+    warm_up_kernels()
+    mb, n = 2, 3
+    f = np.zeros(n)
+    on = np.ones(n, dtype=np.bool_)
+    node_k = np.array([0, 2], dtype=np.int64)
+    rows = NX + 17 * mb + 2  # the layout of OsqpMPC._layout
+    _fill_vectors(
+        np.zeros(NX * (mb + 1) + 4 * mb + 1), np.zeros(rows), np.zeros(rows), mb, node_k,
+        np.zeros(NX), 1.0, -1.0, 1.0, f, f, f, f, f, on, f, f, on, on, f, on, 1.0, 1.0, 0.0,
+        0, 0.0, np.zeros(mb), np.zeros(mb), True, np.zeros(mb),
+    )
+    _expand_plan(np.eye(NX), np.zeros(NX), np.zeros(NX), np.zeros(mb),
+                 np.array([1, 2], dtype=np.int64), np.zeros(n), np.zeros((n + 1, NX)))
+    nz = NX * (mb + 1) + 4 * mb + 1
+    ix = np.arange(NX * (mb + 1), dtype=np.int64).reshape(mb + 1, NX)
+    cols = np.zeros((4, mb), dtype=np.int64)
+    node_t = np.array([0.0, 0.1, 0.3])
+    _shift_warm_start(np.zeros(nz), node_t, 0.1, 0.0, ix, cols, np.ones(nz), np.zeros(NX),
+                      np.zeros(nz))
+    _shift_dual(np.zeros(rows), node_t, 0.1, np.zeros((3, mb), dtype=np.int64), np.zeros(rows))
+    _WARM[0] = True
 
 
 class OsqpMPC(MpcBase):
@@ -134,10 +379,11 @@ class OsqpMPC(MpcBase):
 
     name = "mpc-osqp"
     options_model = OsqpOptions
-    _unpicklable_attrs = ("_solver",)
+    _unpicklable_attrs = ("_solver", "_ext")
 
     def __init__(self, options: OsqpOptions | None = None, **kwargs: Any) -> None:
         self._solver: osqp.OSQP | None = None
+        self._ext: Any = None
         self._built_key: tuple | None = None
         self._lim_slope: np.ndarray | None = None
         self._env_slope: np.ndarray | None = None
@@ -146,6 +392,9 @@ class OsqpMPC(MpcBase):
         self.osqp_settings = {**DEFAULT_OSQP_SETTINGS, **self.options.osqp_settings}
         if self.options.time_budget_s > 0.0:
             self.osqp_settings["time_limit"] = self.options.time_budget_s
+        self.blocks = input_blocks(self.horizon_steps, self.options.blocking)
+        self._layout()
+        _warm_up_once()
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
@@ -153,31 +402,39 @@ class OsqpMPC(MpcBase):
 
     def _reset_solver(self) -> None:
         self._solver = None
+        self._ext = None
         self._built_key = None
 
     def _reset_warm_start(self) -> None:
-        self._last_z: np.ndarray | None = None
+        self._last_z: np.ndarray | None = None  # scaled primal (OSQP's z̃)
         self._last_y: np.ndarray | None = None
+        self._last_time_s = 0.0
+        self._last_position_m = 0.0
 
     # -- problem layout ----------------------------------------------------------------------
     def _layout(self) -> None:
-        n = self.horizon_steps
-        self.ix = np.arange((n + 1) * NX).reshape(n + 1, NX)
-        o = (n + 1) * NX
-        self.iu = np.arange(o, o + n)
-        o += n
-        self.isc = np.arange(o, o + n)
-        o += n
-        self.is0 = np.arange(o, o + n)
-        o += n
-        self.isw = np.arange(o, o + n)
-        o += n
+        mb = len(self.blocks)
+        self.n_blocks = mb
+        self.node_k = np.cumsum(self.blocks) - 1  # period index of node j = 1..M in (N,) arrays
+        self.node_t = np.concatenate([[0.0], np.cumsum(self.blocks) * self.period_s])
+        self.ix = np.arange((mb + 1) * NX).reshape(mb + 1, NX)
+        o = (mb + 1) * NX
+        self.iu = np.arange(o, o + mb)
+        o += mb
+        self.isc = np.arange(o, o + mb)
+        o += mb
+        self.is0 = np.arange(o, o + mb)
+        o += mb
+        self.isw = np.arange(o, o + mb)
+        o += mb
         self.ise = o
         self.nz = o + 1
+        self._block_cols = np.stack([self.iu, self.isc, self.is0, self.isw])
+        self._v_end = int(self.ix[-1, V])
+        self._slope_tol = SLOPE_TOL * np.maximum(1.0, self.node_t[1:] / SLOPE_TOL_TIME_S)
         # Typical magnitudes (variable z = D z̃, OSQP sees z̃ = O(1)): s 10 m, v 10 m/s,
         # a 1 m/s², wrist x 1 cm, wrist ẋ 0.1 m/s, u 1 m/s², slacks 1, ETA slack 10 m.
         d = np.ones(self.nz)
-        d[self.ix[:, S]] = STATE_SCALE[S]
         for j in range(NX):
             d[self.ix[:, j]] = STATE_SCALE[j]
         d[self.ise] = 10.0
@@ -185,181 +442,177 @@ class OsqpMPC(MpcBase):
         r = 0
         self.r_init = np.arange(r, r + NX)
         r += NX
-        self.r_dyn = np.arange(r, r + n * NX).reshape(n, NX)
-        r += n * NX
+        self.r_dyn = np.arange(r, r + mb * NX).reshape(mb, NX)
+        r += mb * NX
         blocks = {}
         for name in ("jerk", "ubox", "limit", "comfort", "vmin", "gap", "stop", "wlo", "whi"):
-            blocks[name] = np.arange(r, r + n)
-            r += n
+            blocks[name] = np.arange(r, r + mb)
+            r += mb
         self.rb = blocks
-        self.r_slack = np.arange(r, r + 3 * n + 1)
-        r += 3 * n + 1
+        self.r_slack = np.arange(r, r + 3 * mb + 1)
+        r += 3 * mb + 1
         self.r_eta = r
         self.m = r + 1
+        #: rows that belong to block j (dynamics, command, node rows, node slacks), (G, M)
+        self._block_rows = np.concatenate(
+            [self.r_dyn.T, np.stack(list(blocks.values())),
+             self.r_slack[: 3 * mb].reshape(3, mb)]
+        )
+
+    def _block_model(self, model: LinearModel, length: int) -> tuple[np.ndarray, ...]:
+        """(A^L, Σ_{i<L} A^i B, [A^i for i < L], [Γ_i = Σ_{p<i} A^p B for i < L])."""
+        powers = [np.eye(NX)]
+        gammas = [np.zeros(NX)]
+        for _ in range(length):
+            gammas.append(model.a_d @ gammas[-1] + model.b_d)
+            powers.append(model.a_d @ powers[-1])
+        return powers[length], gammas[length], powers, gammas
 
     def _build(self, problem: StepProblem) -> None:
         """Set the QP up once for this model (sparsity fixed; values updated per step)."""
-        self._layout()
-        n = self.horizon_steps
+        mb = self.n_blocks
         model = problem.model
         a_mat = _Pattern((self.m, self.nz), self.d)
         ix, iu = self.ix, self.iu
         for j in range(NX):
             a_mat.add(self.r_init[j], ix[0, j], 1.0)
-        for k in range(n):
+        rb = self.rb
+        for j, length in enumerate(self.blocks):
+            a_l, b_l, _, _ = self._block_model(model, int(length))
+            a_l = np.where(np.abs(a_l) > 0.0, a_l, 0.0)
             for i in range(NX):
-                r = self.r_dyn[k, i]
-                a_mat.add(r, ix[k + 1, i], 1.0)
-                for j in range(NX):
-                    if model.a_d[i, j] != 0.0:
-                        a_mat.add(r, ix[k, j], -model.a_d[i, j])
-                a_mat.add(r, iu[k], -model.b_d[i])
-            rb = self.rb
-            a_mat.add(rb["jerk"][k], iu[k], 1.0)
-            a_mat.add(rb["jerk"][k], ix[k, A], -1.0)
-            a_mat.add(rb["ubox"][k], iu[k], 1.0)
-            kk = k + 1
-            a_mat.add(rb["limit"][k], ix[kk, V], 1.0)
-            a_mat.add(rb["limit"][k], ix[kk, S], 0.0)  # −h_k, set per step
-            a_mat.add(rb["comfort"][k], ix[kk, V], 1.0)
-            a_mat.add(rb["comfort"][k], ix[kk, S], 0.0)  # −g_k, set per step
-            a_mat.add(rb["comfort"][k], self.isc[k], -1.0)
-            a_mat.add(rb["vmin"][k], ix[kk, V], 1.0)
-            a_mat.add(rb["vmin"][k], self.is0[k], 1.0)
-            a_mat.add(rb["gap"][k], ix[kk, S], 1.0)
-            a_mat.add(rb["gap"][k], ix[kk, V], problem.headway_s)
-            a_mat.add(rb["stop"][k], ix[kk, S], 1.0)
-            for j in (A, XW, XW + 1):
-                a_mat.add(rb["wlo"][k], ix[kk, j], model.wrist_row[j])
-                a_mat.add(rb["whi"][k], ix[kk, j], model.wrist_row[j])
-            a_mat.add(rb["wlo"][k], self.isw[k], 1.0)
-            a_mat.add(rb["whi"][k], self.isw[k], -1.0)
+                r = self.r_dyn[j, i]
+                a_mat.add(r, ix[j + 1, i], 1.0)
+                for c in range(NX):
+                    if a_l[i, c] != 0.0:
+                        a_mat.add(r, ix[j, c], -a_l[i, c])
+                if b_l[i] != 0.0:
+                    a_mat.add(r, iu[j], -b_l[i])
+            a_mat.add(rb["jerk"][j], iu[j], 1.0)
+            a_mat.add(rb["jerk"][j], ix[j, A], -1.0)
+            a_mat.add(rb["ubox"][j], iu[j], 1.0)
+            kk = j + 1
+            a_mat.add(rb["limit"][j], ix[kk, V], 1.0)
+            a_mat.add(rb["limit"][j], ix[kk, S], 0.0)  # −h_j, set per step
+            a_mat.add(rb["comfort"][j], ix[kk, V], 1.0)
+            a_mat.add(rb["comfort"][j], ix[kk, S], 0.0)  # −g_j, set per step
+            a_mat.add(rb["comfort"][j], self.isc[j], -1.0)
+            a_mat.add(rb["vmin"][j], ix[kk, V], 1.0)
+            a_mat.add(rb["vmin"][j], self.is0[j], 1.0)
+            a_mat.add(rb["gap"][j], ix[kk, S], 1.0)
+            a_mat.add(rb["gap"][j], ix[kk, V], problem.headway_s)
+            a_mat.add(rb["stop"][j], ix[kk, S], 1.0)
+            for c in (A, XW, VW):
+                a_mat.add(rb["wlo"][j], ix[kk, c], model.wrist_row[c])
+                a_mat.add(rb["whi"][j], ix[kk, c], model.wrist_row[c])
+            a_mat.add(rb["wlo"][j], self.isw[j], 1.0)
+            a_mat.add(rb["whi"][j], self.isw[j], -1.0)
         slack_cols = np.concatenate([self.isc, self.is0, self.isw, [self.ise]])
         for r, c in zip(self.r_slack, slack_cols, strict=True):
             a_mat.add(r, c, 1.0)
-        a_mat.add(self.r_eta, ix[n, S], 1.0)
+        a_mat.add(self.r_eta, ix[mb, S], 1.0)
         a_mat.add(self.r_eta, self.ise, 1.0)
         a_csc, a_pos = a_mat.csc()
         self.a_idx_slope = np.array(
-            [
-                a_pos[(self.rb[name][k], ix[k + 1, S])]
-                for name in ("limit", "comfort")
-                for k in range(n)
-            ]
+            [a_pos[(self.rb[name][j], ix[j + 1, S])] for name in ("limit", "comfort")
+             for j in range(mb)]
         )
-        self.a_idx_headway = np.array([a_pos[(self.rb["gap"][k], ix[k + 1, V])] for k in range(n)])
+        self.a_idx_headway = np.array([a_pos[(self.rb["gap"][j], ix[j + 1, V])]
+                                       for j in range(mb)])
 
-        p_csc, self.p_pos = self._p_pattern(problem).csc()
-        self.p_data = p_csc.data.copy()
-        self._weights_key = self._weights_tuple(problem)
+        p_csc, _ = self._p_pattern(problem).csc()
+        self._weights_level = problem.level
         self._headway = problem.headway_s
 
-        self._lim_slope = None
-        self._choose_slopes(problem)
-        self.q = np.zeros(self.nz)
-        self._fill_q(problem)
-        self.l = np.full(self.m, -np.inf)
-        self.u = np.full(self.m, np.inf)
+        self._lim_slope = np.zeros(mb)
+        self._env_slope = np.zeros(mb)
+        self.q = self._q_vector(problem)
+        self.l = np.full(self.m, -OSQP_INF)
+        self.u = np.full(self.m, OSQP_INF)
         self.l[self.r_dyn.ravel()] = 0.0
         self.u[self.r_dyn.ravel()] = 0.0
         self.l[self.r_slack] = 0.0
-        self._fill_bounds(problem)
+        self._fill(problem, renew=True)
         a_csc.data[self.a_idx_slope] = self._slope_values()
         self.a_data = a_csc.data.copy()
         solver = osqp.OSQP()
         solver.setup(p_csc, self.q, a_csc, self.l, self.u, **self.osqp_settings)
         self._solver = solver
+        self._ext = solver._solver  # the compiled solver: vectors in, no per-call wrapping
         self._built_key = model.key
-        self._reset_warm_start()
 
     def _slope_values(self) -> np.ndarray:
-        """A's entries −h_k (limit rows) then −g_k (comfort rows) in use, scaled."""
+        """A's entries −h_j (limit rows) then −g_j (comfort rows) in use, scaled."""
         d_s = self.d[self.ix[1:, S]]
         return np.concatenate([-self._lim_slope * d_s, -self._env_slope * d_s])
 
-    def _choose_slopes(self, problem: StepProblem) -> bool:
-        """Take the problem's envelope slopes if any moved by more than :data:`SLOPE_TOL`
-        (then A changes and OSQP refactors); else keep the slopes in use — the rows stay
-        tangent-through-the-point linearisations, at ŝ_k exact. True if they changed."""
-        new_h, new_g = problem.linear.lim_slope, problem.linear.env_slope
-        if (
-            self._lim_slope is None
-            or np.max(np.abs(new_h - self._lim_slope)) > SLOPE_TOL
-            or np.max(np.abs(new_g - self._env_slope)) > SLOPE_TOL
-        ):
-            self._lim_slope = new_h.copy()
-            self._env_slope = new_g.copy()
-            return True
-        return False
-
-    def _jerk_factor(self, model: LinearModel) -> float:
-        """∫₀^Δt (j e^{−t/τ})² dt / j² = τ(1 − e^{−2Δt/τ})/2 (s), the exact integral."""
+    def _jerk_factor(self, model: LinearModel, length: int = 1) -> float:
+        """∫₀^{LΔt} (j e^{−t/τ})² dt / j² = τ(1 − e^{−2LΔt/τ})/2 (s), the exact integral."""
         tau = model.actuator_lag_s
-        return tau * (1.0 - np.exp(-2.0 * self.period_s / tau)) / 2.0
+        return tau * (1.0 - np.exp(-2.0 * length * self.period_s / tau)) / 2.0
 
     def _p_pattern(self, problem: StepProblem) -> _Pattern:
-        n = self.horizon_steps
+        mb = self.n_blocks
         w = problem.weights
         model = problem.model
         tau = model.actuator_lag_s
         p_mat = _Pattern((self.nz, self.nz), self.d, hessian=True)
-        cj = w["jerk"] * self._jerk_factor(model) / tau**2
         cw = w["wrist"] * self.period_s
         c = model.wrist_row
-        for k in range(n):
-            a_i, u_i = self.ix[k, A], self.iu[k]
+        idx = (A, XW, VW)
+        for j, length in enumerate(self.blocks):
+            length = int(length)
+            cj = w["jerk"] * self._jerk_factor(model, length) / tau**2
+            a_i, u_i = self.ix[j, A], self.iu[j]
             p_mat.add(a_i, a_i, 2.0 * cj)
             p_mat.add(u_i, u_i, 2.0 * cj)
             p_mat.add(a_i, u_i, -2.0 * cj)
-            idx = (A, XW, XW + 1)
-            for ii, i in enumerate(idx):
-                for j in idx[ii:]:
-                    p_mat.add(self.ix[k + 1, i], self.ix[k + 1, j], 2.0 * cw * c[i] * c[j])
-        p_mat.add(self.ix[n, V], self.ix[n, V], 2.0 * w["terminal_speed"])
+            # wrist² at the periods inside the block, through X_{j−1} and U_j
+            _, _, powers, gammas = self._block_model(model, length)
+            cols = np.concatenate([self.ix[j], [u_i]])
+            for i in range(1, length):
+                row = np.concatenate([c @ powers[i], [c @ gammas[i]]])
+                p_mat.add_square(cols, row, cw)
+            # ... and at the block's end node
+            p_mat.add_square(self.ix[j + 1, list(idx)], c[list(idx)], cw)
+        p_mat.add(self.ix[mb, V], self.ix[mb, V], 2.0 * w["terminal_speed"])
+        ell = self.blocks.astype(np.float64)
         for cols, l2 in (
             (self.isc, w["soft_l2"]),
             (self.is0, w["soft_l2"]),
             (self.isw, w["wake_l2"]),
         ):
-            for col in cols:
-                p_mat.add(col, col, 2.0 * l2)
+            for col, wt in zip(cols, ell, strict=True):
+                p_mat.add(col, col, 2.0 * l2 * wt)
         p_mat.add(self.ise, self.ise, 2.0 * w["eta_slack"])
         return p_mat
 
-    @staticmethod
-    def _weights_tuple(problem: StepProblem) -> tuple[float, ...]:
-        return tuple(sorted(problem.weights.items()))
-
-    def _fill_q(self, problem: StepProblem) -> None:
+    def _q_vector(self, problem: StepProblem) -> np.ndarray:
         w = problem.weights
-        q = self.q
-        q[:] = 0.0
-        q[self.ix[-1, V]] = -2.0 * w["terminal_speed"] * problem.v_ref
-        q[self.isc] = w["soft_l1"]
-        q[self.is0] = w["soft_l1"]
-        q[self.isw] = w["wake_l1"]
+        q = np.zeros(self.nz)
+        ell = self.blocks.astype(np.float64)
+        q[self.isc] = w["soft_l1"] * ell
+        q[self.is0] = w["soft_l1"] * ell
+        q[self.isw] = w["wake_l1"] * ell
         q *= self.d
+        return q
 
-    def _fill_bounds(self, problem: StepProblem) -> None:
-        lo, up, rb = self.l, self.u, self.rb
+    def _fill(self, problem: StepProblem, renew: bool = False) -> bool:
+        """Write this step's l, u and q (compiled); renew the envelope slopes in use if
+        ``renew`` or one of a row that is on moved by more than its node's tolerance
+        (:data:`SLOPE_TOL`; then True: A must change — in between, the rows stay
+        tangent-through-the-point linearisations, exact at ŝ)."""
         lin = problem.linear
-        lo[self.r_init] = problem.x0
-        up[self.r_init] = problem.x0
-        lo[rb["jerk"]] = -problem.du_max
-        up[rb["jerk"]] = problem.du_max
-        lo[rb["ubox"]] = problem.u_lo
-        up[rb["ubox"]] = problem.u_hi
-        lim_rhs = limit_row_rhs(lin.lim_v, self._lim_slope, lin.s_lin, lin.s_greedy, lin.v_greedy)
-        lim_ok = problem.limit_on & (lin.lim_v < BIG)
-        up[rb["limit"]] = np.where(lim_ok, lim_rhs, np.inf)
-        rhs = lin.env_v - self._env_slope * lin.s_lin
-        up[rb["comfort"]] = np.where(problem.comfort_on & (lin.env_v < BIG), rhs, np.inf)
-        lo[rb["vmin"]] = np.where(problem.vmin_on, 0.0, -np.inf)
-        up[rb["gap"]] = np.where(problem.gap_rhs >= BIG, np.inf, problem.gap_rhs)
-        up[rb["stop"]] = np.where(problem.stop_on, problem.stop_rel, np.inf)
-        lo[rb["wlo"]] = -problem.wake_bound
-        up[rb["whi"]] = problem.wake_bound
-        lo[self.r_eta] = -np.inf if problem.s_req_rel <= -BIG else problem.s_req_rel
+        v_idx = self._v_end
+        return _fill_vectors(
+            self.q, self.l, self.u, self.n_blocks, self.node_k, problem.x0, problem.du_max,
+            problem.u_lo, problem.u_hi, lin.lim_v, lin.lim_slope, lin.s_lin, lin.s_greedy,
+            lin.v_greedy, problem.limit_on, lin.env_v, lin.env_slope, problem.comfort_on,
+            problem.vmin_on, problem.gap_rhs, problem.stop_on, problem.stop_rel,
+            problem.wake_bound, problem.s_req_rel, v_idx,
+            -2.0 * problem.weights["terminal_speed"] * problem.v_ref * self.d[v_idx],
+            self._lim_slope, self._env_slope, renew, self._slope_tol,
+        )
 
     # -- one step ----------------------------------------------------------------------------
     def _prepare(self, problem: StepProblem) -> None:
@@ -371,72 +624,66 @@ class OsqpMPC(MpcBase):
         if not getattr(self, "_fresh", False):
             self._update(problem)
         self._fresh = False
-        solver = self._solver
-        assert solver is not None
-        if self._last_z is not None:
-            z0, y0 = self._shifted_warm_start(problem)
-            solver.warm_start(x=z0 / self.d, y=y0)
-        res = solver.solve(raise_error=False)
-        status = str(res.info.status)
+        ext = self._ext
+        assert ext is not None
+        if self._last_z is not None and self._last_y is not None:
+            z0 = np.empty(self.nz)
+            _shift_warm_start(
+                self._last_z, self.node_t, problem.time_s - self._last_time_s,
+                problem.position_m - self._last_position_m, self.ix, self._block_cols,
+                self.d, problem.x0, z0,
+            )
+            y0 = np.empty(self.m)
+            _shift_dual(self._last_y, self.node_t, problem.time_s - self._last_time_s,
+                        self._block_rows, y0)
+            ext.warm_start(z0, y0)
+        ext.solve()
+        info = ext.info
+        status = str(info.status)
         if status not in OK_STATUSES:
             self._last_failure = f"{STATUS_CATEGORY.get(status, 'numerical')}: osqp {status}"
             self._reset_warm_start()
             return None
-        z = np.array(res.x, copy=True) * self.d
+        z = ext.solution.x
         self._last_z = z
-        self._last_y = np.array(res.y, copy=True)
+        self._last_y = ext.solution.y
+        self._last_time_s = problem.time_s
+        self._last_position_m = problem.position_m
+        n = self.horizon_steps
+        u = np.empty(n)
+        x = np.empty((n + 1, NX))
+        _expand_plan(problem.model.a_d, problem.model.b_d, problem.x0, z[self.iu] * self.d[self.iu],
+                     self.blocks, u, x)
         return Plan(
             time_s=problem.time_s,
             position_m=problem.position_m,
-            u_mps2=z[self.iu].copy(),
-            x=z[self.ix].copy(),
-            iterations=int(res.info.iter),
+            u_mps2=u,
+            x=x,
+            iterations=int(info.iter),
             status=status,
         )
 
     def _update(self, problem: StepProblem) -> None:
-        solver = self._solver
-        assert solver is not None
-        key = self._weights_tuple(problem)
-        if key != self._weights_key:
+        """Hand this step's vectors to OSQP; the matrices only where they changed (the
+        weights follow the level, one MPC's options fixed)."""
+        ext = self._ext
+        assert ext is not None
+        if problem.level != self._weights_level:
             p_csc, _ = self._p_pattern(problem).csc()
-            self.p_data = p_csc.data.copy()
-            solver.update(Px=self.p_data)
-            self._weights_key = key
-        slopes_changed = self._choose_slopes(problem)
-        self._fill_q(problem)
-        self._fill_bounds(problem)
+            self.q = self._q_vector(problem)
+            ext.update_data_mat(P_x=p_csc.data.copy(), P_i=None, A_x=None, A_i=None)
+            self._weights_level = problem.level
+        slopes_changed = self._fill(problem)
+        ext.update_data_vec(q=self.q, l=self.l, u=self.u)
         ax_vals = [self._slope_values()] if slopes_changed else []
         ax_idx = [self.a_idx_slope] if slopes_changed else []
         if problem.headway_s != self._headway:
-            ax_vals.append(np.full(self.horizon_steps, problem.headway_s) * self.d[self.ix[1:, V]])
+            ax_vals.append(np.full(self.n_blocks, problem.headway_s) * self.d[self.ix[1:, V]])
             ax_idx.append(self.a_idx_headway)
             self._headway = problem.headway_s
-        vals = np.concatenate(ax_vals) if ax_vals else np.empty(0)
-        idx = np.concatenate(ax_idx) if ax_idx else np.empty(0, dtype=np.int64)
-        if vals.size and np.any(self.a_data[idx] != vals):
-            self.a_data[idx] = vals
-            solver.update(q=self.q, l=self.l, u=self.u, Ax=vals, Ax_idx=idx)
-        else:
-            solver.update(q=self.q, l=self.l, u=self.u)
-
-    def _shifted_warm_start(self, problem: StepProblem) -> tuple[np.ndarray, np.ndarray]:
-        """Previous primal/dual solution moved one period on (s re-based on the new origin)."""
-        z_old, y_old = self._last_z, self._last_y
-        assert z_old is not None and y_old is not None
-        z = z_old.copy()
-        x_old = z_old[self.ix]
-        x_new = np.empty_like(x_old)
-        x_new[:-1] = x_old[1:]
-        u_old = z_old[self.iu]
-        x_new[-1] = problem.model.a_d @ x_old[-1] + problem.model.b_d * u_old[-1]
-        x_new[:, S] -= x_old[1, S]
-        x_new[0] = problem.x0
-        z[self.ix] = x_new
-        for cols in (self.iu, self.isc, self.is0, self.isw):
-            z[cols[:-1]] = z_old[cols[1:]]
-        y = y_old.copy()
-        y[self.r_dyn[:-1]] = y_old[self.r_dyn[1:]]
-        for rows in self.rb.values():
-            y[rows[:-1]] = y_old[rows[1:]]
-        return z, y
+        if ax_vals:
+            vals = np.concatenate(ax_vals)
+            idx = np.concatenate(ax_idx)
+            if np.any(self.a_data[idx] != vals):
+                self.a_data[idx] = vals
+                ext.update_data_mat(P_x=None, P_i=None, A_x=vals, A_i=idx)

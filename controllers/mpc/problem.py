@@ -46,6 +46,7 @@ is braking now, which is never less conservative).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -352,13 +353,34 @@ def limit_row_rhs(
     return np.maximum(lim_v - slope * s_lin, v_greedy - slope * s_greedy + RELAX_TOL)
 
 
+#: weights by (overrides, level): a level is set per section, so a trip sees a handful
+_WEIGHTS_CACHE: dict[tuple, dict[str, float]] = {}
+
+
+def _weights_cached(options: MpcOptions, level: float) -> dict[str, float]:
+    """``options.weights_at(level)`` (a fresh dict), memoised."""
+    key = (tuple(sorted(options.weights.items())), level)
+    w = _WEIGHTS_CACHE.get(key)
+    if w is None:
+        if len(_WEIGHTS_CACHE) > 4096:
+            _WEIGHTS_CACHE.clear()
+        w = _WEIGHTS_CACHE[key] = options.weights_at(level)
+    return dict(w)
+
+
 def build_step_problem(
     ctx: LongitudinalContext,
     options: MpcOptions,
     model: LinearModel,
     s_lin_abs: np.ndarray | None,
 ) -> StepProblem:
-    """The numbers of this step; ``s_lin_abs`` (N,) are the previous plan's shifted positions."""
+    """The numbers of this step; ``s_lin_abs`` (N,) are the previous plan's shifted positions.
+
+    The arrays are computed in one compiled pass (:func:`_step_arrays`); the formulas are
+    those of the module docstring and of the helpers above (:func:`lead_positions_m`,
+    :func:`eta_required_position_m`, :func:`segment_speed_bounds_mps`,
+    :func:`extend_segments`, :func:`speed_envelope`, :func:`greedy_braking`).
+    """
     n = options.horizon_steps
     dt = options.period_s
     params = ctx.params
@@ -384,83 +406,38 @@ def build_step_problem(
     u_hi = max(float(params.max_accel_mps2), a0 - du_max)
     u_lo = min(-options.max_decel_mps2, a0 + du_max)
 
-    times = dt * np.arange(1, n + 1)
-    lead = lead_positions_m(ctx, times)
-    gap_rhs = np.where(np.isfinite(lead), lead - ctx.standstill_gap_m, BIG)
+    stop_rel, stop_point = BIG, np.inf
+    lines = [float(x) for x in ctx.stop_s_m if x > s0]
+    if lines:
+        near = min(lines)  # bounds and stops are increasing in the line's position
+        stop_rel = min(near, max(near - options.stop_margin_m, s0 + STOP_CREEP_M)) - s0
+        stop_point = near - options.stop_margin_m - s0
 
-    lines = np.asarray(ctx.stop_s_m, dtype=np.float64)
-    lines = lines[lines > s0]
-    if lines.size:
-        stops = lines - options.stop_margin_m
-        bounds = np.minimum(lines, np.maximum(stops, s0 + STOP_CREEP_M))
-        stop_rel = float(bounds.min() - s0)
-        stop_point = float(stops.min() - s0)
-    else:
-        stop_rel = BIG
-        stop_point = np.inf
-
-    s_req = eta_required_position_m(ctx, n * dt)
-    s_req_rel = s_req - s0 if np.isfinite(s_req) else -BIG
-
-    if s_lin_abs is None:
-        roll = model.rollout(x0, np.full(n, a0))
-        s_lin = np.maximum.accumulate(np.maximum(roll[1:, S], 0.0))
-    else:
-        s_lin = np.maximum(np.asarray(s_lin_abs, dtype=np.float64) - s0, 0.0)
-    if stop_rel < BIG:
-        s_lin = np.minimum(s_lin, stop_rel)
-
-    start_abs, end_abs, bound = segment_speed_bounds_mps(ctx)
-    start, end = extend_segments(start_abs - s0, end_abs - s0, bound)
+    headway = float(params.time_headway_s)
     decel = float(params.comfort_decel_mps2)
     decel_lim = float(options.max_decel_mps2)
-    env_v, env_slope = speed_envelope(s_lin, start, end, bound, stop_point, decel)
-    # the stop line is kept by its own hard row; the limit envelope is the limit profile's
-    lim_v, lim_slope = speed_envelope(s_lin, start, end, bound, np.inf, decel_lim)
-
-    # Relax the hard limit-envelope and gap rows to what braking as hard as allowed achieves.
-    greedy = greedy_braking(model, x0, n, u_lo, du_max)
-    s_g, v_g = greedy[:, S], greedy[:, V]
-    lim_at_g, _ = speed_envelope(s_g, start, end, bound, np.inf, decel_lim)
-    lim_relax = np.maximum(v_g - lim_at_g, 0.0)
-    lim_relax = np.where(lim_relax > 0.0, lim_relax + RELAX_TOL, 0.0)
-    gap_rhs = np.where(
-        gap_rhs < BIG, np.maximum(gap_rhs, s_g + params.time_headway_s * v_g + RELAX_TOL), BIG
+    has_plan = s_lin_abs is not None
+    s_lin_in = _NO_PLAN if s_lin_abs is None else np.asarray(s_lin_abs, dtype=np.float64)
+    seg, rows, flags, scalars = (
+        _step_arrays(
+            n, dt, x0, model.a_d, model.b_d, u_lo, u_hi, du_max,
+            float(ctx.lead_gap_m), float(ctx.lead_speed_mps), float(ctx.lead_accel_mps2),
+            float(ctx.standstill_gap_m), headway, stop_rel, stop_point, has_plan, s_lin_in,
+            s0, float(ctx.time_s),
+            np.asarray(ctx.checkpoint_s_m, dtype=np.float64),
+            np.asarray(ctx.checkpoint_eta_s, dtype=np.float64),
+            np.asarray(ctx.seg_start_m, dtype=np.float64),
+            np.asarray(ctx.seg_end_m, dtype=np.float64),
+            np.asarray(ctx.seg_limit_mps, dtype=np.float64),
+            np.asarray(ctx.seg_curvature_1pm, dtype=np.float64),
+            float(params.speed_factor), float(params.curve_lat_accel_mps2),
+            decel, decel_lim, float(params.max_accel_mps2),
+        )
     )
-    # The stop line is not relaxed: with the speed clamped at 0 (the car stops, it cannot
-    # reverse), the least position is the running maximum of the greedy positions.
-    feasible = stop_rel >= BIG or float(np.max(s_g)) <= stop_rel + 1e-6
-
-    # Rows that cannot bind anywhere in the reachable set are switched off (bounds → ∞), so
-    # the solvers never see parallel rows that cannot matter (an active-set QP solver cycles
-    # on them near standstill); this cannot change the solution. With the lag, a ≤
-    # max(a₀, u_hi) bounds every reachable acceleration, hence speed and position.
-    a_up = max(a0, u_hi)
-    v_up = v0 + a_up * times
-    s_up = v0 * times + 0.5 * a_up * times**2
-    grid = np.linspace(min(float(np.min(s_g)), 0.0), float(s_up[-1]), ACTIVITY_GRID)
-    lim_min = float(np.min(speed_envelope(grid, start, end, bound, np.inf, decel_lim)[0]))
-    env_min = float(np.min(speed_envelope(grid, start, end, bound, stop_point, decel)[0]))
-    limit_on = v_up >= lim_min - ACTIVITY_MARGIN
-    comfort_on = v_up >= env_min - ACTIVITY_MARGIN
-    stop_on = s_up >= stop_rel - ACTIVITY_MARGIN
-    vmin_on = v_g <= ACTIVITY_MARGIN
-    room = min(stop_rel, float(gap_rhs[-1]))
-    pinned = v0 <= PIN_SPEED_MPS and abs(a0) <= PIN_ACCEL_MPS2 and room <= PIN_ROOM_M
-
-    v_ref = float(env_v[-1]) if np.isfinite(env_v[-1]) else v0
-    if np.isfinite(stop_point):
-        # toward a stop the reference is the ideal braking curve (0 at the point), not the
-        # comfort envelope's crawl, or the plan would keep waiting to crawl at the horizon end
-        v_ref = min(v_ref, float(np.sqrt(2.0 * decel * max(stop_point - s_lin[-1], 0.0))))
-    if gap_rhs[-1] < BIG:
-        # following: the speed that meets the gap exactly at the horizon end
-        v_gap = (gap_rhs[-1] - s_lin[-1]) / params.time_headway_s
-        v_ref = min(v_ref, max(v_gap, 0.0))
-    v_reach = np.minimum(v0 + float(params.max_accel_mps2) * times, env_v)
-    s_reach = float(np.sum(np.maximum(v_reach, 0.0)) * dt)
-    s_reach = min(s_reach, stop_rel, gap_rhs[-1] - params.time_headway_s * ctx.lead_speed_mps)
-    s_req_rel = min(s_req_rel, s_reach)
+    start, end, bound, kappa_start, kappa_end = seg
+    gap_rhs, s_lin, env_v, env_slope, lim_v, lim_slope, s_g, v_g, lim_relax = rows
+    limit_on, comfort_on, stop_on, vmin_on = flags
+    level = float(ctx.level)
     return StepProblem(
         time_s=float(ctx.time_s),
         position_m=s0,
@@ -468,37 +445,37 @@ def build_step_problem(
         dt_s=dt,
         model=model,
         x0=x0,
-        level=float(ctx.level),
-        weights=options.weights_at(ctx.level),
+        level=level,
+        weights=_weights_cached(options, level),
         u_lo=u_lo,
         u_hi=u_hi,
         du_max=du_max,
-        headway_s=float(params.time_headway_s),
+        headway_s=headway,
         lead_gap_m=float(ctx.lead_gap_m),
         standstill_gap_m=float(ctx.standstill_gap_m),
         lead_speed_mps=float(ctx.lead_speed_mps),
         gap_rhs=gap_rhs,
-        stop_rel=stop_rel,
-        s_req_rel=float(s_req_rel),
-        v_ref=v_ref,
+        stop_rel=float(stop_rel),
+        s_req_rel=float(scalars[2]),
+        v_ref=float(scalars[3]),
         wake_bound=float(ctx.wake_threshold_mps2) * options.wake_margin,
         seg_start=start,
         seg_end=end,
         seg_bound=bound,
-        stop_point=stop_point,
+        stop_point=float(stop_point),
         decel_mps2=decel,
         decel_limit_mps2=decel_lim,
-        feasible=bool(feasible),
+        feasible=bool(scalars[0] > 0.5),
         limit_on=limit_on,
         comfort_on=comfort_on,
         stop_on=stop_on,
         vmin_on=vmin_on,
-        pinned=bool(pinned),
+        pinned=bool(scalars[1] > 0.5),
         linear=LinearRows(
             s_lin=s_lin,
-            env_v=np.minimum(env_v, BIG),
+            env_v=env_v,
             env_slope=env_slope,
-            lim_v=np.minimum(lim_v, BIG),
+            lim_v=lim_v,
             lim_slope=lim_slope,
             s_greedy=s_g,
             v_greedy=v_g,
@@ -507,11 +484,174 @@ def build_step_problem(
             lat0=lat0,
             lim_relax=lim_relax,
             seg_kappa=np.asarray(ctx.seg_curvature_1pm, dtype=np.float64),
-            kappa_start=start_abs - s0,
-            kappa_end=end_abs - s0,
+            kappa_start=kappa_start,
+            kappa_end=kappa_end,
             curve_transition_m=options.curve_transition_m,
         ),
     )
+
+
+_NO_PLAN = np.zeros(0)
+
+
+@njit(cache=True)
+def _step_arrays(
+    n, dt, x0, a_d, b_d, u_lo, u_hi, du_max, lead_gap, lead_v, lead_a, standstill_gap,
+    headway, stop_rel, stop_point, has_plan, s_lin_in, s0, time_s, cp_s, cp_eta,
+    seg_start_abs, seg_end_abs, seg_limit, seg_kappa, speed_factor, curve_lat, decel,
+    decel_lim, max_accel,
+):  # pragma: no cover - compiled
+    """:func:`build_step_problem`'s arrays in one compiled pass (same formulas as the numpy
+    helpers of this module), packed to keep the call cheap: ``seg`` (5, S) = start, end,
+    bound, kappa_start, kappa_end; ``rows`` (9, N) = gap_rhs, s_lin, env_v, env_slope, lim_v,
+    lim_slope, s_g, v_g, lim_relax; ``flags`` (4, N) = limit_on, comfort_on, stop_on,
+    vmin_on; ``scalars`` = [feasible, pinned, s_req_rel, v_ref]."""
+    rows = np.empty((9, n))
+    flags = np.empty((4, n), dtype=np.bool_)
+    times = dt * np.arange(1, n + 1)
+    # lead (lead_positions_m) → gap rows
+    gap_rhs = np.full(n, BIG)
+    if math.isfinite(lead_gap):
+        v_l = max(lead_v, 0.0)
+        a_l = min(lead_a, 0.0)
+        for k in range(n):
+            if a_l < 0.0:
+                t = min(times[k], v_l / -a_l)
+                gap_rhs[k] = lead_gap + v_l * t + 0.5 * a_l * t * t - standstill_gap
+            else:
+                gap_rhs[k] = lead_gap + v_l * times[k] - standstill_gap
+    # ETA requirement (eta_required_position_m), relative
+    s_req_rel = -BIG
+    horizon = n * dt
+    found = False
+    best = -np.inf
+    for i in range(cp_s.shape[0]):
+        dist = cp_s[i] - s0
+        if dist > 0.0:
+            found = True
+            frac = min(1.0, horizon / max(cp_eta[i] - time_s, 1e-6))
+            best = max(best, dist * frac)
+    if found:
+        s_req_rel = (s0 + best) - s0
+    # linearisation positions
+    s_lin = np.empty(n)
+    if not has_plan:
+        roll = np.empty((n + 1, NX))
+        rollout_into(a_d, b_d, x0, np.full(n, x0[A]), roll)
+        run = 0.0
+        for k in range(n):
+            run = max(run, max(roll[k + 1, S], 0.0))
+            s_lin[k] = run
+    else:
+        for k in range(n):
+            s_lin[k] = max(s_lin_in[k] - s0, 0.0)
+    if stop_rel < BIG:
+        for k in range(n):
+            s_lin[k] = min(s_lin[k], stop_rel)
+    # segments (segment_speed_bounds_mps, extend_segments)
+    ns = seg_start_abs.shape[0]
+    bound = np.empty(ns)
+    start = np.empty(ns)
+    end = np.empty(ns)
+    kappa_start = seg_start_abs - s0
+    kappa_end = seg_end_abs - s0
+    for i in range(ns):
+        kap = abs(seg_kappa[i])
+        curve = math.sqrt(curve_lat / max(kap, 1e-12)) if kap > 1e-9 else np.inf
+        bound[i] = min(seg_limit[i] * speed_factor, curve)
+        start[i] = kappa_start[i] - ENTRY_LOOKAHEAD_M
+        end[i] = kappa_end[i] + RELEASE_LOOKBACK_M
+    if ns:
+        start[np.argmin(kappa_start)] = -np.inf
+        end[np.argmax(kappa_end)] = np.inf
+    env_v = np.empty(n)
+    env_slope = np.empty(n)
+    _envelope_into(s_lin, start, end, bound, stop_point, decel, env_v, env_slope)
+    lim_v = np.empty(n)
+    lim_slope = np.empty(n)
+    _envelope_into(s_lin, start, end, bound, np.inf, decel_lim, lim_v, lim_slope)
+    # braking as hard as allowed (greedy_braking)
+    g = np.empty((n + 1, NX))
+    _greedy_into(a_d, b_d, x0, n, u_lo, du_max, g)
+    s_g = g[1:, S].copy()
+    v_g = g[1:, V].copy()
+    lim_at_g = np.empty(n)
+    dummy = np.empty(n)
+    _envelope_into(s_g, start, end, bound, np.inf, decel_lim, lim_at_g, dummy)
+    lim_relax = np.zeros(n)
+    for k in range(n):
+        r = max(v_g[k] - lim_at_g[k], 0.0)
+        if r > 0.0:
+            lim_relax[k] = r + RELAX_TOL
+        if gap_rhs[k] < BIG:
+            gap_rhs[k] = max(gap_rhs[k], s_g[k] + headway * v_g[k] + RELAX_TOL)
+    feasible = stop_rel >= BIG or np.max(s_g) <= stop_rel + 1e-6
+    # rows that can bind (activity)
+    v0 = x0[V]
+    a0 = x0[A]
+    a_up = max(a0, u_hi)
+    v_up = v0 + a_up * times
+    s_up = v0 * times + 0.5 * a_up * times * times
+    grid = np.linspace(min(np.min(s_g), 0.0), s_up[-1], ACTIVITY_GRID)
+    gv = np.empty(ACTIVITY_GRID)
+    gs = np.empty(ACTIVITY_GRID)
+    _envelope_into(grid, start, end, bound, np.inf, decel_lim, gv, gs)
+    lim_min = np.min(gv)
+    _envelope_into(grid, start, end, bound, stop_point, decel, gv, gs)
+    env_min = np.min(gv)
+    limit_on = v_up >= lim_min - ACTIVITY_MARGIN
+    comfort_on = v_up >= env_min - ACTIVITY_MARGIN
+    stop_on = s_up >= stop_rel - ACTIVITY_MARGIN
+    vmin_on = v_g <= ACTIVITY_MARGIN
+    room = min(stop_rel, gap_rhs[n - 1])
+    pinned = v0 <= PIN_SPEED_MPS and abs(a0) <= PIN_ACCEL_MPS2 and room <= PIN_ROOM_M
+    # terminal reference speed and the reachable position (caps the ETA requirement)
+    v_ref = env_v[n - 1] if math.isfinite(env_v[n - 1]) else v0
+    if math.isfinite(stop_point):
+        v_ref = min(v_ref, math.sqrt(2.0 * decel * max(stop_point - s_lin[n - 1], 0.0)))
+    if gap_rhs[n - 1] < BIG:
+        v_gap = (gap_rhs[n - 1] - s_lin[n - 1]) / headway
+        v_ref = min(v_ref, max(v_gap, 0.0))
+    s_reach = 0.0
+    for k in range(n):
+        s_reach += max(min(v0 + max_accel * times[k], env_v[k]), 0.0)
+    s_reach *= dt
+    s_reach = min(s_reach, stop_rel, gap_rhs[n - 1] - headway * lead_v)
+    s_req_rel = min(s_req_rel, s_reach)
+    for k in range(n):
+        env_v[k] = min(env_v[k], BIG)
+        lim_v[k] = min(lim_v[k], BIG)
+    scalars = np.array([1.0 if feasible else 0.0, 1.0 if pinned else 0.0, s_req_rel, v_ref])
+    seg = np.empty((5, ns))
+    seg[0] = start
+    seg[1] = end
+    seg[2] = bound
+    seg[3] = kappa_start
+    seg[4] = kappa_end
+    for i, row in enumerate((gap_rhs, s_lin, env_v, env_slope, lim_v, lim_slope, s_g, v_g,
+                             lim_relax)):
+        rows[i] = row
+    flags[0] = limit_on
+    flags[1] = comfort_on
+    flags[2] = stop_on
+    flags[3] = vmin_on
+    return seg, rows, flags, scalars
+
+
+def warm_up_kernels() -> None:
+    """Run the compiled kernels once on dummy data (loads or compiles them now, outside any
+    timed decision; numba caches them on disk)."""
+    n = 5
+    x0 = np.zeros(NX)
+    eye = np.eye(NX)
+    b = np.zeros(NX)
+    seg = np.array([0.0])
+    _step_arrays(
+        n, 0.1, x0, eye, b, -6.0, 2.0, 3.5, 10.0, 1.0, 0.0, 2.0, 1.5, 5.0, 4.0, False,
+        _NO_PLAN, 0.0, 0.0, seg + 100.0, seg + 10.0, seg, seg + 500.0, seg + 10.0, seg,
+        1.0, 2.0, 2.0, 6.0, 1.5,
+    )
+    speed_envelope(np.zeros(1), seg, seg + 1.0, seg + 10.0, np.inf, 2.0)
 
 
 def safe_braking_command(problem: StepProblem, max_decel_mps2: float) -> float:
