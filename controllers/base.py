@@ -23,6 +23,14 @@ class Controller(ABC):
     spec: str = ""
     label: str = ""
 
+    #: True for a controller that sees the future (:mod:`controllers.oracle`): a bound to
+    #: measure regret against, never a controller a car could run
+    clairvoyant: bool = False
+
+    def bind_env(self, env: Any) -> None:
+        """Called by the trip loop with the unwrapped env before each trip. Only clairvoyant
+        controllers use it (to search the trip's future); others must ignore it."""
+
     def reset(self, seed: int | None = None) -> None:
         """Start of a trip; seed any randomness from ``seed``."""
 

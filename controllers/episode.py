@@ -61,6 +61,7 @@ def run_episode(
     """
     base = env.unwrapped
     base.set_low_level(controller.low_level())
+    controller.bind_env(base)
     if controller_seed is None:
         controller_seed = seed if seed is not None else (options or {}).get("trip_seed")
     controller.reset(seed=controller_seed)

@@ -48,6 +48,9 @@ PAPER_BASELINES = ("actn:2", "actn:8", "rand")
 #: Extra controllers joined when their family is registered: family → (spec, in --quick?).
 #: The nonlinear MPC costs ~3 ms a control step (≈ 30 s a trip), so quick runs leave it out.
 OPTIONAL = {"mpc-osqp": ("mpc-osqp:level=5", True), "mpc-casadi": ("mpc-casadi:level=5", False)}
+#: The clairvoyant bound (controllers/oracle.py): every controller's regret is measured
+#: against it; it sees the trip's future and is labelled so.
+ORACLE_SPEC = "Bound-clairvoyant=oracle"
 #: The trained agents that join the comparison (Fig. 3's seed-0 runs), when on disk,
 #: with their controller labels.
 AGENT_POLICIES = {"lstm": "LSTM", "transformer": "TF"}
@@ -80,6 +83,8 @@ class ReproOptions:
     agent_iterations: int | None = None
     #: networks trained per protocol
     agent_policies: tuple[str, ...] = FIG3_POLICIES
+    #: join the clairvoyant bound (:data:`ORACLE_SPEC`) to the comparison, for the regrets
+    oracle: bool = True
 
     @property
     def results_dir(self) -> Path:
@@ -177,19 +182,34 @@ def best_fixed_spec(opts: ReproOptions) -> str:
     return protocol.best_fixed_spec(level)
 
 
+#: Results tables already built during one :func:`run` (None outside it): each stage that
+#: needs the table gets it once, not one resumed comparison per figure.
+_RUN_RESULTS: dict[ReproOptions, pd.DataFrame] | None = None
+
+
 def ensure_results(opts: ReproOptions) -> pd.DataFrame:
     """Run (or resume) the comparison of :func:`controllers` (with the tuned constant
     baseline, :func:`best_fixed_spec`, and the ``generalisation`` protocol's agents when
     ``opts.protocols`` holds it, trained or reused) on the scale's trips; the results table,
     one row per trip (:func:`toolkit.runner.run_comparison`)."""
+    if _RUN_RESULTS is not None and opts in _RUN_RESULTS:
+        return _RUN_RESULTS[opts]
+    df = _build_results(opts)
+    if _RUN_RESULTS is not None:
+        _RUN_RESULTS[opts] = df
+    return df
+
+
+def _build_results(opts: ReproOptions) -> pd.DataFrame:
     from toolkit.runner import run_comparison
 
     sc = scale(opts.quick)
     agents = ([a.spec for a in ensure_protocol_agents(opts, "generalisation")]
               if "generalisation" in opts.protocols else [])
+    oracle = [ORACLE_SPEC] if opts.oracle else []
     return run_comparison(
-        controllers(list(opts.extra_controllers) + agents, opts.results_dir, opts.quick,
-                    best_fixed=best_fixed_spec(opts)),
+        controllers(list(opts.extra_controllers) + agents + oracle, opts.results_dir,
+                    opts.quick, best_fixed=best_fixed_spec(opts)),
         sc["settings"],
         sc["seeds"],
         opts.results_dir,
@@ -267,8 +287,7 @@ def fig_route(opts: ReproOptions) -> list[Path]:
 
 def fig_timeseries(opts: ReproOptions, ctrls: Sequence[str] = ("actn:2", "actn:8")) -> list[Path]:
     """One trip's time series per baseline (the first trip by setting and seed)."""
-    from envs.record import TripRecord
-    from toolkit.runner import TripKey
+    from toolkit.runner import TripKey, load_record
 
     df = ensure_results(opts)
     first = df.sort_values(["setting", "seed"]).iloc[0]
@@ -276,7 +295,7 @@ def fig_timeseries(opts: ReproOptions, ctrls: Sequence[str] = ("actn:2", "actn:8
     paths: list[Path] = []
     for ctrl in ctrls:
         key = TripKey(ctrl, setting, int(first.seed))
-        rec = TripRecord.load(opts.results_dir / "records" / key.slug)
+        rec = load_record(opts.results_dir, key)
         paths += figures.fig_trip_timeseries(
             rec,
             rec.meta["wake_threshold_mps2"],
@@ -316,7 +335,7 @@ class Fig3Options:
 
 def train_agent(
     policy: str, run: Path, *, iterations: int, seed: int, resume: bool, opts: Fig3Options,
-    **overrides: Any,
+    progress: bool = True, **overrides: Any,
 ) -> None:
     """Train one PPO agent into ``run`` — the single call of ``controllers.ppo.train.train``.
 
@@ -334,7 +353,88 @@ def train_agent(
         "checkpoint_every": max(1, iterations // 10),
     }
     config = t.make_train_config(policy, **{**fields, **overrides})
-    t.train(config, run, resume=resume, progress=not opts.quick)
+    t.train(config, run, resume=resume, progress=progress)
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One agent to train: :func:`train_agent`'s arguments."""
+
+    policy: str
+    run: Path
+    iterations: int
+    seed: int
+    resume: bool
+    opts: Fig3Options
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+
+def _run_train_job(job: TrainJob, progress: bool) -> Path:
+    """Train ``job`` in this (worker) process; one torch thread (the workers share the cores)."""
+    import torch
+
+    torch.set_num_threads(1)
+    train_agent(job.policy, job.run, iterations=job.iterations, seed=job.seed,
+                resume=job.resume, opts=job.opts, progress=progress, **dict(job.overrides))
+    return job.run
+
+
+def train_in_parallel(jobs: Sequence[TrainJob], workers: int) -> None:
+    """Train ``jobs`` in ``workers`` processes (one torch thread each; the Transformers, the
+    slowest, first), with one progress bar over the jobs; one job trains in this process with
+    its own progress bar. Each run is resumable, as :func:`train_agent`'s."""
+    if not jobs:
+        return
+    if workers <= 1 or len(jobs) == 1:
+        for job in jobs:
+            print(f"train {job.policy} seed {job.seed} ({job.iterations} iterations) -> "
+                  f"{job.run}", flush=True)
+            _run_train_job(job, progress=True)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    order = sorted(jobs, key=lambda j: j.policy != "transformer")
+    print(f"training {len(order)} agents in {min(workers, len(order))} processes: "
+          + ", ".join(f"{j.policy} seed {j.seed} -> {j.run}" for j in order), flush=True)
+    with ProcessPoolExecutor(min(workers, len(order)), mp_context=mp.get_context("spawn")) as ex:
+        futures = [ex.submit(_run_train_job, job, False) for job in order]
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="agents trained",
+                        unit="agent"):
+            fut.result()
+
+
+def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[TrainJob]:
+    """Every agent the stages ``names`` will train (and not reuse): Fig. 3's runs when fig3
+    is named, the protocols' agents when a stage needs the results or ``protocols``."""
+    jobs: list[TrainJob] = []
+    t = _ppo_train()
+    if "fig3" in names:
+        f3 = Fig3Options(out=opts.results_dir, quick=opts.quick, reuse=True)
+        seeds, iterations, _ = f3.resolved()
+        for policy in f3.policies:
+            for seed in range(seeds):
+                run = run_dir(f3.out, policy, seed)
+                final = run / t.MODEL_DIR / t.MODEL_JSON
+                if not (final.is_file()
+                        and json.loads(final.read_text()).get("iterations") == iterations):
+                    jobs.append(TrainJob(policy, run, iterations, seed,
+                                         (run / t.TRAIN_JSON).is_file(), f3))
+    needs_results = any(n in RESULTS_STAGES for n in names)
+    for protocol in opts.protocols:
+        # generalisation agents join the main results; the other protocols have own tables
+        if not (needs_results if protocol == "generalisation" else "protocols" in names):
+            continue
+        iterations = opts.agent_iterations or Fig3Options(quick=opts.quick).resolved()[1]
+        for a in protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies):
+            if not _model_json(a.run).is_file() or json.loads(
+                    _model_json(a.run).read_text()).get("iterations") != iterations:
+                jobs.append(TrainJob(a.policy, a.run, iterations, 0, True,
+                                     Fig3Options(quick=opts.quick),
+                                     tuple(sorted(a.overrides.items()))))
+    return jobs
 
 
 def train_agents(opts: Fig3Options) -> dict[str, list[Path]]:
@@ -568,7 +668,35 @@ def print_protocol(df: pd.DataFrame) -> None:
 # ----------------------------------------------------------------------------------- run all
 def _fig3_in_run(opts: ReproOptions) -> list[Path]:
     result = fig3(Fig3Options(out=opts.results_dir, quick=opts.quick, reuse=True))
-    return [Path(p) for p in result["figures"]]
+    return [*(Path(p) for p in result["figures"]), opts.results_dir / "fig3_convergence.json"]
+
+
+def oracle_label() -> str:
+    """The bound's controller label in the results (:data:`ORACLE_SPEC`)."""
+    from controllers.registry import split_label
+
+    return split_label(ORACLE_SPEC)[0]
+
+
+def regret(opts: ReproOptions) -> pd.DataFrame:
+    """Every controller's regret against the bound on the scale's trips
+    (:func:`analysis.regret.regret_table`); written to ``<results_dir>/regret.csv``."""
+    from analysis.regret import regret_table
+
+    df = ensure_results(opts)
+    table = regret_table(df, oracle_label())
+    atomic_write_text(opts.results_dir / "regret.csv", table.to_csv(index=False))
+    return table
+
+
+def fig_regret(opts: ReproOptions) -> list[Path]:
+    """Regret against the clairvoyant bound (reward and lateness gaps, paired intervals)."""
+    if not opts.oracle:
+        raise SystemExit("the regret stage needs the bound: leave --no-oracle out")
+    table = regret(opts)
+    print(table.to_string(float_format=lambda x: f"{x:.3f}"))
+    return [opts.results_dir / "regret.csv",
+            *figures.fig_regret(table, opts.figure_stem("fig_regret"))]
 
 
 #: Figure name → maker, in the order :func:`run` makes them. fig3 trains (or reuses) the
@@ -581,29 +709,90 @@ FIGURES: dict[str, Callable[[ReproOptions], list[Path]]] = {
     "reward": fig_reward,
     "route": fig_route,
     "timeseries": fig_timeseries,
+    "regret": fig_regret,
 }
 
 
-def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
-    """Make the named figures (default: all of :data:`FIGURES`), printing each one's paths
-    (Fig. 3 prints its own report), print the paper's claims with their CIs, then each of
-    ``opts.protocols`` other than ``generalisation`` (which joins the main table) as its own
-    table (:func:`ensure_protocol_results`)."""
-    names = list(names or FIGURES)
-    unknown = [f for f in names if f not in FIGURES]
+#: Stages that only print (they write no file): ``claims`` (the paper's claims from the
+#: results table) and ``protocols`` (each non-``generalisation`` protocol's own table).
+PRINT_STAGES = ("claims", "protocols")
+#: Stages that need the main results table (the comparison runs, or resumes, for them).
+RESULTS_STAGES = ("fig4", "fig5", "fig6", "timeseries", "regret", "claims")
+
+
+def stage_names() -> list[str]:
+    """Every stage :func:`run` knows, in the order it runs them."""
+    return [*FIGURES, *PRINT_STAGES]
+
+
+def quick_description() -> str:
+    """What ``--quick`` shortens, read from :func:`scale` and :class:`Fig3Options`."""
+    sc = scale(True)
+    seeds, iterations, _ = Fig3Options(quick=True).resolved()
+    km = sc["env"]["route"]["length_m"] / 1000.0
+    casadi = "" if OPTIONAL["mpc-casadi"][1] else ", no nonlinear MPC"
+    return (f"routes {km:g} km, results on {len(sc['settings'])} test settings × "
+            f"{len(sc['seeds'])} seeds ({sc['cloud_trips']} trips in Fig. 4), the constant "
+            f"baseline tuned on {sc['tune'].n_trips} trips, PPO agents {iterations} iterations "
+            f"× {seeds} seeds{casadi}")
+
+
+def check_request(names: Sequence[str] | None, protocols: Sequence[str]) -> list[str]:
+    """The stages to run (default: all, :func:`stage_names`); ValueError naming unknown
+    stages or protocols — checked before any work starts."""
+    names = list(names or stage_names())
+    unknown = [f for f in names if f not in stage_names()]
     if unknown:
-        raise SystemExit(f"unknown figure(s) {unknown}; available: {list(FIGURES)}")
-    bad = [p for p in opts.protocols if p not in PROTOCOLS]
+        raise ValueError(f"unknown figure(s) {unknown}; available: {stage_names()}")
+    bad = [p for p in protocols if p not in PROTOCOLS]
     if bad:
-        raise SystemExit(f"unknown protocol(s) {bad}; available: {list(PROTOCOLS)}")
+        raise ValueError(f"unknown protocol(s) {bad}; available: {list(PROTOCOLS)}")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"figure(s) {dup} named more than once")
+    return names
+
+
+def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
+    """Run the named stages (default: all, :func:`stage_names`) and nothing else; return the
+    files written.
+
+    Each figure stage prints the paths it wrote (Fig. 3 prints its own report); the paper's
+    claims with their CIs are printed when a stage built the results table (fig4, fig5,
+    fig6, timeseries) or ``claims`` is named; ``protocols`` (in the default run) prints each
+    of ``opts.protocols`` other than ``generalisation`` (which joins the main table) as its
+    own table (:func:`ensure_protocol_results`). ``fig3``, ``reward`` and ``route`` alone run
+    no evaluation. Unknown names or protocols: SystemExit before any work.
+    """
+    global _RUN_RESULTS
+    default = not names
+    try:
+        names = check_request(names, opts.protocols)
+        if default and not opts.oracle:  # the default stages without the bound: no regret
+            names = [n for n in names if n != "regret"]
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     paths: list[Path] = []
-    for name in names:
-        made = FIGURES[name](opts)
-        if name != "fig3":
-            print("\n".join(map(str, made)))
-        paths += made
-    print_claims(ensure_results(opts))
-    for protocol in opts.protocols:
-        if protocol != "generalisation":
-            print_protocol(ensure_protocol_results(opts, protocol))
+    _RUN_RESULTS = {}
+    try:
+        # every agent the stages need, trained up front in opts.workers processes
+        train_in_parallel(pending_training(opts, names), opts.workers)
+        for name in names:
+            if name in PRINT_STAGES:
+                continue
+            made = FIGURES[name](opts)
+            if name != "fig3":
+                print("\n".join(map(str, made)))
+            paths += made
+        if any(n in RESULTS_STAGES for n in names):
+            print_claims(ensure_results(opts))
+        if "protocols" in names:
+            for protocol in opts.protocols:
+                if protocol != "generalisation":
+                    print_protocol(ensure_protocol_results(opts, protocol))
+                    table = opts.results_dir / f"protocol_{protocol}.csv"
+                    print(table)
+                    paths.append(table)
+    finally:
+        _RUN_RESULTS = None
     return paths
