@@ -37,8 +37,13 @@ class _UniformLevels(Controller):
         return float(self._rng.uniform(0, 10))
 
 
-def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[str, Any]:
+def bench_sim(
+    n_trips: int = 6, seed: int = 0, progress: bool = False, backend: str = "numba"
+) -> dict[str, Any]:
     """Simulation speed on the default config: one env, one core, 100 Hz physics.
+
+    ``backend``: ``sim.backend`` ("numba" or "sumo"); with "sumo" the built-in backend runs
+    the same trips in the same call as the reference (``reference``).
 
     Drives ``n_trips`` full default routes at random levels (the infant's wake-up is disabled
     so every trip runs all its sections; wake-ups do not change the cost of a section).
@@ -51,8 +56,19 @@ def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[s
     from controllers.episode import run_episode
     from envs.env import SleepCruiseEnv
 
-    env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
+    env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0}, sim={"backend": backend})
     levels = _UniformLevels(seed)
+    reset = env.backend.reset
+    reset_wall_s: list[float] = []
+    vehicles: list[int] = []
+
+    def timed_reset(trip_seed):
+        t0 = time.perf_counter()
+        out = reset(trip_seed)
+        reset_wall_s.append(time.perf_counter() - t0)
+        return out
+
+    env.backend.reset = timed_reset
     # compile / load the compiled kernel
     run_episode(FixedLevel(5.0), env, seed=10_000, max_sections=1, action_dtype=np.float64)
     steps_ms: list[float] = []
@@ -67,6 +83,7 @@ def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[s
         res = drive(level, low_level)
         sim_wall_s += time.perf_counter() - t0
         sim_s += res.ticks.n_ticks * env.config.sim.dt_s
+        vehicles.append(int((backend.state.veh[1:, 0] > 0.5).sum()))  # column "active"
         return res
 
     backend.drive_section = timed_drive
@@ -76,8 +93,20 @@ def bench_sim(n_trips: int = 6, seed: int = 0, progress: bool = False) -> dict[s
             steps_ms += [t * 1e3 for t in ep.step_times_s]
     finally:
         backend.drive_section = drive
+        backend.reset = reset
+    backend_name = env.config.sim.backend
+    extra: dict[str, Any] = {"backend": backend_name}
+    if backend_name == "sumo":
+        extra["reference"] = {
+            k: v
+            for k, v in bench_sim(n_trips, seed, progress, "numba").items()
+            if k in ("backend", "sim_seconds_per_wall_second", "vehicles_mean", "simulated_s")
+        }
     return {
         "benchmark": "sim",
+        **extra,
+        "vehicles_mean": float(np.mean(vehicles)) if vehicles else 0.0,
+        "reset_wall_s_mean": float(np.mean(reset_wall_s)) if reset_wall_s else 0.0,
         "sim_seconds_per_wall_second": sim_s / sim_wall_s,
         "env_step_ms_median": float(np.median(steps_ms)),
         "env_step_ms_p95": float(np.percentile(steps_ms, 95)),
