@@ -243,7 +243,16 @@ def bench_sim_cmd(
     if json_out:
         typer.echo(json.dumps(res))
         return
-    typer.echo(f"simulated seconds per wall second: {res['sim_seconds_per_wall_second']:,.0f}")
+    typer.echo(
+        f"simulated seconds per wall second: {res['sim_seconds_per_wall_second']:,.0f} "
+        f"({res['backend']}, {res['vehicles_mean']:.1f} vehicles around the ego)"
+    )
+    if "reference" in res:
+        ref = res["reference"]
+        typer.echo(
+            f"  reference (built-in, same trips): {ref['sim_seconds_per_wall_second']:,.0f} "
+            f"({ref['vehicles_mean']:.1f} vehicles)"
+        )
     typer.echo(
         f"env step (one section):            median {res['env_step_ms_median']:.2f} ms, "
         f"p95 {res['env_step_ms_p95']:.2f} ms over {res['env_steps']} steps"
@@ -646,6 +655,10 @@ def train_cmd(
     vf_coef: Annotated[float | None, _opt("value-loss coefficient, 0..10 (default 0.5)")
                        ] = None,
     max_grad_norm: Annotated[float | None, _opt("gradient-norm clip (default 0.5)")] = None,
+    low_level: Annotated[str | None, _opt(
+        "controller spec in the longitudinal seat under the agent, e.g. mpc-osqp or "
+        "mpc-casadi:horizon=6 (the MPC plans at each level the agent picks); default: the "
+        "autopilot")] = None,
     device: Annotated[str | None, _opt("torch device: cpu (default), cuda, cuda:N, mps")
                       ] = None,
     checkpoint_every: Annotated[int | None, _opt("iterations between checkpoints "
@@ -670,7 +683,7 @@ def train_cmd(
         "pool_seed": pool_seed, "n_envs": n_envs, "n_epochs": n_epochs,
         "batch_size": batch_size, "log_std_init": log_std_init, "ent_coef": ent_coef,
         "clip_range": clip_range, "gae_lambda": gae_lambda, "vf_coef": vf_coef,
-        "max_grad_norm": max_grad_norm, "device": device,
+        "max_grad_norm": max_grad_norm, "low_level": low_level, "device": device,
         "checkpoint_every": checkpoint_every, "keep_checkpoints": keep_checkpoints,
     }
     fields.update({k: v for k, v in flags.items() if v is not None})

@@ -10,7 +10,9 @@ Public API::
 
 Modules: ``config`` (TrainConfig), ``training_env``, ``model``, ``callbacks``, ``persistence``
 (files of a run), ``safe_zip`` (model zips that load without un-pickling), ``agent``
-(PPOController, load_agent), ``evaluation``, ``train`` (the driver).
+(PPOController, load_agent), ``evaluation``, ``train`` (the driver), ``low_level`` (the
+longitudinal seat under the agent: the autopilot or an MPC, ``TrainConfig.low_level``),
+``shipped`` (agents loadable by name, ``ppo-lstm:paper``), ``registration`` (the specs).
 
 ``bench_train`` lives in :mod:`controllers.ppo.bench` (imports torch and runs training).
 """

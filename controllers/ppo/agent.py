@@ -12,8 +12,10 @@ from stable_baselines3 import PPO
 from controllers.base import Controller
 from controllers.ppo.config import observation_shape
 from controllers.ppo.data import level_from_action
+from controllers.ppo.low_level import check_low_level, describe, make_low_level, same_low_level
 from controllers.ppo.persistence import load_model
 from envs.config import EnvConfig, make_env_config
+from envs.longitudinal import LongitudinalController
 from envs.profiles import LEVEL_MAX, LEVEL_MIN
 
 
@@ -22,11 +24,15 @@ class PPOController(Controller):
 
     ``act`` returns the policy's deterministic level (the Gaussian's mean mapped by
     ``5 + 5·clip(a, −1, 1)``, or the most likely discrete level), clipped to [0, 10].
+    ``low_level`` returns the controller the agent was trained over (``metadata["low_level"]``,
+    a spec such as ``mpc-osqp``; one instance per agent), or None for the autopilot.
     """
 
     def __init__(self, model: PPO, metadata: dict[str, Any]) -> None:
         self.model = model
         self.metadata = metadata
+        self.low_level_spec: str | None = check_low_level(metadata.get("low_level"))
+        self._low_level = make_low_level(self.low_level_spec)
         self.policy_kind: str = metadata.get("policy", "")
         self.observation_shape = tuple(metadata["observation_shape"])
         self.action_type: str = metadata.get("action_type", "continuous")
@@ -44,14 +50,46 @@ class PPOController(Controller):
             level = float(np.asarray(action).reshape(-1)[0])
         return float(np.clip(level, LEVEL_MIN, LEVEL_MAX))
 
+    def low_level(self) -> LongitudinalController | None:
+        return self._low_level
+
     def __repr__(self) -> str:
         return (f"PPOController(policy={self.policy_kind!r}, "
-                f"observation_shape={self.observation_shape})")
+                f"observation_shape={self.observation_shape}, "
+                f"low_level={describe(self.low_level_spec)})")
+
+
+#: ``load_agent(low_level=...)`` not given: seat what the agent was trained over
+SAVED = "saved"
+
+
+def saved_low_level(metadata: dict[str, Any]) -> str | None:
+    """The low-level spec a saved agent was trained over (``model.json``'s ``low_level``, or
+    its ``train_config``'s; None: the autopilot, also for models from before the field)."""
+    if "low_level" in metadata:
+        return metadata["low_level"]
+    stored = metadata.get("train_config")
+    return stored.get("low_level") if isinstance(stored, dict) else None
+
+
+def check_seat(metadata: dict[str, Any], low_level: str | None, where: str) -> None:
+    """Refuse a ``low_level`` that differs from the one the agent was trained over (one line
+    naming both)."""
+    trained = saved_low_level(metadata)
+    try:
+        given = check_low_level(low_level)
+    except ValueError as err:
+        raise ValueError(f"low_level = {low_level!r}: {err}") from None
+    if not same_low_level(trained, given):
+        raise ValueError(f"agent {where!r} was trained over low level {describe(trained)}, "
+                         f"but low_level = {describe(given)} was given; evaluate it with "
+                         f"low_level={trained or 'autopilot'} (or leave low_level out)")
 
 
 def load_agent(path: str | Path, env_config: EnvConfig | dict | None = None, *,
                policy: str | None = None, strict: bool = False,
-               num_threads: int | None = 1, device: str = "cpu") -> PPOController:
+               num_threads: int | None = 1, device: str = "cpu",
+               low_level: str | None = SAVED) -> PPOController:
     """Load a trained agent for an env with ``env_config``.
 
     Args:
@@ -68,15 +106,22 @@ def load_agent(path: str | Path, env_config: EnvConfig | dict | None = None, *,
         num_threads: ``torch.set_num_threads`` (None leaves it; 1 is fastest for one
             observation at a time).
         device: torch device.
+        low_level: the longitudinal seat the caller expects (a spec such as ``mpc-osqp``;
+            None or ``"autopilot"``: the autopilot). Left out: the seat the agent was trained
+            over. The agent always drives over the seat it was trained over; a different one
+            is refused.
 
     Raises:
         FileNotFoundError: no model at ``path``.
         ValueError: the model does not fit: names each mismatch, expected (the caller's env)
-            vs found (the model).
+            vs found (the model); or ``low_level`` differs from the agent's (names both).
     """
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     model, meta = load_model(path, env_config, policy=policy, strict=strict, device=device)
+    if low_level != SAVED:
+        check_seat(meta, low_level, str(path))
+    meta = {**meta, "low_level": saved_low_level(meta)}
     return PPOController(model, meta)
 
 

@@ -7,6 +7,11 @@ splits each iteration into rollout time (env steps + policy forward passes) and 
 (PPO epochs), and times the env alone at a fixed level, so that a miss of the target (≤ 3 min
 per model) can be attributed. Wall times depend on the machine's load; the result records the
 load average and the CPU count next to the figures.
+
+``low_level`` (e.g. ``"mpc-osqp"``) times training over an MPC in the longitudinal seat
+("RL over MPC"; :mod:`controllers.ppo.low_level`), the env-alone figure then with that MPC::
+
+    python -m controllers.ppo.bench --policies lstm --iterations 5 --low-level mpc-osqp
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from controllers.episode import run_episode
 from controllers.ppo.callbacks import TrainingLog
 from controllers.ppo.config import POLICIES
 from controllers.ppo.config import resolve_env_config as _resolve
+from controllers.ppo.low_level import check_low_level, make_low_level
 from controllers.ppo.model import make_model
 from controllers.ppo.training_env import make_vec_env
 from envs.config import EnvConfig
@@ -52,15 +58,27 @@ class _Timer(TrainingLog):
         super()._on_rollout_end()
 
 
+class _FixedOver(FixedLevel):
+    """A fixed level over a low-level controller (the env-alone time of an MPC seat)."""
+
+    def __init__(self, level: float, low_level: Any) -> None:
+        super().__init__(level)
+        self._low = low_level
+
+    def low_level(self) -> Any:
+        return self._low
+
+
 def env_step_seconds(env_config: EnvConfig | dict | None = None, steps: int = 200,
-                     level: float = 3.0, seed: int = 0) -> float:
+                     level: float = 3.0, seed: int = 0, low_level: str | None = None) -> float:
     """Mean wall seconds per env step (one section) at a fixed level, resets included.
 
     Drives trips ``seed + 1``, ``seed + 2``, … with :func:`controllers.episode.run_episode`
-    until ``steps`` sections are done (after one warm-up section on trip ``seed``).
+    until ``steps`` sections are done (after one warm-up section on trip ``seed``);
+    ``low_level``: the spec of the controller in the longitudinal seat (None: autopilot).
     """
     env = SleepCruiseEnv(config=_resolve(env_config))
-    fixed = FixedLevel(level)
+    fixed = _FixedOver(level, make_low_level(check_low_level(low_level)))
     run_episode(fixed, env, options={"trip_seed": seed}, max_sections=1)  # compile / warm caches
     n, trip = 0, seed
     t0 = time.perf_counter()
@@ -72,7 +90,8 @@ def env_step_seconds(env_config: EnvConfig | dict | None = None, steps: int = 20
 
 def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_steps: int = 20,
                 env_config: EnvConfig | dict | None = None, n_envs: int = 1,
-                vec_env: str = "dummy", seed: int = 0, num_threads: int = 1) -> dict[str, Any]:
+                vec_env: str = "dummy", seed: int = 0, num_threads: int = 1,
+                low_level: str | None = None, env_steps: int = 200) -> dict[str, Any]:
     """Measure PPO training speed per policy.
 
     Args:
@@ -84,6 +103,9 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
         n_envs, vec_env: parallel envs ("dummy" or "subproc").
         seed: training seed.
         num_threads: torch threads.
+        low_level: spec of the longitudinal seat's controller in training and in the env-alone
+            figure (None: the autopilot).
+        env_steps: sections driven for the env-alone figure.
 
     Returns:
         ``{policy: {"iterations_per_second", "seconds_for_paper_schedule",
@@ -101,11 +123,13 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
         raise ValueError(f"iterations = {iterations}, n_steps = {n_steps}: must be >= 1")
     torch.set_num_threads(num_threads)
     cfg = _resolve(env_config)
+    low_level = check_low_level(low_level)
     result: dict[str, Any] = {}
     for policy in policies:
         with tempfile.TemporaryDirectory(prefix="sleepcruise-bench-") as tmp:
             t_setup = time.perf_counter()
-            env = make_vec_env(cfg, n_envs, "fresh", None, seed, vec_env)  # type: ignore[arg-type]
+            env = make_vec_env(cfg, n_envs, "fresh", None, seed, vec_env,  # type: ignore[arg-type]
+                               low_level=low_level)
             try:
                 model = make_model(policy, env, seed=seed, n_steps=n_steps)
                 timer = _Timer(Path(tmp))
@@ -139,8 +163,9 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
             "n_steps": n_steps,
             "n_envs": n_envs,
             "vec_env": vec_env,
+            "low_level": low_level,
         }
-    env_step = env_step_seconds(cfg)
+    env_step = env_step_seconds(cfg, steps=env_steps, low_level=low_level)
     result["_machine"] = {
         "cpu_count": os.cpu_count(),
         "load_average": list(os.getloadavg()),
@@ -166,9 +191,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--policies", default=",".join(POLICIES))
     ap.add_argument("--n-envs", type=int, default=1)
     ap.add_argument("--vec-env", choices=("dummy", "subproc"), default="dummy")
+    ap.add_argument("--low-level", default=None,
+                    help="controller spec in the longitudinal seat, e.g. mpc-osqp")
+    ap.add_argument("--env-steps", type=int, default=200)
     args = ap.parse_args(argv)
     res = bench_train(tuple(args.policies.split(",")), args.iterations, args.n_steps,
-                      n_envs=args.n_envs, vec_env=args.vec_env)
+                      n_envs=args.n_envs, vec_env=args.vec_env, low_level=args.low_level,
+                      env_steps=args.env_steps)
     print(json.dumps(res, indent=2))
 
 

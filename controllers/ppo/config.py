@@ -108,6 +108,11 @@ class TrainConfig(BaseModel):
         default_factory=EnvConfig,
         description="the training env's config; its traffic setting is `setting` when given",
     )
+    low_level: str | None = Field(
+        None, description="controller spec of the longitudinal seat under the agent, e.g. "
+        "'mpc-osqp' or 'mpc-casadi:horizon=6' (the MPC plans at each level the agent picks); "
+        "None: the autopilot (controllers.ppo.low_level)",
+    )
     checkpoint_every: int = Field(100, ge=1, description="iterations between checkpoints")
     keep_checkpoints: int = Field(3, ge=1, description="checkpoints kept (the latest ones)")
     vec_env: Literal["dummy", "subproc"] = Field(
@@ -157,6 +162,14 @@ class TrainConfig(BaseModel):
         if not math.isfinite(value):
             raise ValueError("must be a finite number")
         return value
+
+    @field_validator("low_level", mode="before")
+    @classmethod
+    def _low_level(cls, value: Any) -> Any:
+        """A spec the registry builds into a controller with a low level (None: autopilot)."""
+        from controllers.ppo.low_level import check_low_level
+
+        return check_low_level(value)
 
     @model_validator(mode="after")
     def _consistent(self) -> TrainConfig:

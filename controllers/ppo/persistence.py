@@ -188,7 +188,8 @@ def save_agent(model: PPO, model_dir: str | Path, env_config: EnvConfig | dict |
 
     The metadata records the policy kind, observation shape, state fields, feature scales,
     action type and mapping, the whole env config, package versions and ``extra`` (seed,
-    iterations, …). Returns ``model_dir``.
+    iterations, ``low_level`` — the longitudinal seat's spec, None for the autopilot —, …).
+    Returns ``model_dir``.
     """
     cfg = make_env_config(env_config)
     if policy not in POLICIES:

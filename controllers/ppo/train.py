@@ -6,7 +6,10 @@ aggressiveness level. One *iteration* is one PPO rollout of ``n_steps × n_envs`
 by one update: ``n_epochs`` passes (sb3's default 10) over the rollout in one minibatch
 (the paper does not give the epochs; its "updates model parameters 20 times" is read as the
 20 steps of the rollout). The paper trains one model per traffic setting on a pool of 100
-trips (``data_regime="pool"``).
+trips (``data_regime="pool"``). ``low_level`` (e.g. ``"mpc-osqp"``) trains the agent over an
+MPC in the longitudinal seat instead of the autopilot ("RL over MPC"): each level the agent
+picks is the level the MPC plans at; the saved model records it and restores that seat
+(:mod:`controllers.ppo.low_level`).
 
 The pieces live in their own modules: the run's settings in :mod:`controllers.ppo.config`
 (:class:`TrainConfig`), the training env in :mod:`controllers.ppo.training_env`, the network
@@ -134,7 +137,7 @@ def train(config: TrainConfig | dict | str, out_dir: str | Path, *, resume: bool
     truncate_rewards(out / REWARDS_CSV, start_iteration)
 
     env = make_vec_env(cfg.env_config, cfg.n_envs, cfg.data_regime, pool, cfg.seed, cfg.vec_env,
-                       settings=cfg.settings)
+                       settings=cfg.settings, low_level=cfg.low_level)
     try:
         if ckpt is not None:
             model = load_checkpoint(ckpt, env, cfg)
@@ -159,6 +162,7 @@ def train(config: TrainConfig | dict | str, out_dir: str | Path, *, resume: bool
             "settings": None if cfg.settings is None else list(cfg.settings),
             "seed": cfg.seed,
             "iterations": cfg.iterations,
+            "low_level": cfg.low_level,
             "train_args": {**cfg.run_key(), "iterations": cfg.iterations},
             "train_config": cfg.model_dump(mode="json"),
             "trip_pool": None if pool is None else [int(s) for s in pool],
