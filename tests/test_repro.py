@@ -156,3 +156,18 @@ def test_check_request_refuses_before_work() -> None:
     with pytest.raises(ValueError, match="more than once"):
         repro.check_request(["fig4", "fig4"], ())
     assert "1.5 km" in repro.quick_description()
+
+
+def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
+    from controllers.ppo.shipped import shipped_agent
+
+    assert shipped_agent("lstm", repro.SHIPPED_GEN_NAME) is not None
+    opts = repro.ReproOptions(out=tmp_path / "a", oracle=False)
+    assert repro.pending_training(opts, ["claims"]) == []  # nothing to train: reused
+    for policy in ("lstm", "transformer"):
+        run = opts.results_dir / "protocols" / "generalisation" / policy
+        assert (run / "model" / "model.json").is_file()
+    again = repro.ReproOptions(out=tmp_path / "b", oracle=False, retrain=True)
+    jobs = repro.pending_training(again, ["claims"])
+    assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
+    assert all(j.iterations == 2000 for j in jobs)

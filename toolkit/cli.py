@@ -543,6 +543,9 @@ def repro(
         help="join the clairvoyant bound (a beam search that sees each trip's future, ~10 s "
         "a trip) to the comparison; the regret stage measures every controller against it")
     ] = True,
+    retrain: Annotated[bool, typer.Option(
+        "--retrain", help="train the generalisation agents instead of reusing the shipped "
+        "ones (ppo-lstm:gen, ppo-transformer:gen; paper scale only)")] = False,
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
     from toolkit.repro import PROTOCOLS, ReproOptions, check_request, run
@@ -557,7 +560,8 @@ def repro(
     if not oracle and "regret" in (figure or []):
         _fail("the regret stage needs the bound: drop --no-oracle")
     paths = run(ReproOptions(out=out, quick=quick, workers=workers,
-                             protocols=choices[protocol], oracle=oracle), figure or None)
+                             protocols=choices[protocol], oracle=oracle, retrain=retrain),
+                figure or None)
     if paths:
         folders = sorted({str(Path(p).parent) for p in paths})
         typer.echo(f"\nwrote {len(paths)} file(s) in {', '.join(folders)}")

@@ -85,6 +85,9 @@ class ReproOptions:
     agent_policies: tuple[str, ...] = FIG3_POLICIES
     #: join the clairvoyant bound (:data:`ORACLE_SPEC`) to the comparison, for the regrets
     oracle: bool = True
+    #: train the generalisation agents even where a shipped agent of the paper's scale exists
+    #: (:func:`reuse_shipped_agents`)
+    retrain: bool = False
 
     @property
     def results_dir(self) -> Path:
@@ -428,13 +431,46 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[TrainJob]
         if not (needs_results if protocol == "generalisation" else "protocols" in names):
             continue
         iterations = opts.agent_iterations or Fig3Options(quick=opts.quick).resolved()[1]
-        for a in protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies):
+        agents = protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies)
+        if protocol == "generalisation":
+            reuse_shipped_agents(opts, agents, iterations)
+        for a in agents:
             if not _model_json(a.run).is_file() or json.loads(
                     _model_json(a.run).read_text()).get("iterations") != iterations:
                 jobs.append(TrainJob(a.policy, a.run, iterations, 0, True,
                                      Fig3Options(quick=opts.quick),
                                      tuple(sorted(a.overrides.items()))))
     return jobs
+
+
+#: Name of the shipped generalisation agents (``ppo-lstm:gen``, ``ppo-transformer:gen``).
+SHIPPED_GEN_NAME = "gen"
+
+
+def reuse_shipped_agents(opts: ReproOptions, agents: Sequence[Any], iterations: int) -> None:
+    """Copy the shipped generalisation agents (package data, ``controllers/ppo/agents``) into
+    the agents' run folders, so the paper-scale reproduction evaluates them without training
+    — unless ``opts.retrain``, at the quick scale, or where a run folder already holds a model.
+    Only an agent trained for ``iterations`` with the protocol's pool is reused."""
+    import shutil
+
+    from controllers.ppo.shipped import shipped_agent
+
+    if opts.retrain or opts.quick:
+        return
+    for a in agents:
+        src = shipped_agent(a.policy, SHIPPED_GEN_NAME)
+        if src is None or a.run.exists():
+            continue
+        meta = json.loads(_model_json(src).read_text())
+        stored = json.loads((src / "train.json").read_text()) if (
+            src / "train.json").is_file() else {}
+        if meta.get("iterations") != iterations or tuple(stored.get("settings") or ()) != tuple(
+                a.overrides.get("settings") or ()):
+            continue
+        print(f"reuse the shipped agent ppo-{a.policy}:{SHIPPED_GEN_NAME} as {a.label} "
+              f"(--retrain trains it instead) -> {a.run}", flush=True)
+        shutil.copytree(src, a.run)
 
 
 def train_agents(opts: Fig3Options) -> dict[str, list[Path]]:
