@@ -50,15 +50,28 @@ def split_label(spec: str) -> tuple[str, str]:
     return spec, spec
 
 
+_OPTION_KEY = re.compile(r"^[a-z_][a-z0-9_]*$")
+
+
+def _is_labelled_spec(token: str) -> bool:
+    """``'Bound=oracle'``: a label (not an option key) naming a registered controller."""
+    key, _, value = token.partition("=")
+    _ensure_builtins()
+    return not _OPTION_KEY.match(key) and value.strip() in _REGISTRY
+
+
 def split_specs(text: str) -> list[str]:
     """Split a comma-separated list of specs whose options are themselves comma-separated:
     ``'actn:2,mpc-osqp:level=5,horizon=6,rand'`` → ['actn:2', 'mpc-osqp:level=5,horizon=6',
-    'rand'] (a ``key=value`` token without ``:`` continues the previous spec's options)."""
+    'rand'] (a ``key=value`` token without ``:`` continues the previous spec's options,
+    unless it is a labelled spec of a registered controller: ``Bound=oracle`` with a label
+    that is not a lower-case option name such as ``level`` or ``low_level``)."""
     specs: list[str] = []
     for token in (t.strip() for t in text.split(",")):
         if not token:
             continue
-        if specs and "=" in token and ":" not in token and ":" in specs[-1]:
+        if (specs and "=" in token and ":" not in token and ":" in specs[-1]
+                and not _is_labelled_spec(token)):
             specs[-1] += "," + token
         else:
             specs.append(token)

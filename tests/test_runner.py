@@ -142,6 +142,12 @@ def test_registry_specs_and_refusals():
 def test_spec_lists_keep_comma_separated_options():
     assert registry.split_specs("actn:2,mpc-osqp:level=5,horizon=6,rand,L=actn:level=3") == [
         "actn:2", "mpc-osqp:level=5,horizon=6", "rand", "L=actn:level=3"]
+    # a colon-free labelled spec after a spec with options starts a new spec; an option whose
+    # value names a controller (low_level=mpc-osqp) stays an option
+    assert registry.split_specs(
+        "TF=ppo-transformer:/runs/tf,Bound-clairvoyant=oracle,ppo-lstm:path=D,low_level=mpc-osqp"
+    ) == ["TF=ppo-transformer:/runs/tf", "Bound-clairvoyant=oracle",
+          "ppo-lstm:path=D,low_level=mpc-osqp"]
 
 
 def test_user_controller_registers_without_editing_package(tmp_path):
