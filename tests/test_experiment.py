@@ -114,3 +114,12 @@ def test_manifest_settings_none_and_flags_agree() -> None:
                            "env_config": EnvConfig().model_dump(mode="json")}, "f")
     assert exp.controllers == ("actn:2", "rand") and exp.settings == (None,)
     assert exp.seeds == (0, 1)
+
+
+EXPERIMENTS = sorted(Path(__file__).resolve().parents[1].glob("experiments/*.toml"))
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=lambda p: p.name)
+def test_every_shipped_experiment_file_validates(path: Path) -> None:
+    exp = load_experiment(path)
+    assert exp.controllers and exp.seeds
