@@ -84,8 +84,8 @@ def test_gym_make_by_id_without_importing_envs_first() -> None:
 
 
 def test_record_video_writes_a_video_of_each_step(tmp_path) -> None:
-    pytest.importorskip("moviepy")
     import imageio.v2 as imageio
+    import moviepy  # noqa: F401  (RecordVideo needs it; the dev extra installs it)
     from gymnasium.wrappers import RecordVideo
 
     env = gym.make("SleepCruise-v0", config=SHORT, render_mode="rgb_array")

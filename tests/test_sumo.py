@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import libsumo  # the dev extra installs SUMO (extra [sumo]); never skipped
 import numpy as np
 import pytest
 
@@ -12,11 +13,8 @@ from envs import kernel as K
 from envs.config import EnvConfig
 from envs.route import CONTROLS, Route, Segment
 from envs.sim import NumbaBackend, build_scenario
-
-libsumo = pytest.importorskip("libsumo")  # the dev extra installs SUMO: never skipped there
-
-from envs.sumo_backend import SumoBackend  # noqa: E402
-from envs.sumo_net import (  # noqa: E402
+from envs.sumo_backend import SumoBackend
+from envs.sumo_net import (
     CONTROL_OF_TYPE,
     SumoError,
     net_summary,
