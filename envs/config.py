@@ -344,8 +344,10 @@ def _field_info(model: type[BaseModel], loc: tuple[Any, ...]) -> FieldInfo | Non
     return info
 
 
-def _allowed(info: FieldInfo | None) -> str:
-    """What a field allows, in words: its range from the constraints (empty if none)."""
+def range_text(info: FieldInfo | None) -> str:
+    """A field's range from its ``gt``/``ge``/``lt``/``le`` constraints, in interval notation
+    (``[0, 10]``, ``(0, inf)``); empty if it has none. Shared by every error message that
+    says what a field allows (this module's and :mod:`controllers.mpc.options`)."""
     if info is None:
         return ""
     lo = hi = None
@@ -397,7 +399,7 @@ def format_validation_error(err: ValidationError, model: type[BaseModel], root: 
             msg = "unknown field"
         elif e["type"] in _TYPE_WORDS:
             msg = f"expected {_TYPE_WORDS[e['type']]}, got {type(value).__name__}"
-        allowed = _allowed(_field_info(model, loc))
+        allowed = range_text(_field_info(model, loc))
         if allowed and e["type"] != "extra_forbidden":
             msg += f"; allowed {allowed}"
         lines.append(f"{field} = {value!r}: {msg}")

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 from typing import Annotated, Any, ClassVar, Literal, get_args, get_origin
 
-import annotated_types as at
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic.fields import FieldInfo
 
+from envs.config import range_text
 from envs.profiles import LEVEL_MAX, LEVEL_MIN
 
 #: Cost weights, in the units of the term they multiply (cost is dimensionless):
@@ -200,30 +200,16 @@ def _allowed(info: FieldInfo | None) -> str:
     """The allowed values of a field, in words: a range from its constraints or a choice."""
     if info is None:
         return "see the option list"
-    lo = hi = None
-    lo_open = hi_open = False
-    for m in info.metadata:
-        if isinstance(m, at.Gt):
-            lo, lo_open = m.gt, True
-        elif isinstance(m, at.Ge):
-            lo = m.ge
-        elif isinstance(m, at.Lt):
-            hi, hi_open = m.lt, True
-        elif isinstance(m, at.Le):
-            hi = m.le
     if get_origin(info.annotation) is dict:
         return "a mapping (dict), given as a keyword option"
     choices = get_args(info.annotation) if info.annotation is not None else ()
     if choices and all(isinstance(c, str) for c in choices):
         return f"one of {choices}"
     kind = "an integer" if info.annotation is int else "a number"
-    if lo is None and hi is None:
+    interval = range_text(info)
+    if not interval:
         return kind if info.annotation in (int, float) else f"a {info.annotation}"
-    left = "(" if lo_open else "["
-    right = ")" if hi_open else "]"
-    lo_txt = "-inf" if lo is None else f"{lo:g}"
-    hi_txt = "inf" if hi is None else f"{hi:g}"
-    return f"{kind} in {left}{lo_txt}, {hi_txt}{right}"
+    return f"{kind} in {interval}"
 
 
 _WEIGHT_INFO = FieldInfo.from_annotation(Weight)
