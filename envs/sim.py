@@ -359,6 +359,24 @@ class BackendSnapshot:
     scenario: Scenario | None
 
 
+@dataclass
+class SectionStart:
+    """What a section's driving starts from: the trip's ego row, the level's parameters, the
+    stop position and timeout, and the counters the section's result is measured from."""
+
+    index: int
+    ego: np.ndarray
+    params: np.ndarray
+    stop_s: float
+    t_start_s: float
+    s_start_m: float
+    timeout_s: float
+    collisions0: float
+    aeb0: float
+    traffic_collisions0: float
+    fallbacks0: int
+
+
 class SimulationBackend(Protocol):
     """What the env needs from a simulator."""
 
@@ -504,23 +522,9 @@ class NumbaBackend:
         self, level: float, low_level: LongitudinalController | None = None
     ) -> SectionResult:
         """Drive from the current checkpoint to the next at ``level``."""
-        st, sc = self.state, self.scenario
-        if st is None or sc is None:
-            raise RuntimeError("call reset() before drive_section()")
-        i = st.section
-        if i >= sc.route.n_sections:
-            raise RuntimeError("the route has been driven to its end")
-        cp = sc.arrays.checkpoints_m
-        stop_s = float(cp[i + 1]) if i + 1 < len(cp) - 1 else float(sc.arrays.length_m)
-        params = self.params_at(level).as_array()
-        ego = st.ego
-        t_start, s_start = ego[K.E_T], ego[K.E_S]
-        timeout = t_start + self.config.sim.max_section_time_s
-        coll0, aeb0, tr_coll0 = ego[K.E_COLL], ego[K.E_AEB], ego[K.E_TR_COLL]
-        ego[K.E_MIN_TTC] = K.INF
-        ego[K.E_NEXT_DEC] = t_start  # a new level acts at once
+        sec = self._start_section(level, low_level)
+        ego, params, stop_s, timeout = sec.ego, sec.params, sec.stop_s, sec.timeout_s
         decision_times: list[float] = []
-        fallbacks0 = getattr(low_level, "fallbacks", 0)
         failed = False
         if low_level is None or getattr(low_level, "compiled", False):
             n, reason = self._run(params, stop_s, self._max_ticks, 0, 0, timeout)
@@ -546,20 +550,56 @@ class NumbaBackend:
                     if reason == K.STOP_PERIOD:
                         reason = K.STOP_TIMEOUT
                     break
-        ticks = SectionTicks.from_columns(np.ascontiguousarray(self._out[:n].T))
-        ata = self._crossing_time(ticks, stop_s, t_start, s_start)
-        st.section = i + 1
+        return self._finish_section(sec, n, reason, decision_times, low_level, failed)
+
+    def _start_section(
+        self, level: float, low_level: LongitudinalController | None
+    ) -> SectionStart:
+        """Set up driving the current section at ``level``: its stop position, parameters,
+        timeout and the counters its result is measured from (every backend's
+        ``drive_section`` starts here)."""
+        st, sc = self.state, self.scenario
+        if st is None or sc is None:
+            raise RuntimeError("call reset() before drive_section()")
+        i = st.section
+        if i >= sc.route.n_sections:
+            raise RuntimeError("the route has been driven to its end")
+        cp = sc.arrays.checkpoints_m
+        stop_s = float(cp[i + 1]) if i + 1 < len(cp) - 1 else float(sc.arrays.length_m)
+        ego = st.ego
+        t_start = float(ego[K.E_T])
+        sec = SectionStart(
+            index=i, ego=ego, params=self.params_at(level).as_array(), stop_s=stop_s,
+            t_start_s=t_start, s_start_m=float(ego[K.E_S]),
+            timeout_s=t_start + self.config.sim.max_section_time_s,
+            collisions0=ego[K.E_COLL], aeb0=ego[K.E_AEB], traffic_collisions0=ego[K.E_TR_COLL],
+            fallbacks0=getattr(low_level, "fallbacks", 0),
+        )
+        ego[K.E_MIN_TTC] = K.INF
+        ego[K.E_NEXT_DEC] = t_start  # a new level acts at once
+        return sec
+
+    def _finish_section(
+        self, sec: SectionStart, n_ticks: int, reason: int, decision_times: list[float],
+        low_level: LongitudinalController | None, failed: bool,
+    ) -> SectionResult:
+        """The :class:`SectionResult` of a section driven for ``n_ticks`` ticks (stored as
+        :attr:`last_result`); moves the trip to the next section."""
+        ego = sec.ego
+        ticks = SectionTicks.from_columns(np.ascontiguousarray(self._out[:n_ticks].T))
+        ata = self._crossing_time(ticks, sec.stop_s, sec.t_start_s, sec.s_start_m)
+        self.state.section = sec.index + 1
         self.last_result = SectionResult(
-            index=i,
+            index=sec.index,
             ticks=ticks,
             ata_s=ata,
             reason=int(reason),
-            collisions=int(ego[K.E_COLL] - coll0),
-            aeb_events=int(ego[K.E_AEB] - aeb0),
+            collisions=int(ego[K.E_COLL] - sec.collisions0),
+            aeb_events=int(ego[K.E_AEB] - sec.aeb0),
             min_ttc_s=float(ego[K.E_MIN_TTC]) if ego[K.E_MIN_TTC] < K.INF * 0.5 else np.inf,
-            traffic_collisions=int(ego[K.E_TR_COLL] - tr_coll0),
+            traffic_collisions=int(ego[K.E_TR_COLL] - sec.traffic_collisions0),
             decision_times_s=decision_times,
-            fallbacks=int(getattr(low_level, "fallbacks", 0) - fallbacks0),
+            fallbacks=int(getattr(low_level, "fallbacks", 0) - sec.fallbacks0),
             controller_failed=failed,
         )
         return self.last_result

@@ -38,7 +38,6 @@ while another is running closes the first).
 from __future__ import annotations
 
 import contextlib
-import math
 import shutil
 import tempfile
 from pathlib import Path
@@ -49,7 +48,6 @@ from envs import kernel as K
 from envs.config import EnvConfig
 from envs.longitudinal import ControllerGaveUp, LongitudinalController
 from envs.route import CONTROLS
-from envs.schema import SectionTicks
 from envs.sim import (
     LEAVE_PROBABILITY,
     WINDOW_AHEAD_M,
@@ -404,25 +402,11 @@ class SumoBackend(NumbaBackend):
     ) -> SectionResult:
         """Drive from the current checkpoint to the next at ``level``, SUMO stepping every
         SUMO_STEP_S and the kernel the ticks between."""
-        st, sc = self.state, self.scenario
-        if st is None or sc is None:
-            raise RuntimeError("call reset() before drive_section()")
-        if not self._running:
+        if self.state is not None and not self._running:
             raise RuntimeError("SUMO is not running (closed): call reset()")
-        i = st.section
-        if i >= sc.route.n_sections:
-            raise RuntimeError("the route has been driven to its end")
-        cp = sc.arrays.checkpoints_m
-        stop_s = float(cp[i + 1]) if i + 1 < len(cp) - 1 else float(sc.arrays.length_m)
-        params = self.params_at(level).as_array()
-        ego = st.ego
-        t_start, s_start = ego[K.E_T], ego[K.E_S]
-        timeout = t_start + self.config.sim.max_section_time_s
-        coll0, aeb0, tr_coll0 = ego[K.E_COLL], ego[K.E_AEB], ego[K.E_TR_COLL]
-        ego[K.E_MIN_TTC] = K.INF
-        ego[K.E_NEXT_DEC] = t_start
+        sec = self._start_section(level, low_level)
+        ego, params, stop_s, timeout = sec.ego, sec.params, sec.stop_s, sec.timeout_s
         decision_times: list[float] = []
-        fallbacks0 = getattr(low_level, "fallbacks", 0)
         failed = False
         external = not (low_level is None or getattr(low_level, "compiled", False))
         dt = self.config.sim.dt_s
@@ -460,25 +444,10 @@ class SumoBackend(NumbaBackend):
             if n >= limit:
                 reason = K.STOP_TIMEOUT
                 break
-        ticks = SectionTicks.from_columns(np.ascontiguousarray(self._out[:n].T))
-        ata = self._crossing_time(ticks, stop_s, t_start, s_start)
-        st.section = i + 1
-        self.last_result = SectionResult(
-            index=i,
-            ticks=ticks,
-            ata_s=ata,
-            reason=int(reason),
-            collisions=int(ego[K.E_COLL] - coll0),
-            aeb_events=int(ego[K.E_AEB] - aeb0),
-            min_ttc_s=float(ego[K.E_MIN_TTC]) if ego[K.E_MIN_TTC] < K.INF * 0.5 else math.inf,
-            traffic_collisions=int(ego[K.E_TR_COLL] - tr_coll0),
-            decision_times_s=decision_times,
-            fallbacks=int(getattr(low_level, "fallbacks", 0) - fallbacks0),
-            controller_failed=failed,
-        )
-        if st.section >= sc.route.n_sections:
+        result = self._finish_section(sec, n, reason, decision_times, low_level, failed)
+        if self.state.section >= self.scenario.route.n_sections:
             self.close()  # the trip is over: free SUMO
-        return self.last_result
+        return result
 
     # ---- snapshots ------------------------------------------------------------------------
     def snapshot(self) -> object:
