@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from envs import limits as L
-from envs.roadmap import Edge, Node, RoadMap
+from envs.roadmap import Edge, Node, RoadMap, validate_nodes
 from envs.route import CONTROLS, MANEUVERS
 
 LANE_MAP_VERSION = 2
@@ -195,20 +195,7 @@ def validate_lane_map(lane_map: LaneMap) -> None:
             f"nodes/edges: {len(lane_map.nodes)}/{len(lane_map.edges)}, allowed at most "
             f"{L.MAX_MAP_NODES}/{L.MAX_MAP_EDGES}"
         )
-    ids: set[int] = set()
-    for i, n in enumerate(lane_map.nodes):
-        if n.id in ids:
-            raise ValueError(f"nodes[{i}].id = {n.id}: duplicate node id")
-        ids.add(n.id)
-        for name in ("x_m", "y_m"):
-            x = getattr(n, name)
-            if not (math.isfinite(x) and abs(x) <= L.MAP_COORD_MAX_M):
-                raise ValueError(
-                    f"nodes[{i}].{name} = {x}: allowed a finite number in "
-                    f"[-{L.MAP_COORD_MAX_M:g}, {L.MAP_COORD_MAX_M:g}] m"
-                )
-        if n.control not in CONTROLS:
-            raise ValueError(f"nodes[{i}].control = {n.control!r}: allowed {CONTROLS}")
+    ids = validate_nodes(lane_map.nodes)
     if len(lane_map.paths) != len(lane_map.edges):
         raise ValueError(f"paths: {len(lane_map.paths)} entries for {len(lane_map.edges)} edges")
     edge_ids: set[int] = set()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -182,6 +183,27 @@ class RoadMap:
         return len(seen) == len(self.nodes)
 
 
+def validate_nodes(nodes: Sequence[Node]) -> set[int]:
+    """Node ids unique, coordinates finite and within ``limits.MAP_COORD_MAX_M``, controls
+    known; ValueError naming ``nodes[i].field``, the value and what is allowed (every map
+    format's nodes: :class:`RoadMap` and :class:`envs.lanemap.LaneMap`). The node ids."""
+    ids: set[int] = set()
+    for i, n in enumerate(nodes):
+        if n.id in ids:
+            raise ValueError(f"nodes[{i}].id = {n.id}: duplicate node id")
+        ids.add(n.id)
+        for name in ("x_m", "y_m"):
+            x = getattr(n, name)
+            if not (math.isfinite(x) and abs(x) <= L.MAP_COORD_MAX_M):
+                raise ValueError(
+                    f"nodes[{i}].{name} = {x}: allowed a finite number in "
+                    f"[-{L.MAP_COORD_MAX_M:g}, {L.MAP_COORD_MAX_M:g}] m"
+                )
+        if n.control not in CONTROLS:
+            raise ValueError(f"nodes[{i}].control = {n.control!r}: allowed {CONTROLS}")
+    return ids
+
+
 def validate_road_map(road_map: RoadMap) -> None:
     """Raise ValueError (naming the field, value and what is allowed) if the map is unusable.
 
@@ -198,20 +220,7 @@ def validate_road_map(road_map: RoadMap) -> None:
         raise ValueError("edges: empty, a map needs at least one edge")
     if len(road_map.edges) > L.MAX_MAP_EDGES:
         raise ValueError(f"edges: {len(road_map.edges)} edges, allowed at most {L.MAX_MAP_EDGES}")
-    ids: set[int] = set()
-    for i, n in enumerate(road_map.nodes):
-        if n.id in ids:
-            raise ValueError(f"nodes[{i}].id = {n.id}: duplicate node id")
-        ids.add(n.id)
-        for name in ("x_m", "y_m"):
-            x = getattr(n, name)
-            if not (math.isfinite(x) and abs(x) <= L.MAP_COORD_MAX_M):
-                raise ValueError(
-                    f"nodes[{i}].{name} = {x}: allowed a finite number in "
-                    f"[-{L.MAP_COORD_MAX_M:g}, {L.MAP_COORD_MAX_M:g}] m"
-                )
-        if n.control not in CONTROLS:
-            raise ValueError(f"nodes[{i}].control = {n.control!r}: allowed {CONTROLS}")
+    ids = validate_nodes(road_map.nodes)
     edge_ids: set[int] = set()
     for i, e in enumerate(road_map.edges):
         if e.id in edge_ids:
