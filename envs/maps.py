@@ -539,6 +539,11 @@ def _load_map_cached(path: str, mtime_ns: int, size: int) -> RoadMap:
     return load_map(path)
 
 
+def clear_map_cache() -> None:
+    """Forget the map files read in this process (they are cached by path, mtime and size)."""
+    _load_map_cached.cache_clear()
+
+
 def build_route(config: EnvConfig, trip_seed: int) -> tuple[RoadMap, Route]:
     """The map and route a trip runs on.
 

@@ -29,7 +29,7 @@ from envs.faults import kernel_globals as fault_globals
 from envs.kalman import KalmanDesign, design_wrist_kalman
 from envs.linear import DiscreteLTI
 from envs.longitudinal import ControllerGaveUp, LongitudinalContext, LongitudinalController
-from envs.maps import RoadMap, build_route
+from envs.maps import RoadMap, build_route, clear_map_cache
 from envs.profiles import AutopilotParams, LinearProfile, get_profile
 from envs.roughness import discrete_quarter_car, road_profile
 from envs.route import CONTROLS, MANEUVERS, Route, RouteArrays
@@ -162,6 +162,14 @@ def _route_cached(
         }
     )
     return build_route(cfg, trip_seed)
+
+
+def clear_file_caches() -> None:
+    """Forget the maps and planned routes cached in this process. They are keyed by the
+    config's text, so a caller that sees a map or route file's *contents* change (the runner
+    hashes them) clears them before the next trip."""
+    _route_cached.cache_clear()
+    clear_map_cache()
 
 
 def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:

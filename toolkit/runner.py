@@ -258,15 +258,9 @@ def _refresh_file_caches(files: dict[str, dict[str, str]]) -> None:
             _SEEN_FILES[key] = f["sha256"]
     if not stale:
         return
-    from envs import maps, sim
+    from envs.sim import clear_file_caches
 
-    for fn in (
-        getattr(sim, "_route_cached", None),
-        getattr(sim, "_models_cached", None),
-        getattr(maps, "_load_map_cached", None),
-    ):
-        if fn is not None and hasattr(fn, "cache_clear"):
-            fn.cache_clear()
+    clear_file_caches()
 
 
 # ------------------------------------------------------------------------------ trip files
