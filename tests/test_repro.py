@@ -123,13 +123,15 @@ def test_each_stage_does_only_its_work(tmp_path: Path, monkeypatch: pytest.Monke
     opts = repro.ReproOptions(out=tmp_path, quick=True, protocols=())
     paths = repro.run(opts, ["reward", "route"])
     assert sorted(p.name for p in paths) == ["fig_reward.pdf", "fig_reward.png",
-                                             "fig_route.pdf", "fig_route.png"]
+                                             "fig_route.pdf", "fig_route.png", "timing.json"]
     assert all(p.is_file() for p in paths)
     assert "Actn8" not in capsys.readouterr().out  # no claims printed
 
     fig3_files = [tmp_path / "quick" / "fig3_convergence.png"]
     monkeypatch.setattr(repro, "fig3", lambda o: {"figures": [str(f) for f in fig3_files]})
-    assert repro.run(opts, ["fig3"]) == [*fig3_files, tmp_path / "quick" / "fig3_convergence.json"]
+    timing = tmp_path / "quick" / "timing.json"
+    assert repro.run(opts, ["fig3"]) == [*fig3_files, tmp_path / "quick" / "fig3_convergence.json",
+                                         timing]
 
     table = pd.DataFrame({"controller": ["actn:2"], "setting": [0], "seed": [0]})
 
@@ -142,8 +144,37 @@ def test_each_stage_does_only_its_work(tmp_path: Path, monkeypatch: pytest.Monke
     monkeypatch.setattr(repro, "fig5", lambda o: [repro.ensure_results(o) is table and
                                                   tmp_path / "f5.png"])
     monkeypatch.setattr(repro, "FIGURES", {**repro.FIGURES, "fig5": repro.fig5})
-    assert repro.run(opts, ["fig5", "claims"]) == [tmp_path / "f5.png"]
+    assert repro.run(opts, ["fig5", "claims"]) == [tmp_path / "f5.png", timing]
     assert len(built) == 1 and "CLAIMS 1" in capsys.readouterr().out
+
+
+def test_run_writes_where_its_time_went(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """timing.json: the total, the evaluation apart from the stage that triggered it, and
+    each controller's summed trip seconds, largest first."""
+    import json
+    import time
+
+    table = pd.DataFrame({"controller": ["a", "b", "a"], "setting": [0, 0, 1],
+                          "seed": [0, 0, 0], "wall_s": [1.0, 5.0, 2.0]})
+
+    def build(o):
+        time.sleep(0.2)
+        return table
+
+    monkeypatch.setattr(repro, "_build_results", build)
+    monkeypatch.setattr(repro, "print_claims", lambda df: None)
+    monkeypatch.setattr(repro, "fig5", lambda o: [repro.ensure_results(o) is table
+                                                  and tmp_path / "f5.png"])
+    monkeypatch.setattr(repro, "FIGURES", {**repro.FIGURES, "fig5": repro.fig5})
+    opts = repro.ReproOptions(out=tmp_path, quick=True, protocols=())
+    repro.run(opts, ["fig5"])
+    info = json.loads((tmp_path / "quick" / "timing.json").read_text())
+    assert info["parts_wall_s"]["evaluation"] >= 0.2
+    assert info["parts_wall_s"]["fig5"] < 0.2  # the evaluation is not counted twice
+    assert info["total_wall_s"] >= info["parts_wall_s"]["evaluation"]
+    assert list(info["trip_seconds_per_controller"].items()) == [("b", 5.0), ("a", 3.0)]
+    assert "wall time" in capsys.readouterr().out
 
 
 def test_check_request_refuses_before_work() -> None:

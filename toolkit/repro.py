@@ -28,6 +28,7 @@ PPO training is called in exactly one place, :func:`train_agent`.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -188,6 +189,9 @@ def best_fixed_spec(opts: ReproOptions) -> str:
 #: Results tables already built during one :func:`run` (None outside it): each stage that
 #: needs the table gets it once, not one resumed comparison per figure.
 _RUN_RESULTS: dict[ReproOptions, pd.DataFrame] | None = None
+#: Wall seconds per part of the current :func:`run` (``training``, ``evaluation``, each stage
+#: without the evaluation it triggered), for ``timing.json`` (:func:`write_timing`).
+_RUN_CLOCK: dict[str, float] = {}
 
 
 def ensure_results(opts: ReproOptions) -> pd.DataFrame:
@@ -197,9 +201,11 @@ def ensure_results(opts: ReproOptions) -> pd.DataFrame:
     one row per trip (:func:`toolkit.runner.run_comparison`)."""
     if _RUN_RESULTS is not None and opts in _RUN_RESULTS:
         return _RUN_RESULTS[opts]
+    t0 = time.perf_counter()
     df = _build_results(opts)
     if _RUN_RESULTS is not None:
         _RUN_RESULTS[opts] = df
+        _RUN_CLOCK["evaluation"] = _RUN_CLOCK.get("evaluation", 0.0) + time.perf_counter() - t0
     return df
 
 
@@ -810,13 +816,21 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
         raise SystemExit(str(err)) from None
     paths: list[Path] = []
     _RUN_RESULTS = {}
+    _RUN_CLOCK.clear()
+    t_run = time.perf_counter()
     try:
         # every agent the stages need, trained up front in opts.workers processes
-        train_in_parallel(pending_training(opts, names), opts.workers)
+        jobs = pending_training(opts, names)
+        t0 = time.perf_counter()
+        train_in_parallel(jobs, opts.workers)
+        _RUN_CLOCK[f"training ({len(jobs)} agents)"] = time.perf_counter() - t0
         for name in names:
             if name in PRINT_STAGES:
                 continue
+            t0, before = time.perf_counter(), _RUN_CLOCK.get("evaluation", 0.0)
             made = FIGURES[name](opts)
+            _RUN_CLOCK[name] = (time.perf_counter() - t0
+                                - (_RUN_CLOCK.get("evaluation", 0.0) - before))
             if name != "fig3":
                 print("\n".join(map(str, made)))
             paths += made
@@ -829,6 +843,42 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
                     table = opts.results_dir / f"protocol_{protocol}.csv"
                     print(table)
                     paths.append(table)
+        tables = list(_RUN_RESULTS.values())
+        paths.append(write_timing(opts, names, time.perf_counter() - t_run, dict(_RUN_CLOCK),
+                                  tables[0] if tables else None))
     finally:
         _RUN_RESULTS = None
     return paths
+
+
+def trip_seconds(df: pd.DataFrame) -> dict[str, float]:
+    """Controller → summed wall seconds of its trips in ``df`` (each trip runs on one worker,
+    so this is the controller's share of the evaluation's CPU time; resumed trips count the
+    time of the run that drove them)."""
+    if "wall_s" not in df.columns:
+        return {}
+    per = df.groupby("controller", sort=False)["wall_s"].sum().sort_values(ascending=False)
+    return {str(k): float(v) for k, v in per.items()}
+
+
+def write_timing(opts: ReproOptions, names: Sequence[str], total_s: float,
+                 parts_s: dict[str, float], df: pd.DataFrame | None) -> Path:
+    """Write ``<results_dir>/timing.json`` — where the run's wall time went: the total, each
+    part (training up front, the evaluation, every stage without the evaluation it
+    triggered) and each controller's summed trip seconds — print it, and return its path."""
+    per_ctrl = trip_seconds(df) if df is not None else {}
+    info = {"stages": list(names), "workers": opts.workers, "quick": opts.quick,
+            "total_wall_s": total_s, "parts_wall_s": parts_s,
+            "trip_seconds_per_controller": per_ctrl}
+    path = opts.results_dir / "timing.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(info, indent=2))
+    print(f"\nwall time {total_s / 60:.1f} min on {opts.workers} worker(s):")
+    for part, sec in sorted(parts_s.items(), key=lambda kv: -kv[1]):
+        if sec >= 0.05:
+            print(f"  {part:<28} {sec / 60:7.1f} min")
+    if per_ctrl:
+        print("trip seconds per controller (summed over its trips; the workers run in parallel):")
+        for ctrl, sec in per_ctrl.items():
+            print(f"  {ctrl:<28} {sec / 60:7.1f} min")
+    return path
