@@ -91,7 +91,8 @@ def env_step_seconds(env_config: EnvConfig | dict | None = None, steps: int = 20
 def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_steps: int = 20,
                 env_config: EnvConfig | dict | None = None, n_envs: int = 1,
                 vec_env: str = "dummy", seed: int = 0, num_threads: int = 1,
-                low_level: str | None = None, env_steps: int = 200) -> dict[str, Any]:
+                low_level: str | None = None, env_steps: int = 200,
+                lean: bool = True) -> dict[str, Any]:
     """Measure PPO training speed per policy.
 
     Args:
@@ -106,6 +107,8 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
         low_level: spec of the longitudinal seat's controller in training and in the env-alone
             figure (None: the autopilot).
         env_steps: sections driven for the env-alone figure.
+        lean: time :class:`controllers.ppo.fast_ppo.FastPPO` (what training uses); False:
+            sb3's ``PPO`` (the same training, for an old-vs-new comparison in one tree).
 
     Returns:
         ``{policy: {"iterations_per_second", "seconds_for_paper_schedule",
@@ -131,7 +134,7 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
             env = make_vec_env(cfg, n_envs, "fresh", None, seed, vec_env,  # type: ignore[arg-type]
                                low_level=low_level)
             try:
-                model = make_model(policy, env, seed=seed, n_steps=n_steps)
+                model = make_model(policy, env, seed=seed, n_steps=n_steps, lean=lean)
                 timer = _Timer(Path(tmp))
                 setup_s = time.perf_counter() - t_setup
                 t0, c0 = time.perf_counter(), time.process_time()
@@ -164,6 +167,7 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
             "n_envs": n_envs,
             "vec_env": vec_env,
             "low_level": low_level,
+            "algorithm": type(model).__name__,
         }
     env_step = env_step_seconds(cfg, steps=env_steps, low_level=low_level)
     result["_machine"] = {
@@ -194,10 +198,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--low-level", default=None,
                     help="controller spec in the longitudinal seat, e.g. mpc-osqp")
     ap.add_argument("--env-steps", type=int, default=200)
+    ap.add_argument("--sb3-ppo", action="store_true",
+                    help="time sb3's PPO instead of FastPPO (same training; for comparison)")
     args = ap.parse_args(argv)
     res = bench_train(tuple(args.policies.split(",")), args.iterations, args.n_steps,
                       n_envs=args.n_envs, vec_env=args.vec_env, low_level=args.low_level,
-                      env_steps=args.env_steps)
+                      env_steps=args.env_steps, lean=not args.sb3_ppo)
     print(json.dumps(res, indent=2))
 
 

@@ -12,6 +12,11 @@ kernel over all parameters instead of ~5 small ops per parameter tensor: the upd
 optimiser step is 2–3× cheaper with the paper's 20-sample batches). The same algorithm; its
 rounding differs from the per-tensor Adam in the last bits, so weights trained before this
 change are not reproduced bit for bit (``fused_adam=False`` restores the old optimiser).
+
+Algorithm class: :class:`controllers.ppo.fast_ppo.FastPPO`, sb3's PPO with the rollout's policy
+step and the update's ``evaluate_actions`` written out for the diagonal Gaussian policy (sb3's
+per-call Python overhead is as large as the small networks at the paper's batch sizes). It
+trains bit for bit as sb3's ``PPO`` (``lean=False`` builds that, for comparison).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from controllers.ppo.config import DEFAULT_LOG_STD_INIT, POLICIES, TrainConfig
 from controllers.ppo.extractors import EXTRACTORS
+from controllers.ppo.fast_ppo import FastPPO
 
 
 def make_model(policy: str, env: VecEnv, seed: int = 0, lr: float = 1e-4, gamma: float = 0.99,
@@ -33,7 +39,7 @@ def make_model(policy: str, env: VecEnv, seed: int = 0, lr: float = 1e-4, gamma:
                share_features_extractor: bool = True, log_std_init: float = DEFAULT_LOG_STD_INIT,
                device: str = "cpu", *, ent_coef: float = 0.0, clip_range: float = 0.2,
                gae_lambda: float = 0.95, vf_coef: float = 0.5,
-               max_grad_norm: float = 0.5, fused_adam: bool = True) -> PPO:
+               max_grad_norm: float = 0.5, fused_adam: bool = True, lean: bool = True) -> PPO:
     """The untrained PPO agent (sb3) with the paper's extractor for ``policy``.
 
     Args:
@@ -52,6 +58,8 @@ def make_model(policy: str, env: VecEnv, seed: int = 0, lr: float = 1e-4, gamma:
         ent_coef, clip_range, gae_lambda, vf_coef, max_grad_norm: sb3's PPO coefficients
             (defaults: sb3's, which every run before they became settings used).
         fused_adam: torch's fused Adam where the device supports it (module docstring).
+        lean: build :class:`~controllers.ppo.fast_ppo.FastPPO` (the same training, faster);
+            False: sb3's ``PPO``.
     """
     if policy not in EXTRACTORS:
         raise ValueError(f"policy = {policy!r}: allowed {POLICIES}")
@@ -65,7 +73,8 @@ def make_model(policy: str, env: VecEnv, seed: int = 0, lr: float = 1e-4, gamma:
     }
     if isinstance(env.action_space, gym.spaces.Box):
         policy_kwargs["log_std_init"] = log_std_init
-    return PPO(
+    algorithm = FastPPO if lean else PPO
+    return algorithm(
         "MlpPolicy", env, learning_rate=lr, n_steps=n_steps,
         batch_size=batch_size or n_steps * env.num_envs, n_epochs=n_epochs, gamma=gamma,
         gae_lambda=gae_lambda, clip_range=clip_range, ent_coef=ent_coef, vf_coef=vf_coef,
