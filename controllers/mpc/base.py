@@ -26,6 +26,7 @@ from time import perf_counter
 from typing import Any, ClassVar
 
 import numpy as np
+from numba import njit
 
 from controllers.mpc.model import LinearModel, S, WristParams, linear_model
 from controllers.mpc.options import MpcOptions
@@ -44,6 +45,45 @@ def failure_category(reason: str) -> str:
     a text that does not start with a known category counts as ``numerical``."""
     head = reason.split(":", 1)[0].strip()
     return head if head in FALLBACK_CATEGORIES else "numerical"
+
+
+@njit(cache=True)
+def _shifted_positions_into(
+    x: np.ndarray, i: int, n: int, dt_s: float, offset_m: float, out: np.ndarray
+) -> None:  # pragma: no cover - compiled
+    """:meth:`MpcBase.shifted_plan_positions` (k = 1..N from now, extrapolated at the plan's
+    end, re-based on the plan's own start) plus ``offset_m``, compiled, into ``out`` (N,);
+    the same operations in the same order as the numpy form."""
+    s_i = x[i, S]
+    v_end = x[n, 1]
+    for m in range(n):
+        k = m + 1 + i
+        over = k - n if k > n else 0
+        out[m] = ((x[min(k, n), S] + v_end * float(over) * dt_s) - s_i) + offset_m
+
+
+@njit(cache=True)
+def _all_finite(u: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """``np.all(np.isfinite(u))`` for a 1-D array, compiled (a loop: numba has no
+    generator ``all``)."""
+    for k in range(u.shape[0]):  # noqa: SIM110
+        if not np.isfinite(u[k]):
+            return False
+    return True
+
+
+_BASE_WARM = [False]
+
+
+def warm_up_base_kernels() -> None:
+    """Load (or compile) this module's kernels once per process, outside any timed decision
+    (called when the first MPC is made)."""
+    if _BASE_WARM[0]:
+        return
+    x = np.zeros((3, 5))
+    _shifted_positions_into(x, 0, 2, 0.1, 0.0, np.zeros(2))
+    _all_finite(np.zeros(2))
+    _BASE_WARM[0] = True
 
 
 @dataclass
@@ -93,6 +133,8 @@ class MpcBase(ABC):
         self.period_s = self.options.period_s
         self.horizon_steps = self.options.horizon_steps
         self._model: LinearModel | None = None
+        self._model_key_fast: tuple = ()
+        warm_up_base_kernels()
         self.reset()
 
     @property
@@ -144,6 +186,15 @@ class MpcBase(ABC):
 
     def model_for(self, ctx: LongitudinalContext) -> LinearModel:
         """The ZOH model at ``period_s`` for the context's lag and wrist (cached)."""
+        fast_key = (
+            ctx.actuator_lag_s,
+            ctx.wrist_mass_kg,
+            ctx.wrist_stiffness_npm,
+            ctx.wrist_damping_nspm,
+        )
+        m = self._model
+        if m is not None and fast_key == getattr(self, "_model_key_fast", None):
+            return m  # the same context numbers as last time (the common case)
         key = (
             self.period_s,
             float(ctx.actuator_lag_s),
@@ -152,12 +203,12 @@ class MpcBase(ABC):
             float(ctx.wrist_damping_nspm),
             self.options.wrist_form,
         )
-        m = self._model
         if m is None or getattr(self, "_model_key", None) != key:
             wrist = WristParams(ctx.wrist_mass_kg, ctx.wrist_stiffness_npm, ctx.wrist_damping_nspm)
             m = linear_model(self.period_s, ctx.actuator_lag_s, wrist, self.options.wrist_form)
             self._model = m
             self._model_key = key
+        self._model_key_fast = fast_key
         return m
 
     def _steps_since_plan(self, time_s: float) -> int:
@@ -182,13 +233,24 @@ class MpcBase(ABC):
         s_k = s_plan[np.minimum(k, n)] + x[n, 1] * over * self.period_s
         return s_k - s_plan[i]
 
+    def _shifted_plan_positions_abs(self, time_s: float, position_m: float) -> np.ndarray | None:
+        """:meth:`shifted_plan_positions` + ``position_m`` (compiled; a fresh array)."""
+        if self._plan is None:
+            return None
+        i = self._steps_since_plan(time_s)
+        n = self.horizon_steps
+        if i < 0 or i > n:
+            return None
+        out = np.empty(n)
+        _shifted_positions_into(self._plan.x, i, n, self.period_s, position_m, out)
+        return out
+
     # -- the seat ----------------------------------------------------------------------------
     def command(self, ctx: LongitudinalContext) -> float:
         """Acceleration command (m/s²) for the next ``period_s``; never raises on a bad solve."""
         t0 = perf_counter()
         model = self.model_for(ctx)
-        rel = self.shifted_plan_positions(ctx.time_s)
-        s_lin = None if rel is None else rel + ctx.position_m
+        s_lin = self._shifted_plan_positions_abs(ctx.time_s, ctx.position_m)
         problem = build_step_problem(ctx, self.options, model, s_lin)
         self.last_problem = problem
         u: float | None = None
@@ -213,10 +275,10 @@ class MpcBase(ABC):
             if plan is not None:
                 self.iterations.append(plan.iterations)
                 self.statuses[plan.status] += 1
-                if np.all(np.isfinite(plan.u_mps2)):
+                if _all_finite(plan.u_mps2):
                     self._plan = plan
                     self.consecutive_fallbacks = 0
-                    u = float(np.clip(plan.u_mps2[0], problem.u_lo, problem.u_hi))
+                    u = min(max(float(plan.u_mps2[0]), problem.u_lo), problem.u_hi)
                 else:
                     reason = "numerical: non-finite plan"
             else:

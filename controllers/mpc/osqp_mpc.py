@@ -270,13 +270,15 @@ def _fill_vectors(
 
 @njit(cache=True)
 def _expand_plan(
-    a_d, b_d, x0, u_blocks, lengths, u_out, x_out
+    a_d, b_d, x0, z, iu, d, lengths, u_out, x_out
 ):  # pragma: no cover - compiled
-    """Commands held over their blocks (N,) and the exact rollout x_0..x_N (N+1, 5)."""
+    """Commands U_j = z[iu_j] · d[iu_j] (unscaled) held over their blocks (N,) and the exact
+    rollout x_0..x_N (N+1, 5)."""
     k = 0
-    for j in range(u_blocks.shape[0]):
+    for j in range(iu.shape[0]):
+        u_j = z[iu[j]] * d[iu[j]]
         for _ in range(lengths[j]):
-            u_out[k] = u_blocks[j]
+            u_out[k] = u_j
             k += 1
     for i in range(NX):
         x_out[0, i] = x0[i]
@@ -362,8 +364,9 @@ def _warm_up_once() -> None:
         np.zeros(NX), 1.0, -1.0, 1.0, f, f, f, f, f, on, f, f, on, on, f, on, 1.0, 1.0, 0.0,
         0, 0.0, np.zeros(mb), np.zeros(mb), True, np.zeros(mb),
     )
-    _expand_plan(np.eye(NX), np.zeros(NX), np.zeros(NX), np.zeros(mb),
-                 np.array([1, 2], dtype=np.int64), np.zeros(n), np.zeros((n + 1, NX)))
+    _expand_plan(np.eye(NX), np.zeros(NX), np.zeros(NX), np.zeros(mb), np.arange(mb),
+                 np.ones(mb), np.array([1, 2], dtype=np.int64), np.zeros(n),
+                 np.zeros((n + 1, NX)))
     nz = NX * (mb + 1) + 4 * mb + 1
     ix = np.arange(NX * (mb + 1), dtype=np.int64).reshape(mb + 1, NX)
     cols = np.zeros((4, mb), dtype=np.int64)
@@ -385,6 +388,7 @@ class OsqpMPC(MpcBase):
         self._solver: osqp.OSQP | None = None
         self._ext: Any = None
         self._built_key: tuple | None = None
+        self._built_model: LinearModel | None = None
         self._lim_slope: np.ndarray | None = None
         self._env_slope: np.ndarray | None = None
         super().__init__(options, **kwargs)
@@ -399,11 +403,13 @@ class OsqpMPC(MpcBase):
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
         self._built_key = None  # rebuilt on the next solve
+        self._built_model = None
 
     def _reset_solver(self) -> None:
         self._solver = None
         self._ext = None
         self._built_key = None
+        self._built_model = None
 
     def _reset_warm_start(self) -> None:
         self._last_z: np.ndarray | None = None  # scaled primal (OSQP's z̃)
@@ -430,6 +436,7 @@ class OsqpMPC(MpcBase):
         self.ise = o
         self.nz = o + 1
         self._block_cols = np.stack([self.iu, self.isc, self.is0, self.isw])
+        self._z0 = np.empty(self.nz)  # warm-start buffers, reused every step
         self._v_end = int(self.ix[-1, V])
         self._slope_tol = SLOPE_TOL * np.maximum(1.0, self.node_t[1:] / SLOPE_TOL_TIME_S)
         # Typical magnitudes (variable z = D z̃, OSQP sees z̃ = O(1)): s 10 m, v 10 m/s,
@@ -453,6 +460,7 @@ class OsqpMPC(MpcBase):
         r += 3 * mb + 1
         self.r_eta = r
         self.m = r + 1
+        self._y0 = np.empty(self.m)
         #: rows that belong to block j (dynamics, command, node rows, node slacks), (G, M)
         self._block_rows = np.concatenate(
             [self.r_dyn.T, np.stack(list(blocks.values())),
@@ -540,6 +548,7 @@ class OsqpMPC(MpcBase):
         self._solver = solver
         self._ext = solver._solver  # the compiled solver: vectors in, no per-call wrapping
         self._built_key = model.key
+        self._built_model = model
 
     def _slope_values(self) -> np.ndarray:
         """A's entries −h_j (limit rows) then −g_j (comfort rows) in use, scaled."""
@@ -616,7 +625,9 @@ class OsqpMPC(MpcBase):
 
     # -- one step ----------------------------------------------------------------------------
     def _prepare(self, problem: StepProblem) -> None:
-        if self._solver is None or self._built_key != problem.model.key:
+        model = problem.model
+        if self._solver is None or (model is not self._built_model
+                                    and self._built_key != model.key):
             self._build(problem)
             self._fresh = True
 
@@ -627,13 +638,12 @@ class OsqpMPC(MpcBase):
         ext = self._ext
         assert ext is not None
         if self._last_z is not None and self._last_y is not None:
-            z0 = np.empty(self.nz)
+            z0, y0 = self._z0, self._y0  # OSQP copies them in
             _shift_warm_start(
                 self._last_z, self.node_t, problem.time_s - self._last_time_s,
                 problem.position_m - self._last_position_m, self.ix, self._block_cols,
                 self.d, problem.x0, z0,
             )
-            y0 = np.empty(self.m)
             _shift_dual(self._last_y, self.node_t, problem.time_s - self._last_time_s,
                         self._block_rows, y0)
             ext.warm_start(z0, y0)
@@ -652,8 +662,8 @@ class OsqpMPC(MpcBase):
         n = self.horizon_steps
         u = np.empty(n)
         x = np.empty((n + 1, NX))
-        _expand_plan(problem.model.a_d, problem.model.b_d, problem.x0, z[self.iu] * self.d[self.iu],
-                     self.blocks, u, x)
+        model = problem.model
+        _expand_plan(model.a_d, model.b_d, problem.x0, z, self.iu, self.d, self.blocks, u, x)
         return Plan(
             time_s=problem.time_s,
             position_m=problem.position_m,

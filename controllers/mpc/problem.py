@@ -166,13 +166,21 @@ def _envelope_into(
                 best = bound[k]
                 g = 0.0
         for k in range(bound.shape[0]):  # braking toward a finite bound ahead
-            if start[k] > qm and np.isfinite(bound[k]):
+            # (a curve is never below its own bound, sqrt(b² + y) ≥ b exactly in IEEE
+            # arithmetic: a bound not below the best cannot win and is skipped)
+            if start[k] > qm and bound[k] < best and np.isfinite(bound[k]):
                 root = np.sqrt(bound[k] * bound[k] + d2 * max(start[k] - qm, 0.0))
                 if root < best:
                     best = root
                     g = -decel / max(root, 1e-9)
         if has_stop:
             x = stop_point - qm
+            # the smoothed curve is never below its unsmoothed form (monotone rounding):
+            # skip the transcendental functions where that form cannot win
+            if np.sqrt(d2 * max(x, 0.0) + vc * vc) >= best:
+                v_out[m] = best
+                g_out[m] = g if np.isfinite(best) else 0.0
+                continue
             sp = max(x, 0.0) + w * np.log1p(np.exp(-abs(x) / w))
             root_s = np.sqrt(d2 * sp + vc * vc)
             if root_s < best:
@@ -357,9 +365,16 @@ def limit_row_rhs(
 _WEIGHTS_CACHE: dict[tuple, dict[str, float]] = {}
 
 
+#: the last options object seen and its overrides' key (options are frozen)
+_LAST_OPTIONS: list = [None, ()]
+
+
 def _weights_cached(options: MpcOptions, level: float) -> dict[str, float]:
     """``options.weights_at(level)`` (a fresh dict), memoised."""
-    key = (tuple(sorted(options.weights.items())), level)
+    last = _LAST_OPTIONS
+    if last[0] is not options:
+        last[0], last[1] = options, tuple(sorted(options.weights.items()))
+    key = (last[1], level)
     w = _WEIGHTS_CACHE.get(key)
     if w is None:
         if len(_WEIGHTS_CACHE) > 4096:
@@ -407,7 +422,9 @@ def build_step_problem(
     u_lo = min(-options.max_decel_mps2, a0 + du_max)
 
     stop_rel, stop_point = BIG, np.inf
-    lines = [float(x) for x in ctx.stop_s_m if x > s0]
+    stop_s = ctx.stop_s_m
+    lines = [x for x in np.asarray(stop_s, dtype=np.float64).tolist() if x > s0] if len(
+        stop_s) else []
     if lines:
         near = min(lines)  # bounds and stops are increasing in the line's position
         stop_rel = min(near, max(near - options.stop_margin_m, s0 + STOP_CREEP_M)) - s0
@@ -437,6 +454,7 @@ def build_step_problem(
     start, end, bound, kappa_start, kappa_end = seg
     gap_rhs, s_lin, env_v, env_slope, lim_v, lim_slope, s_g, v_g, lim_relax = rows
     limit_on, comfort_on, stop_on, vmin_on = flags
+    feasible, pinned, s_req_rel, v_ref = scalars.tolist()
     level = float(ctx.level)
     return StepProblem(
         time_s=float(ctx.time_s),
@@ -456,8 +474,8 @@ def build_step_problem(
         lead_speed_mps=float(ctx.lead_speed_mps),
         gap_rhs=gap_rhs,
         stop_rel=float(stop_rel),
-        s_req_rel=float(scalars[2]),
-        v_ref=float(scalars[3]),
+        s_req_rel=s_req_rel,
+        v_ref=v_ref,
         wake_bound=float(ctx.wake_threshold_mps2) * options.wake_margin,
         seg_start=start,
         seg_end=end,
@@ -465,12 +483,12 @@ def build_step_problem(
         stop_point=float(stop_point),
         decel_mps2=decel,
         decel_limit_mps2=decel_lim,
-        feasible=bool(scalars[0] > 0.5),
+        feasible=feasible > 0.5,
         limit_on=limit_on,
         comfort_on=comfort_on,
         stop_on=stop_on,
         vmin_on=vmin_on,
-        pinned=bool(scalars[1] > 0.5),
+        pinned=pinned > 0.5,
         linear=LinearRows(
             s_lin=s_lin,
             env_v=env_v,
