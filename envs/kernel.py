@@ -296,6 +296,7 @@ TURN_SIGNAL_AFTER_M = 15.0
 PLAN_DECEL_FRACTION = 0.7  # preview plans its braking at this fraction of b
 STOP_ZONE_M = 5.0  # standing this close to the line counts as stopped at it (m)
 STOP_TAPER_MPS = 1.5  # below this speed the stopping deceleration tapers (m/s)
+STOP_HOLD_MPS = 0.1  # at a stop line the brakes may take over below this speed (m/s)
 CURVE_EASING_M = 4.0  # path-curvature relaxation length (m)
 LANE_END_PERCEPTION_M = 200.0  # a vehicle in the left lane sees the lane's end this far ahead
 LANE_END_LC_M = 150.0  # no lane change to the left this close before its end (m)
@@ -584,8 +585,9 @@ def perceive(veh, order, rank, n_active, s, v, t, lane, seg, b_comf, g, route, t
 
     The one perception of the ego, used by the loop and (through :func:`perceive_on`) by the
     seat's context for external controllers: the lead vehicle within ``lookahead_m``
-    (:func:`perceive_lead`), and the stop line the ego must respect — the next junction's
-    line when it requires a stop now (braking at ``b_comf``, m/s²), or, in the left lane, the
+    (:func:`perceive_lead`), and the stop line the ego must respect — the nearest junction's
+    line that requires a stop now (braking at ``b_comf``, m/s²; past the next junction only
+    within ``lookahead_m``), or, in the left lane, the
     lane's end within LANE_END_PERCEPTION_M, whichever is nearer. ``order``/``rank`` must be
     sorted by position (:func:`rebuild_order`).
 
@@ -600,6 +602,16 @@ def perceive(veh, order, rank, n_active, s, v, t, lane, seg, b_comf, g, route, t
         s, v, t, j_ego, veh[0, V_CLEARED], route.jct_s_m, route.jct_control, trip.signals,
         trip.dwell_s, b_comf,
     )
+    # beyond a junction that requires no stop, the next ones within the preview: a light
+    # just past an uncontrolled junction is seen before the ego is too close to stop for it
+    j = j_ego + 1
+    n_jct = route.jct_s_m.shape[0]
+    while stop_line >= INF * 0.5 and j < n_jct and route.jct_s_m[j] - s <= g.lookahead_m:
+        stop_line = junction_stop_line(
+            s, v, t, j, 0.0, route.jct_s_m, route.jct_control, trip.signals, trip.dwell_s,
+            b_comf,
+        )
+        j += 1
     if lane > 0.5:
         end = lanes_end_s(s, seg, route.seg_start_m, route.seg_lanes, LANE_END_PERCEPTION_M)
         if end < stop_line:
@@ -675,8 +687,9 @@ def autopilot_command(
             b_eff = 2.0 * b  # harder only through the AEB; yellow lights are run if too close
         if b_early > 0.6 * b or d < 3.0:
             a_stop = -b_eff * min(1.0, v / STOP_TAPER_MPS)
-            if stop_s - STOP_MARGIN_M - s > STOP_ZONE_M and v < 2.0:
-                a_stop = min(0.3 * amax, 0.5)  # stopped short of the line: creep up to it
+            if d > STOP_ZONE_M and v < 2.0 and b_eff < 0.5 * b:
+                # stopped (or stopping) well short of the line: creep up to it
+                a_stop = min(0.3 * amax, 0.5)
             if a_stop < acc:
                 acc = a_stop
     # speed bounds ahead (curves, lower limits): the allowed speed here is the one from which
@@ -704,6 +717,50 @@ def autopilot_command(
     if acc < -max_brake:
         acc = -max_brake
     return acc
+
+
+@njit(cache=True, _nrt=False)
+def final_approach_command(u, s, v, a, stop_line, amax, b, max_brake, hold_accel):
+    """The autopilot's held command ``u`` (m/s²) bounded, every tick, for the final approach
+    to a required stop line at ``stop_line`` (m) from s (m), v (m/s), acceleration a (m/s²);
+    ``amax``, ``b``: the level's acceleration bound and comfortable deceleration, ``max_brake``
+    the vehicle's.
+
+    The plan of :func:`autopilot_command` re-solved from the current state instead of held
+    over a decision period: with x the room left to the stopping point (STOP_MARGIN_M before
+    the line), braking at (v² + v_c²)/(2x) above v_c = STOP_TAPER_MPS reaches v_c with
+    v_c²/b_eff to spare, and below v_c the deceleration tapers as a = −v²/x — the exponential
+    release a = −κv with κ = v/x, whose remaining distance v/κ is exactly x: the car comes to
+    rest at the stopping point with a → 0 (no stopping jerk) instead of creeping past it.
+    It bounds braking below v_c, and any command within STOP_ZONE_M of the stopping point
+    (where it also caps acceleration at the creep value).
+
+    Returns (command m/s², hold): ``hold`` — the car is at rest for the stop (below
+    STOP_HOLD_MPS, not accelerating, and |a| ≤ ``hold_accel``, ½·b·dt/τ, so that the brakes
+    taking over within one tick is half the jerk of a step of b through the lag τ at most).
+    """
+    x = stop_line - STOP_MARGIN_M - s
+    in_zone = x <= STOP_ZONE_M
+    if v >= STOP_TAPER_MPS and not in_zone:
+        return u, False
+    if u < 0.0 and v < STOP_TAPER_MPS:
+        u *= v / STOP_TAPER_MPS  # the autopilot releases the brake before standstill
+    if in_zone:
+        creep = min(0.3 * amax, 0.5)
+        if u > creep:
+            u = creep
+    if in_zone or u < 0.0:
+        if x <= 1e-3:
+            need = -2.0 * b  # at (or past) the stopping point: stop now
+        elif v >= STOP_TAPER_MPS:
+            need = -(v * v + STOP_TAPER_MPS * STOP_TAPER_MPS) / (2.0 * x)
+        else:
+            need = -v * v / x
+        if need < -max_brake:
+            need = -max_brake
+        if need < u:
+            u = need
+    return u, v < STOP_HOLD_MPS and u <= 0.0 and abs(a) <= hold_accel
 
 
 @njit(cache=True, _nrt=False)
@@ -1264,8 +1321,16 @@ def run(
         elif external == 1:
             ego[E_U] = ego[E_EXT_U]
         u = ego[E_U]
-        if external == 0 and u < 0.0 and v < STOP_TAPER_MPS:
-            u *= v / STOP_TAPER_MPS  # the autopilot releases the brake before standstill
+        hold = False
+        if external == 0:
+            if stop_line < INF * 0.5:
+                # the final approach to a required stop, re-planned every tick
+                u, hold = final_approach_command(
+                    u, s, v, ego[E_A], stop_line, params[P_AMAX], params[P_B],
+                    g.max_brake_mps2, 0.5 * params[P_B] * dt / tau,
+                )
+            elif u < 0.0 and v < STOP_TAPER_MPS:
+                u *= v / STOP_TAPER_MPS  # the autopilot releases the brake before standstill
         # ego lane change decision (MOBIL at the level's parameters), at decision instants
         if (decide or (external == 1 and tick_in_call == 0)) and ego[E_LC_ACTIVE] < 0.5:
             lanes_here = seg_lanes[seg]
@@ -1350,8 +1415,9 @@ def run(
         a1 = u + da * ed
         v1 = v + u * dt + da * tau * (1.0 - ed)
         s1 = s + v * dt + 0.5 * u * dt * dt + da * tau * (dt - tau * (1.0 - ed))
-        if v1 < 0.0:
-            # standstill: the brakes hold the car (no creeping backwards)
+        if v1 < 0.0 or hold:
+            # standstill: the brakes hold the car (no creeping backwards; at a stop line,
+            # when final_approach_command says so: the tapered brake has brought a to ≈ 0)
             s1 = s + 0.5 * v * dt
             v1 = 0.0
             a1 = 0.0
