@@ -10,8 +10,9 @@ exactly as in :class:`envs.sim.NumbaBackend`, with the kernel's own traffic swit
 SUMO (libsumo, in process) runs the traffic on the route's corridor network
 (:func:`envs.sumo_net.route_corridor_network`) every ``SUMO_STEP_S``:
 
-1. the ego's state at trip time t is written into SUMO (``vehicle.moveTo`` on its lane,
-   ``setSpeed``; the ego ignores SUMO's own safety checks);
+1. the ego's state at trip time t is written into SUMO: SUMO drives its ego at the speed
+   that keeps it on the kernel's ego (``setSpeed``; ``moveTo`` only for a lane change or a
+   resync, see :meth:`SumoBackend._drive_ego`); the ego ignores SUMO's own safety checks;
 2. SUMO steps to t + Δ (IDM car following, ``carFollowModel="IDM"`` with each driver's
    T, s0, a, b and desired-speed factor; LC2013 lane changes; ballistic integration);
 3. each vehicle's route position and speed at t, with the acceleration it takes over the
@@ -63,6 +64,8 @@ SUMO_STEP_S = 0.1  # SUMO's step (s): the kernel's traffic decision period
 SPAWN_PERIOD_S = 0.5
 SPAWN_CLEARANCE_M = 30.0  # no insertion this close to a known vehicle in the lane (m)
 EGO_ID = "ego"
+EGO_TRACKING_GAIN = 0.5  # share of SUMO's ego position error corrected per step
+EGO_RESYNC_M = 0.5  # SUMO's ego is placed (moveTo) when it is off by more than this (m)
 _SIGNAL = CONTROLS.index("signal")
 _ACTIVE: list[SumoBackend] = []  # the backend that owns libsumo's one simulation
 
@@ -305,8 +308,7 @@ class SumoBackend(NumbaBackend):
         pos = min(s - c.start_m[k], c.length_m[k] - 1e-3)
         if s < sc.arrays.length_m - 1e-3:
             try:
-                libsumo.vehicle.moveTo(EGO_ID, f"{c.edge_ids[k]}_{lane}", pos)
-                libsumo.vehicle.setSpeed(EGO_ID, v)
+                self._drive_ego(s, v, float(ego[K.E_A]), k, lane, pos)
             except libsumo.TraCIException:
                 # SUMO moved the ego past the route's end in its last step (it arrived there
                 # at the speed it was given): only in the last step's reach of the end
@@ -354,6 +356,31 @@ class SumoBackend(NumbaBackend):
         j = int(veh[0, K.V_JCT])
         if j < len(a.jct_s_m) and a.jct_control[j] == _SIGNAL:
             self._read_signal(j)
+
+    def _drive_ego(self, s: float, v: float, a: float, k: int, lane: int, pos: float) -> None:
+        """SUMO's ego follows the kernel's (route position s m, speed v m/s, acceleration
+        a m/s², on edge k, ``lane``, lane position ``pos`` m) by its speed: SUMO moves it
+        over the step at the speed the kernel will have at the step's end, plus half the
+        position error per step (EGO_TRACKING_GAIN; measured on a dense generated trip and a
+        Town07 trip: median 0.3 mm, 99th percentile ≤ 1 cm, at most 9 cm). Moved by SUMO, it
+        occupies every lane its body covers, so a follower sees it while its rear is still on
+        the edge before a junction — also a follower that turns off there (``moveTo``
+        registers the front's lane only: such a follower drove into the ego's rear).
+        ``moveTo`` places it only when it changes lane or is off by more than EGO_RESYNC_M."""
+        import libsumo
+
+        vs = libsumo.vehicle
+        c = self.corridor
+        k_sumo = self._edge_index.get(vs.getRoadID(EGO_ID))
+        err = np.inf
+        if k_sumo is not None and vs.getLaneIndex(EGO_ID) == lane:
+            err = s - (c.start_m[k_sumo] + vs.getLanePosition(EGO_ID))
+        if abs(err) > EGO_RESYNC_M:
+            vs.moveTo(EGO_ID, f"{c.edge_ids[k]}_{lane}", pos)
+            vs.setSpeed(EGO_ID, v)
+            return
+        v_end = max(v + a * SUMO_STEP_S, 0.0)
+        vs.setSpeed(EGO_ID, max(v_end + EGO_TRACKING_GAIN * err / SUMO_STEP_S, 0.0))
 
     def _spawn(self, ego_s: float) -> None:
         """One new vehicle when fewer than the target are in the window (as the kernel's

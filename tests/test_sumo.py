@@ -72,7 +72,8 @@ def test_dense_traffic_no_collisions_no_negative_gaps():
 
 def test_ego_stops_at_red_lights_and_stop_lines():
     """No traffic: the ego meets the lights alone. SUMO's lights run the scenario's timings,
-    are read back every step, and the ego stops at red and at stop signs."""
+    are read back every step, and the ego stops at red (before the line, standing still until
+    green) and at stop signs; it crosses on red only when committed at the red's start."""
     cfg = _config(2000.0, density=0.0)
     backend = SumoBackend(cfg)
     ticks, _ = _drive(backend, 4)
@@ -80,6 +81,7 @@ def test_ego_stops_at_red_lights_and_stop_lines():
     a = sc.arrays
     t, s, v = ticks["time_s"], ticks["position_m"], ticks["speed_mps"]
     sig = backend._trip.signals  # as read back from SUMO
+    b_comf = backend.params_at(0.5).comfort_decel_mps2  # _drive's level
     n_red_stops = 0
     for j, c in enumerate(a.jct_control):
         line = a.jct_s_m[j]
@@ -93,16 +95,20 @@ def test_ego_stops_at_red_lights_and_stop_lines():
         drift = (sig[j, 3] - sc.signals[j, 3] + cycle / 2) % cycle - cycle / 2
         assert abs(drift) <= 0.1 * 3 * (t[-1] / cycle + 1)
         i = int(np.searchsorted(s, line))  # the tick that crosses the line
-        phase = K.signal_phase(j, t[i], sig)
-        red_for_s = (t[i] + sig[j, 3]) % cycle - sig[j, 0] - sig[j, 1]
-        if phase == 2 and red_for_s > 2.0:
-            # arrived at red: it stopped at the line (the kernel's autopilot releases the
-            # brake below 1.5 m/s, so it reaches the line creeping, never driving)
-            assert v[approach].min() < 0.3, f"junction {j}: ran the red light"
-            assert v[i] < 0.3
+        red = np.array([K.signal_phase(j, tk, sig) == 2 for tk in t[:i]], dtype=bool)
+        waited = red & (v[:i] == 0.0) & (s[:i] > line - 10.0)
+        if waited.any():
+            # arrived at red: it stopped before the line and stood there until green
+            assert s[:i][waited].max() <= line - K.STOP_MARGIN_M + 0.05
+            assert not red[np.argmax(waited) :].all(), f"junction {j}: went on red"
             n_red_stops += 1
-        elif phase == 2:
-            assert red_for_s < 1.5  # committed on yellow: could no longer stop comfortably
+        if K.signal_phase(j, t[i], sig) == 2:
+            # crossed on red: only when committed at the red's start (kernel.
+            # junction_stop_line: it could no longer stop at b), driving through, not creeping
+            red_for_s = (t[i] + sig[j, 3]) % cycle - sig[j, 0] - sig[j, 1]
+            k = int(np.searchsorted(t, t[i] - red_for_s))
+            assert line - s[k] < v[k] ** 2 / (2.0 * b_comf) - 0.5 + v[k] * 0.1
+            assert v[i] > 2.0, f"junction {j}: crept over the line on red"
     assert n_red_stops >= 1, "no red light met: pick another seed"
     # the built-in backend meets the same lights the same way
     nb, _ = _drive(NumbaBackend(cfg), 4)
@@ -291,3 +297,68 @@ def test_carla_town07_trip_on_sumo():
     _, results = _drive(SumoBackend(cfg), 3)
     assert all(r.reason == K.STOP_CHECKPOINT or r.reason == K.STOP_ROUTE_END for r in results)
     assert sum(r.collisions + r.traffic_collisions for r in results) == 0
+
+
+class _Crawl:
+    """A Python low-level controller: 5 m/s, then a 0.5 m/s crawl from 85 m to 110 m (the
+    speed of a queue pulling away), as a P law on the speed error (m/s²)."""
+
+    compiled = False
+    period_s = 0.1
+
+    def reset(self, *, seed=None) -> None:
+        return None
+
+    def command(self, ctx) -> float:
+        target = 0.5 if 85.0 < ctx.position_m < 110.0 else 5.0
+        return float(np.clip(0.8 * (target - ctx.speed_mps), -1.5, 1.0))
+
+
+def test_follower_turning_off_sees_the_egos_rear_across_the_junction(tmp_path: Path):
+    """Town07 on SUMO had 9 ego collisions in 80 trips, all this one: the ego crossing a
+    junction slowly (there: creeping over the line at red, fixed in the kernel), its rear
+    still on the edge before the junction, and the vehicle behind it turning off there. With
+    the ego placed by ``moveTo`` every step SUMO registered only its front's lane, so that
+    follower saw no leader once the ego's front was past the node and drove into its rear;
+    SUMO now drives its ego by speed (SumoBackend._drive_ego) and the follower waits."""
+    from envs.mapfile import save_route
+    from envs.route import Junction
+
+    line = 100.0
+    route = Route(
+        segments=(Segment(0.0, line, 0.0, 12.0, 1), Segment(line, 300.0, 0.0, 12.0, 1)),
+        junctions=(Junction(line, "none", "straight"),),
+        checkpoints_m=np.array([0.0, 400.0]),
+        polyline_xy_m=np.zeros((2, 2)),
+    )
+    save_route(route, tmp_path / "route.json")
+    cfg = EnvConfig.model_validate(
+        {"route": {"path": str(tmp_path / "route.json")}, "traffic": {"density_veh_per_km": 0.0}}
+    )
+
+    class WithFollower(SumoBackend):
+        """Adds one vehicle behind the ego, 12 s in, that turns off at the junction."""
+
+        f_gaps: list[tuple[float, float]] = []
+
+        def _exchange(self) -> None:
+            if "f" not in self._type_of and self.state.ego[K.E_T] >= 12.0:
+                libsumo.route.add("turn", ["r0", self.corridor.exit_edge[0]])
+                libsumo.vehicle.add(
+                    "f", "turn", typeID="d0", depart="now", departPos="5", departSpeed="max"
+                )
+                self._type_of["f"] = 0
+            super()._exchange()
+            if "f" in libsumo.vehicle.getIDList() and libsumo.vehicle.getRoadID("f") == "r0":
+                gap = self.state.ego[K.E_S] - libsumo.vehicle.getLanePosition("f") - 4.5
+                self.f_gaps.append((float(self.state.ego[K.E_S]), gap))
+
+    backend = WithFollower(cfg)
+    backend.f_gaps = []
+    backend.reset(0)
+    r = backend.drive_section(5.0, _Crawl())
+    assert r.ticks["position_m"][-1] > line + 100.0
+    # the follower caught up and was right behind the ego as the ego's body crossed the node
+    crossing = [g for s_ego, g in backend.f_gaps if line < s_ego < line + 4.5]
+    assert crossing and min(crossing) < 5.0
+    assert r.collisions == 0
