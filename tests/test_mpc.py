@@ -139,9 +139,9 @@ def _first_moves(mpc: OsqpMPC | CasadiMPC, problems: list) -> np.ndarray:
 
 def test_first_moves_agree_on_straight_road(casadi_mpc: CasadiMPC) -> None:
     """Straight road, constant limit, slower lead, tight ETA: the NLP's lateral axis is idle,
-    its envelope constant, so the period-by-period QP (``blocking="full"``) and the NLP are
-    the same convex problem. Both are run to tight tolerances (OSQP polished to 1e-7,
-    SQP/qrqp active-set to 1e-8); the wake bound, whose NLP form is smoothed by < 1e-3 m/s²,
+    its envelope constant, so the period-by-period QP and the NLP (both ``blocking="full"``)
+    are the same convex problem. Both are run to tight tolerances (OSQP polished to 1e-7,
+    the NLP's steps to 1e-8); the wake bound, whose NLP form is smoothed by < 1e-3 m/s²,
     stays inactive. 1e-3 m/s² is far above the solver error and far below anything a car or
     a wrist could notice. The default graded input grid (fewer, longer blocks further out)
     is a smaller QP: its first move stays within :data:`GRADED_FIRST_MOVE_TOL_MPS2`."""
@@ -151,7 +151,8 @@ def test_first_moves_agree_on_straight_road(casadi_mpc: CasadiMPC) -> None:
     tight = {"eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True, "max_iter": 100000}
     u_full = _first_moves(OsqpMPC(blocking="full", osqp_settings=tight), problems)
     u_graded = _first_moves(OsqpMPC(osqp_settings=tight), problems)
-    u_nlp = _first_moves(CasadiMPC(solver_options={"tol_pr": 1e-8, "tol_du": 1e-7}), problems)
+    u_nlp = _first_moves(CasadiMPC(blocking="full",
+                                   solver_options={"tol_pr": 1e-8, "tol_du": 1e-7}), problems)
     assert np.all(np.isfinite(u_full)) and np.all(np.isfinite(u_nlp))
     assert np.max(np.abs(u_full - u_nlp)) <= 1e-3
     graded = np.abs(u_graded - u_nlp)

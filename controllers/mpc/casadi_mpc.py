@@ -18,22 +18,49 @@ Same longitudinal model, cost and constraints as :mod:`controllers.mpc.osqp_mpc`
   keep it) and v_k ≤ v_env(s_k) + σ_c (soft) (:func:`controllers.mpc.problem.speed_envelope`,
   written in CasADi over a fixed number of preview-segment slots).
 
+Input blocking (option ``blocking``, as the linear MPC's,
+:func:`controllers.mpc.osqp_mpc.input_blocks`): ``"graded"`` (default) holds the command
+over M = 13 blocks of the N = 50 periods (the first 5 single, then 2, 3, 3, 4, 6, 7, 10, 10);
+``"full"`` is one period per block (M = N, the period-by-period NLP). The NLP is multiple
+shooting on the block nodes: one shooting interval per block, integrated *period by period
+inside* (the longitudinal axis exact ZOH, the lateral wrist driven by a_lat = v²κ(s) held
+over each period at that period's own predicted state), so a block of L periods predicts
+exactly what L single-period stages would, and the plan equals the plant's response at
+every period (tests). The wrist cost is summed at every period (inside a block through the
+intermediate states, as ``mpc-osqp``), the jerk² integrated exactly over a block (under a
+held command it decays as e^{−t/τ}: τ(1 − e^{−2LΔt/τ})/2 times the first jerk²), the soft
+rows' penalties weighted by the periods a node stands for; the rows (envelopes at the
+predicted positions, gap, stop, wake, jerk) are at the nodes — at every period for the
+first 0.5 s — as in ``mpc-osqp``. What changes against ``"full"``: no row between nodes
+further out than 0.5 s (those periods are re-planned before they are driven), and on
+straight road the first move differs by up to 0.011 m/s² (the linear MPC's grids differ by
+the same; on the same grid NMPC and QP agree to < 1e-3 m/s², tests).
+
 The NLP is laid out in stages, as a structure-exploiting QP solver wants it (HPIPM's
-[x_0 u_0 x_1 u_1 …] order, x_0 a parameter): stage 0 holds u_0; stage k = 1..N−1 holds
-x_k = [s, v, a, x_w, ẋ_w, y_w, ẏ_w] and its "controls" [u_k, σ_c,k, σ_0,k, σ_w,k] (the
-slacks of x_k's soft rows); stage N holds x_N and [σ_c, σ_0, σ_w, σ_e]; an empty stage N+1
-closes it (HPIPM's last stage has no controls). Constraints, per stage: the dynamics gap
-f(x_k, u_k) − x_{k+1} = 0, then the stage's rows (jerk |u_k − a_k| ≤ j τ; limit, comfort,
-v ≥ 0, lead gap, stop line and wake rows of x_k; the ETA row at stage N).
+[x_0 u_0 x_1 u_1 …] order, x_0 a parameter), one stage per node: stage 0 holds U_1;
+stage j = 1..M−1 holds the node state x_j = [s, v, a, x_w, ẋ_w, y_w, ẏ_w] and its
+"controls" [U_{j+1}, σ_c,j, σ_0,j, σ_w,j] (the slacks of x_j's soft rows); stage M holds
+x_M and [σ_c, σ_0, σ_w, σ_e]; an empty stage M+1 closes it (HPIPM's last stage has no
+controls). Constraints, per stage: the block's shooting gap F(x_j, U_{j+1}) − x_{j+1} = 0,
+then the stage's rows (jerk |U_{j+1} − a_j| ≤ j τ — with U held, |u − a| only shrinks
+inside a block; limit, comfort, v ≥ 0, lead gap, stop line and wake rows of x_j; the ETA
+row at stage M).
 
 Solver (chosen by measurement, ``sleepcruise bench mpc``): the **real-time iteration**
 (RTI, Diehl, Bock & Schlöder 2005). Each control period takes one Gauss–Newton SQP step
-from the previous solution shifted one period: a CasADi Function (one per NLP structure,
-cached per process; generated C compiled once and cached on disk, option ``compile``; the
-model's matrices are parameters) evaluates the constraints, their Jacobian, the cost
-gradient and a convex Hessian approximation at that point, and the QP in the step is solved
-by HPIPM (``ca.conic``, the stage layout above, "speed" mode, retried once in "robust" mode
-when it stops short). ``solver="rti-osqp"`` / ``"rti-qrqp"`` use CasADi's OSQP / qrqp for
+from the previous solution moved on one period (:class:`_Shift`: on the graded grid the
+node states are interpolated at t_j + Δt, the blocks' commands taken from the old block
+that holds then; with ``"full"`` the plain one-stage shift): a CasADi Function (one per NLP
+structure, cached per process; generated C compiled once and cached on disk by a hash of
+the structure and of this module's source, and loaded from there without building the
+graph again, option ``compile``; the model's matrices are parameters) evaluates the
+constraints, their Jacobian, the cost gradient and a convex Hessian approximation at that
+point, and the QP in the step is solved by HPIPM (``ca.conic``, the stage layout above,
+"speed_abs" mode, retried once in "robust" mode when it fails). The compiled Functions are
+called through CasADi function buffers bound to the object's numpy arrays (no conversion per
+call; the linearisation's sparse outputs are the QP's inputs in place), the QP through a
+fresh buffer per call (:class:`_Buffers` says why) and built to raise on failure, so its
+stats dict is only read then. ``solver="rti-osqp"`` / ``"rti-qrqp"`` use CasADi's OSQP / qrqp for
 that QP; ``"sqp-qrqp"`` / ``"sqp-osqp"`` (CasADi's ``sqpmethod``, same Hessian, at most
 ``max_sqp_iter`` iterations) and ``"ipopt"`` solve the full NLP, for reference. A further
 step (up to ``max_sqp_iter``) is taken only when a hard row or the lateral dynamics remain
@@ -43,6 +70,31 @@ least-squares cost, plus the curvature of the convex constraint rows weighted by
 multipliers (speed envelopes: max(−v_env″, 0) at the predicted position; the wake row's
 sqrt(α_lon² + α_lat²) where α is linear, i.e. the physical wrist form), plus a proximal
 ``HESSIAN_PROX``·I; the v²κ dynamics' curvature is left out, so every QP is convex.
+
+Speed (``sleepcruise bench mpc --solvers mpc-casadi --no-replay --json``, level 5, 3
+sections × seeds 0–1, 2-core machine with other jobs running; per decision): before this
+grid, the full 50-stage RTI ran at 28–41 sim-s/wall-s (decision median 2.1 ms: HPIPM 1.2 ms,
+``lin`` 0.31 ms, ``g`` 0.14 ms, Python 0.5 ms). Each step of the change, measured:
+
+* the graded grid (13 stages): QP and ``lin`` about 3× smaller (89 sim-s/wall-s, median
+  0.71 ms, under load);
+* HPIPM "speed_abs" instead of "speed" (:data:`HPIPM_DEFAULTS`): 4.8 instead of 6.0
+  iterations per QP on the same trips, HPIPM's own time 0.22 against 0.32 ms; a
+  warm start (``warm_start=1`` with the previous primal and dual) did not save an iteration
+  on sampled QPs (5 → 5, 4 → 4) and is off; looser tolerances saved under one iteration;
+  with ``iter_max=1`` a QP still costs 0.17 ms — the interface's fixed cost per call
+  (workspace set-up and conversion) is most of what is left;
+* function buffers: ``lin`` 0.045 ms in C but 0.08–0.18 ms through ``Function.__call__``
+  with numpy arguments; the QP 0.27 against 0.36 ms a call; HPIPM's stats dict 0.04 ms;
+* the cached library loaded without the graph: the first decision of a process 0.5 s →
+  0.03 s (it counted 20 % of the benchmark's wall time).
+
+Now: **165–197 sim-s/wall-s** over four runs (the old code right after each: 39.5–42.0),
+decision median 0.44–0.48 ms, p95 0.63–0.80 ms, solve median 0.36–0.39 ms, 0 fallbacks in
+3,660 decisions. On six full default trips at level 5 (seeds 0–5, 20 sections each) it
+never woke the infant (nor did ``mpc-osqp``), its late rate was within ±0.002 of the linear
+MPC's on five and 0.013 later on one (mean +0.0015; the full-grid NMPC: −0.0013), its peak
+wrist acceleration lower on all six.
 
 Restarts: at a trip's start and after a fallback or a standstill hold the iteration starts
 from a consistent point, never a stale iterate: the last applied plan shifted to now (or
@@ -79,6 +131,7 @@ from pydantic import Field
 from controllers.mpc.base import MpcBase, Plan
 from controllers.mpc.model import NX, A, LinearModel, S, V
 from controllers.mpc.options import MpcOptions
+from controllers.mpc.osqp_mpc import BlockingName, input_blocks
 from controllers.mpc.problem import (
     BIG,
     STOP_CRAWL_SPEED_MPS,
@@ -115,17 +168,21 @@ ACCEPT_VIOLATION = 1e-2
 RTI_DEFAULTS: dict[str, float] = {"tol_pr": 1e-3, "tol_du": float("inf")}
 #: after a restart, steps continue until no variable changes by more than this
 RESTART_STEP_TOL = 0.05
-#: HPIPM's own settings (``solver_options["hpipm"]`` merges over them): the "speed" mode
-#: (measured on one QP of a default trip: HPIPM's own time 0.8 ms against 9 ms in "robust"
-#: mode, and no fallback in either over 1,117 replayed steps), tolerances well below the
-#: solution accuracy the car can tell
+#: HPIPM's own settings (``solver_options["hpipm"]`` merges over them): the "speed_abs" mode
+#: (termination on the complementarity μ alone; on the graded grid's trips 4.8 iterations a
+#: QP against 6.0 in "speed", HPIPM's own time 0.22 against 0.32 ms; "speed" in turn took
+#: 0.8 ms against 9 ms in "robust" on the full grid, with no fallback in either over 1,117
+#: replayed steps) with μ ≤ 1e-8: at 1e-6 the straight-road first move strayed 7.5e-4 m/s²
+#: (graded) and 3e-3 m/s² (full grid) from the tightly solved QP's, at 1e-8 4.9e-5 m/s² as
+#: in "speed" mode, for a solve median 0.40 against 0.39 ms (1e-10 is out of reach: fails);
+#: the residual tolerances only act in the other modes
 HPIPM_DEFAULTS: dict[str, Any] = {
-    "mode": "speed",
+    "mode": "speed_abs",
     "iter_max": 100,
     "res_g_max": 1e-6,
     "res_b_max": 1e-8,
     "res_d_max": 1e-8,
-    "res_m_max": 1e-6,
+    "res_m_max": 1e-8,
     "warm_start": 0,
 }
 #: HPIPM's return flags in words (:meth:`CasadiMPC._classify` reads them)
@@ -144,6 +201,8 @@ PARAM_WEIGHTS = (
     "wake_l1",
     "wake_l2",
 )
+#: the stats standing for a QP that did not raise (HPIPM's conic raises on failure)
+_OK: dict[str, Any] = {"success": True}
 #: compiled RTI Functions, per model and layout (stateless, shared by all CasadiMPC objects
 #: of the process: building one takes about a second)
 _FUNCTIONS: dict[tuple, dict[str, ca.Function]] = {}
@@ -198,6 +257,7 @@ class CasadiOptions(MpcOptions):
     virtual machine evaluates them (same numbers to rounding, about twice as slow)."""
 
     solver: SolverName = "rti-hpipm"
+    blocking: BlockingName = "graded"
     max_sqp_iter: int = Field(2, ge=1, le=100)
     max_restart_iter: int = Field(6, ge=1, le=100)
     segment_slots: int = Field(8, ge=2, le=32)
@@ -217,11 +277,34 @@ def cache_dir() -> Path:
     return Path(xdg) / "sleepcruise" / "casadi"
 
 
-def compiled_functions(fns: dict[str, ca.Function], tag: str) -> dict[str, ca.Function] | None:
+def _structure_digest(model: LinearModel, key: tuple) -> str:
+    """Hash of everything the generated C code depends on: the structure key (model
+    pattern, block grid, segment slots, …), CasADi's version, the constants of
+    :mod:`controllers.mpc.problem` the envelopes use and this module's source, bytes as
+    they are (any edit here makes a new library, so a stale one is never loaded; hashing the
+    file takes well under a millisecond, parsing out the NLP code with :mod:`inspect` 70 ms)."""
+    text = repr((key, model_pattern(model), ca.__version__, STOP_CRAWL_SPEED_MPS,
+                 STOP_SMOOTH_M, WAKE_EPS_MPS2, HESSIAN_PROX, CA_BIG))
+    return hashlib.sha256(text.encode() + Path(__file__).read_bytes()).hexdigest()[:16]
+
+
+def load_compiled(names: tuple[str, ...], tag: str, digest: str) -> list[ca.Function] | None:
+    """The Functions ``names`` from the cached library ``<tag>_<digest>.so``, or ``None``
+    when it is not there yet (:func:`compiled_functions` builds it)."""
+    lib = cache_dir() / f"{tag}_{digest}.so"
+    if not lib.exists():
+        return None
+    return [ca.external(n, str(lib)) for n in names]
+
+
+def compiled_functions(
+    fns: dict[str, ca.Function], tag: str, digest: str | None = None
+) -> dict[str, ca.Function] | None:
     """``fns`` as one compiled shared library (C from CasADi's code generator, ``cc -O1``),
-    loaded with ``ca.external``; the library is cached under :func:`cache_dir` by the hash
-    of its source, so a process builds it once per model. ``None`` (with a warning) when no
-    C compiler is found or the build fails."""
+    loaded with ``ca.external``; the library is cached under :func:`cache_dir` by
+    ``digest`` (default: the hash of its source), so it is compiled once per structure and a
+    process with a cached one loads it without building the graph (:func:`load_compiled`).
+    ``None`` (with a warning) when no C compiler is found or the build fails."""
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         warnings.warn("mpc-casadi: no C compiler found; evaluating in CasADi's VM", stacklevel=2)
@@ -230,7 +313,8 @@ def compiled_functions(fns: dict[str, ca.Function], tag: str) -> dict[str, ca.Fu
     for f in fns.values():
         gen.add(f)
     src = gen.dump()
-    digest = hashlib.sha256((src + ca.__version__).encode()).hexdigest()[:16]
+    if digest is None:
+        digest = hashlib.sha256((src + ca.__version__).encode()).hexdigest()[:16]
     folder = cache_dir()
     lib = folder / f"{tag}_{digest}.so"
     if not lib.exists():
@@ -341,8 +425,8 @@ def _param_layout(m: int) -> tuple[dict[str, slice], int]:
         ("lat_b_d", 2),
         ("wrist_row", NX),
         ("lat_row", 2),
-        ("scalars", 5),  # period (s), lag (s), jerk-cost factor (s), curvature ramp (m),
-        # weight of the lateral wrist cost relative to the longitudinal
+        ("scalars", 4),  # period (s), lag (s), curvature ramp (m), weight of the lateral
+        # wrist cost relative to the longitudinal
     ):
         layout[name] = slice(n_p, n_p + size)
         n_p += size
@@ -365,7 +449,6 @@ def model_params(
 ) -> dict[str, np.ndarray]:
     """The model's numbers as NLP parameters (see :func:`_param_layout`)."""
     dt, tau = model.period_s, model.actuator_lag_s
-    jerk_factor = tau * (1.0 - np.exp(-2.0 * dt / tau)) / 2.0
     return {
         "a_d": model.a_d.ravel(order="F"),
         "b_d": model.b_d,
@@ -373,7 +456,7 @@ def model_params(
         "lat_b_d": model.lat_b_d,
         "wrist_row": model.wrist_row,
         "lat_row": model.lat_row,
-        "scalars": np.array([dt, tau, jerk_factor, transition_m, lateral_cost]),
+        "scalars": np.array([dt, tau, transition_m, lateral_cost]),
     }
 
 
@@ -390,12 +473,21 @@ def _masked(values: ca.SX, mask: np.ndarray) -> ca.SX:
 
 
 def _build_nlp(
-    model: LinearModel, n: int, m: int
+    model: LinearModel, blocks: tuple[int, ...], m: int, lateral_cost: bool = True
 ) -> tuple[dict[str, ca.SX], ca.SX, ca.SX, _Layout]:
-    """The NLP (stage order) as SX: ``{"x", "p", "f", "g"}``, the multipliers' symbol, the
-    Hessian approximation and the layout. Only the structure of ``model`` is built in
-    (:func:`model_pattern`); its numbers are parameters (:func:`model_params`)."""
-    lay = _Layout(n)
+    """The NLP (stage order) on the input-block grid ``blocks`` (periods per block, see
+    :func:`controllers.mpc.osqp_mpc.input_blocks`) as SX: ``{"x", "p", "f", "g"}``, the
+    multipliers' symbol, the Hessian approximation and the layout. Each block is one shooting
+    interval integrated period by period inside (longitudinal: exact ZOH; lateral: a_lat =
+    v²κ(s) held over each period, at that period's own predicted state), so a block of L
+    periods predicts exactly what L single-period stages would. The wrist cost is taken at
+    every period, the jerk² integrated exactly over the block, the soft rows' penalties
+    weighted by the periods a node stands for. ``lateral_cost=False`` leaves the lateral
+    wrist's cost terms out (their weight is 0: option ``lateral_cost``), a smaller Function.
+    Only the structure of ``model`` is built in (:func:`model_pattern`); its numbers are
+    parameters (:func:`model_params`)."""
+    nb = len(blocks)
+    lay = _Layout(nb)
     sl, n_p = _param_layout(m)
     w = ca.SX.sym("w", lay.nw)
     p = ca.SX.sym("p", n_p)
@@ -409,7 +501,7 @@ def _build_nlp(
     c_lon = _masked(ps["wrist_row"], (model.wrist_row != 0.0)[None, :])
     c_lat = ps["lat_row"].T
     feed = model.lat_feedthrough
-    dt, tau, jerk_factor, transition_m, lat_cost = ca.vertsplit(ps["scalars"])
+    dt, tau, transition_m, lat_cost = ca.vertsplit(ps["scalars"])
     seg = (ps["seg_start"], ps["seg_end"], ps["seg_bound"])
 
     def kappa_of(s_expr: ca.SX) -> ca.SX:
@@ -427,16 +519,28 @@ def _build_nlp(
     )
     lim_dd = ca.Function("lim_dd", [s_sym, p], [ca.hessian(lim_fn(s_sym, p), s_sym)[0]])
     env_dd = ca.Function("env_dd", [s_sym, p], [ca.hessian(env_fn(s_sym, p), s_sym)[0]])
-    for k in range(n):
+    root_w = ca.sqrt(wt["wrist"] * dt)
+    root_lat = ca.sqrt(lat_cost) * root_w
+    for k, length in enumerate(blocks):
         u = w[int(lay.iu[k])]
         x = w[lay.ix[k].tolist()]
-        lon_prev, lat_prev = x_prev[:NX], x_prev[NX:]
-        a_lat_prev = lon_prev[V] ** 2 * kappa_of(lon_prev[S])
-        nxt = ca.vertcat(a_d @ lon_prev + b_d * u, la_d @ lat_prev + lb_d * a_lat_prev)
+        lon, lat = x_prev[:NX], x_prev[NX:]
+        for i in range(int(length)):  # the block, period by period
+            a_lat = lon[V] ** 2 * kappa_of(lon[S])
+            lon, lat = a_d @ lon + b_d * u, la_d @ lat + lb_d * a_lat
+            if i < length - 1:  # wrist cost at the periods inside the block
+                res.append(root_w * (c_lon @ lon))
+                if lateral_cost:
+                    feed_in = feed * lon[V] ** 2 * kappa_of(lon[S]) if feed else 0.0
+                    res.append(root_lat * (c_lat @ lat + feed_in))
+        nxt = ca.vertcat(lon, lat)
         for i, row in enumerate(lay.g_dyn[k]):
             g[row] = nxt[i] - x[i]
-        g[lay.g_jerk[k]] = u - lon_prev[A]
-        res.append(ca.sqrt(wt["jerk"] * jerk_factor) * (u - lon_prev[A]) / tau)
+        g[lay.g_jerk[k]] = u - x_prev[A]
+        # jerk (u − a)/τ decays as e^{−t/τ} under a held command: its square integrated
+        # over the block's L periods is τ(1 − e^{−2LΔt/τ})/2 times the first one's
+        jerk_factor = tau * (1.0 - ca.exp(-2.0 * float(length) * dt / tau)) / 2.0
+        res.append(ca.sqrt(wt["jerk"] * jerk_factor) * (u - x_prev[A]) / tau)
         sc, s0, sw = w[int(lay.isc[k])], w[int(lay.is0[k])], w[int(lay.isw[k])]
         s_k, v_k = x[S], x[V]
         kappa_k = kappa_of(s_k) if feed else 0.0
@@ -448,11 +552,13 @@ def _build_nlp(
         g[lay.g_gap[k]] = s_k + ps["headway"] * v_k
         g[lay.g_stop[k]] = s_k
         g[lay.g_wake[k]] = ca.sqrt(alpha_lon**2 + alpha_lat**2 + WAKE_EPS_MPS2**2) - sw
-        root_w = ca.sqrt(wt["wrist"] * dt)
-        res += [root_w * alpha_lon, ca.sqrt(lat_cost) * root_w * alpha_lat]
-        res += [ca.sqrt(wt["soft_l2"]) * sc, ca.sqrt(wt["soft_l2"]) * s0]
-        res.append(ca.sqrt(wt["wake_l2"]) * sw)
-        lin += wt["soft_l1"] * (sc + s0) + wt["wake_l1"] * sw
+        res.append(root_w * alpha_lon)
+        if lateral_cost:
+            res.append(root_lat * alpha_lat)
+        ell = float(length)  # a node's soft rows stand for the block's periods
+        res += [ca.sqrt(ell * wt["soft_l2"]) * sc, ca.sqrt(ell * wt["soft_l2"]) * s0]
+        res.append(ca.sqrt(ell * wt["wake_l2"]) * sw)
+        lin += ell * (wt["soft_l1"] * (sc + s0) + wt["wake_l1"] * sw)
         # envelope curvature: v − v_env(s) is convex where v_env'' ≤ 0 (clipped elsewhere)
         curv[int(lay.ix[k, S])] = ca.fmax(lam[int(lay.g_limit[k])], 0.0) * ca.fmax(
             -lim_dd(s_k, p), 0.0
@@ -476,16 +582,154 @@ def _build_nlp(
     return nlp, lam, hess, lay
 
 
+class _Shift:
+    """Moving a solution on one period on the block grid (precomputed gathers).
+
+    Node j (period K_j = L_1 + … + L_j) of the new plan lies at period K_j + 1 of the old
+    one: its states and slacks are interpolated linearly between the old nodes around it
+    (the longitudinal ones are then exact up to the model's curvature inside a block; the
+    first :data:`controllers.mpc.osqp_mpc.FINE_STEPS` blocks are single periods, so there
+    the shift is exact), the last node is stepped on one period through the model; block
+    j's command is the old block's that holds at the new block's first period. Multipliers
+    of node rows come from the old node at or after K_j + 1, those of block rows (dynamics,
+    jerk) from the old block of the new block's first period. With one period per block
+    (``blocking="full"``) this is the plain shift by one stage.
+    """
+
+    def __init__(self, lay: _Layout, blocks: np.ndarray) -> None:
+        m = lay.n
+        k_end = np.cumsum(blocks)  # K_1..K_M
+        k_start = k_end - blocks  # K_0..K_{M−1}
+        if blocks[0] != 1:
+            raise ValueError(f"blocks = {blocks.tolist()}: the first block must be one period")
+        self.node_k = k_end - 1  # period index of node j in the problem's (N,) arrays
+        self.block_k0 = k_start  # first period of block j
+        self.m = m
+        nodes = np.concatenate([[0], k_end])
+        lo = np.empty(m, dtype=np.int64)  # old node index (1-based) below, weight to above
+        wt = np.zeros(m)
+        node_src = np.empty(m, dtype=np.int64)  # 0-based old node for node rows
+        for j in range(m):
+            t = k_end[j] + 1
+            if t > nodes[-1]:
+                lo[j], wt[j], node_src[j] = m, 0.0, m - 1
+                continue
+            q = int(np.searchsorted(nodes, t, side="right") - 1)  # nodes[q] ≤ t < nodes[q+1]
+            lo[j] = q
+            if q < m:
+                wt[j] = (t - nodes[q]) / (nodes[q + 1] - nodes[q])
+            node_src[j] = min(q if wt[j] == 0.0 else q + 1, m) - 1
+        block_src = np.minimum(np.searchsorted(k_end, k_start + 1, side="right"), m - 1)
+        hi = np.minimum(lo + 1, m)
+        self.extrapolate_last = bool(k_end[-1] + 1 > nodes[-1])
+        # gathers over the whole primal vector: w_new = (1 − wt)·w[src_lo] + wt·w[src_hi]
+        src_lo = np.arange(lay.nw)
+        src_hi = np.arange(lay.nw)
+        weight = np.zeros(lay.nw)
+        node_cols = np.column_stack([lay.ix, lay.isc, lay.is0, lay.isw])  # (M, 10)
+        for j in range(m):
+            src_lo[node_cols[j]] = node_cols[lo[j] - 1]
+            src_hi[node_cols[j]] = node_cols[hi[j] - 1]
+            weight[node_cols[j]] = wt[j]
+        src_lo[lay.iu] = lay.iu[block_src]
+        src_hi[lay.iu] = lay.iu[block_src]
+        self.src_lo, self.src_hi, self.weight = src_lo, src_hi, weight
+        self.s_origin = int(lay.ix[0, S])  # old node 1 = the new x_0's position
+        self.s_cols = lay.ix[:, S]
+        self.last_lon = lay.ix[-1, :NX]
+        self.last_u = int(lay.iu[-1])
+        # multipliers: node rows from node_src, block rows from block_src
+        g_src = np.arange(lay.ng)
+        for rows in (lay.g_limit, lay.g_comfort, lay.g_vmin, lay.g_gap, lay.g_stop,
+                     lay.g_wake):
+            g_src[rows] = rows[node_src]
+        g_src[lay.g_jerk] = lay.g_jerk[block_src]
+        g_src[lay.g_dyn] = lay.g_dyn[block_src]
+        self.g_src = g_src
+
+    def primal(self, old: np.ndarray, model: LinearModel) -> np.ndarray:
+        """``old`` (a solution) moved on one period."""
+        w = old[self.src_lo] * (1.0 - self.weight) + old[self.src_hi] * self.weight
+        if self.extrapolate_last:
+            w[self.last_lon] = model.step(old[self.last_lon], old[self.last_u])
+        w[self.s_cols] -= old[self.s_origin]
+        return w
+
+
+class _Buffers:
+    """The RTI Functions called through CasADi's function buffers: inputs and outputs are
+    numpy arrays bound once (no per-call conversion; the linearisation's sparse outputs are
+    the QP's sparse inputs, nonzeros in place). Holds raw pointers into its arrays and the
+    parameter vector ``p``: never pickled (rebuilt after a copy).
+
+    ``lin`` and ``g`` (generated C, stateless) keep one buffer. The QP gets a fresh buffer
+    at every call: HPIPM's conic evaluated twice through one buffer reuses its memory
+    without re-initialising it and returns wrong steps from the second call on (measured:
+    off by 15 m/s² on the second RTI iteration of one problem), while a fresh buffer gives
+    ``conic.call``'s step to the last bit (tests) at about 0.09 ms less a call."""
+
+    def __init__(self, fns: dict[str, ca.Function], p: np.ndarray, lay: _Layout) -> None:
+        lin, g_fn = fns["lin"], fns["g"]
+        nw, ng = lay.nw, lay.ng
+        self.p = p
+        self.w, self.lam = np.zeros(nw), np.zeros(ng)
+        self.g0, self.jac, self.grad, self.hess = (
+            np.zeros(lin.sparsity_out(i).nnz()) for i in range(4)
+        )
+        self.lba, self.uba = np.zeros(ng), np.zeros(ng)
+        self.lbx, self.ubx = np.zeros(nw), np.zeros(nw)
+        self.dw, self.cost, self.lam_a, self.lam_x = (
+            np.zeros(nw), np.zeros(1), np.zeros(ng), np.zeros(nw)
+        )
+        self.g_new = np.zeros(ng)
+        self._qp_in = [
+            memoryview(a)
+            for a in (self.hess, self.grad, self.jac, self.lba, self.uba, self.lbx, self.ubx,
+                      np.zeros(nw), np.zeros(nw), np.zeros(ng))  # x0, lam_x0, lam_a0: 0
+        ]  # q, p: empty
+        self._qp_out = [memoryview(a) for a in (self.dw, self.cost, self.lam_a, self.lam_x)]
+        self._keep: list = []  # the buffers (and the Functions they point into) stay alive
+        self.lin = self._bind(lin, [self.w, p, self.lam],
+                              [self.g0, self.jac, self.grad, self.hess])
+        self.g = self._bind(g_fn, [self.w, p], [self.g_new])
+
+    def _bind(self, fn: ca.Function, args: list[np.ndarray], res: list[np.ndarray]) -> Any:
+        buf, call = fn.buffer()
+        for i, a in enumerate(args):
+            buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(res):
+            buf.set_res(i, memoryview(a))
+        self._keep.append((buf, fn))
+        return call
+
+    def qp(self, fn: ca.Function, raises: bool) -> dict[str, Any]:
+        """Solve the QP in the bound arrays with ``fn`` (a fresh buffer); its stats (only
+        ``{"success": True}`` when ``raises``: a solver built with ``error_on_fail`` raises
+        on failure, and building the stats dict costs about 40 µs)."""
+        buf, call = fn.buffer()
+        for i, a in enumerate(self._qp_in):
+            buf.set_arg(i, a)
+        for i, a in enumerate(self._qp_out):
+            buf.set_res(i, a)
+        try:
+            call()
+        except RuntimeError:
+            return dict(buf.stats()) | {"success": False}
+        return _OK if raises else dict(buf.stats())
+
+
 class CasadiMPC(MpcBase):
     """Nonlinear MPC (see module docstring). Options: :class:`CasadiOptions`."""
 
     name = "mpc-casadi"
     options_model = CasadiOptions
-    _unpicklable_attrs: ClassVar[tuple[str, ...]] = ("_fns",)
+    _unpicklable_attrs: ClassVar[tuple[str, ...]] = ("_fns", "_bufs")
 
     def __init__(self, options: CasadiOptions | None = None, **kwargs: Any) -> None:
         self._fns: dict[str, ca.Function] | None = None
+        self._bufs: _Buffers | None = None
         self._fns_key: tuple | None = None
+        self._fns_model: LinearModel | None = None
         self._model_key: tuple | None = None
         super().__init__(options, **kwargs)
         opts = self.options
@@ -493,6 +737,7 @@ class CasadiMPC(MpcBase):
         self.solver_name = opts.solver
         self.max_sqp_iter = opts.max_sqp_iter
         self.segment_slots = opts.segment_slots
+        self.lateral_cost = opts.lateral_cost
         self.solver_options = dict(opts.solver_options)
         rti = {k: v for k, v in self.solver_options.items() if k in RTI_DEFAULTS}
         extra = set(self.solver_options) - set(RTI_DEFAULTS) - {"hpipm", "qpsol"}
@@ -504,12 +749,16 @@ class CasadiMPC(MpcBase):
         self.tol_pr = float(rti.get("tol_pr", RTI_DEFAULTS["tol_pr"]))
         self.tol_du = float(rti.get("tol_du", RTI_DEFAULTS["tol_du"]))
         self.p_slices, self.np_ = _param_layout(self.segment_slots)
-        self.lay = _Layout(self.horizon_steps)
+        self.blocks = input_blocks(self.horizon_steps, opts.blocking)
+        self.lay = _Layout(len(self.blocks))
+        self._shift = _Shift(self.lay, self.blocks)
+        self._model_p_key: tuple | None = None
+        self._p = np.zeros(self.np_)
+        self._bounds_template()
 
     def _reset_warm_start(self) -> None:
         self._last_w: np.ndarray | None = None
         self._last_lam_g: np.ndarray | None = None
-        self._last_lam_x: np.ndarray | None = None
 
     def _reset_solver(self) -> None:
         """Start of a trip: nothing of the solver to forget — the RTI Functions carry no
@@ -521,7 +770,8 @@ class CasadiMPC(MpcBase):
     def _functions_key(self, model: LinearModel) -> tuple:
         return (
             model_pattern(model),
-            self.horizon_steps,
+            tuple(int(b) for b in self.blocks),
+            self.lateral_cost > 0.0,
             self.segment_slots,
             self.solver_name,
             bool(self.options.compile),
@@ -533,9 +783,24 @@ class CasadiMPC(MpcBase):
         key = self._functions_key(model)
         if key in _FUNCTIONS:
             return _FUNCTIONS[key]
-        nlp, lam, hess, lay = _build_nlp(model, self.horizon_steps, self.segment_slots)
-        w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+        lay = self.lay
         fns: dict[str, ca.Function] = {}
+        digest = _structure_digest(model, key)
+        cached = None
+        if self.options.compile and self.solver_name not in NLPSOL_SOLVERS:
+            cached = load_compiled(("rti_lin", "rti_g"), "sleepcruise_rti", digest)
+        if cached is not None:  # the compiled library of this structure: no graph to build
+            lin_fn, g_fn = cached
+            fns.update(lin=lin_fn, g=g_fn)
+            qp = {"h": lin_fn.sparsity_out(3), "a": lin_fn.sparsity_out(1)}
+            self._add_qp(fns, qp, lay)
+            _FUNCTIONS[key] = fns
+            return fns
+        nlp, lam, hess, lay = _build_nlp(
+            model, tuple(int(b) for b in self.blocks), self.segment_slots,
+            self.lateral_cost > 0.0,
+        )
+        w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
         if self.solver_name == "ipopt":
             opts: dict[str, Any] = {
                 "print_time": False,
@@ -584,21 +849,27 @@ class CasadiMPC(MpcBase):
             "g": ca.Function("rti_g", [w, p], [g], ["w", "p"], ["g"]),
         }
         if self.options.compile:
-            evals = compiled_functions(evals, "sleepcruise_rti") or evals
+            evals = compiled_functions(evals, "sleepcruise_rti", digest) or evals
         fns.update(evals)
-        qp = {"h": hess.sparsity(), "a": jac.sparsity()}
+        self._add_qp(fns, {"h": hess.sparsity(), "a": jac.sparsity()}, lay)
+        _FUNCTIONS[key] = fns
+        return fns
+
+    def _add_qp(self, fns: dict[str, ca.Function], qp: dict[str, ca.Sparsity],
+                lay: _Layout) -> None:
+        """The QP solver(s) of the RTI step for the QP's sparsity ``qp`` into ``fns``."""
         name = self.solver_name
         if name == "rti-hpipm":
             hp = dict(HPIPM_DEFAULTS)
             hp.update(self.solver_options.get("hpipm", {}))
             qopts: dict[str, Any] = {
-                "N": self.horizon_steps + 1,
+                "N": lay.n + 1,
                 "nx": lay.hp_nx,
                 "nu": lay.hp_nu,
                 "ng": lay.hp_ng,
                 "inf": QP_INF,
                 "hpipm": hp,
-                "error_on_fail": False,
+                "error_on_fail": True,  # a failed QP raises: stats are read only then
             }
             fns["qp"] = ca.conic("rti_qp", "hpipm", qp, qopts)
             # the same QP in HPIPM's robust mode: a retry when the fast mode stops short
@@ -627,26 +898,45 @@ class CasadiMPC(MpcBase):
             }
             qopts.update(self.solver_options.get("qpsol", {}))
             fns["qp"] = ca.conic("rti_qp", "qrqp", qp, qopts)
-        _FUNCTIONS[key] = fns
-        return fns
 
     def _prepare(self, problem: StepProblem) -> None:
-        key = self._functions_key(problem.model)
-        if self._fns is None or self._fns_key != key:
-            self._fns = self._build(problem.model)
-            self._fns_key = key
+        if self._fns is None or self._fns_model is not problem.model:
+            key = self._functions_key(problem.model)
+            if self._fns is None or self._fns_key != key:
+                self._fns = self._build(problem.model)
+                self._fns_key = key
+                self._bufs = None
+            self._fns_model = problem.model
         if self._model_key != problem.model.key:  # another model: the warm start is stale
             if self._model_key is not None:
                 self._reset_warm_start()
             self._model_key = problem.model.key
+        self._model_parameters(problem.model)
 
     # -- one step: numbers -------------------------------------------------------------------
-    def _pack_segments(self, problem: StepProblem) -> dict[str, np.ndarray]:
+    def _model_parameters(self, model: LinearModel) -> None:
+        """Write the model's parameters into the parameter vector (once per model)."""
+        opts = self.options
+        assert isinstance(opts, CasadiOptions)
+        key = (model.key, opts.curve_transition_m, opts.lateral_cost)
+        if self._model_p_key == key:
+            return
+        sl = self.p_slices
+        for k, v in model_params(model, opts.curve_transition_m, opts.lateral_cost).items():
+            self._p[sl[k]] = v
+        self._model_p_key = key
+
+    def _pack_segments(self, problem: StepProblem) -> None:
+        """The preview's segments into their parameter slots (sorted by start, padded; the
+        farther ones merged conservatively into the last slot)."""
         m = self.segment_slots
         nl = problem.nonlinear
-        order = np.argsort(problem.seg_start, kind="stable")
-        st, en, bd = problem.seg_start[order], problem.seg_end[order], problem.seg_bound[order]
-        ks, ke, kp = nl.kappa_start[order], nl.kappa_end[order], nl.seg_kappa[order]
+        st, en, bd = problem.seg_start, problem.seg_end, problem.seg_bound
+        ks, ke, kp = nl.kappa_start, nl.kappa_end, nl.seg_kappa
+        if st.size > 1 and np.any(st[1:] < st[:-1]):
+            order = np.argsort(st, kind="stable")
+            st, en, bd = st[order], en[order], bd[order]
+            ks, ke, kp = ks[order], ke[order], kp[order]
         if st.size > m:
             rest = slice(m - 1, None)
             worst = m - 1 + int(np.argmax(np.abs(kp[rest])))
@@ -656,85 +946,84 @@ class CasadiMPC(MpcBase):
             ks = np.append(ks[: m - 1], ks[rest].min())
             ke = np.append(ke[: m - 1], np.inf)
             kp = np.append(kp[: m - 1], kp[worst])
-        pad = m - st.size
-        out = {
-            "seg_start": np.append(st, np.full(pad, np.inf)),
-            "seg_end": np.append(en, np.full(pad, np.inf)),
-            "seg_bound": np.append(bd, np.full(pad, np.inf)),
-            "k_start": np.append(ks, np.full(pad, np.inf)),
-            "k_end": np.append(ke, np.full(pad, np.inf)),
-            "kappa": np.append(kp, np.zeros(pad)),
-        }
-        return {k: np.clip(v, -CA_BIG, CA_BIG) for k, v in out.items()}
+        n_s = st.size
+        o = self.p_slices["seg_start"].start  # seg_start … kappa: six slots of m in a row
+        view = self._p[o : o + 6 * m].reshape(6, m)
+        view[:, n_s:] = CA_BIG
+        view[5, n_s:] = 0.0
+        for i, v in enumerate((st, en, bd, ks, ke, kp)):
+            view[i, :n_s] = v
+        np.clip(view, -CA_BIG, CA_BIG, out=view)
 
     def _params(self, problem: StepProblem) -> np.ndarray:
-        p = np.zeros(self.np_)
+        """This step's parameter vector (the object's own buffer, rewritten at each call; the
+        model's part written once per model by :meth:`_model_parameters`)."""
+        self._model_parameters(problem.model)
+        p = self._p
         sl = self.p_slices
-        p[sl["x0"]] = np.concatenate([problem.x0, problem.nonlinear.lat0])
-        for k, v in self._pack_segments(problem).items():
-            p[sl[k]] = v
+        x0 = sl["x0"].start
+        p[x0 : x0 + NX] = problem.x0
+        p[x0 + NX : x0 + NXC] = problem.nonlinear.lat0
+        self._pack_segments(problem)
         p[sl["stop_point"]] = min(problem.stop_point, CA_BIG)
         p[sl["decel"]] = problem.decel_mps2
         p[sl["decel_lim"]] = problem.decel_limit_mps2
         p[sl["headway"]] = problem.headway_s
         p[sl["v_ref"]] = problem.v_ref
-        p[sl["weights"]] = [problem.weights[k] for k in PARAM_WEIGHTS]
-        opts = self.options
-        assert isinstance(opts, CasadiOptions)
-        for k, v in model_params(
-            problem.model, opts.curve_transition_m, opts.lateral_cost
-        ).items():
-            p[sl[k]] = v
+        w = problem.weights
+        p[sl["weights"]] = [w[k] for k in PARAM_WEIGHTS]
         return p
 
-    def _bounds(self, problem: StepProblem) -> tuple[np.ndarray, ...]:
+    def _bounds_template(self) -> None:
+        """The bounds that never change (``_lbx`` … ``_ubg``, finite: ±:data:`QP_INF`)."""
         lay = self.lay
-        lbx = np.full(lay.nw, -np.inf)
-        ubx = np.full(lay.nw, np.inf)
+        self._lbx = np.full(lay.nw, -QP_INF)
+        self._ubx = np.full(lay.nw, QP_INF)
+        for cols in (lay.isc, lay.is0, lay.isw):
+            self._lbx[cols] = 0.0
+        self._lbx[lay.ise] = 0.0
+        self._lbg = np.full(lay.ng, -QP_INF)
+        self._ubg = np.zeros(lay.ng)
+        self._lbg[lay.g_dyn.ravel()] = 0.0
+        self._ubg[lay.g_vmin] = QP_INF
+        self._ubg[lay.g_eta] = QP_INF
+
+    def _bounds(self, problem: StepProblem) -> tuple[np.ndarray, ...]:
+        """(lbx, ubx, lbg, ubg) of this step, ±:data:`QP_INF` standing for no bound; the
+        rows of node j take the problem's numbers at its period (``node_k``)."""
+        lay = self.lay
+        k = self._shift.node_k
+        lbx = self._lbx.copy()
+        ubx = self._ubx.copy()
         lbx[lay.iu] = problem.u_lo
         ubx[lay.iu] = problem.u_hi
-        for cols in (lay.isc, lay.is0, lay.isw):
-            lbx[cols] = 0.0
-        lbx[lay.ise] = 0.0
-        lbg = np.full(lay.ng, -np.inf)
-        ubg = np.zeros(lay.ng)
-        lbg[lay.g_dyn.ravel()] = 0.0
+        lbg = self._lbg.copy()
+        ubg = self._ubg.copy()
         lbg[lay.g_jerk] = -problem.du_max
         ubg[lay.g_jerk] = problem.du_max
-        ubg[lay.g_limit] = np.where(problem.limit_on, problem.nonlinear.lim_relax, np.inf)
-        ubg[lay.g_comfort] = np.where(problem.comfort_on, 0.0, np.inf)
-        lbg[lay.g_vmin] = np.where(problem.vmin_on, 0.0, -np.inf)
-        ubg[lay.g_vmin] = np.inf
+        inf = QP_INF
+        ubg[lay.g_limit] = np.where(problem.limit_on[k], problem.nonlinear.lim_relax[k], inf)
+        ubg[lay.g_comfort] = np.where(problem.comfort_on[k], 0.0, inf)
+        lbg[lay.g_vmin] = np.where(problem.vmin_on[k], 0.0, -inf)
         ubg[lay.g_wake] = problem.wake_bound
-        ubg[lay.g_gap] = np.where(problem.gap_rhs >= BIG, np.inf, problem.gap_rhs)
-        ubg[lay.g_stop] = np.where(problem.stop_on, problem.stop_rel, np.inf)
-        lbg[lay.g_eta] = -np.inf if problem.s_req_rel <= -BIG else problem.s_req_rel
-        ubg[lay.g_eta] = np.inf
+        gap = problem.gap_rhs[k]
+        ubg[lay.g_gap] = np.where(gap >= BIG, inf, gap)
+        ubg[lay.g_stop] = np.where(problem.stop_on[k], min(problem.stop_rel, inf), inf)
+        lbg[lay.g_eta] = -inf if problem.s_req_rel <= -BIG else problem.s_req_rel
         return lbx, ubx, lbg, ubg
 
     def _shifted_guess(self, problem: StepProblem) -> np.ndarray:
-        """The last solution shifted one period (positions re-based on the new x_0)."""
-        lay = self.lay
+        """The last solution moved on one period (:class:`_Shift`; positions re-based on
+        the new x_0, the last node stepped on through the model)."""
         old = self._last_w
         assert old is not None
-        w0 = np.empty(lay.nw)
-        x_old = old[lay.ix]
-        x_new = np.empty_like(x_old)
-        x_new[:-1] = x_old[1:]
-        x_new[-1] = x_old[-1]
-        x_new[-1, :NX] = problem.model.step(x_old[-1, :NX], old[lay.iu[-1]])
-        x_new[:, S] -= x_old[0, S]
-        w0[lay.ix] = x_new
-        for cols in (lay.iu, lay.isc, lay.is0, lay.isw):
-            w0[cols[:-1]] = old[cols[1:]]
-            w0[cols[-1]] = old[cols[-1]]
-        w0[lay.ise] = old[lay.ise]
-        return w0
+        return self._shift.primal(old, problem.model)
 
-    def _command_guess(self, problem: StepProblem) -> np.ndarray:
-        """Commands u_0..u_{N−1} (m/s²) to restart from: the last applied plan shifted to now
-        (its last command held) or, without one, holding the current acceleration; clipped
-        in turn to the command and jerk bounds along the lag's response."""
+    def _block_commands(self, problem: StepProblem) -> np.ndarray:
+        """Block commands U_1..U_M (m/s²) to restart from: the last applied plan shifted to
+        now (its last command held; each block takes the command at its first period) or,
+        without one, holding the current acceleration; clipped in turn to the command and
+        jerk bounds along the lag's response over each block."""
         n = self.horizon_steps
         u = np.full(n, float(problem.x0[A]))
         plan = self._plan
@@ -744,54 +1033,62 @@ class CasadiMPC(MpcBase):
                 rest = plan.u_mps2[i:]
                 u[: rest.size] = rest
                 u[rest.size :] = rest[-1]
+        ub = u[self._shift.block_k0]
         e = float(problem.model.a_d[A, A])
         a = float(problem.x0[A])
         du = problem.du_max
-        for k in range(n):
-            u[k] = min(max(u[k], problem.u_lo, a - du), problem.u_hi, a + du)
-            a = e * a + (1.0 - e) * u[k]
-        return u
+        for j, length in enumerate(self.blocks):
+            ub[j] = min(max(ub[j], problem.u_lo, a - du), problem.u_hi, a + du)
+            decay = e ** int(length)
+            a = decay * a + (1.0 - decay) * ub[j]
+        return ub
 
-    def _rollout_guess(self, problem: StepProblem) -> np.ndarray:
-        """A consistent start (after a fallback, a hold or at a trip's start): the command
-        guess rolled out from the current state through the NLP's own model, both axes, and
-        the soft rows' slacks set so they hold — never a stale, possibly infeasible iterate."""
-        lay = self.lay
-        n = self.horizon_steps
+    def _lateral_rollout(self, problem: StepProblem, lon: np.ndarray) -> np.ndarray:
+        """Lateral wrist states y_0..y_N (N+1, 2) along the longitudinal states ``lon``
+        (N+1, 5): a_lat,k = v_k² κ(s_k) held over period k, exact ZOH (the NLP's model)."""
         model = problem.model
         nl = problem.nonlinear
-        u = self._command_guess(problem)
-        lon = model.rollout(problem.x0, u)  # x_0..x_N
         kappa = curvature_profile(
             lon[:, S], nl.kappa_start, nl.kappa_end, nl.seg_kappa, nl.curve_transition_m
         )
         a_lat = lon[:, V] ** 2 * kappa
-        lat = np.empty((n + 1, 2))
+        lat = np.empty((lon.shape[0], 2))
         lat[0] = nl.lat0
-        for k in range(n):
+        for k in range(lon.shape[0] - 1):
             lat[k + 1] = model.lat_a_d @ lat[k] + model.lat_b_d * a_lat[k]
+        return lat
+
+    def _rollout_guess(self, problem: StepProblem) -> np.ndarray:
+        """A consistent start (after a fallback, a hold or at a trip's start): the block
+        commands rolled out from the current state through the NLP's own model, both axes,
+        period by period, and the soft rows' slacks set so they hold — never a stale,
+        possibly infeasible iterate."""
+        lay = self.lay
+        model = problem.model
+        nl = problem.nonlinear
+        ub = self._block_commands(problem)
+        lon = model.rollout(problem.x0, np.repeat(ub, self.blocks))  # x_0..x_N
+        lat = self._lateral_rollout(problem, lon)
+        nodes = self._shift.node_k + 1
+        a_lat = lon[:, V] ** 2 * curvature_profile(
+            lon[:, S], nl.kappa_start, nl.kappa_end, nl.seg_kappa, nl.curve_transition_m
+        )
         w0 = np.zeros(lay.nw)
-        w0[lay.iu] = u
-        w0[lay.ix[:, :NX]] = lon[1:]
-        w0[lay.ix[:, NX:]] = lat[1:]
-        alpha = lon[1:] @ model.wrist_row
-        alpha_lat = lat[1:] @ model.lat_row + model.lat_feedthrough * a_lat[1:]
+        w0[lay.iu] = ub
+        w0[lay.ix[:, :NX]] = lon[nodes]
+        w0[lay.ix[:, NX:]] = lat[nodes]
+        alpha = lon[nodes] @ model.wrist_row
+        alpha_lat = lat[nodes] @ model.lat_row + model.lat_feedthrough * a_lat[nodes]
         mag = np.sqrt(alpha**2 + alpha_lat**2 + WAKE_EPS_MPS2**2)
         w0[lay.isw] = np.maximum(mag - problem.wake_bound, 0.0)
-        w0[lay.is0] = np.maximum(-lon[1:, V], 0.0)
+        w0[lay.is0] = np.maximum(-lon[nodes, V], 0.0)
         w0[lay.ise] = max(problem.s_req_rel - lon[-1, S], 0.0)
         p = self._params(problem)
         assert self._fns is not None
-        g = np.asarray(self._fns["g"](w0, p)).ravel()
+        g = self._fns["g"](w0, p).full().ravel()
         comfort = g[lay.g_comfort] + w0[lay.isc]  # v − v_env(s)
         w0[lay.isc] = np.maximum(comfort, 0.0)
         return w0
-
-    def _shift_duals(self, lam: np.ndarray, blocks: list[np.ndarray]) -> np.ndarray:
-        out = lam.copy()
-        for rows in blocks:
-            out[rows[:-1]] = lam[rows[1:]]
-        return out
 
     def _time_budget_s(self) -> float | None:
         """The shared option ``time_budget_s`` (s; 0 or absent: none)."""
@@ -812,11 +1109,6 @@ class CasadiMPC(MpcBase):
         if "time" in low or "cpu" in low:
             return "time_limit"
         return "numerical"
-
-    @staticmethod
-    def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, rows: np.ndarray) -> float:
-        gr = g[rows]
-        return float(np.max(np.maximum(np.maximum(lbg[rows] - gr, gr - ubg[rows]), 0.0)))
 
     def _worst_row(self, g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> str:
         """Name and stage of the most violated hard row (for failure texts)."""
@@ -840,76 +1132,87 @@ class CasadiMPC(MpcBase):
         self._last_failure = f"{category}: casadi {self.solver_name}: {detail}"
         self._reset_warm_start()
 
+    def _plan_from(self, w: np.ndarray, problem: StepProblem, iterations: int,
+                   status: str) -> Plan:
+        """The plan on the period grid: block commands held over their periods, states
+        rolled out through the exact model (they equal the NLP's node states to its
+        dynamics tolerance)."""
+        u = np.repeat(w[self.lay.iu], self.blocks)
+        return Plan(
+            time_s=problem.time_s,
+            position_m=problem.position_m,
+            u_mps2=u,
+            x=problem.model.rollout(problem.x0, u),
+            iterations=iterations,
+            status=status,
+        )
+
     def _solve_rti(self, problem: StepProblem) -> Plan | None:
         t0 = perf_counter()
         assert self._fns is not None
         lay = self.lay
-        lin, qp, g_fn = self._fns["lin"], self._fns["qp"], self._fns["g"]
-        p = self._params(problem)
+        qp = self._fns["qp"]
+        self._params(problem)
         lbx, ubx, lbg, ubg = self._bounds(problem)
         budget = self._time_budget_s()
         restart = self._last_w is None or self._last_lam_g is None
         if restart:
             w = self._rollout_guess(problem)
             lam_g = np.zeros(lay.ng)
-            lam_x = np.zeros(lay.nw)
             max_iter = max(self.options.max_restart_iter, self.max_sqp_iter)
             tol_du = min(RESTART_STEP_TOL, self.tol_du)
         else:
             w = self._shifted_guess(problem)
-            g_blocks = [lay.g_dyn, lay.g_jerk, lay.g_limit, lay.g_comfort, lay.g_vmin,
-                        lay.g_gap, lay.g_stop, lay.g_wake]
-            x_blocks = [lay.ix, lay.iu, lay.isc, lay.is0, lay.isw]
-            assert self._last_lam_g is not None and self._last_lam_x is not None
-            lam_g = self._shift_duals(self._last_lam_g, g_blocks)
-            lam_x = self._shift_duals(self._last_lam_x, x_blocks)
+            assert self._last_lam_g is not None
+            lam_g = self._last_lam_g[self._shift.g_src]
             max_iter = self.max_sqp_iter
             tol_du = self.tol_du
-        lbx_f = np.maximum(lbx, -QP_INF)
-        ubx_f = np.minimum(ubx, QP_INF)
-        lbg_f = np.maximum(lbg, -QP_INF)
-        ubg_f = np.minimum(ubg, QP_INF)
+        if self._bufs is None:
+            self._bufs = _Buffers(self._fns, self._p, lay)
+        b = self._bufs
+        np.copyto(b.w, w)
+        np.copyto(b.lam, lam_g)
         it = 0
         status = ""
         viol_hard = np.inf
+        hard, refine = lay.g_hard, lay.g_refine
+        raises = self.solver_name == "rti-hpipm"
         while it < max_iter:
-            g0, jac, grad, hess = lin(w, p, lam_g)
-            g0 = np.asarray(g0).ravel()
-            qp_args = {
-                "h": hess, "g": grad, "a": jac, "lba": lbg_f - g0, "uba": ubg_f - g0,
-                "lbx": lbx_f - w, "ubx": ubx_f - w,
-            }
-            sol = qp(**qp_args)
-            stats = qp.stats()
+            b.lin()  # g0, jac, grad, hess at (w, p, lam)
+            np.subtract(lbg, b.g0, out=b.lba)
+            np.subtract(ubg, b.g0, out=b.uba)
+            np.subtract(lbx, b.w, out=b.lbx)
+            np.subtract(ubx, b.w, out=b.ubx)
+            stats = b.qp(qp, raises)
             it += 1
-            if not stats.get("success", False) and "qp_retry" in self._fns:
-                retry = self._fns["qp_retry"]
-                sol = retry(**qp_args)
-                stats = retry.stats()
+            if not stats["success"] and "qp_retry" in self._fns:
+                stats = b.qp(self._fns["qp_retry"], raises)
                 self.qp_retries += 1
-            if not stats.get("success", False):
+            if not stats["success"]:
                 status = HPIPM_STATUS.get(stats.get("return_status")) or str(
                     stats.get("return_status", "unknown")
                 )
                 self._fail(self._classify(status, perf_counter() - t0), f"QP: {status}")
                 return None
-            dw = np.asarray(sol["x"]).ravel()
+            dw = b.dw
             if not np.all(np.isfinite(dw)):
                 self._fail("numerical", "QP: non-finite step")
                 return None
-            w = w + dw
-            lam_g = np.asarray(sol["lam_a"]).ravel()
-            lam_x = np.asarray(sol["lam_x"]).ravel()
-            g_new = np.asarray(g_fn(w, p)).ravel()
-            viol_hard = self._violation(g_new, lbg, ubg, lay.g_hard)
-            viol_refine = self._violation(g_new, lbg, ubg, lay.g_refine)
-            step = float(np.max(np.abs(dw)))
+            b.w += dw
+            np.copyto(b.lam, b.lam_a)
+            b.g()  # g at the new w
+            g_new = b.g_new
+            viol = np.maximum(lbg - g_new, g_new - ubg)
+            viol_hard = max(float(viol[hard].max()), 0.0)
+            viol_refine = max(float(viol[refine].max()), 0.0)
             status = f"rti {it} step(s)"
-            if viol_refine <= self.tol_pr and step <= tol_du:
+            if viol_refine <= self.tol_pr and float(np.max(np.abs(dw))) <= tol_du:
                 break
             elapsed = perf_counter() - t0
             if budget is not None and elapsed * (it + 1) / it > budget:
                 break  # no time for another step
+        w = b.w.copy()
+        lam_g = b.lam.copy()
         elapsed = perf_counter() - t0
         if budget is not None and elapsed > budget:
             self._fail("time_limit", f"{elapsed * 1e3:.1f} ms over the {budget * 1e3:.1f} ms "
@@ -922,25 +1225,14 @@ class CasadiMPC(MpcBase):
             return None
         self._last_w = w
         self._last_lam_g = lam_g
-        self._last_lam_x = lam_x
-        x = np.empty((self.horizon_steps + 1, NX))
-        x[0] = problem.x0
-        x[1:] = w[lay.ix[:, :NX]]
-        return Plan(
-            time_s=problem.time_s,
-            position_m=problem.position_m,
-            u_mps2=w[lay.iu].copy(),
-            x=x,
-            iterations=it,
-            status=status,
-        )
+        return self._plan_from(w, problem, it, status)
 
     def _solve_nlpsol(self, problem: StepProblem) -> Plan | None:
         assert self._fns is not None
-        lay = self.lay
         solver = self._fns["nlp"]
         p = self._params(problem)
-        lbx, ubx, lbg, ubg = self._bounds(problem)
+        lbx, ubx, lbg, ubg = (np.where(np.abs(b) >= QP_INF, np.sign(b) * np.inf, b)
+                              for b in self._bounds(problem))
         w0 = self._rollout_guess(problem) if self._last_w is None else self._shifted_guess(
             problem
         )
@@ -956,9 +1248,4 @@ class CasadiMPC(MpcBase):
         w = np.asarray(res["x"]).ravel()
         self._last_w = w
         self._last_lam_g = np.asarray(res["lam_g"]).ravel()
-        self._last_lam_x = np.asarray(res["lam_x"]).ravel()
-        x = np.empty((self.horizon_steps + 1, NX))
-        x[0] = problem.x0
-        x[1:] = w[lay.ix[:, :NX]]
-        return Plan(problem.time_s, problem.position_m, w[lay.iu].copy(), x,
-                    int(stats.get("iter_count", -1)), status)
+        return self._plan_from(w, problem, int(stats.get("iter_count", -1)), status)
