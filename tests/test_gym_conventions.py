@@ -94,12 +94,12 @@ def test_record_video_writes_a_video_of_each_step(tmp_path) -> None:
     env.reset(seed=1)
     steps, done = 0, False
     while not done:
-        _, _, term, trunc, _ = env.step([5.0])
+        _, _, term, trunc, _ = env.step([1.0])  # gentle: no wake-up ends the episode early
         steps, done = steps + 1, term or trunc
     env.close()
     videos = sorted((tmp_path / "videos").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 1000
-    assert steps == 3
+    assert steps == 3  # the route's three sections
     # one frame at the reset and one per step, at render_fps
     reader = imageio.get_reader(videos[0])
     assert reader.count_frames() == steps + 1
