@@ -51,9 +51,9 @@ def failure_category(reason: str) -> str:
 def _shifted_positions_into(
     x: np.ndarray, i: int, n: int, dt_s: float, offset_m: float, out: np.ndarray
 ) -> None:  # pragma: no cover - compiled
-    """:meth:`MpcBase.shifted_plan_positions` (k = 1..N from now, extrapolated at the plan's
-    end, re-based on the plan's own start) plus ``offset_m``, compiled, into ``out`` (N,);
-    the same operations in the same order as the numpy form."""
+    """The last plan's positions at k = 1..N from now (:meth:`MpcBase.shifted_plan_positions`:
+    extrapolated at the plan's end at its end speed, re-based on the plan's own start) plus
+    ``offset_m``, into ``out`` (N,)."""
     s_i = x[i, S]
     v_end = x[n, 1]
     for m in range(n):
@@ -215,26 +215,11 @@ class MpcBase(ABC):
         assert self._plan is not None
         return int(round((time_s - self._plan.time_s) / self.period_s))
 
-    def shifted_plan_positions(self, time_s: float) -> np.ndarray | None:
-        """Absolute positions of the last plan at k = 1..N from now (extrapolated at its end).
-
-        Re-based on the last plan's own start, so they are relative motions of that plan.
+    def shifted_plan_positions(self, time_s: float, position_m: float = 0.0) -> np.ndarray | None:
+        """Positions (m) of the last plan at k = 1..N from now (extrapolated at its end), as
+        relative motions of that plan (re-based on its own start) plus ``position_m``;
+        compiled (:func:`_shifted_positions_into`), a fresh array. None without a usable plan.
         """
-        if self._plan is None:
-            return None
-        i = self._steps_since_plan(time_s)
-        n = self.horizon_steps
-        if i < 0 or i > n:
-            return None
-        x = self._plan.x
-        s_plan = x[:, S]
-        k = np.arange(1, n + 1) + i
-        over = np.maximum(k - n, 0)
-        s_k = s_plan[np.minimum(k, n)] + x[n, 1] * over * self.period_s
-        return s_k - s_plan[i]
-
-    def _shifted_plan_positions_abs(self, time_s: float, position_m: float) -> np.ndarray | None:
-        """:meth:`shifted_plan_positions` + ``position_m`` (compiled; a fresh array)."""
         if self._plan is None:
             return None
         i = self._steps_since_plan(time_s)
@@ -250,7 +235,7 @@ class MpcBase(ABC):
         """Acceleration command (m/s²) for the next ``period_s``; never raises on a bad solve."""
         t0 = perf_counter()
         model = self.model_for(ctx)
-        s_lin = self._shifted_plan_positions_abs(ctx.time_s, ctx.position_m)
+        s_lin = self.shifted_plan_positions(ctx.time_s, ctx.position_m)
         problem = build_step_problem(ctx, self.options, model, s_lin)
         self.last_problem = problem
         u: float | None = None
