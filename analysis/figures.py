@@ -766,3 +766,58 @@ def fig_regret(regret_df: pd.DataFrame, out_stem: str | os.PathLike[str]) -> lis
             return save_figure(fig, out_stem)
         finally:
             plt.close(fig)
+
+
+def diagnosis_groups(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    """The PPO-diagnosis runs (``toolkit.diagnosis`` table: policy, variant, schedule, seed,
+    iterations …) grouped as the figure shows them, one x position per (policy, variant,
+    schedule), in the table's order; the label names the network, variant and iterations."""
+    _require(table, ("policy", "variant", "schedule", "iterations"), "diagnosis table")
+    groups = []
+    for (policy, variant, _schedule), g in table.groupby(["policy", "variant", "schedule"],
+                                                        sort=False):
+        its = int(g["iterations"].max())
+        groups.append((f"{policy}\n{variant}\n{its} it", g))
+    return groups
+
+
+def draw_diagnosis(ax: Axes, table: pd.DataFrame, column: str) -> Axes:
+    """One dot per seed of ``column`` (``mean_level`` on the held-out trips, or
+    ``raw_mean_median``, the policy's Gaussian mean before the clip to [−1, 1], drawn on a
+    symlog axis with the unclipped band shaded) at each group of :func:`diagnosis_groups`;
+    collapsed runs (every sample clips to one level) in red."""
+    groups = diagnosis_groups(table)
+    for x, (_, g) in enumerate(groups):
+        jitter = np.linspace(-0.15, 0.15, len(g)) if len(g) > 1 else np.zeros(1)
+        collapsed = g["collapsed"].to_numpy(bool) if "collapsed" in g else np.zeros(len(g), bool)
+        vals = g[column].to_numpy(float)
+        ax.scatter(x + jitter[~collapsed], vals[~collapsed], s=14, color="#4c72b0",
+                   zorder=3, label="learns a level" if x == 0 else None)
+        ax.scatter(x + jitter[collapsed], vals[collapsed], s=14, color="#c44e52", marker="x",
+                   zorder=3, label="collapsed (clipped)" if x == 0 else None)
+    ax.set_xticks(range(len(groups)))
+    ax.set_xticklabels([label for label, _ in groups], fontsize=6)
+    if column == "raw_mean_median":
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.axhspan(-1.0, 1.0, color="0.85", zorder=0, label="inside the clip [−1, 1]")
+        ax.set_ylabel("policy mean μ before the clip")
+    else:
+        ax.set_ylim(-0.5, 10.5)
+        ax.set_ylabel(column.replace("_", " ") + " (held-out trips)")
+    return ax
+
+
+def fig_diagnosis(table: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list[Path]:
+    """The PPO diagnosis: mean level and raw policy mean per seed and set-up
+    (:func:`draw_diagnosis`), saved to ``<out_stem>.png/.pdf``."""
+    n = len(diagnosis_groups(table))
+    with paper_style():
+        fig, axes = plt.subplots(1, 2, figsize=(max(2 * COLUMN_WIDTH_IN, 1.4 * n), 3.0))
+        try:
+            draw_diagnosis(axes[0], table, "mean_level")
+            draw_diagnosis(axes[1], table, "raw_mean_median")
+            axes[1].legend(fontsize=6, loc="best")
+            fig.tight_layout()
+            return save_figure(fig, out_stem)
+        finally:
+            plt.close(fig)

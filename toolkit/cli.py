@@ -437,6 +437,60 @@ def sensitivity(
                f"figure: {out}/fig_sensitivity.png/.pdf")
 
 
+@app.command("diagnose")
+def diagnose(
+    out: Annotated[Path, typer.Option(help="results folder: PPO runs, diagnosis.csv, figures/ "
+                                      "(re-running resumes every run)")] = Path(
+                                          "results/diagnosis"),
+    policy: Annotated[str, typer.Option(help="network diagnosed: transformer, lstm or mlp")] = (
+        "transformer"),
+    reference: Annotated[str, typer.Option(
+        help="network trained under the default set-up beside it ('none': no reference)")] = (
+        "lstm"),
+    seeds: Annotated[int, typer.Option(help="training seeds per set-up", min=1)] = 5,
+    iterations: Annotated[int, typer.Option(
+        help="PPO iterations of each run (the paper's schedule: 2000 × 20 sections)",
+        min=1)] = 2000,
+    long_iterations: Annotated[int, typer.Option(
+        help="the default set-up's runs continued to this many iterations (0: none)",
+        min=0)] = 4000,
+    variants: Annotated[str | None, typer.Option(
+        help="comma-separated set-ups (default: all): default, sigma-narrow (initial log σ "
+             "−2.5), lr-3e-5, entropy-0.01")] = None,
+    trip_settings: Annotated[int, typer.Option(
+        help="held-out test settings each agent drives", min=1, max=10)] = 10,
+    trip_seeds: Annotated[int, typer.Option(
+        help="held-out test seeds per setting", min=1, max=10)] = 3,
+    stages: Annotated[str, typer.Option(
+        help="comma-separated stages: train, evaluate, figure")] = "train,evaluate,figure",
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+) -> None:
+    """Why does an agent collapse to one level? Train a network on Fig. 3's set-up for several
+    seeds under a small grid (initial σ, learning rate, entropy bonus) and a longer schedule,
+    drive every agent on held-out trips, and report its level, rates and raw policy mean."""
+    from toolkit.diagnosis import VARIANTS, DiagnosisOptions, run_diagnosis, summary
+
+    names = tuple(VARIANTS) if variants is None else tuple(
+        v.strip() for v in variants.split(",") if v.strip())
+    try:
+        opts = DiagnosisOptions(out=out, policy=policy,
+                                reference=None if reference == "none" else reference,
+                                seeds=seeds, iterations=iterations,
+                                long_iterations=long_iterations, variants=names,
+                                workers=workers, trip_settings=trip_settings,
+                                trip_seeds=trip_seeds)
+        paths = run_diagnosis(opts, tuple(s.strip() for s in stages.split(",") if s.strip()))
+    except ValueError as err:
+        _fail(str(err))
+    csv = out / "diagnosis.csv"
+    if csv.is_file():
+        import pandas as pd
+
+        typer.echo(summary(pd.read_csv(csv)).to_string(
+            index=False, float_format=lambda x: f"{x:.3f}"))
+    typer.echo("\n".join(map(str, paths)))
+
+
 @app.command("compare")
 def compare_cmd(
     base: Annotated[Path, typer.Argument(help="results folder of the reference run")],

@@ -1,0 +1,93 @@
+"""The PPO diagnosis grid (toolkit.diagnosis, ``sleepcruise diagnose``): the runs it trains,
+the continuation of the long schedule, the clip detector and the table it writes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from controllers.ppo.agent import load_agent
+from toolkit.diagnosis import (
+    DIAGNOSIS_CSV,
+    LONG,
+    PAPER,
+    DiagnosisOptions,
+    grid,
+    raw_action_stats,
+    run_diagnosis,
+    run_path,
+    summary,
+)
+
+SHORT = {"route": {"length_m": 1500.0}}
+
+
+@pytest.fixture(scope="module")
+def small_grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("diagnosis")
+    opts = DiagnosisOptions(out=out, policy="mlp", reference=None, seeds=1, iterations=2,
+                            long_iterations=3, variants=("default", "entropy-0.01"),
+                            workers=1, trip_settings=2, trip_seeds=1, env_config=SHORT)
+    paths = run_diagnosis(opts)
+    return opts, paths
+
+
+def test_grid_runs_and_table(small_grid):
+    opts, paths = small_grid
+    table = pd.read_csv(opts.out / DIAGNOSIS_CSV)
+    assert sorted(zip(table.variant, table.schedule, table.iterations, strict=True)) == [
+        ("default", LONG, 3), ("default", PAPER, 2), ("entropy-0.01", PAPER, 2)]
+    assert (table.trips == 2).all()
+    assert table.mean_level.between(0.0, 10.0).all()
+    assert table.clipped_share.between(0.0, 1.0).all()
+    stored = json.loads((run_path(opts.out, "mlp", "entropy-0.01", PAPER, 0)
+                         / "train.json").read_text())
+    assert stored["ent_coef"] == 0.01 and stored["iterations"] == 2
+    assert any(str(p).endswith("fig_diagnosis.png") for p in paths)
+    s = summary(table)
+    assert set(s.columns) >= {"seeds", "collapsed", "mean_level", "raw_mean_median"}
+
+
+def test_long_run_continues_the_paper_run(small_grid):
+    """The long schedule is the paper run continued, not a new run: its first iterations are
+    the paper run's rows (same episodes, same rewards)."""
+    opts, _ = small_grid
+    cols = ["iteration", "timesteps", "episodes", "ep_reward_mean", "step_reward_mean"]
+    paper = pd.read_csv(run_path(opts.out, "mlp", "default", PAPER, 0) / "rewards.csv")
+    long = pd.read_csv(run_path(opts.out, "mlp", "default", LONG, 0) / "rewards.csv")
+    assert len(paper) == 2 and len(long) == 3
+    pd.testing.assert_frame_equal(long[cols].iloc[:2], paper[cols])
+
+
+def test_clip_detector_separates_inside_from_saturated(small_grid):
+    """μ pushed to −50 (far below the clip at −1): every decision is clipped, the agent
+    drives level 0; the untrained head (sb3's gain-0.01 init, μ ≈ 0) is not clipped."""
+    opts, _ = small_grid
+    model_dir = run_path(opts.out, "mlp", "default", PAPER, 0) / "model"
+    inside = raw_action_stats(load_agent(model_dir), [170], 1000, SHORT)
+    assert inside["clipped_share"] == 0.0 and abs(inside["raw_mean_median"]) < 1.0
+    agent = load_agent(model_dir)
+    with torch.no_grad():
+        agent.model.policy.action_net.weight.zero_()
+        agent.model.policy.action_net.bias.fill_(-50.0)
+    saturated = raw_action_stats(agent, [170], 1000, SHORT)
+    assert saturated["clipped_share"] == 1.0
+    assert saturated["raw_mean_median"] == pytest.approx(-50.0)
+    assert saturated["sigma_mean"] == pytest.approx(float(np.exp(-1.5)), rel=0.05)
+
+
+def test_grid_order_and_bad_options(tmp_path):
+    runs = grid(DiagnosisOptions(out=tmp_path, seeds=2))
+    long = [r for r in runs if r.schedule == LONG]
+    assert len(runs) == 2 * 5 + 2 and len(long) == 2
+    assert runs[-2:] == long and all(r.start_from is not None for r in long)
+    with pytest.raises(ValueError, match="variants \\['nope'\\]"):
+        DiagnosisOptions(variants=("nope",))
+    with pytest.raises(ValueError, match="policy = 'gru'"):
+        DiagnosisOptions(policy="gru")
+    with pytest.raises(ValueError, match="long_iterations = 100"):
+        DiagnosisOptions(iterations=200, long_iterations=100)

@@ -1,0 +1,330 @@
+"""Why does the Transformer agent collapse? A seed × setting grid of PPO runs (issue #12).
+
+``sleepcruise diagnose`` trains one network (default: the Transformer) on Fig. 3's set-up
+(paper §V-A: traffic setting 0, the pool of 100 trips, 2000 iterations × 20 sections, Adam)
+for several seeds under a small one-factor-at-a-time grid of the settings that matter
+(:data:`VARIANTS`: the initial action σ, the learning rate, the entropy bonus), continues the
+default runs to a longer schedule, and the reference network (the LSTM) under the default.
+Every agent then drives the same held-out trips (:func:`diagnosis_trips`) and is summarised by
+its mean level, wake-up and late rates, accumulated reward and the *raw* Gaussian mean of its
+policy before the action is clipped to [−1, 1] (:func:`raw_action_stats`): a mean far outside
+[−1, 1] means every sampled action clips to the same level, the absorbing state of a clipped
+Gaussian policy.
+
+Layout under ``out``: ``<policy>/<variant>/<schedule>/seed<k>/`` (PPO run folders, each
+resumable), ``diagnosis.csv`` (one row per run) and ``figures/fig_diagnosis.{pdf,png}``.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from envs.io import atomic_write_text
+from toolkit.repro import Fig3Options, train_agent
+
+#: variant → TrainConfig fields changed from the paper's set-up (one factor at a time).
+VARIANTS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "sigma-narrow": {"log_std_init": -2.5},  # σ ≈ 0.08 (0.4 levels), default −1.5: σ ≈ 0.22
+    "lr-3e-5": {"lr": 3e-5},  # paper: 1e-4
+    "entropy-0.01": {"ent_coef": 0.01},  # sb3 default 0.0
+}
+#: The schedule names: ``paper`` = Fig. 3's iterations, ``long`` = the default runs continued.
+PAPER, LONG = "paper", "long"
+
+
+@dataclass(frozen=True)
+class DiagnosisOptions:
+    """The grid: ``policy`` under every variant for ``seeds`` seeds at ``iterations``; the
+    default variant continued to ``long_iterations``; ``reference`` (a second network) under
+    the default at ``iterations``; ``workers`` training / evaluation processes; each agent
+    drives ``trip_settings`` × ``trip_seeds`` held-out trips; ``env_config``: the env of
+    training and evaluation (None: the default, as Fig. 3's)."""
+
+    out: Path = Path("results/diagnosis")
+    policy: str = "transformer"
+    reference: str | None = "lstm"
+    seeds: int = 5
+    iterations: int = 2000
+    long_iterations: int = 4000
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    workers: int = 2
+    trip_settings: int = 10
+    trip_seeds: int = 3
+    env_config: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        from controllers.ppo.config import POLICIES
+
+        for name, value in (("policy", self.policy), ("reference", self.reference)):
+            if value is not None and value not in POLICIES:
+                raise ValueError(f"{name} = {value!r}: allowed {list(POLICIES)}")
+        if not self.variants:
+            raise ValueError("variants: name at least one of " + ", ".join(VARIANTS))
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad:
+            raise ValueError(f"variants {bad}: allowed {list(VARIANTS)}")
+        if self.seeds < 1 or self.iterations < 1:
+            raise ValueError(f"seeds = {self.seeds}, iterations = {self.iterations}: "
+                             "both must be >= 1")
+        if self.long_iterations and self.long_iterations <= self.iterations:
+            raise ValueError(f"long_iterations = {self.long_iterations}: must exceed "
+                             f"iterations = {self.iterations} (or be 0: no long schedule)")
+
+
+@dataclass(frozen=True)
+class DiagnosisRun:
+    """One PPO run of the grid; ``start_from``: the finished run a ``long`` run continues."""
+
+    policy: str
+    variant: str
+    schedule: str
+    seed: int
+    iterations: int
+    run: Path
+    start_from: Path | None = None
+    overrides: tuple[tuple[str, Any], ...] = field(default=())
+
+    @property
+    def label(self) -> str:
+        return f"{self.policy}/{self.variant}/{self.schedule}/seed{self.seed}"
+
+
+def run_path(out: Path, policy: str, variant: str, schedule: str, seed: int) -> Path:
+    """``<out>/<policy>/<variant>/<schedule>/seed<k>``."""
+    return Path(out) / policy / variant / schedule / f"seed{seed}"
+
+
+def grid(opts: DiagnosisOptions) -> list[DiagnosisRun]:
+    """Every run of the grid, paper-schedule runs first, seed by seed, the long runs last."""
+    runs: list[DiagnosisRun] = []
+    for seed in range(opts.seeds):
+        for variant in opts.variants:
+            runs.append(DiagnosisRun(opts.policy, variant, PAPER, seed, opts.iterations,
+                                     run_path(opts.out, opts.policy, variant, PAPER, seed),
+                                     overrides=tuple(sorted(VARIANTS[variant].items()))))
+        if opts.reference:
+            runs.append(DiagnosisRun(opts.reference, "default", PAPER, seed, opts.iterations,
+                                     run_path(opts.out, opts.reference, "default", PAPER, seed)))
+    if opts.long_iterations:
+        for seed in range(opts.seeds):
+            paper = run_path(opts.out, opts.policy, "default", PAPER, seed)
+            runs.append(DiagnosisRun(opts.policy, "default", LONG, seed, opts.long_iterations,
+                                     run_path(opts.out, opts.policy, "default", LONG, seed),
+                                     start_from=paper))
+    return runs
+
+
+def _model_iterations(run: Path) -> int | None:
+    import json
+
+    from controllers.ppo.train import MODEL_DIR, MODEL_JSON
+
+    meta = run / MODEL_DIR / MODEL_JSON
+    return json.loads(meta.read_text()).get("iterations") if meta.is_file() else None
+
+
+def is_done(r: DiagnosisRun) -> bool:
+    """The run folder holds the final model of ``r.iterations`` iterations."""
+    return _model_iterations(r.run) == r.iterations
+
+
+def _train_run(r: DiagnosisRun, env_config: dict[str, Any] | None = None) -> Path:
+    """Train (or resume) one run in this process, one torch thread. A ``long`` run starts as
+    a copy of its finished paper-schedule run and continues it to ``r.iterations``."""
+    import torch
+
+    from controllers.ppo.train import TRAIN_JSON
+
+    torch.set_num_threads(1)
+    if r.start_from is not None and not (r.run / TRAIN_JSON).is_file():
+        tmp = r.run.with_name(r.run.name + ".copying")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(r.start_from, tmp)
+        tmp.rename(r.run)
+    opts = Fig3Options(setting=0, data_regime="pool", lr=1e-4, n_steps=20)
+    extra = dict(r.overrides)
+    if env_config is not None:
+        extra["env_config"] = env_config
+    train_agent(r.policy, r.run, iterations=r.iterations, seed=r.seed,
+                resume=(r.run / TRAIN_JSON).is_file(), opts=opts, progress=False, **extra)
+    return r.run
+
+
+def train_grid(opts: DiagnosisOptions, progress: bool = True) -> list[DiagnosisRun]:
+    """Train every unfinished run of the grid in ``opts.workers`` processes (resumable: a
+    finished run is kept, an unfinished one continued); a long run waits for its paper run."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from tqdm import tqdm
+
+    runs = grid(opts)
+    todo = [r for r in runs if not is_done(r)]
+    if not todo:
+        return runs
+    bar = tqdm(total=len(todo), desc="diagnosis runs trained", unit="run", disable=not progress)
+    if opts.workers <= 1:  # in this process, in grid order (a long run after its paper run)
+        for r in todo:
+            _train_run(r, opts.env_config)
+            bar.update(1)
+        bar.close()
+        return runs
+    with ProcessPoolExecutor(max(1, opts.workers), mp_context=mp.get_context("spawn")) as ex:
+        pending = list(todo)
+        running: dict[Any, DiagnosisRun] = {}
+        while pending or running:
+            ready = [r for r in pending
+                     if r.start_from is None or _model_iterations(r.start_from) == opts.iterations]
+            while ready and len(running) < max(1, opts.workers):
+                r = ready.pop(0)
+                pending.remove(r)
+                running[ex.submit(_train_run, r, opts.env_config)] = r
+            if not running:
+                raise RuntimeError(f"runs {[r.label for r in pending]} wait for paper-schedule "
+                                   "runs that are not in the grid")
+            done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in done:
+                fut.result()
+                bar.update(1)
+                bar.set_postfix_str(running.pop(fut).label)
+    bar.close()
+    return runs
+
+
+# ------------------------------------------------------------------------------ evaluation
+def diagnosis_trips(opts: DiagnosisOptions) -> tuple[list[int], list[int]]:
+    """The held-out trips every agent drives: the protocol's ``test`` split, its first
+    ``trip_settings`` settings × first ``trip_seeds`` seeds (the main table's trips)."""
+    from toolkit.protocol import get_split
+
+    test = get_split("test")
+    return list(test.settings[:opts.trip_settings]), list(test.seeds[:opts.trip_seeds])
+
+
+def _spec(r: DiagnosisRun) -> str:
+    from controllers.ppo.train import MODEL_DIR
+
+    label = f"{r.policy}-{r.variant}-{r.schedule}-s{r.seed}"
+    return f"{label}=ppo-{r.policy}:{r.run / MODEL_DIR}"
+
+
+def raw_action_stats(ctrl: Any, settings: Sequence[int], seed: int,
+                     env_config: dict[str, Any] | None = None) -> dict[str, float]:
+    """The policy's Gaussian mean μ (normalised action units, *before* the clip to [−1, 1]
+    that maps it to a level 5 + 5·a) and σ over every decision of one trip per setting.
+
+    ``clipped_share``: the share of decisions where μ lies more than 3σ outside [−1, 1], so
+    that > 99.8 % of sampled actions clip to the same boundary level — the policy gets the
+    same trip whatever it samples, and PPO's gradient on μ carries no reward signal.
+    ``ctrl``: a continuous-action :class:`controllers.ppo.agent.PPOController`."""
+    import torch
+
+    from controllers.episode import run_episode
+    from envs.config import make_env_config
+    from envs.env import SleepCruiseEnv
+
+    policy = ctrl.model.policy
+    means: list[float] = []
+    sigmas: list[float] = []
+    inner_act = ctrl.act
+
+    def act(observation: np.ndarray, info: dict[str, Any]) -> float:
+        obs, _ = policy.obs_to_tensor(np.asarray(observation, dtype=np.float32))
+        with torch.no_grad():
+            dist = policy.get_distribution(obs).distribution
+        means.append(float(dist.mean.reshape(-1)[0]))
+        sigmas.append(float(dist.stddev.reshape(-1)[0]))
+        return inner_act(observation, info)
+
+    ctrl.act = act  # type: ignore[method-assign]  (this instance only)
+    for setting in settings:
+        cfg = make_env_config(env_config, traffic__setting_index=int(setting))
+        run_episode(ctrl, SleepCruiseEnv(config=cfg), seed=int(seed))
+    mu, sd = np.asarray(means), np.asarray(sigmas)
+    outside = np.maximum(mu - 1.0, -1.0 - mu)
+    return {"raw_mean_median": float(np.median(mu)), "raw_mean_min": float(mu.min()),
+            "raw_mean_max": float(mu.max()), "sigma_mean": float(sd.mean()),
+            "clipped_share": float(np.mean(outside > 3.0 * sd))}
+
+
+DIAGNOSIS_CSV = "diagnosis.csv"
+
+
+def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame:
+    """Every finished run on the held-out trips (the runner: resumable, ``<out>/eval``) plus
+    :func:`raw_action_stats`; one row per run, written to ``<out>/diagnosis.csv``."""
+    from controllers.registry import make
+    from toolkit.runner import run_comparison
+
+    runs = [r for r in grid(opts) if is_done(r)]
+    if not runs:
+        raise ValueError(f"no finished run under {opts.out}: train the grid first")
+    settings, seeds = diagnosis_trips(opts)
+    df = run_comparison([_spec(r) for r in runs], settings, seeds, Path(opts.out) / "eval",
+                        env_config=opts.env_config, workers=opts.workers, progress=progress)
+    per_run = df.groupby("controller", sort=False)
+    rows = []
+    for r in runs:
+        trips = per_run.get_group(_spec(r).split("=", 1)[0])
+        rows.append({
+            "policy": r.policy, "variant": r.variant, "schedule": r.schedule, "seed": r.seed,
+            "iterations": r.iterations, "trips": len(trips),
+            "mean_level": float(trips["mean_level"].mean()),
+            "wake_rate": float(trips["woke"].mean()),
+            "late_rate": float(trips["late_rate"].mean()),
+            "reward": float(trips["accumulated_reward"].mean()),
+            **raw_action_stats(make(_spec(r)), settings, seeds[0], opts.env_config),
+        })
+    table = pd.DataFrame(rows)
+    table["collapsed"] = table["clipped_share"] > 0.99
+    atomic_write_text(Path(opts.out) / DIAGNOSIS_CSV, table.to_csv(index=False))
+    return table
+
+
+def summary(table: pd.DataFrame) -> pd.DataFrame:
+    """Per (policy, variant, schedule): seeds, collapsed seeds and the means over seeds."""
+    keys = ["policy", "variant", "schedule"]
+    g = table.groupby(keys, sort=False)
+    out = g[["mean_level", "wake_rate", "late_rate", "reward"]].mean()
+    out.insert(0, "collapsed", g["collapsed"].sum().astype(int))
+    out.insert(0, "seeds", g.size())
+    out["raw_mean_median"] = g["raw_mean_median"].median()
+    return out.reset_index()
+
+
+def run_diagnosis(opts: DiagnosisOptions, stages: Sequence[str] = ("train", "evaluate",
+                                                                   "figure")) -> list[Path]:
+    """Train the grid, evaluate it, draw ``figures/fig_diagnosis``; the files written.
+    Stages: ``train`` (:func:`train_grid`), ``evaluate`` (:func:`evaluate_grid`) and
+    ``figure`` (from ``diagnosis.csv``)."""
+    from analysis.figures import fig_diagnosis
+
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise ValueError(f"stages {bad}: allowed {list(STAGES)}")
+    out = Path(opts.out)
+    paths: list[Path] = []
+    if "train" in stages:
+        train_grid(opts)
+    if "evaluate" in stages:
+        evaluate_grid(opts)
+        paths.append(out / DIAGNOSIS_CSV)
+    if "figure" in stages:
+        csv = out / DIAGNOSIS_CSV
+        if not csv.is_file():
+            raise ValueError(f"{csv} does not exist: run the evaluate stage first")
+        (out / "figures").mkdir(parents=True, exist_ok=True)
+        paths += fig_diagnosis(pd.read_csv(csv), out / "figures" / "fig_diagnosis")
+    return paths
+
+
+#: The stages of :func:`run_diagnosis`, in order.
+STAGES = ("train", "evaluate", "figure")
