@@ -98,3 +98,21 @@ def test_every_agent_in_the_package_loads(agent: ShippedAgent) -> None:
     """Each agent in controllers/ppo/agents/ loads by its name (none until the lead adds
     the trained ones)."""
     assert registry.make(agent.spec).policy_kind == agent.policy
+
+
+@pytest.mark.skipif(bool(shipped.AGENTS_DIR), reason="$SLEEPCRUISE_AGENTS_DIR replaces the "
+                    "package's agents")
+def test_the_shipped_paper_agents_drive_a_held_out_trip_without_training(tmp_path) -> None:
+    """A fresh install evaluates Fig. 3's seed-0 agents by name (the main table's LSTM and TF
+    rows): the LSTM drives a middle-low level, the Transformer the level 0 it collapsed to
+    (its policy mean lies far below the clip, README "Why the Transformer collapses")."""
+    from toolkit.runner import run_comparison
+
+    names = {a.name for a in shipped_agents()}
+    assert {"paper", "gen"} <= names
+    df = run_comparison(["ppo-lstm:paper", "ppo-transformer:paper"], [170], [1000],
+                        tmp_path, env_config={"route": {"length_m": 1500.0}}, workers=1,
+                        progress=False).set_index("controller")
+    assert 2.0 < df.loc["ppo-lstm:paper", "mean_level"] < 4.0
+    assert df.loc["ppo-transformer:paper", "mean_level"] == 0.0
+    assert df["completed"].all()

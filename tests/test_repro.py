@@ -26,6 +26,12 @@ def test_options_and_scale(tmp_path: Path) -> None:
     assert (tmp_path / "quick" / "figures").is_dir()
     assert repro.ReproOptions(out=tmp_path).results_dir == tmp_path / "full"
     assert repro.scale(True)["cloud_trips"] == 6 and len(repro.scale(False)["seeds"]) == 10
+    # CARLA's Town07 by default, as the paper drove; the generated maps on request
+    assert repro.scale(False)["env"] == {"map": {"kind": "carla-town07"}}
+    assert repro.scale(True, "town07")["env"] == {"map": {"kind": "town07"},
+                                                  "route": {"length_m": 1500.0}}
+    with pytest.raises(ValueError, match="map = 'town08'"):
+        repro.ReproOptions(map_kind="town08")
     assert repro.Fig3Options(quick=True).resolved() == (2, 30, 5)
     assert repro.Fig3Options().resolved() == (3, 2000, 100)
     assert repro.Fig3Options(iterations=40, window=3).resolved() == (3, 40, 3)
@@ -193,12 +199,20 @@ def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
     from controllers.ppo.shipped import shipped_agent
 
     assert shipped_agent("lstm", repro.SHIPPED_GEN_NAME) is not None
-    opts = repro.ReproOptions(out=tmp_path / "a", oracle=False)
+    # the shipped agents were trained on the generated maps: reused there ...
+    opts = repro.ReproOptions(out=tmp_path / "a", oracle=False, map_kind="town07")
+    assert opts.results_dir == tmp_path / "a" / "full-generated"
     assert repro.pending_training(opts, ["claims"]) == []  # nothing to train: reused
     for policy in ("lstm", "transformer"):
         run = opts.results_dir / "protocols" / "generalisation" / policy
         assert (run / "model" / "model.json").is_file()
-    again = repro.ReproOptions(out=tmp_path / "b", oracle=False, retrain=True)
+    again = repro.ReproOptions(out=tmp_path / "b", oracle=False, retrain=True, map_kind="town07")
     jobs = repro.pending_training(again, ["claims"])
     assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
     assert all(j.iterations == 2000 for j in jobs)
+    # ... but not on CARLA's Town07, the default map, where they are trained on Town07
+    town = repro.ReproOptions(out=tmp_path / "c", oracle=False)
+    jobs = repro.pending_training(town, ["claims"])
+    assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
+    assert all(j.opts.map_kind == "carla-town07" for j in jobs)
+    assert not (town.results_dir / "protocols" / "generalisation" / "lstm").exists()

@@ -586,7 +586,12 @@ def repro(
     ] = None,
     quick: Annotated[bool, typer.Option("--quick", help=REPRO_QUICK_HELP)] = False,
     out: Annotated[Path, typer.Option(help="results and figures folder (a quick/ or full/ "
-                                      "subfolder is used)")] = Path("results/paper"),
+                                      "subfolder is used; quick-generated/ or full-generated/ "
+                                      "with --map town07)")] = Path("results/paper"),
+    map_kind: Annotated[str, typer.Option(
+        "--map", help="the map: carla-town07 (CARLA's Town07, as the paper drove) or town07 "
+        "(the generated Town07-like maps, a scenario family for generalisation)")] = (
+        "carla-town07"),
     workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
     protocol: Annotated[str, typer.Option(
         help="agent protocol(s): generalisation (one model across the train settings, tested "
@@ -599,11 +604,16 @@ def repro(
     ] = True,
     retrain: Annotated[bool, typer.Option(
         "--retrain", help="train the generalisation agents instead of reusing the shipped "
-        "ones (ppo-lstm:gen, ppo-transformer:gen; paper scale only)")] = False,
+        "ones (ppo-lstm:gen, ppo-transformer:gen; paper scale on the map they were trained "
+        "on only)")] = False,
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
-    from toolkit.repro import PROTOCOLS, ReproOptions, check_request, run
+    from toolkit.repro import PROTOCOLS, ReproOptions, check_map, check_request, run
 
+    try:
+        check_map(map_kind)
+    except ValueError as err:
+        _fail(f"--{err}")
     choices = {"none": (), "both": tuple(PROTOCOLS), **{p: (p,) for p in PROTOCOLS}}
     if protocol not in choices:
         _fail(f"--protocol = {protocol!r}: allowed {', '.join(choices)}")
@@ -613,7 +623,7 @@ def repro(
         _fail(str(err))
     if not oracle and "regret" in (figure or []):
         _fail("the regret stage needs the bound: drop --no-oracle")
-    paths = run(ReproOptions(out=out, quick=quick, workers=workers,
+    paths = run(ReproOptions(out=out, quick=quick, workers=workers, map_kind=map_kind,
                              protocols=choices[protocol], oracle=oracle, retrain=retrain),
                 figure or None)
     if paths:

@@ -125,7 +125,7 @@ def grid(opts: DiagnosisOptions) -> list[DiagnosisRun]:
 def _model_iterations(run: Path) -> int | None:
     import json
 
-    from controllers.ppo.train import MODEL_DIR, MODEL_JSON
+    from controllers.ppo.persistence import MODEL_DIR, MODEL_JSON
 
     meta = run / MODEL_DIR / MODEL_JSON
     return json.loads(meta.read_text()).get("iterations") if meta.is_file() else None
@@ -141,7 +141,7 @@ def _train_run(r: DiagnosisRun, env_config: dict[str, Any] | None = None) -> Pat
     a copy of its finished paper-schedule run and continues it to ``r.iterations``."""
     import torch
 
-    from controllers.ppo.train import TRAIN_JSON
+    from controllers.ppo.persistence import TRAIN_JSON
 
     torch.set_num_threads(1)
     if r.start_from is not None and not (r.run / TRAIN_JSON).is_file():
@@ -210,7 +210,7 @@ def diagnosis_trips(opts: DiagnosisOptions) -> tuple[list[int], list[int]]:
 
 
 def _spec(r: DiagnosisRun) -> str:
-    from controllers.ppo.train import MODEL_DIR
+    from controllers.ppo.persistence import MODEL_DIR
 
     label = f"{r.policy}-{r.variant}-{r.schedule}-s{r.seed}"
     return f"{label}=ppo-{r.policy}:{r.run / MODEL_DIR}"

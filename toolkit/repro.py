@@ -59,6 +59,15 @@ AGENT_POLICIES = {"lstm": "LSTM", "transformer": "TF"}
 #: Fig. 3: the networks trained and their legend labels.
 FIG3_POLICIES = ("lstm", "transformer")
 FIG3_LABELS = {"lstm": "LSTM", "transformer": "Transformer"}
+#: The map the reproduction drives by default: CARLA's Town07, as the paper did (shipped
+#: package data, envs/data/town07). ``town07`` is the generated Town07-like map family, kept
+#: for generalisation; every printed table names the map it ran on.
+REPRO_MAP = "carla-town07"
+#: ``map.kind`` → (what tables call it, results-folder suffix).
+REPRO_MAPS: dict[str, tuple[str, str]] = {
+    "carla-town07": ("CARLA Town07", ""),
+    "town07": ("generated Town07-like maps (scenario family)", "-generated"),
+}
 #: The paper's claim (§V-B): "Both models converge within 500 iterations".
 PAPER_CONVERGENCE_ITERATIONS = 500
 
@@ -68,8 +77,10 @@ PAPER_CONVERGENCE_ITERATIONS = 500
 class ReproOptions:
     """Where and at what scale the reproduction runs.
 
-    out: results and figures folder (a ``quick``/``full`` subfolder is used); quick: the
-    small CI scale instead of the paper's; workers: parallel trip processes;
+    out: results and figures folder (a ``quick``/``full`` subfolder is used, ``-generated``
+    appended on the generated maps); quick: the small CI scale instead of the paper's;
+    map_kind: the map (:data:`REPRO_MAPS`, default CARLA Town07); workers: parallel trip
+    processes;
     extra_controllers: controller specs joined to the comparison; protocols: the agent
     protocols (:func:`protocol_agents`) whose agents are trained (or reused) and evaluated.
     """
@@ -77,6 +88,7 @@ class ReproOptions:
     out: Path = Path("results/paper")
     quick: bool = False
     workers: int = 2
+    map_kind: str = REPRO_MAP
     extra_controllers: tuple[str, ...] = ()
     #: agent protocols trained and evaluated (:data:`PROTOCOLS`); () leaves them out
     protocols: tuple[str, ...] = ("generalisation",)
@@ -90,10 +102,19 @@ class ReproOptions:
     #: (:func:`reuse_shipped_agents`)
     retrain: bool = False
 
+    def __post_init__(self) -> None:
+        check_map(self.map_kind)
+
     @property
     def results_dir(self) -> Path:
-        """``<out>/quick`` or ``<out>/full``: results, records, Fig. 3 runs."""
-        return Path(self.out) / ("quick" if self.quick else "full")
+        """``<out>/quick`` or ``<out>/full`` (``…-generated`` on the generated maps): results,
+        records, Fig. 3 runs."""
+        return Path(self.out) / (("quick" if self.quick else "full")
+                                 + REPRO_MAPS[self.map_kind][1])
+
+    def fig3_options(self, **fields: Any) -> Fig3Options:
+        """Fig. 3's set-up at this scale and on this map (``fields``: further options)."""
+        return Fig3Options(quick=self.quick, map_kind=self.map_kind, **fields)
 
     def figure_stem(self, name: str) -> Path:
         """``<results_dir>/figures/<name>`` (folder created)."""
@@ -102,24 +123,39 @@ class ReproOptions:
         return d / name
 
 
-def scale(quick: bool) -> dict[str, Any]:
+def check_map(map_kind: str) -> str:
+    """``map_kind`` if the reproduction drives it (:data:`REPRO_MAPS`); else ValueError."""
+    if map_kind not in REPRO_MAPS:
+        raise ValueError(f"map = {map_kind!r}: allowed {list(REPRO_MAPS)} (carla-town07: "
+                         "CARLA's Town07; town07: the generated Town07-like maps)")
+    return map_kind
+
+
+def map_name(map_kind: str) -> str:
+    """What the reproduction's tables call ``map_kind``."""
+    return REPRO_MAPS[check_map(map_kind)][0]
+
+
+def scale(quick: bool, map_kind: str = REPRO_MAP) -> dict[str, Any]:
     """Quick: a small run for CI. Default: the paper's scale (>= 100 trips per controller).
 
     Results are on the protocol's held-out ``test`` split (quick: its first 2 settings × 3
-    seeds); ``tune``: the ``train`` trips the constant baseline is tuned on (quick: 2 × 2).
+    seeds); ``tune``: the ``train`` trips the constant baseline is tuned on (quick: 2 × 2);
+    ``env``: the env config overrides (the map; quick: 1.5 km routes).
     """
     from toolkit.protocol import get_split
 
     test, train = get_split("test"), get_split("train")
+    env: dict[str, Any] = {"map": {"kind": check_map(map_kind)}}
     if quick:
         return {
             "settings": list(test.settings[:2]),
             "seeds": list(test.seeds[:3]),
-            "env": {"route": {"length_m": 1500.0}},
+            "env": {**env, "route": {"length_m": 1500.0}},
             "cloud_trips": 6,
             "tune": train.subset(2, 2),
         }
-    return {"settings": list(test.settings), "seeds": list(test.seeds), "env": None,
+    return {"settings": list(test.settings), "seeds": list(test.seeds), "env": env,
             "cloud_trips": 10, "tune": train}
 
 
@@ -178,7 +214,7 @@ def best_fixed_spec(opts: ReproOptions) -> str:
     ``train`` trips; its labelled spec ``BestFixed<k>=actn:<k>``. Writes ``tune_fixed.csv``."""
     from toolkit import protocol
 
-    sc = scale(opts.quick)
+    sc = scale(opts.quick, opts.map_kind)
     level, table = protocol.tune_fixed_level(
         sc["tune"], opts.results_dir / "tune_fixed", env_config=sc["env"],
         workers=opts.workers, progress=True)
@@ -212,7 +248,7 @@ def ensure_results(opts: ReproOptions) -> pd.DataFrame:
 def _build_results(opts: ReproOptions) -> pd.DataFrame:
     from toolkit.runner import run_comparison
 
-    sc = scale(opts.quick)
+    sc = scale(opts.quick, opts.map_kind)
     agents = ([a.spec for a in ensure_protocol_agents(opts, "generalisation")]
               if "generalisation" in opts.protocols else [])
     oracle = [ORACLE_SPEC] if opts.oracle else []
@@ -239,7 +275,7 @@ def sampled_trips(df: pd.DataFrame, n: int) -> pd.DataFrame:
 def fig4(opts: ReproOptions) -> list[Path]:
     """Paper Fig. 4: movement vs late rate over the sampled trips."""
     df = ensure_results(opts)
-    sample = sampled_trips(df, scale(opts.quick)["cloud_trips"])
+    sample = sampled_trips(df, scale(opts.quick, opts.map_kind)["cloud_trips"])
     return figures.fig_cloud(sample, opts.figure_stem("fig4_cloud"))
 
 
@@ -269,13 +305,14 @@ def fig_reward(opts: ReproOptions) -> list[Path]:
     )
 
 
-def route_geometry(quick: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+def route_geometry(quick: bool, map_kind: str = REPRO_MAP
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """The default route of the scale's env config: polyline, checkpoint and junction
     positions (m, x/y) and junction controls, as :func:`analysis.figures.draw_route` takes."""
     from envs.config import make_env_config
     from envs.maps import build_route
 
-    cfg = make_env_config(scale(quick)["env"])
+    cfg = make_env_config(scale(quick, map_kind)["env"])
     _, route = build_route(cfg, 0)
     poly = route.polyline_xy_m
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
@@ -290,8 +327,9 @@ def route_geometry(quick: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, lis
 
 
 def fig_route(opts: ReproOptions) -> list[Path]:
-    """The default route on its Town07-like map, with checkpoints and junction controls."""
-    return figures.fig_route(*route_geometry(opts.quick), opts.figure_stem("fig_route"))
+    """The default route on the reproduction's map, with checkpoints and junction controls."""
+    return figures.fig_route(*route_geometry(opts.quick, opts.map_kind),
+                             opts.figure_stem("fig_route"))
 
 
 def fig_timeseries(opts: ReproOptions, ctrls: Sequence[str] = ("actn:2", "actn:8")) -> list[Path]:
@@ -331,6 +369,7 @@ class Fig3Options:
     n_steps: int = 20
     window: int | None = None
     policies: tuple[str, ...] = FIG3_POLICIES
+    map_kind: str = REPRO_MAP
 
     def resolved(self) -> tuple[int, int, int]:
         """(seeds, iterations, window); ValueError if seeds or iterations < 1."""
@@ -358,7 +397,7 @@ def train_agent(
         "setting": opts.setting,
         "lr": opts.lr,
         "data_regime": opts.data_regime,
-        "env_config": {"route": {"length_m": 1500.0}} if opts.quick else None,
+        "env_config": scale(opts.quick, opts.map_kind)["env"],
         "checkpoint_every": max(1, iterations // 10),
     }
     config = t.make_train_config(policy, **{**fields, **overrides})
@@ -421,7 +460,7 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[TrainJob]
     jobs: list[TrainJob] = []
     t = _ppo_train()
     if "fig3" in names:
-        f3 = Fig3Options(out=opts.results_dir, quick=opts.quick, reuse=True)
+        f3 = opts.fig3_options(out=opts.results_dir, reuse=True)
         seeds, iterations, _ = f3.resolved()
         for policy in f3.policies:
             for seed in range(seeds):
@@ -436,7 +475,7 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[TrainJob]
         # generalisation agents join the main results; the other protocols have own tables
         if not (needs_results if protocol == "generalisation" else "protocols" in names):
             continue
-        iterations = opts.agent_iterations or Fig3Options(quick=opts.quick).resolved()[1]
+        iterations = opts.agent_iterations or opts.fig3_options().resolved()[1]
         agents = protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies)
         if protocol == "generalisation":
             reuse_shipped_agents(opts, agents, iterations)
@@ -444,7 +483,7 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[TrainJob]
             if not _model_json(a.run).is_file() or json.loads(
                     _model_json(a.run).read_text()).get("iterations") != iterations:
                 jobs.append(TrainJob(a.policy, a.run, iterations, 0, True,
-                                     Fig3Options(quick=opts.quick),
+                                     opts.fig3_options(),
                                      tuple(sorted(a.overrides.items()))))
     return jobs
 
@@ -457,7 +496,8 @@ def reuse_shipped_agents(opts: ReproOptions, agents: Sequence[Any], iterations: 
     """Copy the shipped generalisation agents (package data, ``controllers/ppo/agents``) into
     the agents' run folders, so the paper-scale reproduction evaluates them without training
     — unless ``opts.retrain``, at the quick scale, or where a run folder already holds a model.
-    Only an agent trained for ``iterations`` with the protocol's pool is reused."""
+    Only an agent trained for ``iterations`` with the protocol's pool, on the run's map, is
+    reused."""
     import shutil
 
     from controllers.ppo.shipped import shipped_agent
@@ -471,8 +511,9 @@ def reuse_shipped_agents(opts: ReproOptions, agents: Sequence[Any], iterations: 
         meta = json.loads(_model_json(src).read_text())
         stored = json.loads((src / "train.json").read_text()) if (
             src / "train.json").is_file() else {}
+        trained_map = ((stored.get("env_config") or {}).get("map") or {}).get("kind", "town07")
         if meta.get("iterations") != iterations or tuple(stored.get("settings") or ()) != tuple(
-                a.overrides.get("settings") or ()):
+                a.overrides.get("settings") or ()) or trained_map != opts.map_kind:
             continue
         print(f"reuse the shipped agent ppo-{a.policy}:{SHIPPED_GEN_NAME} as {a.label} "
               f"(--retrain trains it instead) -> {a.run}", flush=True)
@@ -661,8 +702,8 @@ def protocol_agents(protocol: str, results: Path, quick: bool = False,
 def ensure_protocol_agents(opts: ReproOptions, protocol: str) -> list[ProtocolAgent]:
     """Train (or reuse, or continue) every agent of ``protocol`` through :func:`train_agent`;
     the agents."""
-    iterations = opts.agent_iterations or Fig3Options(quick=opts.quick).resolved()[1]
-    fig3_opts = Fig3Options(quick=opts.quick)
+    iterations = opts.agent_iterations or opts.fig3_options().resolved()[1]
+    fig3_opts = opts.fig3_options()
     agents = protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies)
     for a in agents:
         if not _model_json(a.run).is_file() or json.loads(
@@ -687,7 +728,8 @@ def ensure_protocol_results(opts: ReproOptions, protocol: str) -> pd.DataFrame:
         groups.setdefault((a.test_settings, a.test_seeds), []).append(a.spec)
     frames = [run_comparison(baselines + specs, list(sets), list(seeds),
                              opts.results_dir / f"protocol_{protocol}",
-                             env_config=scale(opts.quick)["env"], workers=opts.workers,
+                             env_config=scale(opts.quick, opts.map_kind)["env"],
+                             workers=opts.workers,
                              progress=True)
               for (sets, seeds), specs in groups.items()]
     df = pd.concat(frames, ignore_index=True).assign(protocol=protocol)
@@ -709,7 +751,7 @@ def print_protocol(df: pd.DataFrame) -> None:
 
 # ----------------------------------------------------------------------------------- run all
 def _fig3_in_run(opts: ReproOptions) -> list[Path]:
-    result = fig3(Fig3Options(out=opts.results_dir, quick=opts.quick, reuse=True))
+    result = fig3(opts.fig3_options(out=opts.results_dir, reuse=True))
     return [*(Path(p) for p in result["figures"]), opts.results_dir / "fig3_convergence.json"]
 
 
@@ -736,6 +778,7 @@ def fig_regret(opts: ReproOptions) -> list[Path]:
     if not opts.oracle:
         raise SystemExit("the regret stage needs the bound: leave --no-oracle out")
     table = regret(opts)
+    print(f"regret against the bound, map: {map_name(opts.map_kind)}")
     print(table.to_string(float_format=lambda x: f"{x:.3f}"))
     return [opts.results_dir / "regret.csv",
             *figures.fig_regret(table, opts.figure_stem("fig_regret"))]
@@ -815,6 +858,8 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
     except ValueError as err:
         raise SystemExit(str(err)) from None
     paths: list[Path] = []
+    print(f"map: {map_name(opts.map_kind)} (map.kind = {opts.map_kind!r}); results in "
+          f"{opts.results_dir}", flush=True)
     _RUN_RESULTS = {}
     _RUN_CLOCK.clear()
     t_run = time.perf_counter()
@@ -835,10 +880,12 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
                 print("\n".join(map(str, made)))
             paths += made
         if any(n in RESULTS_STAGES for n in names):
+            print(f"\nmap: {map_name(opts.map_kind)}")
             print_claims(ensure_results(opts))
         if "protocols" in names:
             for protocol in opts.protocols:
                 if protocol != "generalisation":
+                    print(f"map: {map_name(opts.map_kind)}")
                     print_protocol(ensure_protocol_results(opts, protocol))
                     table = opts.results_dir / f"protocol_{protocol}.csv"
                     print(table)
@@ -868,6 +915,7 @@ def write_timing(opts: ReproOptions, names: Sequence[str], total_s: float,
     triggered) and each controller's summed trip seconds — print it, and return its path."""
     per_ctrl = trip_seconds(df) if df is not None else {}
     info = {"stages": list(names), "workers": opts.workers, "quick": opts.quick,
+            "map_kind": opts.map_kind,
             "total_wall_s": total_s, "parts_wall_s": parts_s,
             "trip_seconds_per_controller": per_ctrl}
     path = opts.results_dir / "timing.json"
