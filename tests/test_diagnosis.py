@@ -13,6 +13,7 @@ import torch
 from controllers.ppo.agent import load_agent
 from toolkit.diagnosis import (
     DIAGNOSIS_CSV,
+    EARLY,
     LONG,
     PAPER,
     DiagnosisOptions,
@@ -31,6 +32,7 @@ def small_grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("diagnosis")
     opts = DiagnosisOptions(out=out, policy="mlp", reference=None, seeds=1, iterations=2,
                             long_iterations=3, variants=("default", "entropy-0.01"),
+                            early_variants=("separate-extractors",), early_iterations=2,
                             workers=1, trip_settings=2, trip_seeds=1, env_config=SHORT)
     paths = run_diagnosis(opts)
     return opts, paths
@@ -40,13 +42,18 @@ def test_grid_runs_and_table(small_grid):
     opts, paths = small_grid
     table = pd.read_csv(opts.out / DIAGNOSIS_CSV)
     assert sorted(zip(table.variant, table.schedule, table.iterations, strict=True)) == [
-        ("default", LONG, 3), ("default", PAPER, 2), ("entropy-0.01", PAPER, 2)]
+        ("default", LONG, 3), ("default", PAPER, 2), ("entropy-0.01", PAPER, 2),
+        ("separate-extractors", EARLY, 2)]
     assert (table.trips == 2).all()
     assert table.mean_level.between(0.0, 10.0).all()
     assert table.clipped_share.between(0.0, 1.0).all()
     stored = json.loads((run_path(opts.out, "mlp", "entropy-0.01", PAPER, 0)
                          / "train.json").read_text())
     assert stored["ent_coef"] == 0.01 and stored["iterations"] == 2
+    assert stored["env_config"]["map"]["kind"] == "town07"  # Fig. 3's generated maps
+    separate = json.loads((run_path(opts.out, "mlp", "separate-extractors", EARLY, 0)
+                           / "train.json").read_text())
+    assert separate["share_features_extractor"] is False
     assert any(str(p).endswith("fig_diagnosis.png") for p in paths)
     s = summary(table)
     assert set(s.columns) >= {"seeds", "collapsed", "mean_level", "raw_mean_median"}
@@ -83,11 +90,15 @@ def test_clip_detector_separates_inside_from_saturated(small_grid):
 def test_grid_order_and_bad_options(tmp_path):
     runs = grid(DiagnosisOptions(out=tmp_path, seeds=2))
     long = [r for r in runs if r.schedule == LONG]
-    assert len(runs) == 2 * 5 + 2 and len(long) == 2
+    early = [r for r in runs if r.schedule == EARLY]
+    assert len(runs) == 2 * 5 + 2 + 2 and len(long) == 2
+    assert [(r.variant, r.iterations) for r in early] == [("separate-extractors", 500)] * 2
     assert runs[-2:] == long and all(r.start_from is not None for r in long)
     with pytest.raises(ValueError, match="variants \\['nope'\\]"):
         DiagnosisOptions(variants=("nope",))
     with pytest.raises(ValueError, match="policy = 'gru'"):
         DiagnosisOptions(policy="gru")
+    with pytest.raises(ValueError, match="map = 'town08'"):
+        DiagnosisOptions(map_kind="town08")
     with pytest.raises(ValueError, match="long_iterations = 100"):
         DiagnosisOptions(iterations=200, long_iterations=100)

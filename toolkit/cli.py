@@ -455,8 +455,17 @@ def diagnose(
         help="the default set-up's runs continued to this many iterations (0: none)",
         min=0)] = 4000,
     variants: Annotated[str | None, typer.Option(
-        help="comma-separated set-ups (default: all): default, sigma-narrow (initial log σ "
-             "−2.5), lr-3e-5, entropy-0.01")] = None,
+        help="comma-separated set-ups at the paper's schedule (default: default, sigma-narrow "
+             "(initial log σ −2.5), lr-3e-5, entropy-0.01)")] = None,
+    early_variants: Annotated[str, typer.Option(
+        help="comma-separated set-ups trained for --early-iterations only, a mechanism test "
+             "('none': no such runs); separate-extractors: actor and critic without a shared "
+             "feature extractor")] = "separate-extractors",
+    early_iterations: Annotated[int, typer.Option(
+        help="PPO iterations of the early runs", min=1)] = 500,
+    map_kind: Annotated[str, typer.Option(
+        "--map", help="the map of training and evaluation: town07 (the generated maps, as "
+        "the README's Fig. 3 agents) or carla-town07")] = "town07",
     trip_settings: Annotated[int, typer.Option(
         help="held-out test settings each agent drives", min=1, max=10)] = 10,
     trip_seeds: Annotated[int, typer.Option(
@@ -468,15 +477,19 @@ def diagnose(
     """Why does an agent collapse to one level? Train a network on Fig. 3's set-up for several
     seeds under a small grid (initial σ, learning rate, entropy bonus) and a longer schedule,
     drive every agent on held-out trips, and report its level, rates and raw policy mean."""
-    from toolkit.diagnosis import VARIANTS, DiagnosisOptions, run_diagnosis, summary
+    from toolkit.diagnosis import GRID_VARIANTS, DiagnosisOptions, run_diagnosis, summary
 
-    names = tuple(VARIANTS) if variants is None else tuple(
+    names = GRID_VARIANTS if variants is None else tuple(
         v.strip() for v in variants.split(",") if v.strip())
+    early = () if early_variants == "none" else tuple(
+        v.strip() for v in early_variants.split(",") if v.strip())
     try:
         opts = DiagnosisOptions(out=out, policy=policy,
                                 reference=None if reference == "none" else reference,
                                 seeds=seeds, iterations=iterations,
                                 long_iterations=long_iterations, variants=names,
+                                early_variants=early, early_iterations=early_iterations,
+                                map_kind=map_kind,
                                 workers=workers, trip_settings=trip_settings,
                                 trip_seeds=trip_seeds)
         paths = run_diagnosis(opts, tuple(s.strip() for s in stages.split(",") if s.strip()))

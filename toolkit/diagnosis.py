@@ -35,18 +35,26 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "sigma-narrow": {"log_std_init": -2.5},  # σ ≈ 0.08 (0.4 levels), default −1.5: σ ≈ 0.22
     "lr-3e-5": {"lr": 3e-5},  # paper: 1e-4
     "entropy-0.01": {"ent_coef": 0.01},  # sb3 default 0.0
+    # a mechanism test: the critic's value loss no longer trains the actor's features
+    "separate-extractors": {"share_features_extractor": False},
 }
-#: The schedule names: ``paper`` = Fig. 3's iterations, ``long`` = the default runs continued.
-PAPER, LONG = "paper", "long"
+#: The grid's σ / learning-rate / entropy variants (the paper's schedule, and the default
+#: continued to the long one).
+GRID_VARIANTS = ("default", "sigma-narrow", "lr-3e-5", "entropy-0.01")
+#: The schedule names: ``paper`` = Fig. 3's iterations, ``long`` = the default runs continued,
+#: ``early`` = the mechanism variants over the first iterations (where the default collapses).
+PAPER, LONG, EARLY = "paper", "long", "early"
 
 
 @dataclass(frozen=True)
 class DiagnosisOptions:
     """The grid: ``policy`` under every variant for ``seeds`` seeds at ``iterations``; the
     default variant continued to ``long_iterations``; ``reference`` (a second network) under
-    the default at ``iterations``; ``workers`` training / evaluation processes; each agent
-    drives ``trip_settings`` × ``trip_seeds`` held-out trips; ``env_config``: the env of
-    training and evaluation (None: the default, as Fig. 3's)."""
+    the default at ``iterations``; ``early_variants`` for ``early_iterations`` only (a
+    mechanism test); ``workers`` training / evaluation processes; each agent drives
+    ``trip_settings`` × ``trip_seeds`` held-out trips; ``map_kind`` and ``env_config``
+    (further overrides): the env of training and evaluation (default: the generated maps of
+    Fig. 3's paper-scale agents, where the collapse was seen)."""
 
     out: Path = Path("results/diagnosis")
     policy: str = "transformer"
@@ -54,11 +62,14 @@ class DiagnosisOptions:
     seeds: int = 5
     iterations: int = 2000
     long_iterations: int = 4000
-    variants: tuple[str, ...] = tuple(VARIANTS)
+    variants: tuple[str, ...] = GRID_VARIANTS
+    early_variants: tuple[str, ...] = ("separate-extractors",)
+    early_iterations: int = 500
     workers: int = 2
     trip_settings: int = 10
     trip_seeds: int = 3
     env_config: dict[str, Any] | None = None
+    map_kind: str = "town07"
 
     def __post_init__(self) -> None:
         from controllers.ppo.config import POLICIES
@@ -68,7 +79,7 @@ class DiagnosisOptions:
                 raise ValueError(f"{name} = {value!r}: allowed {list(POLICIES)}")
         if not self.variants:
             raise ValueError("variants: name at least one of " + ", ".join(VARIANTS))
-        bad = [v for v in self.variants if v not in VARIANTS]
+        bad = [v for v in (*self.variants, *self.early_variants) if v not in VARIANTS]
         if bad:
             raise ValueError(f"variants {bad}: allowed {list(VARIANTS)}")
         if self.seeds < 1 or self.iterations < 1:
@@ -77,6 +88,16 @@ class DiagnosisOptions:
         if self.long_iterations and self.long_iterations <= self.iterations:
             raise ValueError(f"long_iterations = {self.long_iterations}: must exceed "
                              f"iterations = {self.iterations} (or be 0: no long schedule)")
+        if self.early_variants and self.early_iterations < 1:
+            raise ValueError(f"early_iterations = {self.early_iterations}: must be >= 1")
+        from toolkit.repro import check_map
+
+        check_map(self.map_kind)
+
+    @property
+    def env(self) -> dict[str, Any]:
+        """The env config overrides of training and evaluation: the map, then ``env_config``."""
+        return {"map": {"kind": self.map_kind}, **(self.env_config or {})}
 
 
 @dataclass(frozen=True)
@@ -113,6 +134,11 @@ def grid(opts: DiagnosisOptions) -> list[DiagnosisRun]:
         if opts.reference:
             runs.append(DiagnosisRun(opts.reference, "default", PAPER, seed, opts.iterations,
                                      run_path(opts.out, opts.reference, "default", PAPER, seed)))
+    for seed in range(opts.seeds):
+        for variant in opts.early_variants:
+            runs.append(DiagnosisRun(opts.policy, variant, EARLY, seed, opts.early_iterations,
+                                     run_path(opts.out, opts.policy, variant, EARLY, seed),
+                                     overrides=tuple(sorted(VARIANTS[variant].items()))))
     if opts.long_iterations:
         for seed in range(opts.seeds):
             paper = run_path(opts.out, opts.policy, "default", PAPER, seed)
@@ -136,7 +162,7 @@ def is_done(r: DiagnosisRun) -> bool:
     return _model_iterations(r.run) == r.iterations
 
 
-def _train_run(r: DiagnosisRun, env_config: dict[str, Any] | None = None) -> Path:
+def _train_run(r: DiagnosisRun, env_config: dict[str, Any]) -> Path:
     """Train (or resume) one run in this process, one torch thread. A ``long`` run starts as
     a copy of its finished paper-schedule run and continues it to ``r.iterations``."""
     import torch
@@ -150,9 +176,7 @@ def _train_run(r: DiagnosisRun, env_config: dict[str, Any] | None = None) -> Pat
         shutil.copytree(r.start_from, tmp)
         tmp.rename(r.run)
     opts = Fig3Options(setting=0, data_regime="pool", lr=1e-4, n_steps=20)
-    extra = dict(r.overrides)
-    if env_config is not None:
-        extra["env_config"] = env_config
+    extra = {**dict(r.overrides), "env_config": env_config}
     train_agent(r.policy, r.run, iterations=r.iterations, seed=r.seed,
                 resume=(r.run / TRAIN_JSON).is_file(), opts=opts, progress=False, **extra)
     return r.run
@@ -173,7 +197,7 @@ def train_grid(opts: DiagnosisOptions, progress: bool = True) -> list[DiagnosisR
     bar = tqdm(total=len(todo), desc="diagnosis runs trained", unit="run", disable=not progress)
     if opts.workers <= 1:  # in this process, in grid order (a long run after its paper run)
         for r in todo:
-            _train_run(r, opts.env_config)
+            _train_run(r, opts.env)
             bar.update(1)
         bar.close()
         return runs
@@ -186,7 +210,7 @@ def train_grid(opts: DiagnosisOptions, progress: bool = True) -> list[DiagnosisR
             while ready and len(running) < max(1, opts.workers):
                 r = ready.pop(0)
                 pending.remove(r)
-                running[ex.submit(_train_run, r, opts.env_config)] = r
+                running[ex.submit(_train_run, r, opts.env)] = r
             if not running:
                 raise RuntimeError(f"runs {[r.label for r in pending]} wait for paper-schedule "
                                    "runs that are not in the grid")
@@ -269,7 +293,7 @@ def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame
         raise ValueError(f"no finished run under {opts.out}: train the grid first")
     settings, seeds = diagnosis_trips(opts)
     df = run_comparison([_spec(r) for r in runs], settings, seeds, Path(opts.out) / "eval",
-                        env_config=opts.env_config, workers=opts.workers, progress=progress)
+                        env_config=opts.env, workers=opts.workers, progress=progress)
     per_run = df.groupby("controller", sort=False)
     rows = []
     for r in runs:
@@ -281,7 +305,7 @@ def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame
             "wake_rate": float(trips["woke"].mean()),
             "late_rate": float(trips["late_rate"].mean()),
             "reward": float(trips["accumulated_reward"].mean()),
-            **raw_action_stats(make(_spec(r)), settings, seeds[0], opts.env_config),
+            **raw_action_stats(make(_spec(r)), settings, seeds[0], opts.env),
         })
     table = pd.DataFrame(rows)
     table["collapsed"] = table["clipped_share"] > 0.99
