@@ -210,9 +210,17 @@ def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
     jobs = repro.pending_training(again, ["claims"])
     assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
     assert all(j.iterations == 2000 for j in jobs)
+    # Fig. 3's seed-0 runs are the shipped :paper agents, with their reward logs
+    f3_jobs = repro.pending_training(opts, ["fig3"])
+    assert sorted((j.policy, j.seed) for j in f3_jobs) == [
+        ("lstm", 1), ("lstm", 2), ("transformer", 1), ("transformer", 2)]
+    seed0 = repro.run_dir(opts.results_dir, "transformer", 0)
+    assert (seed0 / "rewards.csv").is_file() and (seed0 / "model" / "model.zip").is_file()
+    assert len(repro.pending_training(again, ["fig3"])) == 6  # --retrain: all of them
     # ... but not on CARLA's Town07, the default map, where they are trained on Town07
     town = repro.ReproOptions(out=tmp_path / "c", oracle=False)
     jobs = repro.pending_training(town, ["claims"])
     assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
     assert all(j.opts.map_kind == "carla-town07" for j in jobs)
     assert not (town.results_dir / "protocols" / "generalisation" / "lstm").exists()
+    assert len(repro.pending_training(town, ["fig3"])) == 6

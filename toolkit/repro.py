@@ -381,15 +381,9 @@ class Fig3Options:
         return seeds, iterations, self.window or cv.default_window(iterations)
 
 
-def train_agent(
-    policy: str, run: Path, *, iterations: int, seed: int, resume: bool, opts: Fig3Options,
-    progress: bool = True, **overrides: Any,
-) -> None:
-    """Train one PPO agent into ``run`` — the single call of ``controllers.ppo.train.train``.
-
-    ``overrides``: :class:`controllers.ppo.config.TrainConfig` fields replacing those taken
-    from ``opts`` (a protocol's ``setting``/``settings``/``seeds``)."""
-    t = _ppo_train()
+def agent_config(policy: str, *, iterations: int, seed: int, opts: Fig3Options,
+                 **overrides: Any) -> Any:
+    """The :class:`controllers.ppo.config.TrainConfig` :func:`train_agent` trains with."""
     fields: dict[str, Any] = {
         "iterations": iterations,
         "seed": seed,
@@ -400,8 +394,21 @@ def train_agent(
         "env_config": scale(opts.quick, opts.map_kind)["env"],
         "checkpoint_every": max(1, iterations // 10),
     }
-    config = t.make_train_config(policy, **{**fields, **overrides})
-    t.train(config, run, resume=resume, progress=progress)
+    from controllers.ppo.config import make_train_config
+
+    return make_train_config(policy, **{**fields, **overrides})
+
+
+def train_agent(
+    policy: str, run: Path, *, iterations: int, seed: int, resume: bool, opts: Fig3Options,
+    progress: bool = True, **overrides: Any,
+) -> None:
+    """Train one PPO agent into ``run`` — the single call of ``controllers.ppo.train.train``.
+
+    ``overrides``: :class:`controllers.ppo.config.TrainConfig` fields replacing those taken
+    from ``opts`` (a protocol's ``setting``/``settings``/``seeds``)."""
+    config = agent_config(policy, iterations=iterations, seed=seed, opts=opts, **overrides)
+    _ppo_train().train(config, run, resume=resume, progress=progress)
 
 
 @dataclass(frozen=True)
@@ -465,6 +472,9 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[TrainJob]
         for policy in f3.policies:
             for seed in range(seeds):
                 run = run_dir(f3.out, policy, seed)
+                if seed == 0 and not (opts.retrain or opts.quick):
+                    reuse_shipped(SHIPPED_PAPER_NAME, policy, run, agent_config(
+                        policy, iterations=iterations, seed=0, opts=f3))
                 final = run / t.MODEL_DIR / t.MODEL_JSON
                 if not (final.is_file()
                         and json.loads(final.read_text()).get("iterations") == iterations):
@@ -490,34 +500,44 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[TrainJob]
 
 #: Name of the shipped generalisation agents (``ppo-lstm:gen``, ``ppo-transformer:gen``).
 SHIPPED_GEN_NAME = "gen"
+#: Name of the shipped Fig. 3 seed-0 agents (``ppo-lstm:paper``, ``ppo-transformer:paper``).
+SHIPPED_PAPER_NAME = "paper"
+
+
+def reuse_shipped(name: str, policy: str, run: Path, config: Any) -> bool:
+    """Copy the shipped agent ``ppo-<policy>:<name>`` (package data, ``controllers/ppo/agents``:
+    its model, ``train.json`` and reward log) into ``run`` if ``run`` does not exist and the
+    agent was trained with ``config`` (the same :meth:`TrainConfig.run_key` — network, PPO
+    settings, trips, map — and iterations); True if it did."""
+    import shutil
+
+    from controllers.ppo.persistence import load_train_config
+    from controllers.ppo.shipped import shipped_agent
+
+    src = shipped_agent(policy, name)
+    if src is None or run.exists() or not (src / "train.json").is_file():
+        return False
+    stored = load_train_config(src / "train.json")
+    if (stored.run_key() != config.run_key()
+            or json.loads(_model_json(src).read_text()).get("iterations") != config.iterations):
+        return False
+    print(f"reuse the shipped agent ppo-{policy}:{name} (--retrain trains it instead) -> {run}",
+          flush=True)
+    shutil.copytree(src, run, ignore=shutil.ignore_patterns("README.md"))
+    return True
 
 
 def reuse_shipped_agents(opts: ReproOptions, agents: Sequence[Any], iterations: int) -> None:
-    """Copy the shipped generalisation agents (package data, ``controllers/ppo/agents``) into
-    the agents' run folders, so the paper-scale reproduction evaluates them without training
-    — unless ``opts.retrain``, at the quick scale, or where a run folder already holds a model.
-    Only an agent trained for ``iterations`` with the protocol's pool, on the run's map, is
-    reused."""
-    import shutil
-
-    from controllers.ppo.shipped import shipped_agent
-
+    """Copy the shipped generalisation agents (``ppo-<policy>:gen``, :func:`reuse_shipped`)
+    into the agents' run folders, so the paper-scale reproduction evaluates them without
+    training — unless ``opts.retrain``, at the quick scale, or where a run folder already
+    holds a model. Only an agent trained exactly as the protocol would train it (its pool,
+    ``iterations``, the run's map) is reused."""
     if opts.retrain or opts.quick:
         return
     for a in agents:
-        src = shipped_agent(a.policy, SHIPPED_GEN_NAME)
-        if src is None or a.run.exists():
-            continue
-        meta = json.loads(_model_json(src).read_text())
-        stored = json.loads((src / "train.json").read_text()) if (
-            src / "train.json").is_file() else {}
-        trained_map = ((stored.get("env_config") or {}).get("map") or {}).get("kind", "town07")
-        if meta.get("iterations") != iterations or tuple(stored.get("settings") or ()) != tuple(
-                a.overrides.get("settings") or ()) or trained_map != opts.map_kind:
-            continue
-        print(f"reuse the shipped agent ppo-{a.policy}:{SHIPPED_GEN_NAME} as {a.label} "
-              f"(--retrain trains it instead) -> {a.run}", flush=True)
-        shutil.copytree(src, a.run)
+        reuse_shipped(SHIPPED_GEN_NAME, a.policy, a.run, agent_config(
+            a.policy, iterations=iterations, seed=0, opts=opts.fig3_options(), **a.overrides))
 
 
 def train_agents(opts: Fig3Options) -> dict[str, list[Path]]:
