@@ -91,8 +91,9 @@ def test_grid_order_and_bad_options(tmp_path):
     runs = grid(DiagnosisOptions(out=tmp_path, seeds=2))
     long = [r for r in runs if r.schedule == LONG]
     early = [r for r in runs if r.schedule == EARLY]
-    assert len(runs) == 2 * 5 + 2 + 2 and len(long) == 2
-    assert [(r.variant, r.iterations) for r in early] == [("separate-extractors", 500)] * 2
+    assert len(runs) == 2 * 5 + 2 * 2 + 2 and len(long) == 2
+    assert [(r.variant, r.iterations) for r in early] == [
+        ("separate-extractors", 500), ("output-scaled", 500)] * 2
     assert runs[-2:] == long and all(r.start_from is not None for r in long)
     with pytest.raises(ValueError, match="variants \\['nope'\\]"):
         DiagnosisOptions(variants=("nope",))
@@ -102,3 +103,24 @@ def test_grid_order_and_bad_options(tmp_path):
         DiagnosisOptions(map_kind="town08")
     with pytest.raises(ValueError, match="long_iterations = 100"):
         DiagnosisOptions(iterations=200, long_iterations=100)
+
+
+def test_output_scaled_transformer_is_the_same_network_with_scaled_features() -> None:
+    """``transformer_output_scale`` multiplies the extractor's output and adds no parameter;
+    the other networks refuse it."""
+    from controllers.ppo.config import make_train_config
+    from controllers.ppo.persistence import build_model
+
+    base = build_model(make_train_config("transformer", seed=3)).policy
+    scaled = build_model(make_train_config("transformer", seed=3,
+                                           transformer_output_scale=0.125)).policy
+    assert sum(p.numel() for p in base.parameters()) == sum(
+        p.numel() for p in scaled.parameters())
+    obs = torch.rand((4, *base.observation_space.shape))
+    base.set_training_mode(False)
+    scaled.set_training_mode(False)
+    with torch.no_grad():
+        torch.testing.assert_close(scaled.features_extractor(obs),
+                                   0.125 * base.features_extractor(obs))
+    with pytest.raises(ValueError, match="only the transformer policy has it"):
+        make_train_config("lstm", transformer_output_scale=0.5)

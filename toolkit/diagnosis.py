@@ -35,8 +35,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "sigma-narrow": {"log_std_init": -2.5},  # σ ≈ 0.08 (0.4 levels), default −1.5: σ ≈ 0.22
     "lr-3e-5": {"lr": 3e-5},  # paper: 1e-4
     "entropy-0.01": {"ent_coef": 0.01},  # sb3 default 0.0
-    # a mechanism test: the critic's value loss no longer trains the actor's features
+    # mechanism tests: the critic's value loss no longer trains the actor's features; the
+    # Transformer's output features at the LSTM's scale (1/sqrt(d_model), no new parameter)
     "separate-extractors": {"share_features_extractor": False},
+    "output-scaled": {"transformer_output_scale": 128 ** -0.5},
 }
 #: The grid's σ / learning-rate / entropy variants (the paper's schedule, and the default
 #: continued to the long one).
@@ -63,7 +65,7 @@ class DiagnosisOptions:
     iterations: int = 2000
     long_iterations: int = 4000
     variants: tuple[str, ...] = GRID_VARIANTS
-    early_variants: tuple[str, ...] = ("separate-extractors",)
+    early_variants: tuple[str, ...] = ("separate-extractors", "output-scaled")
     early_iterations: int = 500
     workers: int = 2
     trip_settings: int = 10

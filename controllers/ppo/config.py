@@ -89,6 +89,12 @@ class TrainConfig(BaseModel):
         DEFAULT_LOG_STD_INIT, ge=-20.0, le=5.0,
         description="initial log σ of the Gaussian policy, normalised action units",
     )
+    transformer_output_scale: float = Field(
+        1.0, gt=0.0, le=1.0, description="factor on the Transformer extractor's output (the "
+        "class token after the final LayerNorm, whose entries are ~1 each); 1: the paper's "
+        "network; 1/sqrt(d_model) gives the action head inputs of the LSTM's scale (README: "
+        "why the Transformer collapses); only the transformer policy has it",
+    )
     ent_coef: float = Field(
         0.0, ge=0.0, le=1.0, description="entropy bonus coefficient of the PPO loss (sb3: 0.0)"
     )
@@ -156,7 +162,7 @@ class TrainConfig(BaseModel):
         return tuple(out)
 
     @field_validator("lr", "gamma", "log_std_init", "ent_coef", "clip_range", "gae_lambda",
-                     "vf_coef", "max_grad_norm")
+                     "vf_coef", "max_grad_norm", "transformer_output_scale")
     @classmethod
     def _finite(cls, value: float) -> float:
         if not math.isfinite(value):
@@ -178,6 +184,9 @@ class TrainConfig(BaseModel):
             raise ValueError(
                 f"batch_size = {self.batch_size}: must be None or 1..n_steps*n_envs = {rollout}"
             )
+        if self.policy != "transformer" and self.transformer_output_scale != 1.0:
+            raise ValueError(f"transformer_output_scale = {self.transformer_output_scale}: "
+                             f"only the transformer policy has it (policy = {self.policy!r})")
         if self.settings is not None and self.setting is not None:
             raise ValueError(f"setting = {self.setting} and settings = {list(self.settings)}: "
                              "give one setting or a multi-setting pool, not both")

@@ -148,6 +148,7 @@ class TransformerExtractor(_ScaledWindow):
         dim_feedforward: encoder feed-forward width (the paper does not say; 4·d = 512).
         dropout: encoder dropout (PyTorch's default 0.1), active only in training mode.
         mlp_layers: layers of the per-step MLP (the paper does not say; 2).
+        output_scale: factor on the output features (1: the paper's network; no parameter).
 
     Pre-norm encoder layers (``norm_first``) with a final LayerNorm, for stable training from
     scratch with the paper's small batches; the class token and positions start at N(0, 0.02²).
@@ -155,8 +156,9 @@ class TransformerExtractor(_ScaledWindow):
 
     def __init__(self, observation_space: gym.spaces.Box, d_model: int = HIDDEN,
                  n_heads: int = 4, n_layers: int = 2, dim_feedforward: int = 4 * HIDDEN,
-                 dropout: float = 0.1, mlp_layers: int = 2) -> None:
+                 dropout: float = 0.1, mlp_layers: int = 2, output_scale: float = 1.0) -> None:
         super().__init__(observation_space, features_dim=d_model)
+        self.output_scale = float(output_scale)
         if d_model % n_heads:
             raise ValueError(f"d_model = {d_model} must be divisible by n_heads = {n_heads}")
         self.mlp = step_mlp(self.n_features, d_model, mlp_layers)
@@ -171,7 +173,8 @@ class TransformerExtractor(_ScaledWindow):
         x = self.mlp(self.scale(observations))  # (B, K, d)
         cls = self.class_token.expand(x.shape[0], -1, -1)
         z = self.encoder(torch.cat([cls, x], dim=1) + self.pos_embedding)  # (B, K+1, d)
-        return z[:, 0]  # the class token's output: O_i^final
+        out = z[:, 0]  # the class token's output: O_i^final
+        return out if self.output_scale == 1.0 else out * self.output_scale
 
 
 class MLPExtractor(_ScaledWindow):

@@ -39,7 +39,8 @@ def make_model(policy: str, env: VecEnv, seed: int = 0, lr: float = 1e-4, gamma:
                share_features_extractor: bool = True, log_std_init: float = DEFAULT_LOG_STD_INIT,
                device: str = "cpu", *, ent_coef: float = 0.0, clip_range: float = 0.2,
                gae_lambda: float = 0.95, vf_coef: float = 0.5,
-               max_grad_norm: float = 0.5, fused_adam: bool = True, lean: bool = True) -> PPO:
+               max_grad_norm: float = 0.5, fused_adam: bool = True, lean: bool = True,
+               transformer_output_scale: float = 1.0) -> PPO:
     """The untrained PPO agent (sb3) with the paper's extractor for ``policy``.
 
     Args:
@@ -60,12 +61,16 @@ def make_model(policy: str, env: VecEnv, seed: int = 0, lr: float = 1e-4, gamma:
         fused_adam: torch's fused Adam where the device supports it (module docstring).
         lean: build :class:`~controllers.ppo.fast_ppo.FastPPO` (the same training, faster);
             False: sb3's ``PPO``.
+        transformer_output_scale: factor on the Transformer extractor's output features
+            (1: the paper's network; ``TrainConfig.transformer_output_scale``).
     """
     if policy not in EXTRACTORS:
         raise ValueError(f"policy = {policy!r}: allowed {POLICIES}")
     policy_kwargs: dict[str, Any] = {
         "features_extractor_class": EXTRACTORS[policy],
-        "features_extractor_kwargs": {},
+        "features_extractor_kwargs": (
+            {"output_scale": transformer_output_scale}
+            if policy == "transformer" and transformer_output_scale != 1.0 else {}),
         "net_arch": [],
         "share_features_extractor": share_features_extractor,
         "optimizer_class": torch.optim.Adam,
@@ -97,4 +102,5 @@ def model_from_config(config: TrainConfig, env: VecEnv) -> PPO:
                       config.n_epochs, config.batch_size, config.share_features_extractor,
                       config.log_std_init, config.device, ent_coef=config.ent_coef,
                       clip_range=config.clip_range, gae_lambda=config.gae_lambda,
-                      vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm)
+                      vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm,
+                      transformer_output_scale=config.transformer_output_scale)
