@@ -572,6 +572,24 @@ TRADEOFF_COLUMNS = ("controller", "late_rate_mean", "late_rate_lo", "late_rate_h
                     "rel_max_movement_mean", "rel_max_movement_lo", "rel_max_movement_hi")
 
 
+def tradeoff_curves(controllers: Iterable[str]) -> dict[str, list[str]]:
+    """The polylines of the trade-off figure: the fixed levels (``actn:<k>``) and each level
+    sweep of one controller family (``mpc-osqp:level=2``, ``mpc-osqp:level=5`` …, the other
+    options equal), each in increasing level; only curves of two or more controllers."""
+    curves: dict[str, list[tuple[float, str]]] = {}
+    for name in dict.fromkeys(controllers):
+        level = fixed_level(name)
+        if level is not None:
+            curves.setdefault("fixed levels", []).append((level, name))
+            continue
+        m = re.search(r"(?:^|[:,])level=([0-9]+(?:\.[0-9]+)?)(?=,|$)", name)
+        if m is None or "=" in name.split(":", 1)[0]:  # no level, or a labelled spec
+            continue
+        rest = (name[:m.start()] + name[m.end():]).rstrip(":,").replace(":,", ":")
+        curves.setdefault(rest, []).append((float(m.group(1)), name))
+    return {k: [n for _, n in sorted(v)] for k, v in curves.items() if len(v) > 1}
+
+
 def draw_tradeoff(
     ax: Axes, summary_df: pd.DataFrame, curves: Mapping[str, Sequence[str]] | None = None
 ) -> Axes:

@@ -164,3 +164,16 @@ def test_fig_convergence_writes_png_and_pdf(tmp_path) -> None:
     paths = figures.fig_convergence(c, {"lstm": 25, "transformer": None}, 5,
                                     tmp_path / "fig3", {"lstm": "LSTM"})
     assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_tradeoff_curves_order_each_sweep_by_level() -> None:
+    """Fixed levels and each MPC family's level sweep, in increasing level (not the string
+    order that put level=10 before level=2); single points and labelled specs draw no line."""
+    names = ["actn:10", "actn:2", "mpc-osqp:level=10", "mpc-osqp:level=2", "mpc-osqp:level=5",
+             "mpc-casadi:level=8", "mpc-casadi:level=2", "mpc-casadi:level=5,horizon=6",
+             "rand", "BestFixed3", "X=mpc-osqp:level=3"]
+    assert figures.tradeoff_curves(names) == {
+        "fixed levels": ["actn:2", "actn:10"],
+        "mpc-osqp": ["mpc-osqp:level=2", "mpc-osqp:level=5", "mpc-osqp:level=10"],
+        "mpc-casadi": ["mpc-casadi:level=2", "mpc-casadi:level=8"],
+    }

@@ -552,7 +552,13 @@ def figures(
     results_dir: Annotated[Path, typer.Argument(help="folder written by `sleepcruise evaluate`")],
 ) -> None:
     """Draw figures 4–6 and the trade-off figure from saved results (no simulation)."""
-    from analysis.figures import fig_cloud, fig_late_rate, fig_tradeoff, fig_wakeup_rate
+    from analysis.figures import (
+        fig_cloud,
+        fig_late_rate,
+        fig_tradeoff,
+        fig_wakeup_rate,
+        tradeoff_curves,
+    )
     from analysis.stats import controller_summary
     from toolkit.runner import load_results
 
@@ -566,12 +572,7 @@ def figures(
     paths = fig_cloud(df, fig_dir / "fig4_cloud")
     paths += fig_late_rate(summary, fig_dir / "fig5_late_rate")
     paths += fig_wakeup_rate(summary, fig_dir / "fig6_wakeup_rate")
-    fixed = sorted(
-        (c for c in df.controller.unique() if c.startswith("actn:")),
-        key=lambda c: float(c.split(":")[1]),
-    )
-    mpc = sorted(c for c in df.controller.unique() if c.startswith("mpc-osqp"))
-    curves = {k: v for k, v in {"fixed levels": fixed, "mpc-osqp": mpc}.items() if len(v) > 1}
+    curves = tradeoff_curves(df.controller.unique())
     paths += fig_tradeoff(summary, fig_dir / "fig_tradeoff", curves or None)
     typer.echo("\n".join(map(str, paths)))
 
