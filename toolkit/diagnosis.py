@@ -184,15 +184,17 @@ def _train_run(r: DiagnosisRun, env_config: dict[str, Any]) -> Path:
     return r.run
 
 
-def train_grid(opts: DiagnosisOptions, progress: bool = True) -> list[DiagnosisRun]:
-    """Train every unfinished run of the grid in ``opts.workers`` processes (resumable: a
-    finished run is kept, an unfinished one continued); a long run waits for its paper run."""
+def train_grid(opts: DiagnosisOptions, progress: bool = True,
+               runs: Sequence[DiagnosisRun] | None = None) -> list[DiagnosisRun]:
+    """Train every unfinished run of ``runs`` (default: the grid, :func:`grid`), in that
+    order, in ``opts.workers`` processes (resumable: a finished run is kept, an unfinished one
+    continued); a long run waits for its paper run."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     from tqdm import tqdm
 
-    runs = grid(opts)
+    runs = list(grid(opts) if runs is None else runs)
     todo = [r for r in runs if not is_done(r)]
     if not todo:
         return runs
