@@ -795,7 +795,8 @@ def diagnosis_groups(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
     for (policy, variant, _schedule), g in table.groupby(["policy", "variant", "schedule"],
                                                         sort=False):
         its = int(g["iterations"].max())
-        groups.append((f"{policy}\n{variant}\n{its} it", g))
+        net = {"transformer": "TF", "lstm": "LSTM", "mlp": "MLP"}.get(policy, policy)
+        groups.append((f"{net}\n{variant}\n{its} it", g))
     return groups
 
 

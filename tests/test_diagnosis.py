@@ -55,6 +55,10 @@ def test_grid_runs_and_table(small_grid):
                            / "train.json").read_text())
     assert separate["share_features_extractor"] is False
     assert any(str(p).endswith("fig_diagnosis.png") for p in paths)
+    cached = json.loads((run_path(opts.out, "mlp", "default", PAPER, 0)
+                         / "raw_action_stats.json").read_text())
+    assert cached["key"]["iterations"] == 2 and cached["stats"]["clipped_share"] == float(
+        table.query("variant == 'default' and schedule == 'paper'").clipped_share.iloc[0])
     s = summary(table)
     assert set(s.columns) >= {"seeds", "collapsed", "mean_level", "raw_mean_median"}
 

@@ -460,7 +460,8 @@ def diagnose(
     early_variants: Annotated[str, typer.Option(
         help="comma-separated set-ups trained for --early-iterations only, a mechanism test "
              "('none': no such runs); separate-extractors: actor and critic without a shared "
-             "feature extractor")] = "separate-extractors",
+             "feature extractor; output-scaled: the Transformer's output features × "
+             "1/sqrt(128)")] = "separate-extractors,output-scaled",
     early_iterations: Annotated[int, typer.Option(
         help="PPO iterations of the early runs", min=1)] = 500,
     map_kind: Annotated[str, typer.Option(

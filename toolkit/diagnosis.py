@@ -284,6 +284,26 @@ def raw_action_stats(ctrl: Any, settings: Sequence[int], seed: int,
 
 
 DIAGNOSIS_CSV = "diagnosis.csv"
+#: Per run: :func:`raw_action_stats` with the model and trips it was measured on.
+RAW_STATS_JSON = "raw_action_stats.json"
+
+
+def _cached_raw_stats(r: DiagnosisRun, settings: Sequence[int], seed: int,
+                      env: dict[str, Any], make: Any) -> dict[str, float]:
+    """:func:`raw_action_stats` of run ``r``, from ``<run>/raw_action_stats.json`` when it
+    was measured on the same model (iterations), trips and env; else measured and stored."""
+    import json
+
+    key = {"iterations": r.iterations, "settings": [int(k) for k in settings],
+           "seed": int(seed), "env": env}
+    path = r.run / RAW_STATS_JSON
+    if path.is_file():
+        stored = json.loads(path.read_text())
+        if stored.get("key") == key:
+            return stored["stats"]
+    stats = raw_action_stats(make(_spec(r)), settings, seed, env)
+    atomic_write_text(path, json.dumps({"key": key, "stats": stats}, indent=1))
+    return stats
 
 
 def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame:
@@ -309,7 +329,7 @@ def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame
             "wake_rate": float(trips["woke"].mean()),
             "late_rate": float(trips["late_rate"].mean()),
             "reward": float(trips["accumulated_reward"].mean()),
-            **raw_action_stats(make(_spec(r)), settings, seeds[0], opts.env),
+            **_cached_raw_stats(r, settings, seeds[0], opts.env, make),
         })
     table = pd.DataFrame(rows)
     table["collapsed"] = table["clipped_share"] > 0.99
