@@ -172,13 +172,38 @@ def clear_file_caches() -> None:
     clear_map_cache()
 
 
+def _trip_streams(trip_seed: int, setting: int) -> list[np.random.SeedSequence]:
+    """The eight independent random streams of one trip (``setting``: −1 for none)."""
+    return np.random.SeedSequence([int(trip_seed), setting + 1, 0x51EE9]).spawn(8)
+
+
+#: :func:`build_scenario`'s stream that draws the road profile and nothing else.
+_ROAD_STREAM = 4
+
+
+@functools.lru_cache(maxsize=128)
+def _road_cached(road_class: str, length_m: float, trip_seed: int, setting: int) -> np.ndarray:
+    """A trip's road heights (m), drawn from its own road stream, so a trip met again (a
+    training pool's, or the same trip for every controller in one process) reuses them bit
+    for bit instead of repeating the inverse FFT, about 80 % of a reset's cost. Keyed by all
+    the draw depends on; callers get a copy (:func:`trip_road_profile`)."""
+    rng = np.random.default_rng(_trip_streams(trip_seed, setting)[_ROAD_STREAM])
+    return road_profile(road_class, length_m, ROAD_DX_M, rng)
+
+
+def trip_road_profile(road_class: str, length_m: float, trip_seed: int,
+                      setting: int) -> np.ndarray:
+    """The road heights (m, on the ``ROAD_DX_M`` grid) of trip ``trip_seed`` in ``setting``
+    (−1: none): :func:`envs.roughness.road_profile` on the trip's road stream (cached)."""
+    return _road_cached(road_class, float(length_m), int(trip_seed), int(setting)).copy()
+
+
 def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
     """Draw a trip's scenario from ``trip_seed`` and the config's traffic setting (the route
     too: :func:`envs.maps.build_route`)."""
     tr = cfg.traffic
     setting = -1 if tr.setting_index is None else tr.setting_index
-    streams = np.random.SeedSequence([int(trip_seed), setting + 1, 0x51EE9]).spawn(8)
-    rngs = [np.random.default_rng(s) for s in streams]
+    rngs = [np.random.default_rng(s) for s in _trip_streams(int(trip_seed), setting)]
     road_map, route = _route_cached(
         cfg.map.model_dump_json(), cfg.route.model_dump_json(), tr.setting_index, int(trip_seed)
     )
@@ -231,7 +256,8 @@ def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
     if cfg.vehicle.roughness == "none":
         road = np.zeros(2)
     else:
-        road = road_profile(cfg.vehicle.roughness, arrays.length_m + 10.0, ROAD_DX_M, rngs[4])
+        road = trip_road_profile(cfg.vehicle.roughness, arrays.length_m + 10.0, int(trip_seed),
+                                 setting)
     bias = rngs[5].normal(0.0, cfg.imu.bias_std_mps2, 3)
     rng_state = rngs[6].integers(1, 2**63 - 1, size=3, dtype=np.uint64)
     eta = checkpoint_etas(route, cfg.eta.method, cfg.eta.curve_lat_accel_mps2, tr.stop_wait_s)
