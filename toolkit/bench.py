@@ -38,17 +38,21 @@ class _UniformLevels(Controller):
 
 
 def bench_sim(
-    n_trips: int = 6, seed: int = 0, progress: bool = False, backend: str = "numba"
+    n_trips: int = 6, seed: int = 0, progress: bool = False, backend: str = "numba",
+    setting: int | None = None,
 ) -> dict[str, Any]:
     """Simulation speed on the default config: one env, one core, 100 Hz physics.
 
     ``backend``: ``sim.backend`` ("numba" or "sumo"); with "sumo" the built-in backend runs
-    the same trips in the same call as the reference (``reference``).
+    the same trips in the same call as the reference (``reference``). ``setting``: the trips'
+    traffic setting (None: the default config's).
 
     Drives ``n_trips`` full default routes at random levels (the infant's wake-up is disabled
     so every trip runs all its sections; wake-ups do not change the cost of a section).
     Returns ``sim_seconds_per_wall_second`` (inside the simulator), ``env_step_ms_median`` and
-    ``env_step_ms_p95`` (whole ``env.step``: simulation + features + reward), plus context.
+    ``env_step_ms_p95`` (whole ``env.step``: simulation + features + reward), the mean reset
+    of a new trip and of the same trip again (``reset_again_wall_s_mean``, a training pool's
+    case: route and road cached), plus context.
     """
     from tqdm import tqdm
 
@@ -56,7 +60,8 @@ def bench_sim(
     from controllers.episode import run_episode
     from envs.env import SleepCruiseEnv
 
-    env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0}, sim={"backend": backend})
+    env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0}, sim={"backend": backend},
+                         traffic={"setting_index": setting})
     levels = _UniformLevels(seed)
     reset = env.backend.reset
     reset_wall_s: list[float] = []
@@ -91,6 +96,11 @@ def bench_sim(
         for trip in tqdm(range(n_trips), desc="bench sim", disable=not progress):
             ep = run_episode(levels, env, seed=int(seed) * 1000 + trip, action_dtype=np.float64)
             steps_ms += [t * 1e3 for t in ep.step_times_s]
+        again_wall_s = []  # the same trips reset again (a training pool's): cached road, route
+        for trip in range(n_trips):
+            t0 = time.perf_counter()
+            reset(int(seed) * 1000 + trip)
+            again_wall_s.append(time.perf_counter() - t0)
     finally:
         backend.drive_section = drive
         backend.reset = reset
@@ -99,14 +109,16 @@ def bench_sim(
     if backend_name == "sumo":
         extra["reference"] = {
             k: v
-            for k, v in bench_sim(n_trips, seed, progress, "numba").items()
+            for k, v in bench_sim(n_trips, seed, progress, "numba", setting).items()
             if k in ("backend", "sim_seconds_per_wall_second", "vehicles_mean", "simulated_s")
         }
     return {
         "benchmark": "sim",
+        "setting": setting,
         **extra,
         "vehicles_mean": float(np.mean(vehicles)) if vehicles else 0.0,
         "reset_wall_s_mean": float(np.mean(reset_wall_s)) if reset_wall_s else 0.0,
+        "reset_again_wall_s_mean": float(np.mean(again_wall_s)),
         "sim_seconds_per_wall_second": sim_s / sim_wall_s,
         "env_step_ms_median": float(np.median(steps_ms)),
         "env_step_ms_p95": float(np.percentile(steps_ms, 95)),

@@ -233,13 +233,17 @@ def bench_sim_cmd(
     backend: Annotated[
         str, typer.Option(help="sim.backend: numba (built-in) or sumo (extra [sumo])")
     ] = "numba",
+    setting: Annotated[int | None, typer.Option(
+        help="traffic setting of the trips (its road class, traffic, …); default: the "
+        "default config's (a smooth road)", min=0)] = None,
 ) -> None:
-    """Simulation speed: simulated seconds per wall second and env step time."""
+    """Simulation speed: simulated seconds per wall second, env step and reset times."""
     from toolkit.bench import bench_sim
 
     if backend not in ("numba", "sumo"):
         raise typer.BadParameter(f"--backend {backend!r}: allowed numba, sumo")
-    res = bench_sim(n_trips=trips, seed=seed, progress=not json_out, backend=backend)
+    res = bench_sim(n_trips=trips, seed=seed, progress=not json_out, backend=backend,
+                    setting=setting)
     if json_out:
         typer.echo(json.dumps(res))
         return
