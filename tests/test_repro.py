@@ -224,3 +224,34 @@ def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
     assert all(j.opts.map_kind == "carla-town07" for j in jobs)
     assert not (town.results_dir / "protocols" / "generalisation" / "lstm").exists()
     assert len(repro.pending_training(town, ["fig3"])) == 6
+
+
+def test_quick_reproduction_drives_carla_town07_by_default(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]
+                                                           ) -> None:
+    """`sleepcruise repro --quick` runs on CARLA's Town07 unless told otherwise: the tuning and
+    the comparison drive the shipped Town07 (shrunk here to 1 setting × 2 seeds), every trip
+    to its end without a collision, and the printed tables name the map."""
+    import json
+
+    quick_scale = repro.scale
+
+    def tiny(quick: bool, map_kind: str = repro.REPRO_MAP) -> dict:
+        sc = quick_scale(quick, map_kind)
+        return {**sc, "settings": sc["settings"][:1], "seeds": sc["seeds"][:2],
+                "cloud_trips": 2, "tune": sc["tune"].subset(1, 1)}
+
+    monkeypatch.setattr(repro, "scale", tiny)
+    opts = repro.ReproOptions(out=tmp_path, quick=True, protocols=(), oracle=False, workers=1)
+    paths = repro.run(opts, ["fig5"])
+    assert any(p.name == "fig5_late_rate.png" for p in paths)
+    manifest = json.loads((opts.results_dir / "manifest.json").read_text())
+    assert manifest["env_config"]["map"]["kind"] == "carla-town07"
+    df = repro.ensure_results(opts)
+    assert set(df.controller) >= {"actn:2", "actn:8", "rand"} and len(df) >= 8
+    # every trip ends at the route's end or at the paper's wake-up termination
+    assert (df.completed | df.woke).all() and (df.collisions == 0).all()
+    assert df.query("controller == 'actn:2'").completed.all()
+    out = capsys.readouterr().out
+    assert "map: CARLA Town07" in out
