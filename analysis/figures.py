@@ -801,10 +801,11 @@ def diagnosis_groups(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
 
 
 def draw_diagnosis(ax: Axes, table: pd.DataFrame, column: str) -> Axes:
-    """One dot per seed of ``column`` (``mean_level`` on the held-out trips, or
-    ``raw_mean_median``, the policy's Gaussian mean before the clip to [−1, 1], drawn on a
-    symlog axis with the unclipped band shaded) at each group of :func:`diagnosis_groups`;
-    collapsed runs (every sample clips to one level) in red."""
+    """One dot per seed of ``column`` (``policy_level_mean``, the level the policy chooses on
+    the held-out trips, ``mean_level``, or ``raw_mean_median``, the policy's Gaussian mean
+    before the clip to [−1, 1], drawn on a symlog axis with the unclipped band shaded) at
+    each group of :func:`diagnosis_groups`; collapsed runs (every sample clips to one level)
+    in red."""
     groups = diagnosis_groups(table)
     for x, (_, g) in enumerate(groups):
         jitter = np.linspace(-0.15, 0.15, len(g)) if len(g) > 1 else np.zeros(1)
@@ -822,7 +823,8 @@ def draw_diagnosis(ax: Axes, table: pd.DataFrame, column: str) -> Axes:
         ax.set_ylabel("policy mean μ before the clip")
     else:
         ax.set_ylim(-0.5, 10.5)
-        ax.set_ylabel(column.replace("_", " ") + " (held-out trips)")
+        ax.set_ylabel({"policy_level_mean": "level the policy chooses"}.get(
+            column, column.replace("_", " ")) + " (held-out trips)")
     return ax
 
 
@@ -833,7 +835,8 @@ def fig_diagnosis(table: pd.DataFrame, out_stem: str | os.PathLike[str]) -> list
     with paper_style():
         fig, axes = plt.subplots(1, 2, figsize=(max(2 * COLUMN_WIDTH_IN, 1.4 * n), 3.0))
         try:
-            draw_diagnosis(axes[0], table, "mean_level")
+            draw_diagnosis(axes[0], table, "policy_level_mean" if "policy_level_mean" in table
+                           else "mean_level")
             draw_diagnosis(axes[1], table, "raw_mean_median")
             axes[1].legend(fontsize=6, loc="best")
             fig.tight_layout()

@@ -60,7 +60,8 @@ def test_grid_runs_and_table(small_grid):
     assert cached["key"]["iterations"] == 2 and cached["stats"]["clipped_share"] == float(
         table.query("variant == 'default' and schedule == 'paper'").clipped_share.iloc[0])
     s = summary(table)
-    assert set(s.columns) >= {"seeds", "collapsed", "mean_level", "raw_mean_median"}
+    assert set(s.columns) >= {"seeds", "collapsed", "policy_level_mean", "mean_level",
+                              "raw_mean_median"}
 
 
 def test_long_run_continues_the_paper_run(small_grid):
@@ -86,7 +87,8 @@ def test_clip_detector_separates_inside_from_saturated(small_grid):
         agent.model.policy.action_net.weight.zero_()
         agent.model.policy.action_net.bias.fill_(-50.0)
     saturated = raw_action_stats(agent, [170], 1000, SHORT)
-    assert saturated["clipped_share"] == 1.0
+    assert saturated["clipped_share"] == 1.0 and saturated["policy_level_mean"] == 0.0
+    assert 4.0 < inside["policy_level_mean"] < 6.0  # μ ≈ 0: level ≈ 5
     assert saturated["raw_mean_median"] == pytest.approx(-50.0)
     assert saturated["sigma_mean"] == pytest.approx(float(np.exp(-1.5)), rel=0.05)
 

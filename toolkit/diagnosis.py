@@ -3,8 +3,10 @@
 ``sleepcruise diagnose`` trains one network (default: the Transformer) on Fig. 3's set-up
 (paper §V-A: traffic setting 0, the pool of 100 trips, 2000 iterations × 20 sections, Adam)
 for several seeds under a small one-factor-at-a-time grid of the settings that matter
-(:data:`VARIANTS`: the initial action σ, the learning rate, the entropy bonus), continues the
-default runs to a longer schedule, and the reference network (the LSTM) under the default.
+(:data:`GRID_VARIANTS`: the initial action σ, the learning rate, the entropy bonus),
+continues the default runs to a longer schedule, trains the reference network (the LSTM)
+under the default, and trains mechanism variants (separate actor and critic extractors; the
+Transformer's output features scaled to the LSTM's) over the first ``early_iterations``.
 Every agent then drives the same held-out trips (:func:`diagnosis_trips`) and is summarised by
 its mean level, wake-up and late rates, accumulated reward and the *raw* Gaussian mean of its
 policy before the action is clipped to [−1, 1] (:func:`raw_action_stats`): a mean far outside
@@ -249,9 +251,11 @@ def raw_action_stats(ctrl: Any, settings: Sequence[int], seed: int,
     """The policy's Gaussian mean μ (normalised action units, *before* the clip to [−1, 1]
     that maps it to a level 5 + 5·a) and σ over every decision of one trip per setting.
 
-    ``clipped_share``: the share of decisions where μ lies more than 3σ outside [−1, 1], so
-    that > 99.8 % of sampled actions clip to the same boundary level — the policy gets the
-    same trip whatever it samples, and PPO's gradient on μ carries no reward signal.
+    ``policy_level_mean``: the mean over the decisions of the level the policy chooses,
+    5 + 5·clip(μ, −1, 1) (its deterministic action); ``clipped_share``: the share of
+    decisions where μ lies more than 3σ outside [−1, 1], so that > 99.8 % of sampled actions
+    clip to the same boundary level — the policy gets the same trip whatever it samples, and
+    PPO's gradient on μ carries no reward signal.
     ``ctrl``: a continuous-action :class:`controllers.ppo.agent.PPOController`."""
     import torch
 
@@ -278,7 +282,8 @@ def raw_action_stats(ctrl: Any, settings: Sequence[int], seed: int,
         run_episode(ctrl, SleepCruiseEnv(config=cfg), seed=int(seed))
     mu, sd = np.asarray(means), np.asarray(sigmas)
     outside = np.maximum(mu - 1.0, -1.0 - mu)
-    return {"raw_mean_median": float(np.median(mu)), "raw_mean_min": float(mu.min()),
+    return {"policy_level_mean": float(np.mean(5.0 + 5.0 * np.clip(mu, -1.0, 1.0))),
+            "raw_mean_median": float(np.median(mu)), "raw_mean_min": float(mu.min()),
             "raw_mean_max": float(mu.max()), "sigma_mean": float(sd.mean()),
             "clipped_share": float(np.mean(outside > 3.0 * sd))}
 
@@ -294,7 +299,7 @@ def _cached_raw_stats(r: DiagnosisRun, settings: Sequence[int], seed: int,
     was measured on the same model (iterations), trips and env; else measured and stored."""
     import json
 
-    key = {"iterations": r.iterations, "settings": [int(k) for k in settings],
+    key = {"version": 2, "iterations": r.iterations, "settings": [int(k) for k in settings],
            "seed": int(seed), "env": env}
     path = r.run / RAW_STATS_JSON
     if path.is_file():
@@ -341,7 +346,7 @@ def summary(table: pd.DataFrame) -> pd.DataFrame:
     """Per (policy, variant, schedule): seeds, collapsed seeds and the means over seeds."""
     keys = ["policy", "variant", "schedule"]
     g = table.groupby(keys, sort=False)
-    out = g[["mean_level", "wake_rate", "late_rate", "reward"]].mean()
+    out = g[["policy_level_mean", "mean_level", "wake_rate", "late_rate", "reward"]].mean()
     out.insert(0, "collapsed", g["collapsed"].sum().astype(int))
     out.insert(0, "seeds", g.size())
     out["raw_mean_median"] = g["raw_mean_median"].median()
