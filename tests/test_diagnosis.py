@@ -130,3 +130,14 @@ def test_output_scaled_transformer_is_the_same_network_with_scaled_features() ->
                                    0.125 * base.features_extractor(obs))
     with pytest.raises(ValueError, match="only the transformer policy has it"):
         make_train_config("lstm", transformer_output_scale=0.5)
+
+
+def test_collapse_iteration_reads_the_reward_log() -> None:
+    from toolkit.diagnosis import collapse_iteration
+
+    log = pd.DataFrame({"iteration": range(1, 11), "episodes": [1] * 10,
+                        "wake_rate": [1, 0, 1, 0, 0, 0, 0, 0, 0, 0]})
+    assert collapse_iteration(log, raw_mean=-50.0) == 4  # last wake-up at 3
+    up = log.assign(wake_rate=[0, 1, 0, 1, 1, 1, 1, 1, 1, 1])
+    assert collapse_iteration(up, raw_mean=+50.0) == 4  # every episode wakes from 4
+    assert collapse_iteration(log.assign(wake_rate=[0] * 9 + [1]), raw_mean=-50.0) is None

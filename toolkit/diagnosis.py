@@ -288,6 +288,21 @@ def raw_action_stats(ctrl: Any, settings: Sequence[int], seed: int,
             "clipped_share": float(np.mean(outside > 3.0 * sd))}
 
 
+def collapse_iteration(rewards: pd.DataFrame, raw_mean: float) -> int | None:
+    """The iteration from which a collapsed run's training episodes all drove its boundary
+    level, read from its reward log (``rewards.csv``): below the clip (level 0) the first
+    iteration after its last wake-up; above it (level 10) the first from which every episode
+    woke the infant. None if that iteration is the run's last (no evidence of a collapse)."""
+    eps = rewards[rewards["episodes"] > 0]
+    if raw_mean < 0.0:
+        woke = eps[eps["wake_rate"] > 0.0]
+        start = int(woke["iteration"].max()) + 1 if len(woke) else 1
+    else:
+        calm = eps[eps["wake_rate"] < 1.0]
+        start = int(calm["iteration"].max()) + 1 if len(calm) else 1
+    return start if start < int(rewards["iteration"].max()) else None
+
+
 DIAGNOSIS_CSV = "diagnosis.csv"
 #: Per run: :func:`raw_action_stats` with the model and trips it was measured on.
 RAW_STATS_JSON = "raw_action_stats.json"
@@ -338,6 +353,11 @@ def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame
         })
     table = pd.DataFrame(rows)
     table["collapsed"] = table["clipped_share"] > 0.99
+    from controllers.ppo.callbacks import REWARDS_CSV
+
+    table["collapse_iteration"] = [
+        collapse_iteration(pd.read_csv(r.run / REWARDS_CSV), mu) if done else None
+        for r, mu, done in zip(runs, table["raw_mean_median"], table["collapsed"], strict=True)]
     atomic_write_text(Path(opts.out) / DIAGNOSIS_CSV, table.to_csv(index=False))
     return table
 
@@ -350,6 +370,8 @@ def summary(table: pd.DataFrame) -> pd.DataFrame:
     out.insert(0, "collapsed", g["collapsed"].sum().astype(int))
     out.insert(0, "seeds", g.size())
     out["raw_mean_median"] = g["raw_mean_median"].median()
+    if "collapse_iteration" in table:
+        out["collapsed_by_iteration"] = g["collapse_iteration"].max()
     return out.reset_index()
 
 
