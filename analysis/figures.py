@@ -796,7 +796,8 @@ def diagnosis_groups(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
                                                         sort=False):
         its = int(g["iterations"].max())
         net = {"transformer": "TF", "lstm": "LSTM", "mlp": "MLP"}.get(policy, policy)
-        groups.append((f"{net}\n{variant}\n{its} it", g))
+        name = variant.replace("-", "-\n", 1) if len(variant) > 12 else variant
+        groups.append((f"{net}\n{name}\n{its} it", g))
     return groups
 
 
