@@ -9,11 +9,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolkit.repro import ReproOptions
+from toolkit.repro import REPRO_MAP, REPRO_MAPS, ReproOptions
 
 
 def parser(description: str | None) -> argparse.ArgumentParser:
-    """``--quick``, ``--out``, ``--workers``, ``--controllers``."""
+    """``--quick``, ``--out``, ``--map``, ``--workers``, ``--controllers``."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--quick", action="store_true", help="small run for CI (seconds, not hours)")
     p.add_argument(
@@ -22,6 +22,9 @@ def parser(description: str | None) -> argparse.ArgumentParser:
         default=Path("results/paper"),
         help="results and figures folder (default results/paper)",
     )
+    p.add_argument("--map", dest="map_kind", choices=list(REPRO_MAPS), default=REPRO_MAP,
+                   help="carla-town07 (CARLA's Town07, as the paper; default) or town07 (the "
+                   "generated Town07-like maps)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument(
         "--controllers",
@@ -38,6 +41,7 @@ def options(args: argparse.Namespace) -> ReproOptions:
     return ReproOptions(
         out=args.out,
         quick=args.quick,
+        map_kind=args.map_kind,
         workers=args.workers,
         extra_controllers=tuple(split_specs(args.controllers)),
     )

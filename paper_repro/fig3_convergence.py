@@ -33,7 +33,7 @@ from analysis.convergence import (  # noqa: F401  (re-exported: the definition u
     reach_iteration,
     running_mean,
 )
-from toolkit.repro import FIG3_POLICIES, Fig3Options, fig3
+from toolkit.repro import FIG3_POLICIES, REPRO_MAP, REPRO_MAPS, Fig3Options, fig3
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -53,6 +53,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "--reuse", action="store_true", help="reuse finished runs on disk; continue unfinished ones"
     )
     ap.add_argument("--setting", type=int, default=0, help="traffic setting index (default 0)")
+    ap.add_argument("--map", dest="map_kind", choices=list(REPRO_MAPS), default=REPRO_MAP,
+                    help="carla-town07 (CARLA's Town07; default) or town07 (generated maps)")
     ap.add_argument("--data-regime", choices=("pool", "fresh"), default="pool")
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--n-steps", type=int, default=20)
@@ -76,6 +78,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         n_steps=args.n_steps,
         window=args.window,
         policies=tuple(args.policies.split(",")),
+        map_kind=args.map_kind,
     )
     try:
         opts.resolved()
