@@ -92,17 +92,29 @@ def test_package_data_ships_the_agent_files() -> None:
         assert any(fnmatch.fnmatch(rel, g) for g in globs), rel
 
 
-@pytest.mark.parametrize("agent", shipped_agents() if not shipped.AGENTS_DIR else [],
-                         ids=lambda a: a.spec)
-def test_every_agent_in_the_package_loads(agent: ShippedAgent) -> None:
-    """Each agent in controllers/ppo/agents/ loads by its name (none until the lead adds
-    the trained ones)."""
+def _package_agents() -> list[ShippedAgent]:
+    """The agents in the package's own folder (whatever ``$SLEEPCRUISE_AGENTS_DIR`` says)."""
+    saved, shipped.AGENTS_DIR = shipped.AGENTS_DIR, shipped.PACKAGE_AGENTS_DIR
+    try:
+        return shipped_agents()
+    finally:
+        shipped.AGENTS_DIR = saved
+
+
+@pytest.fixture
+def package_agents(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Load agents by name from the package's folder during the test."""
+    monkeypatch.setattr(shipped, "AGENTS_DIR", shipped.PACKAGE_AGENTS_DIR)
+
+
+@pytest.mark.parametrize("agent", _package_agents(), ids=lambda a: a.spec)
+def test_every_agent_in_the_package_loads(agent: ShippedAgent, package_agents: None) -> None:
+    """Each agent in controllers/ppo/agents/ loads by its name."""
     assert registry.make(agent.spec).policy_kind == agent.policy
 
 
-@pytest.mark.skipif(bool(shipped.AGENTS_DIR), reason="$SLEEPCRUISE_AGENTS_DIR replaces the "
-                    "package's agents")
-def test_the_shipped_paper_agents_drive_a_held_out_trip_without_training(tmp_path) -> None:
+def test_the_shipped_paper_agents_drive_a_held_out_trip_without_training(
+        tmp_path: Path, package_agents: None) -> None:
     """A fresh install evaluates Fig. 3's seed-0 agents by name (the main table's LSTM and TF
     rows): the LSTM drives a middle-low level, the Transformer the level 0 it collapsed to
     (its policy mean lies far below the clip, README "Why the Transformer collapses")."""

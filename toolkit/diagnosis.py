@@ -127,22 +127,26 @@ def run_path(out: Path, policy: str, variant: str, schedule: str, seed: int) -> 
     return Path(out) / policy / variant / schedule / f"seed{seed}"
 
 
+def _variant_run(opts: DiagnosisOptions, policy: str, variant: str, schedule: str, seed: int,
+                 iterations: int) -> DiagnosisRun:
+    """One run of ``variant`` (its :data:`VARIANTS` overrides) in the grid's layout."""
+    return DiagnosisRun(policy, variant, schedule, seed, iterations,
+                        run_path(opts.out, policy, variant, schedule, seed),
+                        overrides=tuple(sorted(VARIANTS[variant].items())))
+
+
 def grid(opts: DiagnosisOptions) -> list[DiagnosisRun]:
     """Every run of the grid, paper-schedule runs first, seed by seed, the long runs last."""
     runs: list[DiagnosisRun] = []
     for seed in range(opts.seeds):
-        for variant in opts.variants:
-            runs.append(DiagnosisRun(opts.policy, variant, PAPER, seed, opts.iterations,
-                                     run_path(opts.out, opts.policy, variant, PAPER, seed),
-                                     overrides=tuple(sorted(VARIANTS[variant].items()))))
+        runs += [_variant_run(opts, opts.policy, v, PAPER, seed, opts.iterations)
+                 for v in opts.variants]
         if opts.reference:
-            runs.append(DiagnosisRun(opts.reference, "default", PAPER, seed, opts.iterations,
-                                     run_path(opts.out, opts.reference, "default", PAPER, seed)))
+            runs.append(_variant_run(opts, opts.reference, "default", PAPER, seed,
+                                     opts.iterations))
     for seed in range(opts.seeds):
-        for variant in opts.early_variants:
-            runs.append(DiagnosisRun(opts.policy, variant, EARLY, seed, opts.early_iterations,
-                                     run_path(opts.out, opts.policy, variant, EARLY, seed),
-                                     overrides=tuple(sorted(VARIANTS[variant].items()))))
+        runs += [_variant_run(opts, opts.policy, v, EARLY, seed, opts.early_iterations)
+                 for v in opts.early_variants]
     if opts.long_iterations:
         for seed in range(opts.seeds):
             paper = run_path(opts.out, opts.policy, "default", PAPER, seed)
@@ -309,10 +313,12 @@ RAW_STATS_JSON = "raw_action_stats.json"
 
 
 def _cached_raw_stats(r: DiagnosisRun, settings: Sequence[int], seed: int,
-                      env: dict[str, Any], make: Any) -> dict[str, float]:
+                      env: dict[str, Any]) -> dict[str, float]:
     """:func:`raw_action_stats` of run ``r``, from ``<run>/raw_action_stats.json`` when it
     was measured on the same model (iterations), trips and env; else measured and stored."""
     import json
+
+    from controllers.registry import make
 
     key = {"version": 2, "iterations": r.iterations, "settings": [int(k) for k in settings],
            "seed": int(seed), "env": env}
@@ -329,7 +335,7 @@ def _cached_raw_stats(r: DiagnosisRun, settings: Sequence[int], seed: int,
 def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame:
     """Every finished run on the held-out trips (the runner: resumable, ``<out>/eval``) plus
     :func:`raw_action_stats`; one row per run, written to ``<out>/diagnosis.csv``."""
-    from controllers.registry import make
+    from controllers.ppo.callbacks import REWARDS_CSV
     from toolkit.runner import run_comparison
 
     runs = [r for r in grid(opts) if is_done(r)]
@@ -349,12 +355,10 @@ def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame
             "wake_rate": float(trips["woke"].mean()),
             "late_rate": float(trips["late_rate"].mean()),
             "reward": float(trips["accumulated_reward"].mean()),
-            **_cached_raw_stats(r, settings, seeds[0], opts.env, make),
+            **_cached_raw_stats(r, settings, seeds[0], opts.env),
         })
     table = pd.DataFrame(rows)
     table["collapsed"] = table["clipped_share"] > 0.99
-    from controllers.ppo.callbacks import REWARDS_CSV
-
     table["collapse_iteration"] = [
         collapse_iteration(pd.read_csv(r.run / REWARDS_CSV), mu) if done else None
         for r, mu, done in zip(runs, table["raw_mean_median"], table["collapsed"], strict=True)]
