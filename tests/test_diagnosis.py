@@ -55,6 +55,7 @@ def test_grid_runs_and_table(small_grid):
                            / "train.json").read_text())
     assert separate["share_features_extractor"] is False
     assert any(str(p).endswith("fig_diagnosis.png") for p in paths)
+    assert set(json.loads((opts.out / "feature_scale.json").read_text())) == {"mlp"}
     cached = json.loads((run_path(opts.out, "mlp", "default", PAPER, 0)
                          / "raw_action_stats.json").read_text())
     assert cached["key"]["iterations"] == 2 and cached["stats"]["clipped_share"] == float(
@@ -130,6 +131,17 @@ def test_output_scaled_transformer_is_the_same_network_with_scaled_features() ->
                                    0.125 * base.features_extractor(obs))
     with pytest.raises(ValueError, match="only the transformer policy has it"):
         make_train_config("lstm", transformer_output_scale=0.5)
+
+
+def test_untrained_transformer_features_have_the_layernorm_scale() -> None:
+    """The Transformer's features leave a LayerNorm (gain 1, bias 0 untrained), so each has
+    |f|₂ = √128 up to its ε; the LSTM's hidden state starts far smaller."""
+    from toolkit.diagnosis import untrained_feature_scale
+
+    tf = untrained_feature_scale("transformer", SHORT, 170, 1000)
+    lstm = untrained_feature_scale("lstm", SHORT, 170, 1000)
+    assert tf["l2"] == pytest.approx(128 ** 0.5, rel=1e-3)
+    assert tf["decisions"] >= 2 and lstm["l1"] < tf["l1"] / 10
 
 
 def test_collapse_iteration_reads_the_reward_log() -> None:

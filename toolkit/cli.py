@@ -506,6 +506,11 @@ def diagnose(
 
         typer.echo(summary(pd.read_csv(csv)).to_string(
             index=False, float_format=lambda x: f"{x:.3f}"))
+    scale = out / "feature_scale.json"
+    if scale.is_file():
+        for net, v in json.loads(scale.read_text()).items():
+            typer.echo(f"untrained {net}: features |f|_1 {v['l1']:.1f}, |f|_2 {v['l2']:.2f} "
+                       f"(mean over {v['decisions']} decisions of one held-out trip)")
     typer.echo("\n".join(map(str, paths)))
 
 

@@ -307,7 +307,39 @@ def collapse_iteration(rewards: pd.DataFrame, raw_mean: float) -> int | None:
     return start if start < int(rewards["iteration"].max()) else None
 
 
+def untrained_feature_scale(policy: str, env_config: dict[str, Any], setting: int,
+                            trip_seed: int, level: float = 2.0, seed: int = 0
+                            ) -> dict[str, float]:
+    """What an untrained ``policy`` network's action head reads: the mean |f|₁ and |f|₂ of its
+    extractor's features over the observations of one trip driven at ``level`` (network
+    seed ``seed``; eval mode). The Transformer's end in a LayerNorm, so |f|₂ ≈ √d_model."""
+    import torch
+
+    from controllers.ppo.config import make_train_config
+    from controllers.ppo.persistence import build_model
+    from envs.config import make_env_config
+    from envs.env import SleepCruiseEnv
+
+    env = SleepCruiseEnv(config=make_env_config(env_config, traffic__setting_index=setting))
+    obs, _ = env.reset(seed=trip_seed)
+    observations, done = [obs], False
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(np.array([level], dtype=np.float32))
+        done = terminated or truncated
+        if not done:
+            observations.append(obs)
+    policy_net = build_model(make_train_config(policy, seed=seed)).policy
+    policy_net.set_training_mode(False)
+    with torch.no_grad():
+        f = policy_net.extract_features(torch.as_tensor(np.asarray(observations)),
+                                        policy_net.features_extractor)
+    return {"l1": float(f.abs().sum(1).mean()), "l2": float(f.norm(dim=1).mean()),
+            "decisions": len(observations)}
+
+
 DIAGNOSIS_CSV = "diagnosis.csv"
+#: ``<out>/feature_scale.json``: :func:`untrained_feature_scale` of the diagnosed networks.
+FEATURE_SCALE_JSON = "feature_scale.json"
 #: Per run: :func:`raw_action_stats` with the model and trips it was measured on.
 RAW_STATS_JSON = "raw_action_stats.json"
 
@@ -363,6 +395,11 @@ def evaluate_grid(opts: DiagnosisOptions, progress: bool = True) -> pd.DataFrame
         collapse_iteration(pd.read_csv(r.run / REWARDS_CSV), mu) if done else None
         for r, mu, done in zip(runs, table["raw_mean_median"], table["collapsed"], strict=True)]
     atomic_write_text(Path(opts.out) / DIAGNOSIS_CSV, table.to_csv(index=False))
+    import json
+
+    scale = {p: untrained_feature_scale(p, opts.env, settings[0], seeds[0])
+             for p in dict.fromkeys([opts.policy, opts.reference]) if p}
+    atomic_write_text(Path(opts.out) / FEATURE_SCALE_JSON, json.dumps(scale, indent=1))
     return table
 
 
