@@ -185,7 +185,7 @@ _ROAD_STREAM = 4
 def _road_cached(road_class: str, length_m: float, trip_seed: int, setting: int) -> np.ndarray:
     """A trip's road heights (m), drawn from its own road stream, so a trip met again (a
     training pool's, or the same trip for every controller in one process) reuses them bit
-    for bit instead of repeating the inverse FFT, about 80 % of a reset's cost. Keyed by all
+    for bit instead of repeating the inverse FFT, most of a rough-road reset. Keyed by all
     the draw depends on; callers get a copy (:func:`trip_road_profile`)."""
     rng = np.random.default_rng(_trip_streams(trip_seed, setting)[_ROAD_STREAM])
     return road_profile(road_class, length_m, ROAD_DX_M, rng)
