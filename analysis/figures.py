@@ -56,8 +56,8 @@ from analysis.metrics import (  # noqa: E402
     class_column,
 )
 from analysis.stats import sorted_controllers  # noqa: E402
+from envs.gym.record import TripRecord  # noqa: E402
 from envs.io import atomic_path  # noqa: E402
-from envs.record import TripRecord  # noqa: E402
 
 #: One paper column (in).
 COLUMN_WIDTH_IN = 3.5
@@ -90,7 +90,7 @@ _FIXED_LEVEL = re.compile(r"actn:(?:level=)?(\d+(?:\.\d*)?)")
 #: Bubble areas (pt²) of the paper's Fig. 4 classes: good large, acceptable medium, poor small.
 CLASS_SIZES_PT2 = {"good": 70.0, "acceptable": 30.0, "poor": 9.0}
 
-#: Junction control → (marker, label) on the route map (controls of ``envs.route.CONTROLS``).
+#: Junction control → (marker, label) on the route map (controls of ``envs.maps.route.CONTROLS``).
 CONTROL_MARKERS = {
     "signal": ("^", "signal"),
     "stop": ("s", "stop"),
@@ -420,7 +420,7 @@ def draw_route(
     """Route map onto ``ax``: the route's polyline (m), numbered checkpoints, junctions.
 
     polyline_xy_m: (n, 2) route geometry; checkpoints_xy_m: (k, 2); junctions_xy_m:
-    (j, 2) with ``junction_controls`` (length j) from ``envs.route.CONTROLS``
+    (j, 2) with ``junction_controls`` (length j) from ``envs.maps.route.CONTROLS``
     ("signal", "stop", "yield", "none").
     """
     line = np.asarray(polyline_xy_m, dtype=float).reshape(-1, 2)

@@ -1,4 +1,4 @@
-"""Per-trip metrics from a :class:`envs.record.TripRecord` (docs/evaluation.md).
+"""Per-trip metrics from a :class:`envs.gym.record.TripRecord` (docs/evaluation.md).
 
 The paper's two measures (arXiv 2506.06459, "Result Discussion"):
 
@@ -33,8 +33,8 @@ import numpy as np
 import pandas as pd
 
 from analysis.iso2631 import overall_vibration_total_mps2
-from envs.record import TripRecord
-from envs.reward import late_rate  # noqa: F401  (the one definition; re-exported here)
+from envs.gym.record import TripRecord
+from envs.gym.reward import late_rate  # noqa: F401  (the one definition; re-exported here)
 
 ComfortClass = Literal["good", "acceptable", "poor"]
 
@@ -131,7 +131,7 @@ def trip_metrics(
 ) -> dict[str, float | int | bool]:
     """All per-trip metrics of one record (keys :data:`METRIC_KEYS`).
 
-    record: a trip record (``envs/record.py`` contract); ``record.meta["n_sections_route"]``
+    record: a trip record (``envs/gym/record.py`` contract); ``record.meta["n_sections_route"]``
         must give the number of sections of the whole route.
     wake_threshold_mps2: the wake-up threshold on the wrist acceleration magnitude
         (m/s², 2.0 in the paper) that normalises the movement.

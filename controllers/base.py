@@ -3,7 +3,7 @@
 At each route checkpoint a controller receives the observation (the last K state vectors,
 paper eq. observation) and the env's ``info`` and returns an aggressiveness level in [0, 10].
 A controller may also take the autopilot's low-level longitudinal seat
-(:class:`envs.longitudinal.LongitudinalController`), as the MPCs do.
+(:class:`envs.vehicle.longitudinal.LongitudinalController`), as the MPCs do.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from envs.longitudinal import LongitudinalController
+from envs.vehicle.longitudinal import LongitudinalController
 
 
 class Controller(ABC):

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from controllers.base import Controller
-from envs.profiles import LEVEL_MAX, LEVEL_MIN
+from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
 
 
 class FixedLevel(Controller):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from controllers.base import Controller
-from envs.record import TripRecord
+from envs.gym.record import TripRecord
 
 
 @dataclass

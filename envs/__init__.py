@@ -11,6 +11,6 @@ from gymnasium.envs.registration import register, registry
 ENV_ID = "SleepCruise-v0"
 
 if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="envs.env:SleepCruiseEnv", disable_env_checker=False)
+    register(id=ENV_ID, entry_point="envs.gym.env:SleepCruiseEnv", disable_env_checker=False)
 
 __all__ = ["ENV_ID"]

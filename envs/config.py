@@ -58,7 +58,7 @@ class SimConfig(_Model):
     backend: Literal["numba", "sumo"] = Field(
         "numba",
         description="traffic simulator: the built-in kernel, or SUMO (extra [sumo]; "
-        "envs.sumo_backend)",
+        "envs.sim.sumo_backend)",
     )
 
     @model_validator(mode="after")
@@ -194,7 +194,7 @@ class AutopilotConfig(_Model):
     """Cruise autopilot: which level→parameter profile (it sets the lane-change duration too),
     preview and safety layer."""
 
-    profile: str = Field("intended", description="registered profile name (envs.profiles)")
+    profile: str = Field("intended", description="registered profile name (envs.vehicle.profiles)")
     aeb_ttc_s: float = Field(1.2, ge=0.1, le=5.0, description="automatic emergency braking TTC")
     lookahead_m: float = Field(200.0, gt=10.0, le=1000.0, description="preview for curves/stops")
 
@@ -237,7 +237,7 @@ class SleepConfig(_Model):
     ``"continue"`` drives on to the route's end, resettling the infant at the next checkpoint.
     """
 
-    model: str = Field("paper", description="registered sleep model (envs.sleep)")
+    model: str = Field("paper", description="registered sleep model (envs.infant.sleep)")
     window_s: float = Field(3.0, ge=0.1, le=60.0, description="sliding window (300 samples)")
     threshold_mps2: float = Field(2.0, ge=0.01, le=50.0, description="wake threshold on |α_wrist|")
     signal: Literal["true", "sensed"] = Field("true", description="which wrist signal wakes")

@@ -1,8 +1,10 @@
 """Bounds on inputs: sizes that keep memory and run time finite, and physical plausibility.
 
 One place for the limits that the config (:mod:`envs.config`), map files
-(:mod:`envs.mapfile`, :mod:`envs.roadmap`), route files (:mod:`envs.route`) and profile files
-(:mod:`envs.profiles`) enforce, so a route file cannot bypass a limit the config has. Each limit
+(:mod:`envs.maps.mapfile`, :mod:`envs.maps.roadmap`), route files (:mod:`envs.maps.route`) and
+profile files
+(:mod:`envs.vehicle.profiles`) enforce, so a route file cannot bypass a limit the config has. Each
+limit
 is generous for real use; inputs beyond it are refused at the boundary with a message that says
 the limit.
 

@@ -53,7 +53,8 @@ class DiscreteLTI:
     """A single-input single-output discrete LTI model ``x⁺ = A x + B u``, ``y = C x + D u``.
 
     Arrays are float64, C-contiguous and read-only (the dataclass is frozen, so are they).
-    Units are those of the model that built it (see :mod:`envs.wrist`, :mod:`envs.roughness`).
+    Units are those of the model that built it (see :mod:`envs.infant.wrist`,
+    :mod:`envs.vehicle.roughness`).
 
     Attributes:
         A: state transition matrix, shape (n, n).

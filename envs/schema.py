@@ -3,7 +3,7 @@
 :data:`KERNEL_TICK_FIELDS` are the columns the compiled loop (:mod:`envs.kernel`) writes each
 tick, in column order: the kernel's ``O_*`` indices are derived from this tuple.
 :data:`ENV_TICK_FIELDS` are added per tick by the env. A trip record's per-tick arrays
-(:data:`TICK_FIELDS`, :mod:`envs.record`) are the kernel columns not in
+(:data:`TICK_FIELDS`, :mod:`envs.gym.record`) are the kernel columns not in
 :data:`UNRECORDED_TICK_FIELDS`, then the env's.
 
 A backend hands a section's ticks over as :class:`SectionTicks`, keyed by these names, so

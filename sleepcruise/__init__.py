@@ -36,8 +36,8 @@ _LAZY = {
     "ConfigError": ("envs.config", "ConfigError"),
     "EnvConfig": ("envs.config", "EnvConfig"),
     "make_env_config": ("envs.config", "make_env_config"),
-    "SleepCruiseEnv": ("envs.env", "SleepCruiseEnv"),
-    "TripRecord": ("envs.record", "TripRecord"),
+    "SleepCruiseEnv": ("envs.gym.env", "SleepCruiseEnv"),
+    "TripRecord": ("envs.gym.record", "TripRecord"),
     "load_results": ("toolkit.runner", "load_results"),
     "run_comparison": ("toolkit.runner", "run_comparison"),
     "run_trip": ("toolkit.runner", "run_trip"),
@@ -52,8 +52,8 @@ if TYPE_CHECKING:
     from controllers.registry import make as make_controller
     from controllers.registry import register as register_controller
     from envs.config import ConfigError, EnvConfig, make_env_config
-    from envs.env import SleepCruiseEnv
-    from envs.record import TripRecord
+    from envs.gym.env import SleepCruiseEnv
+    from envs.gym.record import TripRecord
     from toolkit.runner import load_results, run_comparison, run_trip
 
 

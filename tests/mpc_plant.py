@@ -6,7 +6,7 @@ longitudinal axis (driven by the car's acceleration) and on the lateral axis (dr
 v²κ along the path, with 10 m linear curvature transitions at curve ends as clothoids give),
 both stepped exactly (ZOH) at the physics tick, 100 Hz; the speed is
 clamped at standstill (brakes hold, they do not reverse the car). The controller is called
-every ``period_s`` with a :class:`envs.longitudinal.LongitudinalContext` built the way the
+every ``period_s`` with a :class:`envs.vehicle.longitudinal.LongitudinalContext` built the way the
 env builds it, and its command is held in between. Its road pieces are :class:`PlantSegment`
 and its trips :class:`PlantScenario` (not the env's ``Segment``/``Scenario``).
 
@@ -27,8 +27,8 @@ import numpy as np
 from controllers.mpc.base import MpcBase
 from controllers.mpc.model import NX, A, S, V, WristParams, linear_model
 from controllers.mpc.problem import StepProblem
-from envs.longitudinal import LongitudinalContext, LongitudinalController
-from envs.profiles import get_profile
+from envs.vehicle.longitudinal import LongitudinalContext, LongitudinalController
+from envs.vehicle.profiles import get_profile
 from toolkit.mpc_bench import recorded_problems
 
 MPH = 0.44704  # m/s per mile per hour

@@ -30,10 +30,10 @@ from envs.config import (
     load_config_file,
     make_env_config,
 )
-from envs.env import SleepCruiseEnv
-from envs.mapfile import load_map, load_route, route_to_dict
-from envs.maps import generate_town07_map, plan_route
-from envs.profiles import INTENDED, get_profile
+from envs.gym.env import SleepCruiseEnv
+from envs.maps.mapfile import load_map, load_route, route_to_dict
+from envs.maps.planner import generate_town07_map, plan_route
+from envs.vehicle.profiles import INTENDED, get_profile
 
 SHORT = {"route": {"length_m": 600.0, "checkpoint_spacing_m": 300.0}}
 
@@ -689,7 +689,7 @@ def test_any_accepted_config_builds_an_env_and_drives_a_section(data, seed, leve
 
 
 def test_reset_refuses_a_bool_trip_seed_and_mpc_option_given_twice() -> None:
-    from envs.env import SleepCruiseEnv
+    from envs.gym.env import SleepCruiseEnv
 
     env = SleepCruiseEnv(config={"route": {"length_m": 600.0}})
     with pytest.raises(ValueError, match="trip_seed = True"):

@@ -15,7 +15,7 @@ import pytest
 from controllers.episode import run_episode
 from controllers.mpc import CasadiMPC, MpcController, OsqpMPC
 from controllers.mpc.casadi_mpc import _FUNCTIONS
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 SECTIONS = 3  # sections of the default trip (setting 0, seed 0) driven per test
 CATEGORIES = ("infeasible", "iteration_limit", "time_limit", "numerical")

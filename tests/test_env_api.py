@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import envs  # noqa: F401  (registers SleepCruise-v0)
 from envs.config import ConfigError
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 SHORT = {"route": {"length_m": 1200.0, "checkpoint_spacing_m": 300.0}}
 

@@ -11,7 +11,7 @@ import pandas as pd
 from controllers.base import Controller
 from controllers.baselines import FixedLevel
 from controllers.episode import run_episode
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 TINY = {"route": {"length_m": 600.0}, "sleep": {"threshold_mps2": 50.0}}
 

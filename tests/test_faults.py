@@ -8,8 +8,8 @@ import pytest
 
 from envs import kernel as K
 from envs.config import ConfigError, make_env_config
-from envs.env import SleepCruiseEnv
 from envs.faults import FaultsConfig, latency_ticks, stale
+from envs.gym.env import SleepCruiseEnv
 
 ROUTE = {"route__length_m": 900.0, "sleep__on_wake": "continue", "record_ticks": True}
 

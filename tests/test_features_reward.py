@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from envs.features import FeatureCarry, count_accel_cycles, state_vector
-from envs.reward import reward
-from envs.route import Junction, Route, SectionInfo, Segment
-from envs.sleep import WindowMaxSleepModel
+from envs.gym.features import FeatureCarry, count_accel_cycles, state_vector
+from envs.gym.reward import reward
+from envs.infant.sleep import WindowMaxSleepModel
+from envs.maps.route import Junction, Route, SectionInfo, Segment
 
 
 def test_state_vector_on_hand_built_section():

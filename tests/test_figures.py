@@ -12,7 +12,7 @@ from matplotlib.figure import Figure
 
 from analysis import figures
 from analysis.stats import controller_summary
-from envs.record import SECTION_FIELDS, TICK_FIELDS, TripRecord
+from envs.gym.record import SECTION_FIELDS, TICK_FIELDS, TripRecord
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from analysis.metrics import METRIC_KEYS, trip_metrics
 from controllers.base import Controller
 from controllers.episode import run_episode
 from envs.config import ConfigError, make_env_config
-from envs.env import SleepCruiseEnv
-from envs.reward import late_rate
+from envs.gym.env import SleepCruiseEnv
+from envs.gym.reward import late_rate
 from toolkit import runner
 
 CFG = {"route": {"length_m": 1800.0, "checkpoint_spacing_m": 300.0}}

@@ -16,7 +16,7 @@ import pytest
 
 import sleepcruise
 from controllers import registry
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = {"route": {"length_m": 900.0, "checkpoint_spacing_m": 300.0}}  # 3 sections

@@ -12,15 +12,15 @@ import pytest
 from scipy.linalg import solve_discrete_are
 
 from envs.config import ImuConfig, KalmanConfig, WristConfig
-from envs.kalman import (
+from envs.infant.kalman import (
     GAIN_TOLERANCE,
     design_wrist_kalman,
     run_filter_compiled,
     run_filter_compiled_states,
     run_filter_filterpy_states,
 )
+from envs.infant.wrist import discrete_wrist
 from envs.linear import lti_output, lti_step
-from envs.wrist import discrete_wrist
 
 DT_S = 0.01
 DURATION_S = 80.0  # 8000 ticks: past the gain transient (~4600 ticks), into steady state

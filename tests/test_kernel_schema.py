@@ -4,12 +4,13 @@ import numpy as np
 import pytest
 
 from envs import kernel as K
-from envs import record, schema
+from envs import schema
 from envs.config import make_env_config
-from envs.env import SleepCruiseEnv
-from envs.mapfile import save_route
-from envs.route import Route, Segment
-from envs.sim import NumbaBackend
+from envs.gym import record
+from envs.gym.env import SleepCruiseEnv
+from envs.maps.mapfile import save_route
+from envs.maps.route import Route, Segment
+from envs.sim.numba_backend import NumbaBackend
 
 
 class RecordingCommand:

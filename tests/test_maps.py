@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from envs.config import make_env_config
-from envs.eta import checkpoint_etas
-from envs.mapfile import load_map, load_route, routes_equal, save_map, save_route
-from envs.maps import (
+from envs.maps.eta import checkpoint_etas
+from envs.maps.mapfile import load_map, load_route, routes_equal, save_map, save_route
+from envs.maps.planner import (
     LEFT_TURN_RADIUS_M,
     MIN_SEGMENT_M,
     RIGHT_TURN_RADIUS_M,
@@ -29,7 +29,7 @@ from envs.maps import (
     plan_route,
     wrap_angle_rad,
 )
-from envs.route import CONTROLS, Junction, Route, Segment
+from envs.maps.route import CONTROLS, Junction, Route, Segment
 from envs.units import MPH_TO_MPS
 
 SEEDS = (0, 7, 123)

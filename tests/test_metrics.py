@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from analysis.metrics import METRIC_KEYS, comfort_class, metrics_table, rms_jerk_mps3, trip_metrics
-from envs.record import SECTION_FIELDS, STATE_FIELDS, TICK_FIELDS, TripRecord
+from envs.gym.record import SECTION_FIELDS, STATE_FIELDS, TICK_FIELDS, TripRecord
 
 THRESH = 2.0  # m/s², the paper's wake threshold
 

@@ -26,7 +26,7 @@ from controllers.mpc import CasadiMPC, MpcController, OsqpMPC, weights_for_level
 from controllers.mpc.model import A, V, WristParams, linear_model, longitudinal_continuous
 from controllers.mpc.registration import MPCS
 from controllers.registry import make
-from envs.longitudinal import LongitudinalController
+from envs.vehicle.longitudinal import LongitudinalController
 
 LIMIT_TOL_MPS = 0.02  # speed above the limit profile tolerated (solver tolerance, sampling)
 GAP_TOL_M = 0.01  # gap below the required gap tolerated

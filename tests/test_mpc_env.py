@@ -6,7 +6,7 @@ import pytest
 
 from controllers.episode import run_episode
 from controllers.registry import make
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 from toolkit import runner
 
 SHORT = {"route": {"length_m": 900.0}, "traffic": {"setting_index": 1}}

@@ -18,8 +18,8 @@ from controllers.mpc.base import FALLBACK_CATEGORIES, failure_category
 from controllers.mpc.controller import MpcController
 from controllers.mpc.osqp_mpc import OsqpMPC
 from controllers.registry import make
-from envs.env import SleepCruiseEnv
-from envs.longitudinal import LongitudinalContext
+from envs.gym.env import SleepCruiseEnv
+from envs.vehicle.longitudinal import LongitudinalContext
 from toolkit.runner import solver_stats
 
 ENV_KW: dict[str, Any] = {"sleep": {"threshold_mps2": 50.0}}

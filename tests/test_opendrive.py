@@ -1,4 +1,4 @@
-"""OpenDRIVE import (envs.opendrive): geometry against analytic arcs, bad files, the CLI."""
+"""OpenDRIVE import (envs.maps.opendrive): geometry against analytic arcs, bad files, the CLI."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from envs.lanemap import LaneMap, lane_map_from_dict, lane_map_to_dict
-from envs.mapfile import load_map, save_map
-from envs.maps import plan_nav_route
-from envs.opendrive import STEP_M, OpenDriveError, convert_opendrive, import_opendrive
+from envs.maps.lanemap import LaneMap, lane_map_from_dict, lane_map_to_dict
+from envs.maps.mapfile import load_map, save_map
+from envs.maps.opendrive import STEP_M, OpenDriveError, convert_opendrive, import_opendrive
+from envs.maps.planner import plan_nav_route
 from envs.units import MPH_TO_MPS
 from toolkit import cli
 
@@ -185,7 +185,7 @@ def test_cli_import_writes_a_loadable_map(tmp_path: Path) -> None:
 
 def test_a_converted_map_file_drives_with_map_kind_file(ring: LaneMap, tmp_path: Path) -> None:
     from envs.config import make_env_config
-    from envs.maps import build_route
+    from envs.maps.planner import build_route
 
     save_map(ring, tmp_path / "ring.json")
     cfg = make_env_config({"map": {"kind": "file", "path": str(tmp_path / "ring.json")}})

@@ -10,8 +10,8 @@ import pytest
 from controllers.episode import run_episode
 from controllers.oracle import ClairvoyantOracle, OracleOptions, clairvoyant_bound
 from controllers.registry import make
-from envs.env import SleepCruiseEnv
-from envs.reward import late_rate
+from envs.gym.env import SleepCruiseEnv
+from envs.gym.reward import late_rate
 
 #: a 3-section trip (900 m, checkpoints every 300 m)
 THREE = {"route": {"length_m": 900.0}}

@@ -36,8 +36,8 @@ from controllers.ppo.config import EXECUTION_FIELDS, TrainConfig, load_train_con
 from controllers.ppo.extractors import LSTMExtractor, TransformerExtractor
 from controllers.ppo.train import checkpoints
 from envs.config import ConfigError
-from envs.env import SleepCruiseEnv
-from envs.record import STATE_FIELDS
+from envs.gym.env import SleepCruiseEnv
+from envs.gym.record import STATE_FIELDS
 
 torch.set_num_threads(1)
 

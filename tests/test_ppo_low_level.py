@@ -17,7 +17,7 @@ from controllers.ppo import load_agent, make_vec_env, train
 from controllers.ppo.config import TrainConfig, load_train_config, make_train_config
 from controllers.ppo.low_level import same_low_level, spec_from_options
 from envs.config import ConfigError, make_env_config
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 EASY = {"route": {"length_m": 1200.0}}
 KW = {"iterations": 2, "n_steps": 4, "env_config": EASY, "seed": 1, "progress": False}

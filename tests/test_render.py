@@ -1,4 +1,4 @@
-"""Frames (envs.render) and trip videos (``sleepcruise show``): each thing is drawn where the
+"""Frames (envs.gym.render) and trip videos (``sleepcruise show``): each thing is drawn where the
 simulation and the trip record put it."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from envs import kernel as K
-from envs.env import SleepCruiseEnv
-from envs.record import TripRecord
-from envs.render import (
+from envs.gym.env import SleepCruiseEnv
+from envs.gym.record import TripRecord
+from envs.gym.render import (
     EGO_RGB,
     FRAME_SHAPE,
     PHASE_RGB,
@@ -18,7 +18,7 @@ from envs.render import (
     frame_indices,
     record_frames,
 )
-from envs.route import CONTROLS
+from envs.maps.route import CONTROLS
 
 LAYOUT = FrameLayout()
 SHORT = {"route": {"length_m": 900.0, "checkpoint_spacing_m": 300.0}}

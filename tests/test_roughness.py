@@ -12,7 +12,7 @@ from scipy.signal import welch
 
 from envs.config import VehicleConfig
 from envs.linear import lti_output, lti_step
-from envs.roughness import (
+from envs.vehicle.roughness import (
     ISO8608_BAND_CYCLES_PER_M,
     ISO8608_GD_N0_M3,
     ISO8608_N0_CYCLES_PER_M,

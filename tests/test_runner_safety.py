@@ -16,9 +16,9 @@ import pytest
 from controllers import registry
 from controllers.baselines import FixedLevel
 from envs.config import ConfigError, make_env_config
-from envs.env import SleepCruiseEnv
-from envs.mapfile import save_map, save_route
-from envs.maps import build_route, generate_town07_map
+from envs.gym.env import SleepCruiseEnv
+from envs.maps.mapfile import save_map, save_route
+from envs.maps.planner import build_route, generate_town07_map
 from toolkit import runner
 
 ENV = {"route": {"length_m": 600.0, "checkpoint_spacing_m": 300.0}}  # two sections
@@ -104,7 +104,7 @@ def test_edited_map_file_reruns_trips(tmp_path, count_trips):
 
 
 def test_config_id_covers_profile_file_version_and_refuses_missing_files(tmp_path, monkeypatch):
-    from envs.profiles import INTENDED
+    from envs.vehicle.profiles import INTENDED
 
     path = tmp_path / "gentle.json"
     path.write_text(INTENDED.model_copy(update={"name": "gentle"}).model_dump_json())
@@ -313,7 +313,7 @@ def test_restore_into_a_fresh_env_and_refusals():
 
 
 def test_backend_that_cannot_restore_its_trip_is_refused():
-    from envs.sim import NumbaBackend
+    from envs.sim.numba_backend import NumbaBackend
 
     class StateOnly(NumbaBackend):  # restores the state, not the trip (the old behaviour)
         def restore(self, snapshot):

@@ -1,13 +1,14 @@
-"""A trip's road profile is cached per trip (envs.sim): the cache gives back exactly the draw
+"""A trip's road profile is cached per trip (envs.sim.numba_backend): the cache gives back
+exactly the draw
 it replaces, a caller cannot change it, and a trip reset again is the same trip."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from envs import sim
 from envs.config import make_env_config
-from envs.roughness import road_profile
+from envs.sim import numba_backend as sim
+from envs.vehicle.roughness import road_profile
 
 
 def test_cached_road_is_the_uncached_draw_bit_for_bit() -> None:

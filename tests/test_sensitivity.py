@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from analysis.claims import VERDICTS
-from envs.profiles import get_profile
+from envs.vehicle.profiles import get_profile
 from toolkit import sensitivity as sens
 from toolkit.cli import app
 

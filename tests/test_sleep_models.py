@@ -12,8 +12,8 @@ import pytest
 from controllers.baselines import FixedLevel
 from controllers.episode import run_episode
 from envs.config import ConfigError, make_env_config
-from envs.env import SleepCruiseEnv
-from envs.sleep import (
+from envs.gym.env import SleepCruiseEnv
+from envs.infant.sleep import (
     VdvSleepModel,
     WindowMaxSleepModel,
     make_sleep_model,

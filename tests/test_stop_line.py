@@ -13,9 +13,9 @@ import pytest
 
 from envs import kernel as K
 from envs.config import EnvConfig, make_env_config
-from envs.mapfile import save_route
-from envs.route import CONTROLS, Junction, Route, Segment
-from envs.sim import NumbaBackend
+from envs.maps.mapfile import save_route
+from envs.maps.route import CONTROLS, Junction, Route, Segment
+from envs.sim.numba_backend import NumbaBackend
 
 LINE_M = 300.0
 RED_UNTIL_S = 90.0

@@ -1,4 +1,4 @@
-"""The SUMO backend (envs.sumo_backend) and SUMO networks (envs.sumo_net); extra [sumo]."""
+"""The SUMO backend (envs.sim.sumo_backend) and SUMO networks (envs.sim.sumo_net); extra [sumo]."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import pytest
 
 from envs import kernel as K
 from envs.config import EnvConfig
-from envs.route import CONTROLS, Route, Segment
-from envs.sim import NumbaBackend, build_scenario
-from envs.sumo_backend import SumoBackend
-from envs.sumo_net import (
+from envs.maps.route import CONTROLS, Route, Segment
+from envs.sim.numba_backend import NumbaBackend, build_scenario
+from envs.sim.sumo_backend import SumoBackend
+from envs.sim.sumo_net import (
     CONTROL_OF_TYPE,
     SumoError,
     net_summary,
@@ -205,7 +205,7 @@ def test_map_network_round_trip(tmp_path: Path):
 def test_carla_town07_opendrive_converts(tmp_path: Path):
     """The shipped Town07 through netconvert --opendrive-files: its 5 signalised junctions
     are SUMO traffic lights, as in the shipped map."""
-    from envs.maps import carla_town07_map
+    from envs.maps.planner import carla_town07_map
 
     xodr = Path(__file__).resolve().parents[1] / "envs" / "data" / "town07" / "Town07.xodr"
     net = net_summary(opendrive_network(xodr, tmp_path))
@@ -216,7 +216,7 @@ def test_carla_town07_opendrive_converts(tmp_path: Path):
 def test_env_runs_a_trip_on_sumo_and_refuses_snapshots():
     from controllers.baselines import FixedLevel
     from controllers.episode import run_episode
-    from envs.env import SleepCruiseEnv
+    from envs.gym.env import SleepCruiseEnv
 
     env = SleepCruiseEnv(route={"length_m": 800.0}, sim={"backend": "sumo"})
     assert isinstance(env.backend, SumoBackend)
@@ -321,8 +321,8 @@ def test_follower_turning_off_sees_the_egos_rear_across_the_junction(tmp_path: P
     the ego placed by ``moveTo`` every step SUMO registered only its front's lane, so that
     follower saw no leader once the ego's front was past the node and drove into its rear;
     SUMO now drives its ego by speed (SumoBackend._drive_ego) and the follower waits."""
-    from envs.mapfile import save_route
-    from envs.route import Junction
+    from envs.maps.mapfile import save_route
+    from envs.maps.route import Junction
 
     line = 100.0
     route = Route(

@@ -19,13 +19,13 @@ from typer.testing import CliRunner
 from controllers import registry
 from controllers.episode import run_episode
 from envs.config import make_env_config
-from envs.env import SleepCruiseEnv
-from envs.lanemap import LaneMap, LanePath, strongly_connected_core
+from envs.gym.env import SleepCruiseEnv
 from envs.limits import CURVATURE_MAX_1PM
-from envs.mapfile import load_map, routes_equal
-from envs.maps import build_route, carla_town07_map, plan_nav_route
-from envs.opendrive import JOINT_NODE_ID0, MERGE_HEADING_TOL_RAD, STEP_M
-from envs.roadmap import wrap_angle_rad
+from envs.maps.lanemap import LaneMap, LanePath, strongly_connected_core
+from envs.maps.mapfile import load_map, routes_equal
+from envs.maps.opendrive import JOINT_NODE_ID0, MERGE_HEADING_TOL_RAD, STEP_M
+from envs.maps.planner import build_route, carla_town07_map, plan_nav_route
+from envs.maps.roadmap import wrap_angle_rad
 from envs.units import MPH_TO_MPS
 from toolkit import cli
 

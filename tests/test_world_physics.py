@@ -7,10 +7,10 @@ import pytest
 
 from envs import kernel as K
 from envs.config import make_env_config
-from envs.env import SleepCruiseEnv
-from envs.mapfile import save_route
-from envs.route import Route, Segment
-from envs.sim import NumbaBackend
+from envs.gym.env import SleepCruiseEnv
+from envs.maps.mapfile import save_route
+from envs.maps.route import Route, Segment
+from envs.sim.numba_backend import NumbaBackend
 
 
 class ConstantCommand:
@@ -155,8 +155,8 @@ def test_wrist_resonance_makes_jerk_matter(tmp_path):
 @pytest.mark.parametrize("form", ["physical", "paper"])
 def test_kernel_wrist_and_kalman_equal_filterpy_sample_for_sample(form):
     """The loop's per-axis wrist + Kalman code reproduces filterpy's own filter exactly."""
-    from envs.kalman import design_wrist_kalman, run_filter_filterpy
-    from envs.wrist import discrete_wrist
+    from envs.infant.kalman import design_wrist_kalman, run_filter_filterpy
+    from envs.infant.wrist import discrete_wrist
 
     cfg = make_env_config(wrist={"form": form})
     dt = cfg.sim.dt_s

@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 
 from envs.config import WristConfig
-from envs.linear import DiscreteLTI, discretize_zoh, lti_output, lti_step
-from envs.wrist import (
+from envs.infant.wrist import (
     damping_ratio,
     discrete_wrist,
     natural_frequency_hz,
@@ -22,6 +21,7 @@ from envs.wrist import (
     resonance_gain,
     wrist_state_space,
 )
+from envs.linear import DiscreteLTI, discretize_zoh, lti_output, lti_step
 
 FORMS = ("physical", "paper")
 

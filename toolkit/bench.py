@@ -58,7 +58,7 @@ def bench_sim(
 
     from controllers.baselines import FixedLevel
     from controllers.episode import run_episode
-    from envs.env import SleepCruiseEnv
+    from envs.gym.env import SleepCruiseEnv
 
     env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0}, sim={"backend": backend},
                          traffic={"setting_index": setting})
@@ -139,7 +139,7 @@ def _closed_loop(factory: Callable[[], Controller], seeds: tuple[int, ...], n_se
     from tqdm import tqdm
 
     from controllers.episode import run_episode
-    from envs.env import SleepCruiseEnv
+    from envs.gym.env import SleepCruiseEnv
 
     sim_s = wall_s = 0.0
     decisions: list[float] = []

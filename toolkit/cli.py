@@ -167,8 +167,8 @@ def drive(
 
     from controllers.baselines import FixedLevel
     from controllers.episode import run_episode
-    from envs.env import SleepCruiseEnv
-    from envs.reward import late_rate
+    from envs.gym.env import SleepCruiseEnv
+    from envs.gym.reward import late_rate
 
     if not 0.0 <= level <= 10.0:
         _fail(f"--level = {level}: allowed 0..10")
@@ -998,8 +998,8 @@ def maps_import_cmd(
 ) -> None:
     """Convert an OpenDRIVE road network into a map file (needs `pip install sleepcruise[carla]`);
     use it with map.kind = "file", map.path = OUT."""
-    from envs.mapfile import save_map
-    from envs.opendrive import import_opendrive
+    from envs.maps.mapfile import save_map
+    from envs.maps.opendrive import import_opendrive
 
     lane_map = import_opendrive(xodr, name)
     save_map(lane_map, out)

@@ -265,7 +265,7 @@ def raw_action_stats(ctrl: Any, settings: Sequence[int], seed: int,
 
     from controllers.episode import run_episode
     from envs.config import make_env_config
-    from envs.env import SleepCruiseEnv
+    from envs.gym.env import SleepCruiseEnv
 
     policy = ctrl.model.policy
     means: list[float] = []
@@ -318,7 +318,7 @@ def untrained_feature_scale(policy: str, env_config: dict[str, Any], setting: in
     from controllers.ppo.config import make_train_config
     from controllers.ppo.persistence import build_model
     from envs.config import make_env_config
-    from envs.env import SleepCruiseEnv
+    from envs.gym.env import SleepCruiseEnv
 
     env = SleepCruiseEnv(config=make_env_config(env_config, traffic__setting_index=setting))
     obs, _ = env.reset(seed=trip_seed)

@@ -2,7 +2,7 @@
 
 :func:`bench_mpc_replay` drives the first sections of default trips with ``mpc-osqp`` seated
 (:func:`controllers.episode.run_episode`), records every
-:class:`envs.longitudinal.LongitudinalContext` the simulation hands the MPC, and then
+:class:`envs.vehicle.longitudinal.LongitudinalContext` the simulation hands the MPC, and then
 
 * replays those contexts through a fresh ``mpc-osqp`` and a fresh ``mpc-casadi`` (each
   warm-starting from its own previous plan): build time, the first (cold) solve, per-solve
@@ -33,8 +33,8 @@ from controllers.mpc.casadi_mpc import CasadiMPC
 from controllers.mpc.osqp_mpc import OsqpMPC
 from controllers.mpc.problem import StepProblem
 from controllers.registry import make
-from envs.env import SleepCruiseEnv
-from envs.longitudinal import LongitudinalContext
+from envs.gym.env import SleepCruiseEnv
+from envs.vehicle.longitudinal import LongitudinalContext
 
 #: a step whose road within the horizon's reach bends less than this (1/m; radius ≥ 1 km)
 #: counts as straight: the nonlinear MPC's lateral axis is then (nearly) idle and both MPCs

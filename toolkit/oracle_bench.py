@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from controllers.oracle import OracleOptions, clairvoyant_bound
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 
 def _bound(setting: int, seed: int, opts: OracleOptions, env_config: dict[str, Any]):

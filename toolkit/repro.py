@@ -294,7 +294,7 @@ def fig6(opts: ReproOptions) -> list[Path]:
 def fig_reward(opts: ReproOptions) -> list[Path]:
     """Paper Fig. 2: the reward R(ε) at the configured ε_th and rise rate."""
     from envs.config import RewardConfig
-    from envs.reward import reward
+    from envs.gym.reward import reward
 
     cfg = RewardConfig()
     return figures.fig_reward(
@@ -310,7 +310,7 @@ def route_geometry(quick: bool, map_kind: str = REPRO_MAP
     """The default route of the scale's env config: polyline, checkpoint and junction
     positions (m, x/y) and junction controls, as :func:`analysis.figures.draw_route` takes."""
     from envs.config import make_env_config
-    from envs.maps import build_route
+    from envs.maps.planner import build_route
 
     cfg = make_env_config(scale(quick, map_kind)["env"])
     _, route = build_route(cfg, 0)

@@ -104,7 +104,7 @@ def run_trip(
     from analysis.metrics import trip_metrics
     from controllers.episode import run_episode
     from controllers.registry import load_plugins, make, split_label
-    from envs.env import SleepCruiseEnv
+    from envs.gym.env import SleepCruiseEnv
     from envs.seeding import controller_seed
 
     load_plugins(list(plugins))
@@ -258,7 +258,7 @@ def _refresh_file_caches(files: dict[str, dict[str, str]]) -> None:
             _SEEN_FILES[key] = f["sha256"]
     if not stale:
         return
-    from envs.sim import clear_file_caches
+    from envs.sim.numba_backend import clear_file_caches
 
     clear_file_caches()
 
@@ -269,7 +269,7 @@ def _trip_path(out: Path, key: TripKey, cfg_id: str) -> Path:
 
 
 def record_stem(out_dir: str | Path, key: TripKey, cfg_id: str | None = None) -> Path:
-    """Where a trip's per-tick record lives (:meth:`envs.record.TripRecord.load` takes it);
+    """Where a trip's per-tick record lives (:meth:`envs.gym.record.TripRecord.load` takes it);
     ``cfg_id`` None: the config of the folder's last run (its manifest)."""
     out = Path(out_dir)
     if cfg_id is None:
@@ -282,7 +282,7 @@ def record_stem(out_dir: str | Path, key: TripKey, cfg_id: str | None = None) ->
 
 def load_record(out_dir: str | Path, key: TripKey, cfg_id: str | None = None):
     """A kept trip record of ``out_dir`` (by default of its last run's config)."""
-    from envs.record import TripRecord
+    from envs.gym.record import TripRecord
 
     return TripRecord.load(record_stem(out_dir, key, cfg_id))
 
@@ -572,7 +572,7 @@ def write_tables(
     identity: dict[str, Any] | None = None,
 ) -> None:
     from analysis.stats import controller_summary
-    from envs.env import package_versions
+    from envs.gym.env import package_versions
 
     identity = identity if identity is not None else config_identity(cfg)
     cfg_id = _id_of(identity)

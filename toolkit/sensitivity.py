@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from envs.config import make_env_config
 from envs.io import atomic_write_text
-from envs.profiles import INTENDED
+from envs.vehicle.profiles import INTENDED
 
 #: The controllers the baseline claims need.
 BASELINES = ("actn:2", "actn:8", "rand")

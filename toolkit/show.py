@@ -4,7 +4,7 @@ The runner keeps per-tick trip records (``records/<config id>/<key>.*``, :mod:`t
 for the first ``keep_records`` seeds of each controller and setting. A trip is named as the
 results table names it: ``CONTROLLER/SETTING/SEED`` (``actn:8/3/0``, ``LSTM/none/1``; the
 controller is its label or its spec; a part may be ``*``), or by a record's file stem. Frames
-are drawn by :func:`envs.render.record_frames` (one per ``speedup / fps`` seconds of trip time)
+are drawn by :func:`envs.gym.render.record_frames` (one per ``speedup / fps`` seconds of trip time)
 and written by ffmpeg (imageio-ffmpeg's bundled binary) as ``.mp4`` (H.264) or ``.gif``.
 """
 
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from controllers.registry import split_label
-from envs.record import TripRecord
+from envs.gym.record import TripRecord
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
@@ -110,7 +110,7 @@ def write_video(
     import imageio_ffmpeg
     import numpy as np
 
-    from envs.render import FRAME_SHAPE, record_frames
+    from envs.gym.render import FRAME_SHAPE, record_frames
 
     out = Path(out)
     if out.suffix.lower() not in VIDEO_SUFFIXES:

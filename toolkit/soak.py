@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from envs.config import MAX_LANE_OCCUPANCY, ConfigError, EnvConfig, make_env_config
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 ROUTE_LENGTH_M = (200.0, 1200.0)
 CHECKPOINT_SPACING_M = (50.0, 400.0)

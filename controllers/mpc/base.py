@@ -14,7 +14,7 @@ standstill before a stop bound (:attr:`controllers.mpc.problem.StepProblem.pinne
 with the braking law without a solve (``holds``; not a fallback). Fallbacks are counted by
 category (``fallbacks_by_category``: infeasible, iteration_limit, time_limit, numerical), and
 after ``max_consecutive_fallbacks`` in a row the MPC raises
-:class:`envs.longitudinal.ControllerGaveUp`.
+:class:`envs.vehicle.longitudinal.ControllerGaveUp`.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from numba import njit
 from controllers.mpc.model import LinearModel, S, WristParams, linear_model
 from controllers.mpc.options import MpcOptions
 from controllers.mpc.problem import StepProblem, build_step_problem, safe_braking_command
-from envs.longitudinal import ControllerGaveUp, LongitudinalContext
+from envs.vehicle.longitudinal import ControllerGaveUp, LongitudinalContext
 
 #: brake command (m/s²) that holds a car pinned at standstill (the brakes hold; a stopped car
 #: does not reverse)

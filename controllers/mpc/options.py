@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pydantic.fields import FieldInfo
 
 from envs.config import range_text
-from envs.profiles import LEVEL_MAX, LEVEL_MIN
+from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
 
 #: Cost weights, in the units of the term they multiply (cost is dimensionless):
 #: ``jerk`` per (m/s³)²·s, ``wrist`` per (m/s²)²·s (both integrated over the horizon),
@@ -99,7 +99,7 @@ class MpcOptions(BaseModel):
     estimate every other controller sees — a reference, not a fair competitor; its label says
     so. ``time_budget_s``: wall-clock limit of one solve (s; 0 = none); a solve that runs out
     is a ``time_limit`` fallback. ``max_consecutive_fallbacks``: after this many fallbacks in a
-    row the MPC gives up (:class:`envs.longitudinal.ControllerGaveUp`) and the trip ends,
+    row the MPC gives up (:class:`envs.vehicle.longitudinal.ControllerGaveUp`) and the trip ends,
     flagged ``controller_failed``.
     """
 

@@ -1,4 +1,4 @@
-"""One MPC step's numbers, computed from a :class:`envs.longitudinal.LongitudinalContext`.
+"""One MPC step's numbers, computed from a :class:`envs.vehicle.longitudinal.LongitudinalContext`.
 
 Both MPCs solve the same problem; only how they treat the position-dependent speed bound and
 the lateral axis differs. :class:`StepProblem` holds what both use; its :attr:`linear`
@@ -54,7 +54,7 @@ from numba import njit
 
 from controllers.mpc.model import NX, A, LinearModel, S, V, rollout_into
 from controllers.mpc.options import MpcOptions
-from envs.longitudinal import LongitudinalContext
+from envs.vehicle.longitudinal import LongitudinalContext
 
 #: a stopped car may creep this far (m) past the stop bound it already sits on
 STOP_CREEP_M = 0.01

@@ -15,8 +15,8 @@ from controllers.ppo.data import level_from_action
 from controllers.ppo.low_level import check_low_level, describe, make_low_level, same_low_level
 from controllers.ppo.persistence import load_model
 from envs.config import EnvConfig, make_env_config
-from envs.longitudinal import LongitudinalController
-from envs.profiles import LEVEL_MAX, LEVEL_MIN
+from envs.vehicle.longitudinal import LongitudinalController
+from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
 
 
 class PPOController(Controller):

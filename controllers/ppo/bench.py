@@ -35,7 +35,7 @@ from controllers.ppo.low_level import check_low_level, make_low_level
 from controllers.ppo.model import make_model
 from controllers.ppo.training_env import make_vec_env
 from envs.config import EnvConfig
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 PAPER_ITERATIONS = 2000
 PAPER_N_STEPS = 20

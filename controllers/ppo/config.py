@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from controllers.ppo.data import DataRegime
 from envs.config import ConfigError, EnvConfig, load_config_file, make_env_config
-from envs.record import STATE_FIELDS
+from envs.gym.record import STATE_FIELDS
 
 PolicyKind = Literal["lstm", "transformer", "mlp"]
 #: the feature extractors (:mod:`controllers.ppo.extractors`), in this order

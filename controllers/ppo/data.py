@@ -29,7 +29,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from envs.profiles import LEVEL_MAX, LEVEL_MIN
+from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
 
 DataRegime = Literal["fresh", "pool"]
 DATA_REGIMES: tuple[str, ...] = ("fresh", "pool")

@@ -9,7 +9,7 @@ import numpy as np
 from controllers.base import Controller
 from controllers.episode import run_episode
 from envs.config import EnvConfig, make_env_config
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 
 def evaluate_rewards(controller: Controller, env_config: EnvConfig | dict | None,

@@ -34,7 +34,7 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from envs.record import STATE_FIELDS
+from envs.gym.record import STATE_FIELDS
 
 #: Scale of each state-vector feature (paper eq. state), in the feature's unit. The feature is
 #: divided by it, so typical values land in about [0, 2]. Sources: wrist motion — the wake
@@ -84,7 +84,8 @@ def _window_shape(observation_space: gym.spaces.Space) -> tuple[int, int]:
     if f != len(STATE_FIELDS):
         raise ValueError(
             f"observation space shape {observation_space.shape}: expected F = "
-            f"{len(STATE_FIELDS)} features per state vector (envs.record.STATE_FIELDS), found {f}"
+            f"{len(STATE_FIELDS)} features per state vector (envs.gym.record.STATE_FIELDS), "
+            f"found {f}"
         )
     return int(k), int(f)
 

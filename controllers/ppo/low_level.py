@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from envs.longitudinal import LongitudinalController
+from envs.vehicle.longitudinal import LongitudinalController
 
 #: what names the autopilot (no low-level controller) where a spec is expected
 AUTOPILOT_NAMES: frozenset[str] = frozenset({"autopilot", "none"})

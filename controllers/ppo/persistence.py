@@ -52,10 +52,10 @@ from controllers.ppo.safe_zip import (
     write_model_zip,
 )
 from envs.config import ConfigError, EnvConfig, make_env_config
-from envs.env import package_versions
+from envs.gym.env import package_versions
+from envs.gym.record import STATE_FIELDS
 from envs.io import atomic_write_text
-from envs.profiles import LEVEL_MAX
-from envs.record import STATE_FIELDS
+from envs.vehicle.profiles import LEVEL_MAX
 
 MODEL_FORMAT = "sleepcruise-ppo/2"
 #: the format before safe loading: ``model.zip`` was a plain sb3 zip (pickles inside)

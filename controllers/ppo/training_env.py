@@ -1,7 +1,7 @@
 """The vectorised training env: env → trip draw → level action → Monitor, ``n_envs`` times.
 
 A multi-setting pool (``settings``) trains on :class:`MultiSettingEnv`: one
-:class:`envs.env.SleepCruiseEnv` per traffic setting (built on first use; a setting changes
+:class:`envs.gym.env.SleepCruiseEnv` per traffic setting (built on first use; a setting changes
 traffic, signals and the vehicle's road roughness, so each keeps its own config and backend),
 the episode's setting chosen by ``reset(options={"setting": k})``.
 
@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 from controllers.ppo.data import LevelAction, TripSeedWrapper
 from controllers.ppo.low_level import make_low_level
 from envs.config import EnvConfig, make_env_config
-from envs.env import SleepCruiseEnv
+from envs.gym.env import SleepCruiseEnv
 
 
 class MultiSettingEnv(gym.Env):

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from envs.route import Route
+from envs.maps.route import Route
 
 ETA_METHODS = ("posted_limits", "posted_limits_with_stops")
 

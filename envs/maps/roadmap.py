@@ -2,7 +2,8 @@
 
 A :class:`RoadMap` is an undirected graph: nodes are junctions (with a traffic control) and
 edges are two-way roads, each a circular arc between its two nodes. Generation and route
-planning live in :mod:`envs.maps`, reading and writing map files in :mod:`envs.mapfile`; both
+planning live in :mod:`envs.maps.planner`, reading and writing map files in
+:mod:`envs.maps.mapfile`; both
 build on this module.
 
 Geometry conventions: positions in metres, headings in radians counter-clockwise from +x,
@@ -21,7 +22,7 @@ from functools import cached_property
 import numpy as np
 
 from envs import limits as L
-from envs.route import CONTROLS
+from envs.maps.route import CONTROLS
 
 
 @dataclass(frozen=True)
@@ -186,7 +187,7 @@ class RoadMap:
 def validate_nodes(nodes: Sequence[Node]) -> set[int]:
     """Node ids unique, coordinates finite and within ``limits.MAP_COORD_MAX_M``, controls
     known; ValueError naming ``nodes[i].field``, the value and what is allowed (every map
-    format's nodes: :class:`RoadMap` and :class:`envs.lanemap.LaneMap`). The node ids."""
+    format's nodes: :class:`RoadMap` and :class:`envs.maps.lanemap.LaneMap`). The node ids."""
     ids: set[int] = set()
     for i, n in enumerate(nodes):
         if n.id in ids:

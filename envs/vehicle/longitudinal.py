@@ -19,7 +19,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from envs.profiles import AutopilotParams
+from envs.vehicle.profiles import AutopilotParams
 
 
 @dataclass(frozen=True)

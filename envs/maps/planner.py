@@ -5,7 +5,7 @@ edges are two-way roads, each a circular arc between its two nodes. The default 
 *Town07-like* (CARLA Town07: rural, about 335 × 417 m, about 31 junctions, mostly one lane
 per direction, limits of 25/35/40 mph, signals at about 5 junctions, stop and yield signs at
 many of the rest). :func:`plan_route` turns a random walk over a map into a
-:class:`envs.route.Route`.
+:class:`envs.maps.route.Route`.
 
 Geometry conventions: positions in metres, headings in radians counter-clockwise from +x,
 curvature in 1/m with positive turning left. An edge's ``bulge_m`` is the signed sagitta of
@@ -23,9 +23,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from envs.lanemap import LaneMap, LanePath, Turn, strongly_connected_core
-from envs.mapfile import load_map, load_route
-from envs.roadmap import (  # noqa: F401  (re-exported: the map API lives here too)
+from envs.maps.lanemap import LaneMap, LanePath, Turn, strongly_connected_core
+from envs.maps.mapfile import load_map, load_route
+from envs.maps.roadmap import (  # noqa: F401  (re-exported: the map API lives here too)
     Edge,
     Node,
     RoadMap,
@@ -34,7 +34,7 @@ from envs.roadmap import (  # noqa: F401  (re-exported: the map API lives here t
     validate_road_map,
     wrap_angle_rad,
 )
-from envs.route import Junction, Route, Segment
+from envs.maps.route import Junction, Route, Segment
 from envs.seeding import setting_word
 from envs.units import MPH_TO_MPS
 
@@ -387,7 +387,7 @@ MAX_DESTINATION_DRAWS = 64
 @functools.lru_cache(maxsize=1)
 def carla_town07_map() -> LaneMap:
     """CARLA's Town07 (CC-BY, CVC / the CARLA team; envs/data/town07/ATTRIBUTION.md) as a
-    :class:`envs.lanemap.LaneMap`, read from the package data (no CARLA needed)."""
+    :class:`envs.maps.lanemap.LaneMap`, read from the package data (no CARLA needed)."""
     from importlib.resources import as_file, files
 
     with as_file(files("envs").joinpath(*CARLA_TOWN07_FILE)) as path:

@@ -1,16 +1,16 @@
 """Lane-level road maps (map format version 2): real road geometry and per-approach controls.
 
-A :class:`LaneMap` is a :class:`envs.roadmap.RoadMap` whose edges carry their measured
+A :class:`LaneMap` is a :class:`envs.maps.roadmap.RoadMap` whose edges carry their measured
 geometry instead of one circular arc: each driving direction of an edge is a :class:`LanePath`
 (piecewise-constant curvature pieces and the lane-centre points they came from), and the
 junctions carry :class:`Turn` s, the allowed movements from one directed edge to another, each
 with its own path, the control of its approach (stop / yield / signal / none) and the signal
-head that controls it. :mod:`envs.opendrive` builds one from an OpenDRIVE file; the Town07
-map ships as package data (:func:`envs.maps.carla_town07_map`). Routes on a lane map are
-planned by :func:`envs.maps.plan_nav_route` along allowed turns only.
+head that controls it. :mod:`envs.maps.opendrive` builds one from an OpenDRIVE file; the Town07
+map ships as package data (:func:`envs.maps.planner.carla_town07_map`). Routes on a lane map are
+planned by :func:`envs.maps.planner.plan_nav_route` along allowed turns only.
 
 File form (``{"format": "sleepcruise-map", "version": 2, ...}``), read by
-:func:`envs.mapfile.load_map` like a version-1 map::
+:func:`envs.maps.mapfile.load_map` like a version-1 map::
 
     nodes:  [{"id", "x_m", "y_m", "control"}]           control: the strongest of its approaches
     edges:  [{"id", "u", "v", "lanes", "speed_limit_mps",
@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from envs import limits as L
-from envs.roadmap import Edge, Node, RoadMap, validate_nodes
-from envs.route import CONTROLS, MANEUVERS
+from envs.maps.roadmap import Edge, Node, RoadMap, validate_nodes
+from envs.maps.route import CONTROLS, MANEUVERS
 
 LANE_MAP_VERSION = 2
 DIRECTIONS = ("forward", "backward")
@@ -181,7 +181,7 @@ def _check_path(path: LanePath, where: str) -> None:
 def validate_lane_map(lane_map: LaneMap) -> None:
     """Raise ValueError naming the field, value and what is allowed if the map is unusable.
 
-    Nodes and edges get the bounds of :func:`envs.roadmap.validate_road_map` (ids, coordinates,
+    Nodes and edges get the bounds of :func:`envs.maps.roadmap.validate_road_map` (ids, coordinates,
     lanes, speed limits); every edge has a driving path in at least one direction, every edge
     path has pieces, turns join existing directed edges at the node they share, and some
     directed edges form a strongly connected set (so routes can be chained forever).

@@ -3,7 +3,7 @@
 Positions ``s_m`` are arc length from the route's start. The route is cut into
 *segments* (constant curvature, speed limit and lane count) and carries its *junctions*
 (stop line position, control, manoeuvre) and *checkpoints* (paper §III-A). The map
-generator (``envs.maps``) builds routes; the kernel reads :meth:`Route.arrays`.
+generator (``envs.maps.planner``) builds routes; the kernel reads :meth:`Route.arrays`.
 """
 
 from __future__ import annotations

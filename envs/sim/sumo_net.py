@@ -2,7 +2,7 @@
 
 Three conversions, all through SUMO's own ``netconvert`` (``sumolib.checkBinary``):
 
-* :func:`road_map_network` — a generated :class:`envs.roadmap.RoadMap` written as SUMO plain
+* :func:`road_map_network` — a generated :class:`envs.maps.roadmap.RoadMap` written as SUMO plain
   nodes/edges XML (two directed edges per two-way road, lanes, speed limit, the arc as the
   shape, the arc length as the edge length) and converted; junction controls become SUMO
   junction types (:data:`NODE_TYPES`).
@@ -27,8 +27,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from envs.roadmap import RoadMap
-from envs.route import Route
+from envs.maps.roadmap import RoadMap
+from envs.maps.route import Route
 
 SUMO_EXTRA_HINT = "pip install 'sleepcruise[sumo]' (eclipse-sumo, libsumo, sumolib 1.28.0)"
 #: the project's junction controls as SUMO junction types (and back: :data:`CONTROL_OF_TYPE`)

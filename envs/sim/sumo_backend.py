@@ -1,14 +1,16 @@
 """The SUMO backend: SUMO drives the other vehicles and the signals, the kernel the ego.
 
 ``sim.backend = "sumo"`` (optional extra ``[sumo]``). The trip's scenario is the built-in
-backend's (:func:`envs.sim.build_scenario`: route, signal timings, drivers, road, sensor
+backend's (:func:`envs.sim.numba_backend.build_scenario`: route, signal timings, drivers, road,
+sensor
 bias, random streams), and the ego — its 100 Hz longitudinal lag and lateral manoeuvres, the
 autopilot or external controller, wrist, IMUs, Kalman filter — runs in the compiled kernel
-exactly as in :class:`envs.sim.NumbaBackend`, with the kernel's own traffic switched off
+exactly as in :class:`envs.sim.numba_backend.NumbaBackend`, with the kernel's own traffic switched
+off
 (globals ``external_traffic = 1``: rows keep the acceleration they are given).
 
 SUMO (libsumo, in process) runs the traffic on the route's corridor network
-(:func:`envs.sumo_net.route_corridor_network`) every ``SUMO_STEP_S``:
+(:func:`envs.sim.sumo_net.route_corridor_network`) every ``SUMO_STEP_S``:
 
 1. the ego's state at trip time t is written into SUMO: SUMO drives its ego at the speed
    that keeps it on the kernel's ego (``setSpeed``; ``moveTo`` only for a lane change or a
@@ -47,9 +49,8 @@ import numpy as np
 
 from envs import kernel as K
 from envs.config import EnvConfig
-from envs.longitudinal import ControllerGaveUp, LongitudinalController
-from envs.route import CONTROLS
-from envs.sim import (
+from envs.maps.route import CONTROLS
+from envs.sim.numba_backend import (
     LEAVE_PROBABILITY,
     WINDOW_AHEAD_M,
     WINDOW_BEHIND_M,
@@ -58,7 +59,8 @@ from envs.sim import (
     SectionResult,
     _trip_arrays,
 )
-from envs.sumo_net import SumoError, require_sumo, route_corridor_network, vtype_xml
+from envs.sim.sumo_net import SumoError, require_sumo, route_corridor_network, vtype_xml
+from envs.vehicle.longitudinal import ControllerGaveUp, LongitudinalController
 
 SUMO_STEP_S = 0.1  # SUMO's step (s): the kernel's traffic decision period
 SPAWN_PERIOD_S = 0.5

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.route import SectionInfo
+from envs.maps.route import SectionInfo
 
 #: command above +this counts as accelerating, below −this as braking (m/s²)
 ACCEL_CYCLE_THRESHOLD_MPS2 = 0.2

@@ -30,7 +30,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from envs import kernel as K
 from envs.config import EnvConfig
-from envs.route import CONTROLS, RouteArrays
+from envs.maps.route import CONTROLS, RouteArrays
 
 __all__ = [
     "EGO_RGB",
@@ -106,7 +106,8 @@ class RoadScene:
     """A trip's fixed facts a frame needs: route arrays, signal timings, sizes, threshold."""
 
     arrays: RouteArrays
-    signals: np.ndarray  # (n_jct, 4): green, yellow, red, offset (s) — envs.sim.Scenario
+    # (n_jct, 4): green, yellow, red, offset (s) — envs.sim.numba_backend.Scenario
+    signals: np.ndarray
     lane_width_m: float
     vehicle_length_m: float
     wake_threshold_mps2: float
@@ -422,14 +423,15 @@ class EnvRenderer:
 
     def state(self, backend) -> FrameState:
         """The frame state now: ego and traffic from the backend's ``state`` (ego and vehicle
-        tables, as :class:`envs.sim.NumbaBackend` keeps them)."""
+        tables, as :class:`envs.sim.numba_backend.NumbaBackend` keeps them)."""
         if self.scene is None:
             raise RuntimeError("render() before reset(): nothing to draw yet")
         st = getattr(backend, "state", None)
         if st is None or not hasattr(st, "ego") or not hasattr(st, "veh"):
             raise NotImplementedError(
                 f"render: backend {type(backend).__name__} exposes no ego/vehicle state "
-                "(envs.sim.BackendState); frames are drawn for the built-in NumbaBackend"
+                "(envs.sim.numba_backend.BackendState); frames are drawn for the built-in "
+                "NumbaBackend"
             )
         ego, veh = st.ego, st.veh
         others = veh[1:][veh[1:, K.V_ACTIVE] > 0.5]
@@ -493,10 +495,11 @@ def _wrist_label(signal: str) -> str:
 # ============================================================================================
 def scene_from_record(record, title: str = "") -> RoadScene:
     """The road scene of a saved trip, rebuilt from its config and trip seed (the scenario
-    is drawn from them, :func:`envs.sim.build_scenario`); refuses a record whose route does
+    is drawn from them, :func:`envs.sim.numba_backend.build_scenario`); refuses a record whose
+    route does
     not match (saved by a different model version)."""
     from envs.settings import apply_setting
-    from envs.sim import build_scenario
+    from envs.sim.numba_backend import build_scenario
 
     meta = record.meta
     for key in ("config", "trip_seed"):

@@ -1,4 +1,4 @@
-"""OpenDRIVE import: any ``.xodr`` road network → a :class:`envs.lanemap.LaneMap`.
+"""OpenDRIVE import: any ``.xodr`` road network → a :class:`envs.maps.lanemap.LaneMap`.
 
 The file is checked as XML first (root ``OpenDRIVE``, every road and junction link naming a
 road or junction the file defines, at least one driving lane outside junctions), then parsed by
@@ -8,7 +8,7 @@ their headings, junction flags and landmarks; the map is built from those:
 
 - a *node* per OpenDRIVE junction (at the mean of its lane points) and per road end that is not
   a junction (a dead end, or two roads meeting end to end);
-- an *edge* per road outside junctions, with a :class:`~envs.lanemap.LanePath` per driving
+- an *edge* per road outside junctions, with a :class:`~envs.maps.lanemap.LanePath` per driving
   direction: the lane nearest the reference line, sampled every ``STEP_M`` along the road
   (with its mean lane width);
 - a *turn* per movement through a junction (CARLA's connecting lanes, deduplicated per pair of
@@ -40,7 +40,7 @@ from typing import Any
 
 from envs import limits as L
 from envs.config import ConfigError, read_text_file
-from envs.lanemap import (
+from envs.maps.lanemap import (
     CONTROL_RANK,
     DirectedEdge,
     Landmark,
@@ -49,7 +49,7 @@ from envs.lanemap import (
     Turn,
     validate_lane_map,
 )
-from envs.roadmap import Edge, Node, wrap_angle_rad
+from envs.maps.roadmap import Edge, Node, wrap_angle_rad
 
 #: Waypoint spacing along lanes (m).
 STEP_M = 2.0

@@ -7,7 +7,7 @@ on the measurements, so the gains are computed once per configuration with filte
 ``KalmanFilter`` and applied inside the compiled loop; :func:`run_filter_filterpy` is filterpy's
 own filter on the same model, the reference the compiled estimate must equal sample for sample.
 
-Model, per axis, at tick ``dt_s`` (ZOH-exact wrist from :func:`envs.wrist.discrete_wrist`):
+Model, per axis, at tick ``dt_s`` (ZOH-exact wrist from :func:`envs.infant.wrist.discrete_wrist`):
 
     state   s = [x_m, xdot_mps, bias_mps2]                 (bias is the LAST state)
     predict s⁺ = F s + B u_meas,   u_meas = α_car + w,  w ~ N(0, σ_car²)   (car IMU)
@@ -37,8 +37,8 @@ from filterpy.kalman import KalmanFilter
 from numba import njit
 
 from envs.config import ImuConfig, KalmanConfig, WristConfig
+from envs.infant.wrist import discrete_wrist, natural_frequency_hz
 from envs.linear import lti_step
-from envs.wrist import discrete_wrist, natural_frequency_hz
 
 GAIN_TOLERANCE = 1e-12  # converged: gain change per step, and its geometric tail, below this
 MAX_GAIN_STEPS = 20_000  # cap on the covariance recursion (200 s at 100 Hz)

@@ -11,8 +11,8 @@ whose column indices (``E_*``, ``V_*``, ``O_*``) are generated from the name tup
 :data:`EGO_FIELDS`, :data:`VEHICLE_FIELDS` and :data:`envs.schema.KERNEL_TICK_FIELDS`; the
 per-trip globals are one structured record (:data:`GLOBALS_DTYPE`, from :data:`GLOBAL_FIELDS`);
 the route, the trip's fixed arrays, the state and each linear model travel as NamedTuples
-(:class:`envs.route.RouteArrays`, :class:`TripArrays`, :class:`KernelState`,
-:class:`envs.linear.LTIArrays`, :class:`envs.kalman.KalmanArrays`). Helpers called every tick
+(:class:`envs.maps.route.RouteArrays`, :class:`TripArrays`, :class:`KernelState`,
+:class:`envs.linear.LTIArrays`, :class:`envs.infant.kalman.KalmanArrays`). Helpers called every tick
 take the arrays they need, with the parameter names of the RouteArrays fields.
 
 Reference counting: numba counts references to arrays each time a function binds one to a
@@ -30,8 +30,9 @@ Models (sources):
   (Kesting, Treiber & Helbing 2007), ballistic update;
 * ego lateral: minimum-jerk (quintic) lane change; lateral acceleration v²κ + ÿ;
   steering-wheel angle from a kinematic bicycle δ = atan(L κ_path) × steering ratio;
-* wrist, quarter car, Kalman filter: exact ZOH models designed in envs.wrist, envs.roughness,
-  envs.kalman (python-control, filterpy); the loop only applies their matrices and gains.
+* wrist, quarter car, Kalman filter: exact ZOH models designed in envs.infant.wrist,
+envs.vehicle.roughness,
+  envs.infant.kalman (python-control, filterpy); the loop only applies their matrices and gains.
 """
 
 from __future__ import annotations
@@ -43,15 +44,15 @@ import numpy as np
 from numba import njit
 
 from envs.linear import LTIArrays, lti_output, lti_step
-from envs.profiles import P
-from envs.route import RouteArrays
+from envs.maps.route import RouteArrays
 from envs.schema import KERNEL_TICK_FIELDS, TICK_COLUMN
+from envs.vehicle.profiles import P
 
 if TYPE_CHECKING:
-    from envs.kalman import KalmanArrays
+    from envs.infant.kalman import KalmanArrays
 
 
-# --- profile parameter indices (see envs.profiles.PARAM_NAMES) ----------------------------
+# --- profile parameter indices (see envs.vehicle.profiles.PARAM_NAMES) ----------------------------
 P_SPEED = P["speed_factor"]
 P_GAP = P["following_distance_m"]
 P_PERIOD = P["decision_period_s"]
@@ -100,7 +101,7 @@ GLOBAL_FIELDS = (
     "fault_saturation_mps2",  # wrist IMU range per axis
     "fault_disconnect_start_s",  # wearable disconnected from (trip time)
     "fault_disconnect_end_s",  # until (−1: never)
-    # 1: traffic is driven from outside (envs.sumo_backend): no spawning, no traffic
+    # 1: traffic is driven from outside (envs.sim.sumo_backend): no spawning, no traffic
     # accelerations or bookkeeping; rows keep their given acceleration (kinematics only)
     "external_traffic",
 )
@@ -276,7 +277,7 @@ STOP_PERIOD = 1
 STOP_TIMEOUT = 2
 STOP_ROUTE_END = 3
 
-# junction controls (envs.route.CONTROLS order)
+# junction controls (envs.maps.route.CONTROLS order)
 J_NONE = 0
 J_SIGNAL = 1
 J_STOP = 2
@@ -790,7 +791,8 @@ def wrist_axis_step(w_x, kf_x, ax, ucar, imu_error, car_error, c, k0, k1, k2):
     ``w_x[ax]`` = [x_m, xdot_mps] (true wrist), ``kf_x[ax]`` = [x̂, x̂dot, b̂] (estimate), both
     updated in place. ``imu_error`` = bias + noise of the wrist IMU, ``car_error`` = noise of
     the car IMU (m/s²); ``c``: :func:`wrist_coefficients`; (k0, k1, k2) is this step's Kalman
-    gain (designed with filterpy, envs.kalman). Same algebra as envs.kalman.kalman_step,
+    gain (designed with filterpy, envs.infant.kalman). Same algebra as
+    envs.infant.kalman.kalman_step,
     written on scalars for the loop. Returns (true α_wrist, estimated α_wrist, wrist IMU
     reading) in m/s².
     """
@@ -1198,7 +1200,7 @@ def run(
     stop reason STOP_*).
 
     ``state`` is advanced in place; ``params``: the level's autopilot parameters
-    (envs.profiles.PARAM_NAMES order); ``g``: the globals record (GLOBALS_DTYPE).
+    (envs.vehicle.profiles.PARAM_NAMES order); ``g``: the globals record (GLOBALS_DTYPE).
     ``external``: 0 → the built-in autopilot decides the command every P_u; 1 → the command is
     ``ego[E_EXT_U]``, held (the seat's external controller).
     """

@@ -22,20 +22,20 @@ import numpy as np
 
 from envs import kernel as K
 from envs.config import EnvConfig, ImuConfig, KalmanConfig, VehicleConfig, WristConfig
-from envs.eta import checkpoint_etas
 from envs.faults import buffer_length as fault_buffer_length
 from envs.faults import draw_wrist_params
 from envs.faults import kernel_globals as fault_globals
-from envs.kalman import KalmanDesign, design_wrist_kalman
+from envs.infant.kalman import KalmanDesign, design_wrist_kalman
+from envs.infant.wrist import discrete_wrist
 from envs.linear import DiscreteLTI
-from envs.longitudinal import ControllerGaveUp, LongitudinalContext, LongitudinalController
-from envs.maps import RoadMap, build_route, clear_map_cache
-from envs.profiles import AutopilotParams, LinearProfile, get_profile
-from envs.roughness import discrete_quarter_car, road_profile
-from envs.route import CONTROLS, MANEUVERS, Route, RouteArrays
+from envs.maps.eta import checkpoint_etas
+from envs.maps.planner import RoadMap, build_route, clear_map_cache
+from envs.maps.route import CONTROLS, MANEUVERS, Route, RouteArrays
 from envs.schema import SectionTicks
 from envs.settings import apply_setting
-from envs.wrist import discrete_wrist
+from envs.vehicle.longitudinal import ControllerGaveUp, LongitudinalContext, LongitudinalController
+from envs.vehicle.profiles import AutopilotParams, LinearProfile, get_profile
+from envs.vehicle.roughness import discrete_quarter_car, road_profile
 
 ROAD_DX_M = 0.05  # road-profile grid step (m)
 WINDOW_BEHIND_M = 150.0
@@ -194,13 +194,13 @@ def _road_cached(road_class: str, length_m: float, trip_seed: int, setting: int)
 def trip_road_profile(road_class: str, length_m: float, trip_seed: int,
                       setting: int) -> np.ndarray:
     """The road heights (m, on the ``ROAD_DX_M`` grid) of trip ``trip_seed`` in ``setting``
-    (−1: none): :func:`envs.roughness.road_profile` on the trip's road stream (cached)."""
+    (−1: none): :func:`envs.vehicle.roughness.road_profile` on the trip's road stream (cached)."""
     return _road_cached(road_class, float(length_m), int(trip_seed), int(setting)).copy()
 
 
 def build_scenario(cfg: EnvConfig, trip_seed: int) -> Scenario:
     """Draw a trip's scenario from ``trip_seed`` and the config's traffic setting (the route
-    too: :func:`envs.maps.build_route`)."""
+    too: :func:`envs.maps.planner.build_route`)."""
     tr = cfg.traffic
     setting = -1 if tr.setting_index is None else tr.setting_index
     rngs = [np.random.default_rng(s) for s in _trip_streams(int(trip_seed), setting)]
@@ -366,7 +366,7 @@ class SectionResult:
     traffic_collisions: int = 0
     decision_times_s: list[float] = field(default_factory=list)
     fallbacks: int = 0
-    #: the low-level controller gave up (:class:`envs.longitudinal.ControllerGaveUp`): the
+    #: the low-level controller gave up (:class:`envs.vehicle.longitudinal.ControllerGaveUp`): the
     #: section ended there and the episode ends
     controller_failed: bool = False
 
@@ -476,7 +476,7 @@ class NumbaBackend:
             "car_noise_mps2": cfg.imu.car_noise_std_mps2,
             "safe_decel_mps2": SAFE_DECEL_MPS2,
             "timeout_s": 0.0,  # set before each call
-            "external_traffic": 0.0,  # the kernel's own traffic (envs.sumo_backend sets 1)
+            "external_traffic": 0.0,  # the kernel's own traffic (envs.sim.sumo_backend sets 1)
             **fault_globals(cfg.faults, cfg.sim.dt_s),
         }
         missing = set(K.GLOBAL_FIELDS) ^ set(values)

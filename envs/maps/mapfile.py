@@ -10,9 +10,10 @@ also be loaded from a file")::
 
 An edge may give ``speed_limit_mph`` instead of ``speed_limit_mps``; ``bulge_m`` defaults to 0.
 A version-2 map (``"version": 2``) carries measured lane geometry, junction movements and
-per-approach controls instead of arcs (:mod:`envs.lanemap`; written by ``sleepcruise maps
-import`` from OpenDRIVE, :mod:`envs.opendrive`); it loads as a :class:`envs.lanemap.LaneMap`.
-A route file holds a planned :class:`envs.route.Route` exactly (floats round-trip bit for bit).
+per-approach controls instead of arcs (:mod:`envs.maps.lanemap`; written by ``sleepcruise maps
+import`` from OpenDRIVE, :mod:`envs.maps.opendrive`); it loads as a
+:class:`envs.maps.lanemap.LaneMap`.
+A route file holds a planned :class:`envs.maps.route.Route` exactly (floats round-trip bit for bit).
 Bad content is refused with a :class:`envs.config.ConfigError` (a ValueError) naming the file,
 the field (``edges[3].lanes``), its value and what is allowed. Files get the bounds of
 :mod:`envs.limits` (the config's): speed limits ≤ 70 m/s, curvature ≤ 1/3 m⁻¹, a route at most
@@ -31,9 +32,9 @@ import numpy as np
 from envs import limits as L
 from envs.config import ConfigError, read_text_file
 from envs.io import atomic_write_text
-from envs.lanemap import LANE_MAP_VERSION, LaneMap, lane_map_from_dict, lane_map_to_dict
-from envs.roadmap import Edge, Node, RoadMap, validate_road_map
-from envs.route import CONTROLS, MANEUVERS, Junction, Route, Segment
+from envs.maps.lanemap import LANE_MAP_VERSION, LaneMap, lane_map_from_dict, lane_map_to_dict
+from envs.maps.roadmap import Edge, Node, RoadMap, validate_road_map
+from envs.maps.route import CONTROLS, MANEUVERS, Junction, Route, Segment
 from envs.units import MPH_TO_MPS
 
 MAP_FORMAT = "sleepcruise-map"
@@ -173,7 +174,7 @@ def map_to_dict(road_map: RoadMap) -> dict[str, Any]:
 
 def map_from_dict(data: dict[str, Any]) -> RoadMap:
     """Parse and validate a map dict (see the module docstring); ValueError on bad content.
-    A version-2 map (lane geometry, turns: :mod:`envs.lanemap`) gives a LaneMap."""
+    A version-2 map (lane geometry, turns: :mod:`envs.maps.lanemap`) gives a LaneMap."""
     if isinstance(data, dict) and data.get("version") == LANE_MAP_VERSION:
         return lane_map_from_dict(data)
     _check_keys(data, "map", ("format", "version", "name", "nodes", "edges"))

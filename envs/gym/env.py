@@ -18,14 +18,14 @@ from gymnasium import spaces
 
 from envs import kernel as K
 from envs.config import EnvConfig, make_env_config
-from envs.features import FeatureCarry, state_vector
-from envs.longitudinal import LongitudinalController
-from envs.profiles import LEVEL_MAX, LEVEL_MIN
-from envs.record import SECTION_FIELDS, STATE_FIELDS, TripRecord
-from envs.reward import eps_ratio, late_rate, reward
+from envs.gym.features import FeatureCarry, state_vector
+from envs.gym.record import SECTION_FIELDS, STATE_FIELDS, TripRecord
+from envs.gym.reward import eps_ratio, late_rate, reward
+from envs.infant.sleep import make_sleep_model
 from envs.schema import RECORDED_KERNEL_TICK_FIELDS, TICK_FIELDS
-from envs.sim import NumbaBackend, SimulationBackend
-from envs.sleep import make_sleep_model
+from envs.sim.numba_backend import NumbaBackend, SimulationBackend
+from envs.vehicle.longitudinal import LongitudinalController
+from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
 
 N_STATE = len(STATE_FIELDS)
 
@@ -44,7 +44,7 @@ class SleepCruiseEnv(gym.Env):
     NaN actions are refused.
     """
 
-    #: gymnasium's render modes (``envs.render``): one frame per step, the state at its end
+    #: gymnasium's render modes (``envs.gym.render``): one frame per step, the state at its end
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 2}
 
     def __init__(
@@ -64,11 +64,11 @@ class SleepCruiseEnv(gym.Env):
         self.config: EnvConfig = make_env_config(config, **overrides)
         self._renderer = None
         if render_mode is not None:
-            from envs.render import EnvRenderer
+            from envs.gym.render import EnvRenderer
 
             self._renderer = EnvRenderer(self.config)
         if backend is None and self.config.sim.backend == "sumo":
-            from envs.sumo_backend import SumoBackend  # optional extra [sumo]
+            from envs.sim.sumo_backend import SumoBackend  # optional extra [sumo]
 
             backend = SumoBackend(self.config)
         self.backend = backend if backend is not None else NumbaBackend(self.config)
@@ -88,7 +88,7 @@ class SleepCruiseEnv(gym.Env):
         """Seat a longitudinal controller (None: the built-in autopilot)."""
         if controller is not None and not isinstance(controller, LongitudinalController):
             raise TypeError(
-                f"low_level = {controller!r}: must implement envs.longitudinal."
+                f"low_level = {controller!r}: must implement envs.vehicle.longitudinal."
                 "LongitudinalController (period_s, compiled, reset, command)"
             )
         self.low_level = controller
@@ -292,7 +292,7 @@ class SleepCruiseEnv(gym.Env):
 
     # ------------------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
-        """The state at the end of the last step (``envs.render``): an ``(H, W, 3)`` uint8
+        """The state at the end of the last step (``envs.gym.render``): an ``(H, W, 3)`` uint8
         frame for ``render_mode="rgb_array"``; ``"human"`` shows it in a matplotlib window
         (and returns None); without a render mode, None."""
         if self._renderer is None:
@@ -311,7 +311,7 @@ class SleepCruiseEnv(gym.Env):
         super().close()
 
     def trip_record(self, extra_meta: dict[str, Any] | None = None) -> TripRecord:
-        """The trip so far as a :class:`envs.record.TripRecord`."""
+        """The trip so far as a :class:`envs.gym.record.TripRecord`."""
         ep = self._ep
         if ep is None:
             raise RuntimeError("no trip: call reset() first")

@@ -1,0 +1,1 @@
+"""The infant on the wearable: the wrist model, its Kalman filter and the sleep (wake-up) models."""
