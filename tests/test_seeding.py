@@ -16,7 +16,7 @@ from envs.gym.env import SleepCruiseEnv
 from envs.maps.mapfile import routes_equal
 from envs.maps.planner import ROUTE_STREAM_KEY, build_route, generate_town07_map, plan_route
 from envs.seeding import controller_seed, setting_word, stable_hash
-from envs.sim.numba_backend import build_scenario
+from envs.sim.scenario import build_scenario
 from toolkit import runner
 
 ROUTE = {"length_m": 1500.0, "checkpoint_spacing_m": 300.0}

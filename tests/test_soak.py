@@ -82,7 +82,7 @@ def test_ego_never_moves_backwards_at_coarse_ticks():
 def test_first_vehicles_are_placed_where_they_can_stop():
     """Trip start: each vehicle can stop at its comfortable deceleration behind its lead and
     before the next junction's line, and none sits in a left lane about to end."""
-    from envs.sim.numba_backend import build_scenario
+    from envs.sim.scenario import build_scenario
 
     cfg = make_env_config(
         traffic__density_veh_per_km=17.0, vehicle__length_m=19.0, route__length_m=2000.0

@@ -12,7 +12,8 @@ import pytest
 from envs import kernel as K
 from envs.config import EnvConfig
 from envs.maps.route import CONTROLS, Route, Segment
-from envs.sim.numba_backend import NumbaBackend, build_scenario
+from envs.sim.numba_backend import NumbaBackend
+from envs.sim.scenario import build_scenario
 from envs.sim.sumo_backend import SumoBackend
 from envs.sim.sumo_net import (
     CONTROL_OF_TYPE,
@@ -36,9 +37,9 @@ def _config(length_m: float = 1500.0, density: float = 20.0) -> EnvConfig:
 
 def _drive(backend, seed: int, level: float = 0.5) -> tuple[dict[str, np.ndarray], list]:
     """A whole trip: concatenated ticks and the section results."""
-    sc = backend.reset(seed)
+    scenario = backend.reset(seed)
     results, ticks = [], {n: [] for n in TICK_NAMES}
-    for _ in range(sc.route.n_sections):
+    for _ in range(scenario.route.n_sections):
         r = backend.drive_section(level)
         results.append(r)
         for n in TICK_NAMES:
@@ -77,8 +78,8 @@ def test_ego_stops_at_red_lights_and_stop_lines():
     cfg = _config(2000.0, density=0.0)
     backend = SumoBackend(cfg)
     ticks, _ = _drive(backend, 4)
-    sc = backend.scenario
-    a = sc.arrays
+    scenario = backend.scenario
+    a = scenario.arrays
     t, s, v = ticks["time_s"], ticks["position_m"], ticks["speed_mps"]
     sig = backend._trip.signals  # as read back from SUMO
     b_comf = backend.params_at(0.5).comfort_decel_mps2  # _drive's level
@@ -92,7 +93,7 @@ def test_ego_stops_at_red_lights_and_stop_lines():
             continue
         cycle = sig[j, :3].sum()
         # SUMO switches on its 0.1 s step: each switch may lag the programme by < 0.1 s
-        drift = (sig[j, 3] - sc.signals[j, 3] + cycle / 2) % cycle - cycle / 2
+        drift = (sig[j, 3] - scenario.signals[j, 3] + cycle / 2) % cycle - cycle / 2
         assert abs(drift) <= 0.1 * 3 * (t[-1] / cycle + 1)
         i = int(np.searchsorted(s, line))  # the tick that crosses the line
         red = np.array([K.signal_phase(j, tk, sig) == 2 for tk in t[:i]], dtype=bool)
@@ -173,8 +174,8 @@ def test_map_network_round_trip(tmp_path: Path):
     connected in order; and the corridor the backend drives keeps the route's length and
     junction controls."""
     cfg = _config(3000.0)
-    sc = build_scenario(cfg, 2)
-    road_map, route = sc.road_map, sc.route
+    scenario = build_scenario(cfg, 2)
+    road_map, route = scenario.road_map, scenario.route
     net = net_summary(road_map_network(road_map, tmp_path))
     for e in road_map.edges:
         for d in "fr":

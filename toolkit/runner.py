@@ -258,7 +258,7 @@ def _refresh_file_caches(files: dict[str, dict[str, str]]) -> None:
             _SEEN_FILES[key] = f["sha256"]
     if not stale:
         return
-    from envs.sim.numba_backend import clear_file_caches
+    from envs.sim.scenario import clear_file_caches
 
     clear_file_caches()
 

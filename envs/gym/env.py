@@ -23,7 +23,9 @@ from envs.gym.record import SECTION_FIELDS, STATE_FIELDS, TripRecord
 from envs.gym.reward import eps_ratio, late_rate, reward
 from envs.infant.sleep import make_sleep_model
 from envs.schema import RECORDED_KERNEL_TICK_FIELDS, TICK_FIELDS
-from envs.sim.numba_backend import NumbaBackend, SimulationBackend
+from envs.sim.backend import SimulationBackend
+from envs.sim.numba_backend import NumbaBackend
+from envs.sim.scenario import Scenario
 from envs.vehicle.longitudinal import LongitudinalController
 from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
 
@@ -133,13 +135,13 @@ class SleepCruiseEnv(gym.Env):
                 self.render()
         return self._ep["history"].copy(), self._info_reset(scenario)
 
-    def _info_reset(self, sc) -> dict[str, Any]:
+    def _info_reset(self, scenario: Scenario) -> dict[str, Any]:
         return {
             "trip_seed": self._ep["trip_seed"],
             "section": 0,
-            "n_sections": sc.route.n_sections,
-            "route_length_m": sc.route.length_m,
-            "eta_s": float(sc.eta_s[-1]),
+            "n_sections": scenario.route.n_sections,
+            "route_length_m": scenario.route.length_m,
+            "eta_s": float(scenario.eta_s[-1]),
         }
 
     def _level(self, action: Any) -> tuple[float, float, bool]:
@@ -186,7 +188,7 @@ class SleepCruiseEnv(gym.Env):
         if ep["done"]:
             raise RuntimeError("episode is over (terminated or truncated): call reset()")
         level, requested, clipped = self._level(action)
-        sc = self._scenario
+        scenario = self._scenario
         res = self.backend.drive_section(level, self.low_level)
         i = res.index
         T = res.ticks
@@ -204,14 +206,14 @@ class SleepCruiseEnv(gym.Env):
             T["turn_signal"],
             T["steering_wheel_rad"],
             T["speed_mps"],
-            sc.route.section_info(i),
-            sc.route.section_info(i + 1),
+            scenario.route.section_info(i),
+            scenario.route.section_info(i + 1),
             ep["carry"],
         )
         hist = ep["history"]
         hist[:-1] = hist[1:]
         hist[-1] = vec
-        eta = float(sc.eta_s[i + 1])
+        eta = float(scenario.eta_s[i + 1])
         eps = eps_ratio(eta, res.ata_s)
         r = float(reward(eps, cfg.reward.eps_threshold, cfg.reward.rise_rate))
         timeout = res.reason == K.STOP_TIMEOUT
@@ -219,8 +221,8 @@ class SleepCruiseEnv(gym.Env):
             "section": i,
             "level": level,
             "level_requested": requested,
-            "start_m": float(sc.route.checkpoints_m[i]),
-            "end_m": float(sc.route.checkpoints_m[i + 1]),
+            "start_m": float(scenario.route.checkpoints_m[i]),
+            "end_m": float(scenario.route.checkpoints_m[i + 1]),
             "eta_s": eta,
             "ata_s": res.ata_s,
             "eps": eps,
@@ -252,7 +254,7 @@ class SleepCruiseEnv(gym.Env):
             if cont:  # resettled at the checkpoint: asleep again, no memory
                 self.sleep_model.reset()
         terminated = woke and not cont
-        truncated = (not terminated) and (i + 1 >= sc.route.n_sections or timeout or failed)
+        truncated = (not terminated) and (i + 1 >= scenario.route.n_sections or timeout or failed)
         ep["woke"] = woke
         ep["done"] = terminated or truncated
         info = {
@@ -281,7 +283,7 @@ class SleepCruiseEnv(gym.Env):
             "wrist_sample_age_max_s": float(T["wrist_sample_age_s"].max()) if n_ticks else 0.0,
             "first_wake_section": ep["first_wake_section"],
             "first_wake_time_s": ep["first_wake_time_s"],
-            "n_sections": sc.route.n_sections,
+            "n_sections": scenario.route.n_sections,
             "state": vec.copy(),
         }
         if self._renderer is not None:
@@ -325,12 +327,12 @@ class SleepCruiseEnv(gym.Env):
                 parts["level"].append(np.full(T.n_ticks, level))
                 parts["section"].append(np.full(T.n_ticks, i, dtype=np.int64))
             ticks = {k: np.concatenate(v) for k, v in parts.items()}
-        sc = self._scenario
+        scenario = self._scenario
         meta = {
             "trip_seed": ep["trip_seed"],
             "setting_index": self.config.traffic.setting_index,
-            "n_sections_route": sc.route.n_sections,
-            "route_length_m": sc.route.length_m,
+            "n_sections_route": scenario.route.n_sections,
+            "route_length_m": scenario.route.length_m,
             "wake_threshold_mps2": self.config.sleep.threshold_mps2,
             "dt_s": self.config.sim.dt_s,
             "config": self.config.model_dump(mode="json"),

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -31,6 +32,9 @@ from PIL import Image, ImageDraw, ImageFont
 from envs import kernel as K
 from envs.config import EnvConfig
 from envs.maps.route import CONTROLS, RouteArrays
+
+if TYPE_CHECKING:
+    from envs.sim.scenario import Scenario
 
 __all__ = [
     "EGO_RGB",
@@ -106,7 +110,7 @@ class RoadScene:
     """A trip's fixed facts a frame needs: route arrays, signal timings, sizes, threshold."""
 
     arrays: RouteArrays
-    # (n_jct, 4): green, yellow, red, offset (s) — envs.sim.numba_backend.Scenario
+    # (n_jct, 4): green, yellow, red, offset (s) — envs.sim.scenario.Scenario
     signals: np.ndarray
     lane_width_m: float
     vehicle_length_m: float
@@ -118,7 +122,7 @@ class RoadScene:
         return len(self.arrays.checkpoints_m) - 1
 
     @classmethod
-    def from_scenario(cls, scenario, config: EnvConfig, title: str = "") -> RoadScene:
+    def from_scenario(cls, scenario: Scenario, config: EnvConfig, title: str = "") -> RoadScene:
         return cls(
             arrays=scenario.arrays,
             signals=np.asarray(scenario.signals, dtype=np.float64),
@@ -396,14 +400,14 @@ class EnvRenderer:
         self._woke = False
         self._window = None  # matplotlib (figure, image) for render_mode="human"
 
-    def _set_scene(self, scenario) -> None:
+    def _set_scene(self, scenario: Scenario) -> None:
         title = f"seed {scenario.trip_seed}"
         if self.config.traffic.setting_index is not None:
             title = f"setting {self.config.traffic.setting_index} · " + title
         self.scene = RoadScene.from_scenario(scenario, self.config, title)
         self._scenario = scenario
 
-    def reset(self, scenario) -> None:
+    def reset(self, scenario: Scenario) -> None:
         self._set_scene(scenario)
         self._trace_t, self._trace_w = [], []
         self._level, self._section, self._woke = 0.0, 0, False
@@ -430,7 +434,7 @@ class EnvRenderer:
         if st is None or not hasattr(st, "ego") or not hasattr(st, "veh"):
             raise NotImplementedError(
                 f"render: backend {type(backend).__name__} exposes no ego/vehicle state "
-                "(envs.sim.numba_backend.BackendState); frames are drawn for the built-in "
+                "(envs.sim.backend.BackendState); frames are drawn for the built-in "
                 "NumbaBackend"
             )
         ego, veh = st.ego, st.veh
@@ -450,7 +454,7 @@ class EnvRenderer:
             wrist_label=_wrist_label(self.config.sleep.signal),
         )
 
-    def frame(self, backend, scenario) -> np.ndarray:
+    def frame(self, backend, scenario: Scenario) -> np.ndarray:
         """The frame of the backend's state on ``scenario``'s road (a restored snapshot's
         trip is drawn on its own road)."""
         if scenario is not self._scenario:
@@ -495,25 +499,25 @@ def _wrist_label(signal: str) -> str:
 # ============================================================================================
 def scene_from_record(record, title: str = "") -> RoadScene:
     """The road scene of a saved trip, rebuilt from its config and trip seed (the scenario
-    is drawn from them, :func:`envs.sim.numba_backend.build_scenario`); refuses a record whose
+    is drawn from them, :func:`envs.sim.scenario.build_scenario`); refuses a record whose
     route does
     not match (saved by a different model version)."""
     from envs.settings import apply_setting
-    from envs.sim.numba_backend import build_scenario
+    from envs.sim.scenario import build_scenario
 
     meta = record.meta
     for key in ("config", "trip_seed"):
         if key not in meta:
             raise ValueError(f"trip record meta has no {key!r}: cannot rebuild its road")
     cfg = apply_setting(EnvConfig.model_validate(meta["config"]))
-    sc = build_scenario(cfg, int(meta["trip_seed"]))
+    scenario = build_scenario(cfg, int(meta["trip_seed"]))
     want = meta.get("route_length_m")
-    if want is not None and abs(float(want) - sc.route.length_m) > 1e-6:
+    if want is not None and abs(float(want) - scenario.route.length_m) > 1e-6:
         raise ValueError(
             f"trip record route_length_m = {want}: its config rebuilds a "
-            f"{sc.route.length_m:.1f} m route (recorded by another version?)"
+            f"{scenario.route.length_m:.1f} m route (recorded by another version?)"
         )
-    return RoadScene.from_scenario(sc, cfg, title)
+    return RoadScene.from_scenario(scenario, cfg, title)
 
 
 def frame_indices(time_s: np.ndarray, fps: float, speedup: float) -> np.ndarray:

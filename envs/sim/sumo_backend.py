@@ -1,13 +1,12 @@
 """The SUMO backend: SUMO drives the other vehicles and the signals, the kernel the ego.
 
 ``sim.backend = "sumo"`` (optional extra ``[sumo]``). The trip's scenario is the built-in
-backend's (:func:`envs.sim.numba_backend.build_scenario`: route, signal timings, drivers, road,
-sensor
-bias, random streams), and the ego — its 100 Hz longitudinal lag and lateral manoeuvres, the
-autopilot or external controller, wrist, IMUs, Kalman filter — runs in the compiled kernel
-exactly as in :class:`envs.sim.numba_backend.NumbaBackend`, with the kernel's own traffic switched
-off
-(globals ``external_traffic = 1``: rows keep the acceleration they are given).
+backend's (:func:`envs.sim.scenario.build_scenario`: route, signal timings, drivers, road,
+sensor bias, random streams), and the ego — its 100 Hz longitudinal lag and lateral
+manoeuvres, the autopilot or external controller, wrist, IMUs, Kalman filter — runs in the
+compiled kernel exactly as in :class:`envs.sim.numba_backend.NumbaBackend`, with the kernel's
+own traffic switched off (globals ``external_traffic = 1``: rows keep the acceleration they
+are given).
 
 SUMO (libsumo, in process) runs the traffic on the route's corridor network
 (:func:`envs.sim.sumo_net.route_corridor_network`) every ``SUMO_STEP_S``:
@@ -50,14 +49,14 @@ import numpy as np
 from envs import kernel as K
 from envs.config import EnvConfig
 from envs.maps.route import CONTROLS
-from envs.sim.numba_backend import (
+from envs.sim.backend import SectionResult
+from envs.sim.numba_backend import NumbaBackend
+from envs.sim.scenario import (
     LEAVE_PROBABILITY,
     WINDOW_AHEAD_M,
     WINDOW_BEHIND_M,
-    NumbaBackend,
     Scenario,
-    SectionResult,
-    _trip_arrays,
+    kernel_trip_arrays,
 )
 from envs.sim.sumo_net import SumoError, require_sumo, route_corridor_network, vtype_xml
 from envs.vehicle.longitudinal import ControllerGaveUp, LongitudinalController
@@ -108,17 +107,17 @@ class SumoBackend(NumbaBackend):
         with contextlib.suppress(Exception):  # interpreter shutdown
             self.close()
 
-    def _start(self, sc: Scenario) -> None:
+    def _start(self, scenario: Scenario) -> None:
         import libsumo
 
         for other in list(_ACTIVE):
             other.close()
         self._folder = Path(tempfile.mkdtemp(prefix="sleepcruise-sumo-"))
-        self.corridor = corridor = route_corridor_network(sc.route, self._folder)
-        types = self._vtypes(sc)
+        self.corridor = corridor = route_corridor_network(scenario.route, self._folder)
+        types = self._vtypes(scenario)
         rou = self._folder / "types.rou.xml"
         rou.write_text("<routes>\n" + "\n".join(types) + "\n</routes>\n", encoding="utf-8")
-        seed = int(np.random.SeedSequence([sc.trip_seed, 0x5050]).generate_state(1)[0] >> 1)
+        seed = int(np.random.SeedSequence([scenario.trip_seed, 0x5050]).generate_state(1)[0] >> 1)
         args = [
             "sumo",
             "-n", str(corridor.net),
@@ -146,7 +145,7 @@ class SumoBackend(NumbaBackend):
         self._running = True
         _ACTIVE.append(self)
 
-    def _vtypes(self, sc: Scenario) -> list[str]:
+    def _vtypes(self, scenario: Scenario) -> list[str]:
         """One IDM vehicle type per scenario driver (``d<i>``) and the ego's type."""
         cfg = self.config
         common = {
@@ -171,7 +170,7 @@ class SumoBackend(NumbaBackend):
                     "decel": f"{d[4]:.6f}",
                 },
             )
-            for i, d in enumerate(sc.drivers)
+            for i, d in enumerate(scenario.drivers)
         ]
         rows.append(vtype_xml(EGO_ID, {**common, "minGap": 0.5, "accel": 5.0, "decel": 9.0}))
         return rows
@@ -180,11 +179,11 @@ class SumoBackend(NumbaBackend):
     def reset(self, trip_seed: int) -> Scenario:
         import libsumo
 
-        sc = super().reset(trip_seed)
+        scenario = super().reset(trip_seed)
         self.close()
-        self._start(sc)
+        self._start(scenario)
         self._g["external_traffic"] = 1.0
-        self._trip = _trip_arrays(sc)._replace(signals=sc.signals.copy())
+        self._trip = kernel_trip_arrays(scenario)._replace(signals=scenario.signals.copy())
         self._rng = np.random.default_rng(np.random.SeedSequence([int(trip_seed), 0x50B0]))
         self._n_added = 0
         self._type_of: dict[str, int] = {}
@@ -201,27 +200,28 @@ class SumoBackend(NumbaBackend):
         veh = self.state.veh
         for k in range(1, veh.shape[0]):
             if veh[k, K.V_ACTIVE] > 0.5:
-                di = int(np.argmin(np.abs(sc.drivers[:, 1:3] - veh[k, [K.V_T, K.V_S0]]).sum(1)))
+                gaps = np.abs(scenario.drivers[:, 1:3] - veh[k, [K.V_T, K.V_S0]])
+                di = int(np.argmin(gaps.sum(1)))
                 self._add_vehicle(veh[k, K.V_S], int(veh[k, K.V_LANE]), di, f"{veh[k, K.V_V]:.6f}")
             veh[k, K.V_ACTIVE] = 0.0
         libsumo.simulationStep()  # inserts them at their positions
         self._t0_sumo = libsumo.simulation.getTime()
         libsumo.vehicle.setSpeedMode(EGO_ID, 0)
         libsumo.vehicle.setLaneChangeMode(EGO_ID, 0)
-        self._program_signals(sc)
+        self._program_signals(scenario)
         self._prev = self._read()
-        return sc
+        return scenario
 
-    def _program_signals(self, sc: Scenario) -> None:
+    def _program_signals(self, scenario: Scenario) -> None:
         """SUMO's lights run the scenario's timings (green, yellow, red, offset) from trip
         time 0: one phase group for all links of the corridor junction."""
         import libsumo
 
-        a = sc.arrays
+        a = scenario.arrays
         for j, node in enumerate(self.corridor.junction_node):
             if a.jct_control[j] != _SIGNAL:
                 continue
-            g, y, r, off = sc.signals[j]
+            g, y, r, off = scenario.signals[j]
             n = len(libsumo.trafficlight.getControlledLinks(node))
             phases = [
                 libsumo.trafficlight.Phase(float(d), s * n)
@@ -301,20 +301,20 @@ class SumoBackend(NumbaBackend):
         """One SUMO step (module docstring, steps 1–3)."""
         import libsumo
 
-        st, sc, c = self.state, self.scenario, self.corridor
+        st, scenario, c = self.state, self.scenario, self.corridor
         ego, veh = st.ego, st.veh
         s, v = float(ego[K.E_S]), float(ego[K.E_V])
         t = float(ego[K.E_T])
         k = min(int(np.searchsorted(c.start_m, s, side="right")) - 1, len(c.edge_ids) - 1)
         lane = min(int(ego[K.E_LANE]), int(c.lanes[k]) - 1)
         pos = min(s - c.start_m[k], c.length_m[k] - 1e-3)
-        if s < sc.arrays.length_m - 1e-3:
+        if s < scenario.arrays.length_m - 1e-3:
             try:
                 self._drive_ego(s, v, float(ego[K.E_A]), k, lane, pos)
             except libsumo.TraCIException:
                 # SUMO moved the ego past the route's end in its last step (it arrived there
                 # at the speed it was given): only in the last step's reach of the end
-                if s < sc.arrays.length_m - 2.0 * max(v, 1.0) * SUMO_STEP_S:
+                if s < scenario.arrays.length_m - 2.0 * max(v, 1.0) * SUMO_STEP_S:
                     raise
         # demand
         if t >= self._next_spawn_s:
@@ -333,8 +333,8 @@ class SumoBackend(NumbaBackend):
         )
         veh[1:, K.V_ACTIVE] = 0.0
         n = 0
-        a = sc.arrays
-        drivers = sc.drivers
+        a = scenario.arrays
+        drivers = scenario.drivers
         for vid in rows:
             sv, vv, lv = self._prev[vid]
             if not (s - WINDOW_BEHIND_M <= sv <= s + WINDOW_AHEAD_M):

@@ -1,0 +1,99 @@
+"""The backend interface and what a driven section returns.
+
+:class:`SimulationBackend` is what the gymnasium env talks to, so an external traffic
+simulator can drive the same env (:mod:`envs.sim.numba_backend` is the built-in one,
+:mod:`envs.sim.sumo_backend` SUMO's). A section's result (:class:`SectionResult`) holds the
+per-tick signals by name (:mod:`envs.schema`), the arrival time and the safety counters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from envs import kernel as K
+from envs.schema import SectionTicks
+from envs.sim.scenario import Scenario
+from envs.vehicle.longitudinal import LongitudinalController
+
+
+@dataclass
+class SectionResult:
+    """What happened in one section; ``ticks`` by name (envs.schema.KERNEL_TICK_FIELDS)."""
+
+    index: int
+    ticks: SectionTicks  # name → (n,) array
+    ata_s: float  # interpolated crossing time of the section's end checkpoint
+    reason: int  # kernel.STOP_*
+    collisions: int
+    aeb_events: int
+    min_ttc_s: float
+    #: collisions between two traffic vehicles in this section (count)
+    traffic_collisions: int = 0
+    decision_times_s: list[float] = field(default_factory=list)
+    fallbacks: int = 0
+    #: the low-level controller gave up (:class:`envs.vehicle.longitudinal.ControllerGaveUp`): the
+    #: section ended there and the episode ends
+    controller_failed: bool = False
+
+
+@dataclass
+class BackendState:
+    """A trip's simulation state between sections: the kernel's ego row and vehicle table,
+    the random streams, the quarter-car, wrist and filter states (one row per axis), the section
+    driven next and the wearable faults' buffer, state and stream."""
+
+    ego: np.ndarray
+    veh: np.ndarray
+    rng: np.ndarray
+    qc_x: np.ndarray
+    w_x: np.ndarray
+    kf_x: np.ndarray
+    section: int
+    fault_buf: np.ndarray = field(default_factory=lambda: np.zeros((1, 6)))
+    fault_x: np.ndarray = field(default_factory=lambda: np.zeros(K.N_FAULT))
+    fault_rng: np.ndarray = field(default_factory=lambda: np.ones(1, dtype=np.uint64))
+
+
+@dataclass(frozen=True)
+class BackendSnapshot:
+    """A backend's state and the trip (scenario) it belongs to."""
+
+    state: BackendState | None
+    scenario: Scenario | None
+
+
+@dataclass
+class SectionStart:
+    """What a section's driving starts from: the trip's ego row, the level's parameters, the
+    stop position and timeout, and the counters the section's result is measured from."""
+
+    index: int
+    ego: np.ndarray
+    params: np.ndarray
+    stop_s: float
+    t_start_s: float
+    s_start_m: float
+    timeout_s: float
+    collisions0: float
+    aeb0: float
+    traffic_collisions0: float
+    fallbacks0: int
+
+
+class SimulationBackend(Protocol):
+    """What the env needs from a simulator."""
+
+    scenario: Scenario
+
+    def reset(self, trip_seed: int) -> Scenario: ...
+
+    def drive_section(
+        self, level: float, low_level: LongitudinalController | None = None
+    ) -> SectionResult: ...
+
+    def snapshot(self) -> object: ...
+
+    def restore(self, snapshot: object) -> None: ...
