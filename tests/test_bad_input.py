@@ -32,7 +32,8 @@ from envs.config import (
 )
 from envs.gym.env import SleepCruiseEnv
 from envs.maps.mapfile import load_map, load_route, route_to_dict
-from envs.maps.planner import generate_town07_map, plan_route
+from envs.maps.planner import plan_route
+from envs.maps.town07 import generate_town07_map
 from envs.vehicle.profiles import INTENDED, get_profile
 
 SHORT = {"route": {"length_m": 600.0, "checkpoint_spacing_m": 300.0}}

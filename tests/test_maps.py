@@ -18,18 +18,20 @@ from envs.maps.planner import (
     MIN_SEGMENT_M,
     RIGHT_TURN_RADIUS_M,
     STRAIGHT_MAX_TURN_RAD,
+    build_route,
+    checkpoint_positions_m,
+    plan_route,
+)
+from envs.maps.roadmap import (
     Edge,
     Node,
     RoadMap,
     arc_length_curvature,
     arc_points_xy,
-    build_route,
-    checkpoint_positions_m,
-    generate_town07_map,
-    plan_route,
     wrap_angle_rad,
 )
 from envs.maps.route import CONTROLS, Junction, Route, Segment
+from envs.maps.town07 import generate_town07_map
 from envs.units import MPH_TO_MPS
 
 SEEDS = (0, 7, 123)

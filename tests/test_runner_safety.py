@@ -18,7 +18,8 @@ from controllers.baselines import FixedLevel
 from envs.config import ConfigError, make_env_config
 from envs.gym.env import SleepCruiseEnv
 from envs.maps.mapfile import save_map, save_route
-from envs.maps.planner import build_route, generate_town07_map
+from envs.maps.planner import build_route
+from envs.maps.town07 import generate_town07_map
 from toolkit import runner
 
 ENV = {"route": {"length_m": 600.0, "checkpoint_spacing_m": 300.0}}  # two sections

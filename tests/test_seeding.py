@@ -14,7 +14,8 @@ from controllers.episode import run_episode
 from envs.config import make_env_config
 from envs.gym.env import SleepCruiseEnv
 from envs.maps.mapfile import routes_equal
-from envs.maps.planner import ROUTE_STREAM_KEY, build_route, generate_town07_map, plan_route
+from envs.maps.planner import ROUTE_STREAM_KEY, build_route, plan_route
+from envs.maps.town07 import generate_town07_map
 from envs.seeding import controller_seed, setting_word, stable_hash
 from envs.sim.scenario import build_scenario
 from toolkit import runner

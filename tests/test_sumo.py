@@ -206,7 +206,7 @@ def test_map_network_round_trip(tmp_path: Path):
 def test_carla_town07_opendrive_converts(tmp_path: Path):
     """The shipped Town07 through netconvert --opendrive-files: its 5 signalised junctions
     are SUMO traffic lights, as in the shipped map."""
-    from envs.maps.planner import carla_town07_map
+    from envs.maps.town07 import carla_town07_map
 
     xodr = Path(__file__).resolve().parents[1] / "envs" / "data" / "town07" / "Town07.xodr"
     net = net_summary(opendrive_network(xodr, tmp_path))

@@ -24,8 +24,9 @@ from envs.limits import CURVATURE_MAX_1PM
 from envs.maps.lanemap import LaneMap, LanePath, strongly_connected_core
 from envs.maps.mapfile import load_map, routes_equal
 from envs.maps.opendrive import JOINT_NODE_ID0, MERGE_HEADING_TOL_RAD, STEP_M
-from envs.maps.planner import build_route, carla_town07_map, plan_nav_route
+from envs.maps.planner import build_route, plan_nav_route
 from envs.maps.roadmap import wrap_angle_rad
+from envs.maps.town07 import carla_town07_map
 from envs.units import MPH_TO_MPS
 from toolkit import cli
 

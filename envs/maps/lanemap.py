@@ -6,7 +6,7 @@ geometry instead of one circular arc: each driving direction of an edge is a :cl
 junctions carry :class:`Turn` s, the allowed movements from one directed edge to another, each
 with its own path, the control of its approach (stop / yield / signal / none) and the signal
 head that controls it. :mod:`envs.maps.opendrive` builds one from an OpenDRIVE file; the Town07
-map ships as package data (:func:`envs.maps.planner.carla_town07_map`). Routes on a lane map are
+map ships as package data (:func:`envs.maps.town07.carla_town07_map`). Routes on a lane map are
 planned by :func:`envs.maps.planner.plan_nav_route` along allowed turns only.
 
 File form (``{"format": "sleepcruise-map", "version": 2, ...}``), read by

@@ -1,10 +1,9 @@
 """The road-map data model: junction nodes, two-way arc edges, and their validation.
 
 A :class:`RoadMap` is an undirected graph: nodes are junctions (with a traffic control) and
-edges are two-way roads, each a circular arc between its two nodes. Generation and route
-planning live in :mod:`envs.maps.planner`, reading and writing map files in
-:mod:`envs.maps.mapfile`; both
-build on this module.
+edges are two-way roads, each a circular arc between its two nodes. The Town07-like
+generator lives in :mod:`envs.maps.town07`, route planning in :mod:`envs.maps.planner`,
+reading and writing map files in :mod:`envs.maps.mapfile`; all build on this module.
 
 Geometry conventions: positions in metres, headings in radians counter-clockwise from +x,
 curvature in 1/m with positive turning left. An edge's ``bulge_m`` is the signed sagitta of
