@@ -16,10 +16,19 @@ from typing import Annotated, Any, Literal
 
 import annotated_types as at
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic.fields import FieldInfo
 
 from envs import limits as L
+from envs import map_kinds
 from envs.faults import FaultsConfig
 
 
@@ -75,14 +84,29 @@ class SimConfig(_Model):
 
 
 class MapConfig(_Model):
-    """Which map the trips run on: a generated Town07-like map (``town07``), CARLA's Town07
-    converted from OpenDRIVE (``carla-town07``, shipped; map_seed unused), or a file."""
+    """Which map the trips run on: one of the built-in map kinds (:mod:`envs.map_kinds`): a
+    generated Town07-like map (``town07``), CARLA's Town07 converted from OpenDRIVE
+    (``carla-town07``, shipped; map_seed unused), or a file (``file``)."""
 
-    kind: Literal["town07", "carla-town07", "file"] = "town07"
+    kind: str = Field(
+        "town07",
+        description="the map kind: a name in envs.map_kinds.MAP_KIND_NAMES",
+        json_schema_extra={"enum": list(map_kinds.MAP_KIND_NAMES)},
+    )
     map_seed: int = Field(
         7, ge=0, le=L.SEED_MAX, description="seed of the generated map (same seed, same map)"
     )
     path: str | None = Field(None, description="map file (kind='file')")
+
+    @field_validator("kind")
+    @classmethod
+    def _known_kind(cls, kind: str) -> str:
+        """A kind of the table (read when validating, so a row added at run time counts)."""
+        names = map_kinds.MAP_KIND_NAMES
+        if kind not in names:
+            allowed = ", ".join(repr(n) for n in names)
+            raise ValueError(f"map.kind = {kind!r}: not a map kind; allowed {allowed}")
+        return kind
 
     @model_validator(mode="after")
     def _path_for_file(self) -> MapConfig:

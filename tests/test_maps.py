@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from envs.config import make_env_config
+from envs import map_kinds
+from envs.config import ConfigError, make_env_config
 from envs.maps.eta import checkpoint_etas
 from envs.maps.mapfile import load_map, load_route, routes_equal, save_map, save_route
 from envs.maps.planner import (
@@ -32,6 +33,7 @@ from envs.maps.roadmap import (
 )
 from envs.maps.route import CONTROLS, Junction, Route, Segment
 from envs.maps.town07 import generate_town07_map
+from envs.sim.scenario import build_scenario
 from envs.units import MPH_TO_MPS
 
 SEEDS = (0, 7, 123)
@@ -193,6 +195,38 @@ def test_build_route_uses_config_and_seeds(tmp_path: Path) -> None:
     )
     m4, r4 = build_route(from_files, trip_seed=5)
     assert m4 == m1 and routes_equal(r4, r3)
+
+
+
+# --- map kinds (envs.map_kinds) -----------------------------------------------------------
+
+
+def square_map(seed: int) -> RoadMap:
+    """A test map kind's builder: a square ring of one-lane roads, (100 + seed) m a side."""
+    side_m = 100.0 + seed
+    corners = ((0.0, 0.0), (side_m, 0.0), (side_m, side_m), (0.0, side_m))
+    nodes = tuple(Node(i, x, y, "stop" if i == 0 else "none") for i, (x, y) in enumerate(corners))
+    edges = tuple(Edge(i, i, (i + 1) % 4, 1, 12.0, 0.0) for i in range(4))
+    return RoadMap(f"square-{seed}", nodes, edges)
+
+
+def test_a_map_kind_added_to_the_table_is_accepted_and_built(monkeypatch) -> None:
+    row = map_kinds.MapKind(
+        name="square", label="test square", results_suffix="-square", help="a test square",
+        builder=f"{__name__}:square_map", seeded=True,
+    )
+    with pytest.raises(ConfigError, match=r"map\.kind = 'square': not a map kind; allowed") as err:
+        make_env_config(map__kind="square")
+    assert all(repr(name) in str(err.value) for name in map_kinds.MAP_KIND_NAMES)
+    monkeypatch.setattr(map_kinds, "MAP_KINDS", (*map_kinds.MAP_KINDS, row))
+    monkeypatch.setattr(map_kinds, "MAP_KIND_NAMES", (*map_kinds.MAP_KIND_NAMES, "square"))
+    cfg = make_env_config(map__kind="square", map__map_seed=20, route__length_m=1500.0,
+                          route__checkpoint_spacing_m=500.0)
+    road_map, route = build_route(cfg, trip_seed=3)
+    assert road_map == square_map(20) and route.map_name == "square-20"
+    assert route.length_m == 1500.0 and len(route.checkpoints_m) == 4
+    assert {j.control for j in route.junctions} <= {"stop", "none"}
+    assert build_scenario(cfg, 3).road_map == road_map  # a trip runs on it
 
 
 # --- files --------------------------------------------------------------------------------
