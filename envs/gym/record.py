@@ -3,9 +3,10 @@
 A :class:`TripRecord` holds a per-section table (one row per driven section, with the paper's
 14-number state vector, the level, ETA, ATA, ε, reward and wake-up) and, when requested,
 per-tick arrays named by :data:`TICK_FIELDS` (defined in :mod:`envs.schema`). ``meta``
-holds the seed, setting, config and package versions. Records are saved as
-``<stem>.sections.parquet`` + ``<stem>.ticks.npz`` + ``<stem>.meta.json``, each written
-atomically.
+holds the trip seed, the traffic setting (``setting_index``, an index into
+:mod:`envs.settings`), the config (the :class:`envs.config.EnvConfig`, as JSON) and package
+versions. Records are saved as ``<stem>.sections.parquet`` + ``<stem>.ticks.npz`` +
+``<stem>.meta.json``, each written atomically.
 """
 
 from __future__ import annotations

@@ -500,8 +500,7 @@ def _wrist_label(signal: str) -> str:
 def scene_from_record(record, title: str = "") -> RoadScene:
     """The road scene of a saved trip, rebuilt from its config and trip seed (the scenario
     is drawn from them, :func:`envs.sim.scenario.build_scenario`); refuses a record whose
-    route does
-    not match (saved by a different model version)."""
+    route does not match (saved by a different model version)."""
     from envs.settings import apply_setting
     from envs.sim.scenario import build_scenario
 

@@ -66,9 +66,10 @@ def _quarter_car_cached(dt_s: float, vehicle_json: str) -> DiscreteLTI:
 
 
 def world_models(cfg: EnvConfig) -> WorldModels:
-    """The models of a configuration, each keyed by only what it depends on (the tick and the
-    wrist, IMU and filter settings; the tick and the vehicle): trips that differ in traffic
-    share them, and the filter design (up to 0.4 s) is not redone for a new vehicle."""
+    """The models of a config, each keyed by only what it depends on (the tick and the
+    wrist, IMU and Kalman config sections; the tick and the vehicle section): trips that
+    differ in traffic share them, and the filter design (up to 0.4 s) is not redone for a new
+    vehicle."""
     dt = float(cfg.sim.dt_s)
     wrist, kalman = _wrist_models_cached(
         dt, cfg.wrist.model_dump_json(), cfg.imu.model_dump_json(), cfg.kalman.model_dump_json()
