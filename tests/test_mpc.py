@@ -122,7 +122,8 @@ def test_higher_level_arrives_earlier_and_moves_wrist_more() -> None:
 
 # -- solver agreement --------------------------------------------------------------------------
 #: the graded input grid's first move may differ from the period-by-period problem's: on
-#: straight road by at most the car IMU's noise (measured max 0.011 m/s², the README)
+#: straight road by at most the car IMU's noise (measured max 0.011 m/s²; docs/results.md,
+#: "How the MPCs work now")
 GRADED_FIRST_MOVE_TOL_MPS2 = 0.02
 
 

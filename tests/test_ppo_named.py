@@ -117,7 +117,8 @@ def test_the_shipped_paper_agents_drive_a_held_out_trip_without_training(
         tmp_path: Path, package_agents: None) -> None:
     """A fresh install evaluates Fig. 3's seed-0 agents by name (the main table's LSTM and TF
     rows): the LSTM drives a middle-low level, the Transformer the level 0 it collapsed to
-    (its policy mean lies far below the clip, README "Why the Transformer collapses")."""
+    (its policy mean lies far below the clip; docs/results.md, "Why the Transformer
+    collapses")."""
     from toolkit.runner import run_comparison
 
     names = {a.name for a in shipped_agents()}
