@@ -18,6 +18,7 @@ PAGES = [ROOT / "README.md", *sorted(DOCS.rglob("*.md"))]
 _LINK = re.compile(r"!?\[(?:[^\]\[]|\[[^\]]*\])*\]\(([^)\s]+)\)")
 _FENCE = re.compile(r"^\s*(```|~~~)")
 _HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*#*\s*$")
+_HTML_ANCHOR = re.compile(r"<a\s+(?:id|name)=\"([^\"]+)\"")
 
 
 def _prose_lines(path: Path) -> list[tuple[int, str]]:
@@ -47,6 +48,7 @@ def anchors(path: Path) -> set[str]:
     seen: dict[str, int] = {}
     out: set[str] = set()
     for _, line in _prose_lines(path):
+        out.update(_HTML_ANCHOR.findall(line))
         m = _HEADING.match(line)
         if not m:
             continue
@@ -121,3 +123,23 @@ def test_the_readme_verdict_table_is_the_results_table() -> None:
     results = _table_rows((DOCS / "results.md").read_text(encoding="utf-8"), first)
     assert readme, "the README has no verdict table"
     assert readme == results
+
+
+_CODE_REF = re.compile(r"docs/([\w/-]+\.md)(?:#([\w-]+))?")
+
+
+def test_code_points_at_docs_that_exist() -> None:
+    """A docstring, comment or message that names a doc (and an #anchor) names a real one."""
+    broken = []
+    for path in sorted(ROOT.rglob("*.py")):
+        rel = path.relative_to(ROOT)
+        if rel.parts[0].startswith(".") or "site-packages" in rel.parts:
+            continue
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            for m in _CODE_REF.finditer(line):
+                doc = DOCS / m.group(1)
+                if not doc.exists():
+                    broken.append(f"{rel}:{n}: docs/{m.group(1)} (no such file)")
+                elif m.group(2) and m.group(2) not in anchors(doc):
+                    broken.append(f"{rel}:{n}: docs/{m.group(1)}#{m.group(2)} (no such heading)")
+    assert not broken, "\n".join(broken)
