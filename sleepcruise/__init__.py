@@ -10,6 +10,7 @@ gymnasium allows: ``gymnasium.make("sleepcruise:SleepCruise-v0")``.
     episode = sc.run_episode(ctrl, env, seed=7)
     table = sc.run_comparison(["actn:2", "actn:8"], [0], [0, 1], "results/demo")
     print(sc.controller_summary(table))
+    sc.check_controller("actn:5")  # the controller contract (sleepcruise.testing)
 
 The names are the project's own (``envs``, ``controllers``, ``analysis``, ``toolkit``): this
 package only re-exports them; nothing inside the project imports it.
@@ -32,6 +33,8 @@ _LAZY = {
     "available_controllers": ("controllers.registry", "available"),
     "load_plugins": ("controllers.registry", "load_plugins"),
     "make_controller": ("controllers.registry", "make"),
+    "check_controller": ("sleepcruise.testing", "check_controller"),
+    "ControllerCheckError": ("sleepcruise.testing", "ControllerCheckError"),
     "register_controller": ("controllers.registry", "register"),
     "ConfigError": ("envs.config", "ConfigError"),
     "EnvConfig": ("envs.config", "EnvConfig"),
@@ -54,6 +57,7 @@ if TYPE_CHECKING:
     from envs.config import ConfigError, EnvConfig, make_env_config
     from envs.gym.env import SleepCruiseEnv
     from envs.gym.record import TripRecord
+    from sleepcruise.testing import ControllerCheckError, check_controller
     from toolkit.runner import load_results, run_comparison, run_trip
 
 
@@ -87,11 +91,13 @@ __all__ = [
     "ENV_ID",
     "ConfigError",
     "Controller",
+    "ControllerCheckError",
     "EnvConfig",
     "Episode",
     "SleepCruiseEnv",
     "TripRecord",
     "available_controllers",
+    "check_controller",
     "controller_summary",
     "load_plugins",
     "load_results",

@@ -21,14 +21,18 @@ The checks, in order (:data:`CHECKS`):
   :class:`envs.vehicle.longitudinal.LongitudinalController`; a spec the registry builds;
 * ``levels`` — ``act`` returns a real, finite number in [0, 10] (and leaves the observation
   as it was) for observations drawn from the env's observation space with a seeded generator
-  and for the env's real first observations;
-* ``trip`` — a short trip driven to its end (the route's end or a wake-up) without error,
-  every level in [0, 10];
-* ``determinism`` — a second fresh instance (for a spec or factory) drives the same trip with
-  the same levels, bit for bit;
-* ``reset`` — driving trip A, then trip B, then A again gives A's levels again;
+  and for the env's real first observations (on a separate instance for a spec or factory);
+* ``trip`` — a short trip (trip A) driven to its end (the route's end or a wake-up) without
+  error, every level in [0, 10];
+* ``determinism`` — a second fresh instance (of a spec or factory) drives trip A as the first
+  did; a controller given as an instance drives it again after a reset with the same seed;
+* ``reset`` — driving trip A, then trip B, then A again gives A's trip again;
 * ``deepcopy`` — ``copy.deepcopy`` of the controller taken before its first trip, and another
-  taken after trip B, drive trip A with A's levels, and leave the original unchanged.
+  taken after trip B, drive trip A as the original did, and leave the original unchanged.
+
+"The same trip" means the same levels, bit for bit, and the same per-section outcome
+(:data:`OUTCOME_FIELDS`: arrival times, peak wrist movement, …), so a low-level seat that
+drives differently is caught even when the levels agree.
 """
 
 from __future__ import annotations
@@ -89,10 +93,11 @@ class CheckReport:
 class _Recorder(Controller):
     """Seats ``inner`` in the trip loop and checks every level it returns as it returns it."""
 
-    def __init__(self, inner: Controller, name: str, check: str) -> None:
+    def __init__(self, inner: Controller, name: str, check: str, what: str) -> None:
         self.inner = inner
         self.name = name
         self.check = check
+        self.what = what
         self.clairvoyant = bool(getattr(inner, "clairvoyant", False))
         self.levels: list[float] = []
 
@@ -103,7 +108,7 @@ class _Recorder(Controller):
         self.inner.reset(seed=seed)
 
     def act(self, observation: np.ndarray, info: dict[str, Any]) -> float:
-        where = f"section {len(self.levels)} of the trip (trip seed {info.get('trip_seed')})"
+        where = f"section {len(self.levels)} of {self.what}"
         level = _checked_level(self.inner, observation, info, self.name, self.check, where)
         self.levels.append(level)
         return level
@@ -149,7 +154,8 @@ def _checked_level(ctrl: Controller, observation: np.ndarray, info: dict[str, An
     return value
 
 
-def _env_config(config: EnvConfig | dict | None, setting: int | None) -> EnvConfig:
+def env_config(config: EnvConfig | dict | None = None,
+               setting: int | None = DEFAULT_SETTING) -> EnvConfig:
     """:data:`SHORT_TRIP` with ``config`` merged over it (an EnvConfig is taken whole) and
     the traffic setting ``setting`` (None: the config's own)."""
     if isinstance(config, EnvConfig):
@@ -182,6 +188,13 @@ def _takes(func: Any, *args: Any, **kwargs: Any) -> bool:
 
 
 # ------------------------------------------------------------------------------ checks
+def build_controller(source: ControllerSource) -> Controller:
+    """The controller ``source`` names: a spec built by the registry, a controller as it is,
+    or what a zero-argument factory returns (:class:`ControllerCheckError` ``interface`` if
+    the registry refuses the spec or the factory fails)."""
+    return _build(source)[0]
+
+
 def _build(source: ControllerSource) -> tuple[Controller, Callable[[], Controller] | None, str]:
     """(controller, factory of fresh instances or None, name) of ``source``; ``interface``
     errors for a spec the registry refuses or a factory that fails."""
@@ -285,16 +298,17 @@ OUTCOME_FIELDS: tuple[str, ...] = ("level", "ata_s", "peak_wrist_true_mps2", "mi
 
 
 def _drive(ctrl: Controller, name: str, check: str, env: Any, seed: int,
-           max_sections: int | None) -> _Trip:
-    """Trip ``seed`` driven by ``ctrl`` through :func:`run_episode`."""
-    rec = _Recorder(ctrl, name, check)
+           max_sections: int | None, what: str) -> _Trip:
+    """Trip ``seed`` driven by ``ctrl`` through :func:`run_episode` (``what`` names the drive
+    in messages)."""
+    rec = _Recorder(ctrl, name, check, what)
     try:
         episode = run_episode(rec, env, seed=seed, max_sections=max_sections)
     except ControllerCheckError:
         raise
     except Exception as err:
         raise ControllerCheckError(
-            check, name, f"the trip (seed {seed}) failed after {len(rec.levels)} section(s): "
+            check, name, f"{what} failed after {len(rec.levels)} section(s): "
             f"{type(err).__name__}: {err}") from err
     sections = episode.record.sections
     outcome = {col: sections[col].to_numpy() for col in OUTCOME_FIELDS}
@@ -310,8 +324,8 @@ def _same(check: str, name: str, trip: _Trip, want: _Trip, what: str) -> None:
         if a.shape == b.shape and bool(np.all(equal)):
             continue
         i = int(np.flatnonzero(~equal)[0]) if a.shape == b.shape else min(a.size, b.size)
-        got = a[i] if i < a.size else "missing"
-        expected = b[i] if i < b.size else "missing"
+        got = a[i].item() if i < a.size else "missing"
+        expected = b[i].item() if i < b.size else "missing"
         raise ControllerCheckError(
             check, name, f"{what}: the same levels drove a different trip (the low-level seat "
             f"or other controller state differs): section {i} {col} {got!r} vs {expected!r}")
@@ -366,47 +380,51 @@ def check_controller(
     _check_interface(ctrl, name)
     timings["interface"] = time.perf_counter() - t0
 
-    cfg = _env_config(config, setting)
+    cfg = env_config(config, setting)
     env = gymnasium.make(envs.ENV_ID, config=cfg)
     try:
         t0 = time.perf_counter()
         pristine = _deepcopy(ctrl, name, "before its first trip")
-        _check_levels(ctrl, name, env, seed, observations)
+        probe = ctrl if factory is None else _fresh(factory, name)
+        _check_levels(probe, name, env, seed, observations)
         timings["levels"] = time.perf_counter() - t0
 
+        def drive(who: Controller, check: str, trip_seed: int, what: str) -> _Trip:
+            return _drive(who, name, check, env, trip_seed, max_sections, what)
+
+        def same(check: str, who: Controller, what: str) -> None:
+            _same(check, name, drive(who, check, seed, what), trip_a, what)
+
         t0 = time.perf_counter()
-        trip_a = _drive(ctrl, name, "trip", env, seed, max_sections)
+        trip_a = drive(ctrl, "trip", seed, f"trip A (seed {seed})")
         episode = trip_a.episode
         if not episode.sections or not (episode.terminated or episode.truncated):
             raise ControllerCheckError(
-                "trip", name, f"the trip (seed {seed}) ended after {episode.sections} sections "
+                "trip", name, f"trip A (seed {seed}) ended after {episode.sections} sections "
                 "neither terminated nor truncated")
         timings["trip"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         if factory is not None:
-            fresh = factory()
-            _check_interface(fresh, name)
-            _same("determinism", name, _drive(fresh, name, "determinism", env, seed, max_sections),
-                  trip_a, f"a second fresh instance on the same trip (seed {seed})")
-        _same("determinism", name, _drive(ctrl, name, "determinism", env, seed, max_sections),
-              trip_a, f"the same controller reset with the same seed {seed} on the same trip")
+            same("determinism", _fresh(factory, name),
+                 f"a second fresh instance driving trip A (seed {seed})")
+        else:
+            same("determinism", ctrl,
+                 f"the same controller reset with the same seed, driving trip A (seed {seed}) "
+                 "again")
         timings["determinism"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        _drive(ctrl, name, "reset", env, seed + 1, max_sections)
+        drive(ctrl, "reset", seed + 1, f"trip B (seed {seed + 1})")
         used = _deepcopy(ctrl, name, "after trip B")
-        _same("reset", name, _drive(ctrl, name, "reset", env, seed, max_sections), trip_a,
-              f"trip A (seed {seed}) driven again after trip B (seed {seed + 1})")
+        same("reset", ctrl, f"trip A (seed {seed}) driven again after trip B (seed {seed + 1})")
         timings["reset"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         for copied, when in ((pristine, "before its first trip"), (used, "after trip B")):
-            _same("deepcopy", name, _drive(copied, name, "deepcopy", env, seed, max_sections),
-                  trip_a, f"a copy.deepcopy taken {when}, driving trip A (seed {seed})")
-        _same("deepcopy", name, _drive(ctrl, name, "deepcopy", env, seed, max_sections), trip_a,
-              f"the original after its copies drove trip A (seed {seed}): it shares state "
-              "with a copy")
+            same("deepcopy", copied, f"a copy.deepcopy taken {when}, driving trip A (seed {seed})")
+        same("deepcopy", ctrl, f"the original driving trip A (seed {seed}) after its copies "
+             "did (it shares state with a copy)")
         timings["deepcopy"] = time.perf_counter() - t0
     finally:
         env.close()
@@ -419,6 +437,18 @@ def check_controller(
         wall_s=time.perf_counter() - t_start,
         timings_s=timings,
     )
+
+
+def _fresh(factory: Callable[[], Controller], name: str) -> Controller:
+    """Another instance from ``factory``, checked like the first."""
+    try:
+        ctrl = factory()
+    except Exception as err:
+        raise ControllerCheckError(
+            "interface", name, f"building a second instance raised {type(err).__name__}: {err}"
+        ) from err
+    _check_interface(ctrl, name)
+    return ctrl
 
 
 def _deepcopy(ctrl: Controller, name: str, when: str) -> Controller:
@@ -436,5 +466,7 @@ __all__ = [
     "SHORT_TRIP",
     "CheckReport",
     "ControllerCheckError",
+    "build_controller",
     "check_controller",
+    "env_config",
 ]
