@@ -14,6 +14,10 @@ The paper's two measures (arXiv 2506.06459, "Result Discussion"):
 Comfort classes of the paper's Fig. 4: *good* if movement < 0.4 and late rate < 1;
 *poor* if movement > 0.8 or late rate > 2; otherwise *acceptable*.
 
+Every per-trip metric is one row of :data:`METRICS` (name, function, unit, direction, how
+the controller summary treats it); :data:`METRIC_KEYS`, :func:`trip_metrics` and
+:func:`analysis.stats.controller_summary` follow from that table.
+
 This module is the single source of both: :func:`late_rate` and :func:`comfort_class`
 (vectorised as :func:`comfort_classes` and :func:`class_column`) are what the runner,
 the summaries, the claims and the figures use.
@@ -26,7 +30,8 @@ cost (decision time per checkpoint).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -43,34 +48,6 @@ GOOD_MOVEMENT_BELOW = 0.4
 GOOD_LATE_RATE_BELOW = 1.0
 POOR_MOVEMENT_ABOVE = 0.8
 POOR_LATE_RATE_ABOVE = 2.0
-
-#: Keys of :func:`trip_metrics`, in order.
-METRIC_KEYS = (
-    "late_rate",
-    "late_rate_route",
-    "woke",
-    "wake_section",
-    "wake_time_s",
-    "wake_count",
-    "first_wake_time_s",
-    "first_wake_section",
-    "rel_max_movement",
-    "rel_max_movement_sensed",
-    "rel_max_movement_route",
-    "accumulated_reward",
-    "accumulated_reward_route",
-    "n_sections",
-    "completed",
-    "collisions",
-    "aeb_events",
-    "min_ttc_s",
-    "decision_time_ms_mean",
-    "decision_time_ms_max",
-    "fallbacks",
-    "rms_jerk_mps3",
-    "iso_awv_mps2",
-    "mean_speed_mps",
-)
 
 _NAN = float("nan")
 
@@ -126,10 +103,173 @@ def episode_return(sections: pd.DataFrame) -> float:
     return float(np.sum(np.asarray(sections["reward"], dtype=float)[:end]))
 
 
+class Trip:
+    """One trip record as the metric functions read it: the sections, the paper's episode,
+    the first wake-up and the ticks, each worked out once (SI units)."""
+
+    def __init__(self, record: TripRecord, wake_threshold_mps2: float, dt_s: float) -> None:
+        self.record = record
+        self.sections = record.sections
+        self.n_route = int(record.meta["n_sections_route"])
+        self.wake_threshold_mps2 = wake_threshold_mps2
+        self.dt_s = dt_s
+        self.woke_mask = np.asarray(self.sections["woke"], dtype=bool)
+        self.woke = bool(self.woke_mask.any())
+        if self.woke:
+            first = self.sections.iloc[int(np.argmax(self.woke_mask))]
+            self.wake_section, self.wake_time_s = int(first["section"]), float(first["wake_time_s"])
+        else:
+            self.wake_section, self.wake_time_s = -1, _NAN
+        #: the sections of the paper's episode (:func:`paper_episode_length`)
+        self.paper = self.sections.iloc[: paper_episode_length(self.sections)]
+        self.decision_ms = np.asarray(self.sections["decision_time_s"], dtype=float) * 1000.0
+
+    def tick(self, name: str) -> np.ndarray | None:
+        """The tick column ``name`` as floats, or None for a record without ticks."""
+        ticks = self.record.ticks
+        return None if ticks is None else np.asarray(ticks[name], dtype=float)
+
+    def peak_ratio(self, rows: pd.DataFrame, column: str) -> float:
+        """The max of ``column`` (m/s²) over ``rows`` divided by the wake threshold."""
+        return _nan_reduce(rows[column], "max") / self.wake_threshold_mps2
+
+    def total(self, column: str) -> int:
+        """The sum of an integer column over the driven sections."""
+        return int(np.sum(np.asarray(self.sections[column], dtype=np.int64)))
+
+
+def _late_rate_route(t: Trip) -> float:
+    on_wake = (t.record.meta.get("config") or {}).get("sleep", {}).get("on_wake", "terminate")
+    cut_by_wake = t.woke and on_wake == "terminate" and len(t.sections) < t.n_route
+    return _NAN if cut_by_wake else late_rate(t.record.end_eta_s, t.record.end_ata_s)
+
+
+def _rms_jerk(t: Trip) -> float:
+    ax, ay = t.tick("accel_long_mps2"), t.tick("accel_lat_mps2")
+    return _NAN if ax is None or ay is None else rms_jerk_mps3(ax, ay, t.dt_s)
+
+
+def _iso_awv(t: Trip) -> float:
+    ax = t.tick("accel_long_mps2")
+    if ax is None or not ax.size:
+        return _NAN
+    ay, az = t.tick("accel_lat_mps2"), t.tick("accel_vert_mps2")
+    return overall_vibration_total_mps2(ax, ay, az, 1.0 / t.dt_s)
+
+
+def _mean_speed(t: Trip) -> float:
+    speed = t.tick("speed_mps")
+    return float(np.mean(speed)) if speed is not None and speed.size else _NAN
+
+
+Summary = Literal["ci", "rate", "mean", "max"]
+Better = Literal["lower", "higher"]
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One row of the metric table :data:`METRICS`: a per-trip metric, how it is computed and
+    how :func:`analysis.stats.controller_summary` summarises it.
+
+    ``summary``: ``"ci"`` — the mean over trips with a two-way cluster bootstrap interval
+    (columns ``NAME_mean``, ``NAME_lo``, ``NAME_hi``); ``"rate"`` — a 0/1 metric's count and
+    rate with both the cluster-bootstrap and the Clopper–Pearson interval (``n_NAME``,
+    ``RATE``, ``RATE_lo/_hi``, ``RATE_cluster_lo/_hi``, ``RATE_cp_lo/_hi``, RATE being
+    ``rate_name``); ``"mean"`` / ``"max"`` — the mean / max over trips of the per-trip value
+    (column ``NAME``); None — not summarised. The summary lays out the ``headline`` metrics
+    first, then the other ``ci`` and ``rate`` metrics, then the comfort-class counts, then the
+    ``mean`` and ``max`` ones, each group in table order.
+    """
+
+    name: str  # the results-table column (unit in the name; a ratio otherwise)
+    compute: Callable[[Trip], float | int | bool]
+    unit: str  # "1" for a ratio, "bool", "count", "index", or an SI unit
+    better: Better | None  # the direction of a better value (None: neither)
+    summary: Summary | None = None
+    headline: bool = False  # summarised before the other metrics
+    required: bool = False  # controller_summary refuses a results table without it
+    rate_name: str = ""  # a "rate" metric's summary name (woke → wake_rate)
+    doc: str = ""
+
+
+#: The metric table: one row per metric of :func:`trip_metrics`, in column order. A new
+#: metric is one row here (and its function of a :class:`Trip`); the results tables, the
+#: trip metrics, :data:`METRIC_KEYS` and the controller summary follow from it.
+METRICS: tuple[Metric, ...] = (
+    Metric("late_rate", lambda t: late_rate(t.record.final_eta_s, t.record.final_ata_s),
+           "1", "lower", "ci", headline=True, required=True,
+           doc="paper late rate: at the checkpoint ending the first waking section, else at "
+               "the last driven checkpoint"),
+    Metric("late_rate_route", _late_rate_route, "1", "lower", "ci",
+           doc="whole-route late rate at the last driven checkpoint; NaN when a wake-up "
+               "terminated the trip before the route's end"),
+    Metric("woke", lambda t: t.woke, "bool", "lower", "rate", headline=True, required=True,
+           rate_name="wake_rate", doc="the infant woke in some section"),
+    Metric("wake_section", lambda t: t.wake_section, "index", None,
+           doc="section index of the first wake-up, -1 if none"),
+    Metric("wake_time_s", lambda t: t.wake_time_s, "s", None,
+           doc="time of the first wake-up from the trip's start, NaN if none"),
+    Metric("wake_count", lambda t: int(t.woke_mask.sum()), "count", "lower",
+           doc="sections in which the (asleep at its start) infant woke"),
+    Metric("first_wake_time_s", lambda t: t.wake_time_s, "s", None, doc="= wake_time_s"),
+    Metric("first_wake_section", lambda t: t.wake_section, "index", None,
+           doc="= wake_section"),
+    Metric("rel_max_movement",
+           lambda t: t.peak_ratio(t.paper, "peak_wrist_true_mps2"), "1", "lower", "ci",
+           required=True, doc="paper: peak true wrist acceleration over the paper's episode "
+                              "/ wake threshold"),
+    Metric("rel_max_movement_sensed",
+           lambda t: t.peak_ratio(t.paper, "peak_wrist_sensed_mps2"), "1", "lower",
+           doc="as rel_max_movement, of the sensed wrist acceleration"),
+    Metric("rel_max_movement_route",
+           lambda t: t.peak_ratio(t.sections, "peak_wrist_true_mps2"), "1", "lower",
+           doc="as rel_max_movement, over every driven section"),
+    Metric("accumulated_reward", lambda t: episode_return(t.sections), "1", "higher", "ci",
+           doc="paper episode return (rewards up to and including the first waking section)"),
+    Metric("accumulated_reward_route",
+           lambda t: float(np.sum(np.asarray(t.sections["reward"], dtype=float))), "1",
+           "higher", doc="every driven section's reward"),
+    Metric("n_sections", lambda t: len(t.sections), "count", None, doc="sections driven"),
+    Metric("completed", lambda t: bool(len(t.sections) >= t.n_route and not t.woke), "bool",
+           "higher", doc="every route section driven without a wake-up"),
+    Metric("collisions", lambda t: t.total("collisions"), "count", "lower",
+           doc="collisions of the ego"),
+    Metric("aeb_events",
+           lambda t: t.total("aeb_events") if "aeb_events" in t.sections.columns else _NAN,
+           "count", "lower", doc="automatic emergency braking events; NaN for records "
+                                 "without that column"),
+    Metric("min_ttc_s", lambda t: _nan_reduce(t.sections["min_ttc_s"], "min"), "s", "higher",
+           doc="minimum time-to-collision (NaN-ignoring)"),
+    Metric("decision_time_ms_mean", lambda t: _nan_reduce(t.decision_ms, "mean"), "ms",
+           "lower", "mean", doc="controller compute time per decision, mean"),
+    Metric("decision_time_ms_max", lambda t: _nan_reduce(t.decision_ms, "max"), "ms",
+           "lower", "max", doc="controller compute time per decision, max"),
+    Metric("fallbacks", lambda t: t.total("fallbacks"), "count", "lower",
+           doc="low-level fallbacks to the autopilot"),
+    Metric("rms_jerk_mps3", _rms_jerk, "m/s^3", "lower", "ci",
+           doc="RMS of the combined jerk (rms_jerk_mps3); NaN without ticks"),
+    Metric("iso_awv_mps2", _iso_awv, "m/s^2", "lower", "ci",
+           doc="ISO 2631-1 vibration total value of accel_long/lat/vert; NaN without ticks"),
+    Metric("mean_speed_mps", _mean_speed, "m/s", None,
+           doc="time-averaged speed; NaN without ticks"),
+)
+
+#: Keys of :func:`trip_metrics`, in order (the names of :data:`METRICS`).
+METRIC_KEYS: tuple[str, ...] = tuple(m.name for m in METRICS)
+
+
+def metric(name: str) -> Metric:
+    """The row of :data:`METRICS` named ``name`` (KeyError listing the names if none)."""
+    for row in METRICS:
+        if row.name == name:
+            return row
+    raise KeyError(f"no metric {name!r}; metrics: {', '.join(m.name for m in METRICS)}")
+
+
 def trip_metrics(
     record: TripRecord, wake_threshold_mps2: float, dt_s: float = 0.01
 ) -> dict[str, float | int | bool]:
-    """All per-trip metrics of one record (keys :data:`METRIC_KEYS`).
+    """All per-trip metrics of one record: every row of :data:`METRICS`, in order.
 
     record: a trip record (``envs/gym/record.py`` contract); ``record.meta["n_sections_route"]``
         must give the number of sections of the whole route.
@@ -137,7 +277,7 @@ def trip_metrics(
         (m/s², 2.0 in the paper) that normalises the movement.
     dt_s: the tick of ``record.ticks`` (s); checked against ``ticks["time_s"]``.
 
-    Returns (units in the key names; ratios otherwise):
+    Returns (units in the key names; ratios otherwise; each row's ``doc`` says more):
 
     * ``late_rate`` — **paper** late rate: at the checkpoint ending the first waking section
       (where the paper's episode terminates), else at the last driven checkpoint;
@@ -170,69 +310,12 @@ def trip_metrics(
         raise ValueError(f"dt_s must be positive, got {dt_s}")
     if "n_sections_route" not in record.meta:
         raise ValueError("record.meta lacks 'n_sections_route' (the route's section count)")
-    n_route = int(record.meta["n_sections_route"])
-    sec = record.sections
-    n = len(sec)
-    if n == 0:
+    if len(record.sections) == 0:
         raise ValueError("trip record has no driven sections")
-
-    woke_mask = np.asarray(sec["woke"], dtype=bool)
-    woke = bool(woke_mask.any())
-    if woke:
-        first = sec.iloc[int(np.argmax(woke_mask))]
-        wake_section = int(first["section"])
-        wake_time_s = float(first["wake_time_s"])
-    else:
-        wake_section, wake_time_s = -1, _NAN
-    on_wake = (record.meta.get("config") or {}).get("sleep", {}).get("on_wake", "terminate")
-    cut_by_wake = woke and on_wake == "terminate" and n < n_route
-    late_route = _NAN if cut_by_wake else late_rate(record.end_eta_s, record.end_ata_s)
-
-    paper = sec.iloc[: paper_episode_length(sec)]
-    decision_ms = np.asarray(sec["decision_time_s"], dtype=float) * 1000.0
-    out: dict[str, float | int | bool] = {
-        "late_rate": late_rate(record.final_eta_s, record.final_ata_s),
-        "late_rate_route": late_route,
-        "woke": woke,
-        "wake_section": wake_section,
-        "wake_time_s": wake_time_s,
-        "wake_count": int(woke_mask.sum()),
-        "first_wake_time_s": wake_time_s,
-        "first_wake_section": wake_section,
-        "rel_max_movement": _nan_reduce(paper["peak_wrist_true_mps2"], "max")
-        / wake_threshold_mps2,
-        "rel_max_movement_sensed": _nan_reduce(paper["peak_wrist_sensed_mps2"], "max")
-        / wake_threshold_mps2,
-        "rel_max_movement_route": _nan_reduce(sec["peak_wrist_true_mps2"], "max")
-        / wake_threshold_mps2,
-        "accumulated_reward": episode_return(sec),
-        "accumulated_reward_route": float(np.sum(np.asarray(sec["reward"], dtype=float))),
-        "n_sections": n,
-        "completed": bool(n >= n_route and not woke),
-        "collisions": int(np.sum(np.asarray(sec["collisions"], dtype=np.int64))),
-        "aeb_events": int(np.sum(np.asarray(sec["aeb_events"], dtype=np.int64)))
-        if "aeb_events" in sec.columns else _NAN,
-        "min_ttc_s": _nan_reduce(sec["min_ttc_s"], "min"),
-        "decision_time_ms_mean": _nan_reduce(decision_ms, "mean"),
-        "decision_time_ms_max": _nan_reduce(decision_ms, "max"),
-        "fallbacks": int(np.sum(np.asarray(sec["fallbacks"], dtype=np.int64))),
-        "rms_jerk_mps3": _NAN,
-        "iso_awv_mps2": _NAN,
-        "mean_speed_mps": _NAN,
-    }
-
-    ticks = record.ticks
-    if ticks is not None:
-        _check_tick(ticks, dt_s)
-        ax = np.asarray(ticks["accel_long_mps2"], dtype=float)
-        ay = np.asarray(ticks["accel_lat_mps2"], dtype=float)
-        az = np.asarray(ticks["accel_vert_mps2"], dtype=float)
-        out["rms_jerk_mps3"] = rms_jerk_mps3(ax, ay, dt_s)
-        if ax.size:
-            out["iso_awv_mps2"] = overall_vibration_total_mps2(ax, ay, az, 1.0 / dt_s)
-        speed = np.asarray(ticks["speed_mps"], dtype=float)
-        out["mean_speed_mps"] = float(np.mean(speed)) if speed.size else _NAN
-    return out
+    if record.ticks is not None:
+        _check_tick(record.ticks, dt_s)
+    trip = Trip(record, wake_threshold_mps2, dt_s)
+    return {m.name: m.compute(trip) for m in METRICS}
 
 
 def comfort_class(rel_max_movement: float, late_rate: float) -> ComfortClass:

@@ -47,6 +47,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import beta, binomtest
 
+from analysis import metrics
 from analysis.metrics import class_column
 
 #: Cap on the number of resampled values held in memory at once by the bootstrap.
@@ -343,6 +344,18 @@ def _cluster_keys(g: pd.DataFrame, keys: Sequence[str]) -> tuple[object, object,
     return None, np.zeros(len(g)), IID_METHOD
 
 
+def summary_layout() -> tuple[tuple[metrics.Metric, ...], tuple[metrics.Metric, ...]]:
+    """(the metrics summarised before the comfort-class counts, those after), from
+    :data:`analysis.metrics.METRICS`: the headline metrics, then the other ``ci`` and
+    ``rate`` ones; after the counts the ``mean`` and ``max`` ones (each group in table
+    order)."""
+    rows = [m for m in metrics.METRICS if m.summary is not None]
+    before = [m for m in rows if m.headline]
+    before += [m for m in rows if not m.headline and m.summary in ("ci", "rate")]
+    after = [m for m in rows if not m.headline and m.summary in ("mean", "max")]
+    return tuple(before), tuple(after)
+
+
 def controller_summary(
     results: pd.DataFrame,
     level: float = DEFAULT_LEVEL,
@@ -352,25 +365,29 @@ def controller_summary(
 ) -> pd.DataFrame:
     """One row per controller (stable order, :func:`sorted_controllers`).
 
-    results: one row per trip with ``controller``, ``late_rate``, ``woke``,
-    ``rel_max_movement`` (required), the trip ``keys`` (setting, seed; without them
-    trips are taken as independent) and optionally ``class``, ``rms_jerk_mps3``,
-    ``iso_awv_mps2``, ``decision_time_ms_mean``, ``decision_time_ms_max``
-    (missing optional metrics give NaN).
+    results: one row per trip with ``controller``, the metrics the table
+    :data:`analysis.metrics.METRICS` marks ``required`` (``late_rate``, ``woke``,
+    ``rel_max_movement``), the trip ``keys`` (setting, seed; without them trips are taken
+    as independent) and optionally ``class`` and the other summarised metrics (missing
+    ones give NaN).
 
     Columns: ``controller``, ``n_trips``, ``ci_method`` (how the ``_lo/_hi`` intervals of
-    the means were made: :data:`CLUSTER_METHOD` or :data:`IID_METHOD`);
-    ``late_rate_mean/_lo/_hi``; ``n_woke``, ``wake_rate``, ``wake_rate_lo/_hi`` (the
-    union of the cluster-bootstrap interval ``wake_rate_cluster_lo/_hi`` and the exact
-    Clopper–Pearson one ``wake_rate_cp_lo/_hi``, so it neither ignores the clustering nor
-    collapses to a point at 0/n or n/n); ``late_rate_route_mean/_lo/_hi`` (whole route),
-    ``rel_max_movement_mean/_lo/_hi``, ``accumulated_reward_mean/_lo/_hi`` (paper return),
-    ``rms_jerk_mps3_mean/_lo/_hi``, ``iso_awv_mps2_mean/_lo/_hi``; ``n_good``,
-    ``n_acceptable``, ``n_poor`` (paper Fig. 4 classes); ``decision_time_ms_mean`` (mean
-    over trips of the per-trip mean) and ``decision_time_ms_max`` (max over trips), in ms.
+    the means were made: :data:`CLUSTER_METHOD` or :data:`IID_METHOD`); then each
+    summarised metric of the table in :func:`summary_layout`'s order, as its ``summary``
+    says (:class:`analysis.metrics.Metric`) — today ``late_rate_mean/_lo/_hi``; ``n_woke``,
+    ``wake_rate``, ``wake_rate_lo/_hi`` (the union of the cluster-bootstrap interval
+    ``wake_rate_cluster_lo/_hi`` and the exact Clopper–Pearson one ``wake_rate_cp_lo/_hi``,
+    so it neither ignores the clustering nor collapses to a point at 0/n or n/n);
+    ``late_rate_route_mean/_lo/_hi`` (whole route), ``rel_max_movement_mean/_lo/_hi``,
+    ``accumulated_reward_mean/_lo/_hi`` (paper return), ``rms_jerk_mps3_mean/_lo/_hi``,
+    ``iso_awv_mps2_mean/_lo/_hi``; ``n_good``, ``n_acceptable``, ``n_poor`` (paper Fig. 4
+    classes); ``decision_time_ms_mean`` (mean over trips of the per-trip mean) and
+    ``decision_time_ms_max`` (max over trips), in ms.
     Every bootstrap uses ``numpy.random.default_rng(seed)`` afresh.
     """
-    _require(results, ("controller", "late_rate", "woke", "rel_max_movement"))
+    required = tuple(m.name for m in metrics.METRICS if m.required)
+    _require(results, ("controller", *required))
+    before, after = summary_layout()
     rows = []
     for name in sorted_controllers(results["controller"]):
         g = results[results["controller"].astype(str) == name]
@@ -380,31 +397,39 @@ def controller_summary(
         def ci(values: object, ks: object = ks, kd: object = kd) -> tuple[float, float, float]:
             return cluster_bootstrap_mean_ci(values, ks, kd, level, n_boot, seed)
 
-        m, lo, hi = ci(g["late_rate"].astype(float))
-        row |= {"late_rate_mean": m, "late_rate_lo": lo, "late_rate_hi": hi}
-        woke = np.asarray(g["woke"], dtype=bool)
-        n_woke = int(woke.sum())
-        _, c_lo, c_hi = ci(woke.astype(float))
-        if len(g) == 1:
-            c_lo = c_hi = math.nan
-        cp_lo, cp_hi = clopper_pearson_ci(n_woke, len(g), level)
-        row |= {"n_woke": n_woke, "wake_rate": n_woke / len(g),
-                "wake_rate_lo": float(np.nanmin([c_lo, cp_lo])),
-                "wake_rate_hi": float(np.nanmax([c_hi, cp_hi])),
-                "wake_rate_cluster_lo": c_lo, "wake_rate_cluster_hi": c_hi,
-                "wake_rate_cp_lo": cp_lo, "wake_rate_cp_hi": cp_hi}
-        for metric in ("late_rate_route", "rel_max_movement", "accumulated_reward",
-                       "rms_jerk_mps3", "iso_awv_mps2"):
-            values = g[metric].astype(float) if metric in g.columns else np.full(len(g), np.nan)
-            m, lo, hi = ci(values)
-            row |= {f"{metric}_mean": m, f"{metric}_lo": lo, f"{metric}_hi": hi}
+        for m in before:
+            if m.summary == "rate":
+                row |= _rate_columns(m, g, ci, level)
+                continue
+            values = g[m.name].astype(float) if m.name in g.columns else np.full(len(g), np.nan)
+            mean, lo, hi = ci(values)
+            row |= {f"{m.name}_mean": mean, f"{m.name}_lo": lo, f"{m.name}_hi": hi}
         counts = class_column(g).value_counts()
         row |= {f"n_{c}": int(counts.get(c, 0)) for c in CLASSES}
-        for col, how in (("decision_time_ms_mean", "mean"), ("decision_time_ms_max", "max")):
-            vals = _clean(g[col]) if col in g.columns else np.array([])
-            row[col] = float(getattr(np, how)(vals)) if vals.size else math.nan
+        for m in after:
+            vals = _clean(g[m.name]) if m.name in g.columns else np.array([])
+            row[m.name] = float(getattr(np, m.summary)(vals)) if vals.size else math.nan
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _rate_columns(m: metrics.Metric, g: pd.DataFrame, ci: object, level: float
+                  ) -> dict[str, object]:
+    """A 0/1 metric's summary: ``n_NAME``, the rate and its intervals (cluster bootstrap,
+    Clopper–Pearson, and their union)."""
+    rate = m.rate_name or f"{m.name}_rate"
+    present = m.name in g.columns
+    hits = np.asarray(g[m.name], dtype=bool) if present else np.zeros(len(g), dtype=bool)
+    n_hits = int(hits.sum())
+    _, c_lo, c_hi = ci(hits.astype(float) if present else np.full(len(g), np.nan))
+    if len(g) == 1:
+        c_lo = c_hi = math.nan
+    cp_lo, cp_hi = clopper_pearson_ci(n_hits, len(g), level) if present else (math.nan,) * 2
+    return {f"n_{m.name}": n_hits, rate: n_hits / len(g) if present else math.nan,
+            f"{rate}_lo": float(np.nanmin([c_lo, cp_lo])),
+            f"{rate}_hi": float(np.nanmax([c_hi, cp_hi])),
+            f"{rate}_cluster_lo": c_lo, f"{rate}_cluster_hi": c_hi,
+            f"{rate}_cp_lo": cp_lo, f"{rate}_cp_hi": cp_hi}
 
 
 # ------------------------------------------------------------------- paired comparisons
@@ -437,6 +462,12 @@ class PairedComparison:
     def row(self) -> dict[str, object]:
         """The comparison as a flat dict (without the replicates)."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "boot"}
+
+
+def _is_rate(name: str) -> bool:
+    """Whether the table :data:`analysis.metrics.METRICS` summarises ``name`` as a rate (a
+    0/1 metric: paired comparisons add McNemar's test)."""
+    return any(m.name == name and m.summary == "rate" for m in metrics.METRICS)
 
 
 def _paired_values(results: pd.DataFrame, a: str, b: str, metric: str,
@@ -481,7 +512,7 @@ def paired_comparison(
     xa, xb = j[a].to_numpy(), j[b].to_numpy()
     d = xa - xb
     n = int(d.size)
-    binary = metric == "woke" or results[metric].dtype == bool
+    binary = _is_rate(metric) or results[metric].dtype == bool
     if n >= 2:
         k0 = j[keys[0]].to_numpy() if len(keys) > 0 else None
         k1 = j[keys[1]].to_numpy() if len(keys) > 1 else np.zeros(n)

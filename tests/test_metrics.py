@@ -216,3 +216,67 @@ def test_whole_route_late_rate_of_a_terminated_trip_is_unknown() -> None:
     # no wake-up: both are the late rate at the end
     m = trip_metrics(make_record(make_sections([100, 200], [100, 260]), n_route=2), THRESH)
     assert m["late_rate"] == m["late_rate_route"] == pytest.approx(0.3)
+
+
+# ------------------------------------------------------------------ the metric table
+def test_the_metric_table_gives_the_keys_and_the_trip_metrics() -> None:
+    from analysis.metrics import METRICS, metric
+
+    names = [m.name for m in METRICS]
+    assert tuple(names) == METRIC_KEYS and len(set(names)) == len(names)
+    m = trip_metrics(make_record(make_sections([100, 200], [100, 260]), n_route=2), THRESH)
+    assert tuple(m) == METRIC_KEYS  # the dict's order is the table's
+    for row in METRICS:
+        assert row.unit and row.doc, row.name
+        assert row.better in ("lower", "higher", None), row.name
+        assert row.summary in ("ci", "rate", "mean", "max", None), row.name
+    assert [r.name for r in METRICS if r.required] == ["late_rate", "woke", "rel_max_movement"]
+    assert metric("woke").summary == "rate" and metric("woke").rate_name == "wake_rate"
+    with pytest.raises(KeyError, match="no metric 'nope'; metrics: late_rate, "):
+        metric("nope")
+
+
+def test_a_row_added_to_the_table_reaches_trip_metrics_and_the_summary(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A new metric is one row (and its function): the trip metrics, a results table and the
+    controller summary carry it without another edit."""
+    from analysis import metrics
+    from analysis.stats import controller_summary
+
+    rows = (
+        metrics.Metric("max_level", lambda t: float(t.sections["level"].max()), "1", None,
+                       "ci", doc="the highest level of the trip"),
+        metrics.Metric("slow", lambda t: bool(t.sections["level"].max() < 5.0), "bool",
+                       None, "rate", rate_name="slow_rate", doc="every level below 5"),
+        metrics.Metric("n_late_sections",
+                       lambda t: int((t.sections["ata_s"] > t.sections["eta_s"]).sum()),
+                       "count", "lower", "max", doc="sections arriving after their ETA"),
+    )
+    monkeypatch.setattr(metrics, "METRICS", (*metrics.METRICS, *rows))
+    trips = []
+    for k, level in enumerate((3.0, 7.0, 4.0, 6.0)):
+        sec = make_sections([100, 200, 300], [90, 250, 450 if k % 2 else 250])
+        sec["level"] = [level - 1.0, level, level - 2.0]
+        m = trip_metrics(make_record(sec, n_route=3), THRESH)
+        assert list(m)[-3:] == ["max_level", "slow", "n_late_sections"]
+        assert m["max_level"] == level and m["slow"] is (level < 5.0)
+        assert m["n_late_sections"] == (2 if k % 2 else 1)
+        trips.append({"controller": "A" if k < 2 else "B", "setting": 0, "seed": k % 2, **m})
+    table = metrics.metrics_table(trips)
+    assert {"max_level", "slow", "n_late_sections"} <= set(table.columns)
+
+    summary = controller_summary(table, n_boot=200)
+    cols = list(summary.columns)
+    # the ci row after the table's other ci metrics, the rate row after it, both before the
+    # class counts; the max row after the class counts, last
+    i = cols.index("iso_awv_mps2_hi")
+    assert cols[i + 1:i + 12] == [
+        "max_level_mean", "max_level_lo", "max_level_hi", "n_slow", "slow_rate",
+        "slow_rate_lo", "slow_rate_hi", "slow_rate_cluster_lo", "slow_rate_cluster_hi",
+        "slow_rate_cp_lo", "slow_rate_cp_hi"]
+    assert cols[i + 12] == "n_good" and cols[-1] == "n_late_sections"
+    a, b = summary.set_index("controller").loc["A"], summary.set_index("controller").loc["B"]
+    assert a["max_level_mean"] == 5.0 and b["max_level_mean"] == 5.0
+    assert a["n_slow"] == 1 and a["slow_rate"] == 0.5 and b["n_slow"] == 1
+    assert a["n_late_sections"] == 2 and b["n_late_sections"] == 2

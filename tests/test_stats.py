@@ -281,3 +281,17 @@ def test_paired_comparison_clustered() -> None:
     assert set(c.row()) >= {"metric", "a", "b", "n_pairs", "diff", "lo", "hi", "p", "method"}
     with pytest.raises(ValueError):
         paired_comparison(res, "Actn2", "Actn2", "late_rate")
+
+
+def test_controller_summary_columns_come_from_the_metric_table() -> None:
+    """The summary's columns, in order, as the metric table lays them out."""
+    s = controller_summary(make_results(), n_boot=100)
+    ci = [f"{m}_{x}" for m in ("late_rate_route", "rel_max_movement", "accumulated_reward",
+                               "rms_jerk_mps3", "iso_awv_mps2") for x in ("mean", "lo", "hi")]
+    assert list(s.columns) == [
+        "controller", "n_trips", "ci_method", "late_rate_mean", "late_rate_lo", "late_rate_hi",
+        "n_woke", "wake_rate", "wake_rate_lo", "wake_rate_hi", "wake_rate_cluster_lo",
+        "wake_rate_cluster_hi", "wake_rate_cp_lo", "wake_rate_cp_hi", *ci,
+        "n_good", "n_acceptable", "n_poor", "decision_time_ms_mean", "decision_time_ms_max"]
+    with pytest.raises(ValueError, match=r"lacks column\(s\) \['rel_max_movement'\]"):
+        controller_summary(make_results().drop(columns=["rel_max_movement"]), n_boot=10)
