@@ -1,14 +1,24 @@
 """A contract check for controllers: :func:`check_controller` is to a controller what
 gymnasium's ``check_env`` is to an env.
 
-Paste into your own test file (``mine`` is a spec your module registers, or pass the
-controller, its class or any zero-argument factory)::
+Paste into your own test file (pass the controller's class or any zero-argument factory, a
+controller instance, or a spec your module registers, such as ``"gentle:6"``)::
 
-    from sleepcruise.testing import check_controller
+    import numpy as np
 
-    def test_my_controller_keeps_the_contract():
-        report = check_controller("mine", setting=3, seed=0)
-        assert report.sections > 0
+    import sleepcruise
+    from sleepcruise.testing import CHECKS, check_controller
+
+
+    class Gentle(sleepcruise.Controller):
+        # slower while the last section's peak wrist movement was high
+        def act(self, observation, info):
+            return float(np.clip(6.0 - 2.0 * observation[-1, 0], 0.0, 10.0))
+
+
+    def test_gentle_keeps_the_controller_contract():
+        report = check_controller(Gentle, setting=3, seed=0)
+        assert report.checks == CHECKS and report.sections >= 1
 
 Every check drives short trips (:data:`SHORT_TRIP`, 600 m in three sections) of the real env
 with the one trip loop (:func:`controllers.episode.run_episode`), so it takes seconds. The
@@ -373,6 +383,7 @@ def check_controller(
 
     import envs
 
+    _check_arguments(seed, observations, max_sections)
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -437,6 +448,20 @@ def check_controller(
         wall_s=time.perf_counter() - t_start,
         timings_s=timings,
     )
+
+
+def _check_arguments(seed: Any, observations: Any, max_sections: Any) -> None:
+    """Refuse bad arguments of the check itself (a ValueError, not a controller's fault)."""
+    def is_int(x: Any) -> bool:
+        return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+    if not is_int(seed) or seed < 0:
+        raise ValueError(f"check_controller seed = {seed!r}: must be an int >= 0")
+    if not is_int(observations) or observations < 0:
+        raise ValueError(f"check_controller observations = {observations!r}: must be an int >= 0")
+    if max_sections is not None and (not is_int(max_sections) or max_sections < 1):
+        raise ValueError(
+            f"check_controller max_sections = {max_sections!r}: must be None or an int >= 1")
 
 
 def _fresh(factory: Callable[[], Controller], name: str) -> Controller:

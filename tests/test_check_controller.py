@@ -79,6 +79,30 @@ def test_the_facade_exports_it() -> None:
     assert "check_controller" in dir(sleepcruise)
 
 
+def test_the_module_docstring_example_runs_as_pasted() -> None:
+    import textwrap
+
+    import sleepcruise.testing
+
+    doc = sleepcruise.testing.__doc__
+    block = doc.split("::\n", 1)[1].split("\nEvery check drives", 1)[0]
+    code = textwrap.dedent(block)
+    assert "def test_gentle_keeps_the_controller_contract" in code
+    namespace: dict[str, Any] = {}
+    exec(compile(code, "sleepcruise.testing docstring", "exec"), namespace)
+    namespace["test_gentle_keeps_the_controller_contract"]()
+
+
+def test_bad_arguments_of_the_check_are_not_blamed_on_the_controller() -> None:
+    for kwargs, words in (({"seed": -1}, "seed = -1"), ({"observations": 2.5}, "observations"),
+                          ({"max_sections": 0}, "max_sections = 0")):
+        with pytest.raises(ValueError, match=words) as caught:
+            check_controller("actn:5", **kwargs)
+        assert not isinstance(caught.value, ControllerCheckError)
+    with pytest.raises(sleepcruise.ConfigError, match="route.length_m"):
+        check_controller("actn:5", config={"route": {"length_m": 1.0}})
+
+
 def test_the_config_override_is_merged_over_the_short_trip() -> None:
     cfg = env_config({"route": {"checkpoint_spacing_m": 300.0}}, setting=5)
     assert cfg.route.length_m == SHORT_TRIP["route"]["length_m"]
