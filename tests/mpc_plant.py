@@ -29,7 +29,7 @@ from controllers.mpc.model import NX, A, S, V, WristParams, linear_model
 from controllers.mpc.problem import StepProblem
 from envs.vehicle.longitudinal import LongitudinalContext, LongitudinalController
 from envs.vehicle.profiles import get_profile
-from toolkit.mpc_bench import recorded_problems
+from toolkit.bench.mpc_replay import recorded_problems
 
 MPH = 0.44704  # m/s per mile per hour
 PHYSICS_TICK_S = 0.01

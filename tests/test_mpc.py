@@ -1,6 +1,6 @@
 """The MPCs in closed loop on the synthetic plant (tests/mpc_plant.py).
 
-Performance is not asserted here (it lives in toolkit/mpc_bench.py and toolkit/bench.py).
+Performance is not asserted here (it lives in toolkit/bench/).
 """
 
 from __future__ import annotations

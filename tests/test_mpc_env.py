@@ -62,10 +62,15 @@ def test_bad_mpc_options_are_refused():
 
 
 def test_replay_bench_on_recorded_trip_contexts():
-    """toolkit/mpc_bench: contexts recorded on a real trip replay through both MPCs, and the
-    linear MPC's problems of that replay are solved by both (first moves compared)."""
+    """toolkit.bench.mpc_replay: contexts recorded on a real trip replay through both MPCs,
+    and the linear MPC's problems of that replay are solved by both (first moves compared)."""
     from controllers.mpc import CasadiMPC, OsqpMPC
-    from toolkit.mpc_bench import first_move_differences, problems_of, record_contexts, replay
+    from toolkit.bench.mpc_replay import (
+        first_move_differences,
+        problems_of,
+        record_contexts,
+        replay,
+    )
 
     contexts = record_contexts((3,), n_sections=1, env_config=SHORT)[:80]
     assert len(contexts) == 80

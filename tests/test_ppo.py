@@ -317,7 +317,7 @@ def test_discrete_action_type_trains_and_acts(tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------------------ benchmark, fig 3
 def test_bench_train_reports_rates() -> None:
-    from controllers.ppo.bench import bench_train
+    from toolkit.bench.train import bench_train
 
     res = bench_train(("mlp",), iterations=3, n_steps=4, env_config=TINY)
     r = res["mlp"]

@@ -238,7 +238,7 @@ def bench_sim_cmd(
         "default config's (a smooth road)", min=0)] = None,
 ) -> None:
     """Simulation speed: simulated seconds per wall second, env step and reset times."""
-    from toolkit.bench import bench_sim
+    from toolkit.bench.sim import bench_sim
 
     if backend not in ("numba", "sumo"):
         raise typer.BadParameter(f"--backend {backend!r}: allowed numba, sumo")
@@ -815,7 +815,7 @@ def bench_train_cmd(
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
     """PPO training speed per policy, extrapolated to the paper's 2000 × 20 schedule."""
-    from controllers.ppo.bench import bench_train
+    from toolkit.bench.train import bench_train
 
     res = bench_train(policies=tuple(p for p in policies.split(",") if p), iterations=iterations)
     if json_out:
@@ -847,7 +847,7 @@ def bench_oracle_cmd(
 ) -> None:
     """Clairvoyant bound: seconds per default trip (target <= 30 s) and its relative change
     when the beam doubles or the level grid is refined (converged: < 1 %)."""
-    from toolkit.oracle_bench import bench_oracle
+    from toolkit.bench.oracle import bench_oracle
 
     if objective not in ("reward", "late"):
         _fail(f"--objective = {objective!r}: allowed reward, late")
@@ -880,7 +880,7 @@ def bench_mpc_cmd(
 ) -> None:
     """MPCs in closed loop on default trips: sim-s per wall-s (autopilot as reference),
     decision and solve times (median, p95, max), fallbacks per 1000 decisions by category."""
-    from toolkit.bench import bench_mpc_env
+    from toolkit.bench.mpc import bench_mpc_env
 
     if not 0.0 <= level <= 10.0:
         _fail(f"--level = {level}: allowed 0..10")
@@ -892,7 +892,7 @@ def bench_mpc_cmd(
                         seeds=tuple(_int_list(seeds, "--seeds")), level=level,
                         progress=not json_out)
     if replay:
-        from toolkit.mpc_bench import bench_mpc_replay
+        from toolkit.bench.mpc_replay import bench_mpc_replay
 
         res["replay"] = bench_mpc_replay(level=level)
     if json_out:

@@ -11,7 +11,7 @@ load average and the CPU count next to the figures.
 ``low_level`` (e.g. ``"mpc-osqp"``) times training over an MPC in the longitudinal seat
 ("RL over MPC"; :mod:`controllers.ppo.low_level`), the env-alone figure then with that MPC::
 
-    python -m controllers.ppo.bench --policies lstm --iterations 5 --low-level mpc-osqp
+    python -m toolkit.bench.train --policies lstm --iterations 5 --low-level mpc-osqp
 """
 
 from __future__ import annotations
@@ -185,7 +185,7 @@ def bench_train(policies: Sequence[str] = POLICIES, iterations: int = 50, n_step
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m controllers.ppo.bench [--iterations N] [--policies lstm,mlp] [--n-envs N]``."""
+    """``python -m toolkit.bench.train [--iterations N] [--policies lstm,mlp] [--n-envs N]``."""
     import argparse
     import json
 

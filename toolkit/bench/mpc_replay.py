@@ -11,7 +11,7 @@
   their first moves u₀ differ (all problems, and those on straight road within the
   horizon's reach, :func:`is_straight`, where both models agree up to the lateral axis).
 
-The closed-loop solve times on default trips are :func:`toolkit.bench.bench_mpc_env`; both run
+The closed-loop solve times on default trips are :func:`toolkit.bench.mpc.bench_mpc_env`; both run
 from ``sleepcruise bench mpc``. Measured figures belong in the README's benchmark table.
 """
 
