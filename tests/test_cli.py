@@ -13,6 +13,8 @@ import pytest
 from typer.testing import CliRunner
 
 from toolkit import cli, repro
+from toolkit.cli import repro as repro_cmd
+from toolkit.cli.options import int_list
 
 SHORT_ENV = {"route": {"length_m": 1500.0}}
 
@@ -74,8 +76,8 @@ def test_int_list_flags(flag: str, value: str, needles: tuple[str, ...], tmp_pat
 
 
 def test_int_list_parser_accepts_ranges() -> None:
-    assert cli._int_list("0-4,7", "--seeds") == [0, 1, 2, 3, 4, 7]
-    assert cli._int_list(" 3 ", "--seeds") == [3]
+    assert int_list("0-4,7", "--seeds") == [0, 1, 2, 3, 4, 7]
+    assert int_list(" 3 ", "--seeds") == [3]
 
 
 @pytest.mark.parametrize(("args", "needles"), [
@@ -126,8 +128,8 @@ def test_bad_config_files_are_one_line(tmp_path: Path) -> None:
 
 
 def test_repro_help_names_every_stage_and_the_quick_scale() -> None:
-    assert list(cli.REPRO_STAGES) == repro.stage_names()
-    assert cli.REPRO_QUICK_HELP.endswith(repro.quick_description())
+    assert list(repro_cmd.REPRO_STAGES) == repro.stage_names()
+    assert repro_cmd.REPRO_QUICK_HELP.endswith(repro.quick_description())
     r = invoke("repro", "--help")
     text = " ".join(r.stdout.replace("│", " ").split())  # help panels wrap in boxes
     assert r.exit_code == 0 and "fig3" in text and "1.5 km" in text and "seconds" not in text
@@ -178,3 +180,42 @@ def test_train_config_file_errors(tmp_path: Path) -> None:
                           "policy")
     assert_one_line_error(invoke("train", "--train-config", tmp_path / "missing.toml",
                                  "--out", tmp_path / "r"), "does not exist")
+
+
+def _help_text(*args: str) -> str:
+    r = CliRunner().invoke(cli.app, [*args, "--help"], prog_name="sleepcruise",
+                           env={"COLUMNS": "250"})  # wide: no long word cut short
+    assert r.exit_code == 0, r.output
+    return " ".join(r.stdout.replace("│", " ").split())  # help panels wrap in boxes
+
+
+def test_train_flags_come_from_train_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each train flag's help is its TrainConfig field's description and default, read from
+    the field (a changed description or default shows at once: no second copy)."""
+    from controllers.ppo.config import TrainConfig
+    from toolkit.cli.train_flags import FILE_ONLY_FIELDS, flag_help
+
+    text = _help_text("train")
+    for name, info in TrainConfig.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        assert (flag in text.split()) == (name not in FILE_ONLY_FIELDS), flag
+        if name not in FILE_ONLY_FIELDS:
+            assert " ".join(flag_help(name).split()) in text and info.description in flag_help(name)
+    assert "GAE λ of the advantage estimate (sb3: 0.95) (default 0.95)" in text
+    field = TrainConfig.model_fields["gae_lambda"]
+    monkeypatch.setattr(field, "description", "the λ of a test")
+    monkeypatch.setattr(field, "default", 0.5)
+    assert "--gae-lambda <float> the λ of a test (default 0.5)" in _help_text("train")
+
+
+def test_help_needs_no_torch() -> None:
+    """`sleepcruise --help` and the other commands' help do not import torch (train's flags
+    are built only when train is parsed)."""
+    import subprocess
+
+    code = ("import sys; from toolkit.cli import app; from typer.testing import CliRunner; "
+            "r = CliRunner().invoke(app, ['--help']); assert r.exit_code == 0, r.output; "
+            "r = CliRunner().invoke(app, ['drive', '--help']); assert r.exit_code == 0; "
+            "assert 'torch' not in sys.modules and 'controllers.ppo' not in sys.modules")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -1,0 +1,80 @@
+"""``sleepcruise repro``: the paper's figures and claims (:mod:`toolkit.repro`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from toolkit.cli.errors import fail
+
+#: What `repro --quick` shortens (tests/test_cli.py checks it against toolkit.repro's
+#: quick_description(), which reads the scale itself; kept literal so `--help` stays fast).
+REPRO_QUICK_HELP = ("small run instead of the paper's scale: routes 1.5 km, results on 2 test "
+                    "settings × 3 seeds (6 trips in Fig. 4), the constant baseline tuned on 4 "
+                    "trips, PPO agents 30 iterations × 2 seeds, no nonlinear MPC")
+
+
+#: The stages of `repro` (toolkit.repro.stage_names(), checked by tests/test_cli.py).
+REPRO_STAGES = ("fig3", "fig4", "fig5", "fig6", "reward", "route", "timeseries", "regret",
+                "claims", "protocols")
+
+
+def repro(
+    figure: Annotated[
+        list[str] | None,
+        typer.Argument(
+            help=f"stages to run, only these: {' '.join(REPRO_STAGES)} (default: all). fig3 "
+            "trains (or reuses) the PPO agents; fig4-6 and timeseries run (or resume) the "
+            "evaluation and print the claims; reward and route need neither",
+            show_default=False,
+        ),
+    ] = None,
+    quick: Annotated[bool, typer.Option("--quick", help=REPRO_QUICK_HELP)] = False,
+    out: Annotated[Path, typer.Option(help="results and figures folder (a quick/ or full/ "
+                                      "subfolder is used; quick-generated/ or full-generated/ "
+                                      "with --map town07)")] = Path("results/paper"),
+    map_kind: Annotated[str, typer.Option(
+        "--map", help="the map: carla-town07 (CARLA's Town07, as the paper drove) or town07 "
+        "(the generated Town07-like maps, a scenario family for generalisation)")] = (
+        "carla-town07"),
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+    protocol: Annotated[str, typer.Option(
+        help="agent protocol(s): generalisation (one model across the train settings, tested "
+        "on the held-out test settings; joins the main table), paper (one model per setting, "
+        "tested on other trips of it; its own table), both, or none")] = "generalisation",
+    oracle: Annotated[bool, typer.Option(
+        "--oracle/--no-oracle",
+        help="join the clairvoyant bound (a beam search that sees each trip's future, ~10 s "
+        "a trip) to the comparison; the regret stage measures every controller against it")
+    ] = True,
+    retrain: Annotated[bool, typer.Option(
+        "--retrain", help="train the generalisation agents instead of reusing the shipped "
+        "ones (ppo-lstm:gen, ppo-transformer:gen; paper scale on the map they were trained "
+        "on only)")] = False,
+) -> None:
+    """Reproduce the paper's figures and print its claims with confidence intervals."""
+    from toolkit.repro import PROTOCOLS, ReproOptions, check_map, check_request, run
+
+    try:
+        check_map(map_kind)
+    except ValueError as err:
+        fail(f"--{err}")
+    choices = {"none": (), "both": tuple(PROTOCOLS), **{p: (p,) for p in PROTOCOLS}}
+    if protocol not in choices:
+        fail(f"--protocol = {protocol!r}: allowed {', '.join(choices)}")
+    try:
+        check_request(figure, choices[protocol])
+    except ValueError as err:
+        fail(str(err))
+    if not oracle and "regret" in (figure or []):
+        fail("the regret stage needs the bound: drop --no-oracle")
+    paths = run(ReproOptions(out=out, quick=quick, workers=workers, map_kind=map_kind,
+                             protocols=choices[protocol], oracle=oracle, retrain=retrain),
+                figure or None)
+    if paths:
+        folders = sorted({str(Path(p).parent) for p in paths})
+        typer.echo(f"\nwrote {len(paths)} file(s) in {', '.join(folders)}")
+    else:
+        typer.echo("\nwrote no files (the stages named only print)")

@@ -1,0 +1,129 @@
+"""The studies that rerun grids of runs: ``sleepcruise sensitivity`` (the baseline claims
+under varied invented parts) and ``sleepcruise diagnose`` (why an agent collapses)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from toolkit.cli.errors import fail
+from toolkit.cli.options import env_config, int_list
+
+
+def sensitivity(
+    quick: Annotated[bool, typer.Option(
+        "--quick", help="small run: 2 held-out settings × 2 seeds on 1.5 km routes")] = False,
+    out: Annotated[Path, typer.Option(help="results folder, one subfolder per variant "
+                                      "(re-running resumes)")] = Path("results/sensitivity"),
+    settings: Annotated[str | None, typer.Option(
+        help="traffic settings, e.g. 0-9 (default: the held-out test split's)")] = None,
+    seeds: Annotated[str | None, typer.Option(
+        help="trip seeds, e.g. 1000-1009 (default: the test split's)")] = None,
+    variants: Annotated[str | None, typer.Option(
+        help="comma-separated variants (default: all): default, wake-1.5, wake-2.5, "
+             "accel-0.5-1.5, lat-1.0-1.8, ramps-below-wake, ramps-steep, wrist-paper, "
+             "sleep-vdv")] = None,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="base env config file (JSON or TOML), varied by each variant; "
+        "replaces --quick's short routes")] = None,
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+    n_boot: Annotated[int, typer.Option(help="bootstrap resamples per claim test",
+                                        min=100)] = 2000,
+) -> None:
+    """Rerun the baseline claims (Actn8 wakes most, Actn2 latest, Rand between) with each
+    invented part varied in turn; print claim × variant verdicts, write CSV, Markdown, figure."""
+    from toolkit.sensitivity import SensitivityOptions, default_trips, run_sensitivity
+
+    sets, seed_list, env = default_trips(quick)
+    if settings is not None:
+        sets = tuple(int_list(settings, "--settings"))
+    if seeds is not None:
+        seed_list = tuple(int_list(seeds, "--seeds"))
+    if config is not None:
+        env = env_config(config).model_dump(mode="json")
+    names = None if variants is None else tuple(v.strip() for v in variants.split(",")
+                                                if v.strip())
+    try:
+        run_sensitivity(SensitivityOptions(
+            out=out, settings=tuple(sets), seeds=tuple(seed_list), env=env, variants=names,
+            workers=workers, n_boot=n_boot))
+    except ValueError as err:
+        fail(str(err))
+    typer.echo("\n" + (out / "sensitivity.md").read_text())
+    typer.echo(f"table: {out}/sensitivity.csv, {out}/sensitivity.md; "
+               f"figure: {out}/fig_sensitivity.png/.pdf")
+
+
+def diagnose(
+    out: Annotated[Path, typer.Option(help="results folder: PPO runs, diagnosis.csv, figures/ "
+                                      "(re-running resumes every run)")] = Path(
+                                          "results/diagnosis"),
+    policy: Annotated[str, typer.Option(help="network diagnosed: transformer, lstm or mlp")] = (
+        "transformer"),
+    reference: Annotated[str, typer.Option(
+        help="network trained under the default set-up beside it ('none': no reference)")] = (
+        "lstm"),
+    seeds: Annotated[int, typer.Option(help="training seeds per set-up", min=1)] = 5,
+    iterations: Annotated[int, typer.Option(
+        help="PPO iterations of each run (the paper's schedule: 2000 × 20 sections)",
+        min=1)] = 2000,
+    long_iterations: Annotated[int, typer.Option(
+        help="the default set-up's runs continued to this many iterations (0: none)",
+        min=0)] = 4000,
+    variants: Annotated[str | None, typer.Option(
+        help="comma-separated set-ups at the paper's schedule (default: default, sigma-narrow "
+             "(initial log σ −2.5), lr-3e-5, entropy-0.01)")] = None,
+    early_variants: Annotated[str, typer.Option(
+        help="comma-separated set-ups trained for --early-iterations only, a mechanism test "
+             "('none': no such runs); separate-extractors: actor and critic without a shared "
+             "feature extractor; output-scaled: the Transformer's output features × "
+             "1/sqrt(128)")] = "separate-extractors,output-scaled",
+    early_iterations: Annotated[int, typer.Option(
+        help="PPO iterations of the early runs", min=1)] = 500,
+    map_kind: Annotated[str, typer.Option(
+        "--map", help="the map of training and evaluation: town07 (the generated maps, as "
+        "the README's Fig. 3 agents) or carla-town07")] = "town07",
+    trip_settings: Annotated[int, typer.Option(
+        help="held-out test settings each agent drives", min=1, max=10)] = 10,
+    trip_seeds: Annotated[int, typer.Option(
+        help="held-out test seeds per setting", min=1, max=10)] = 3,
+    stages: Annotated[str, typer.Option(
+        help="comma-separated stages: train, evaluate, figure")] = "train,evaluate,figure",
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+) -> None:
+    """Why does an agent collapse to one level? Train a network on Fig. 3's set-up for several
+    seeds under a small grid (initial σ, learning rate, entropy bonus) and a longer schedule,
+    drive every agent on held-out trips, and report its level, rates and raw policy mean."""
+    from toolkit.diagnosis import GRID_VARIANTS, DiagnosisOptions, run_diagnosis, summary
+
+    names = GRID_VARIANTS if variants is None else tuple(
+        v.strip() for v in variants.split(",") if v.strip())
+    early = () if early_variants == "none" else tuple(
+        v.strip() for v in early_variants.split(",") if v.strip())
+    try:
+        opts = DiagnosisOptions(out=out, policy=policy,
+                                reference=None if reference == "none" else reference,
+                                seeds=seeds, iterations=iterations,
+                                long_iterations=long_iterations, variants=names,
+                                early_variants=early, early_iterations=early_iterations,
+                                map_kind=map_kind,
+                                workers=workers, trip_settings=trip_settings,
+                                trip_seeds=trip_seeds)
+        paths = run_diagnosis(opts, tuple(s.strip() for s in stages.split(",") if s.strip()))
+    except ValueError as err:
+        fail(str(err))
+    csv = out / "diagnosis.csv"
+    if csv.is_file():
+        import pandas as pd
+
+        typer.echo(summary(pd.read_csv(csv)).to_string(
+            index=False, float_format=lambda x: f"{x:.3f}"))
+    scale = out / "feature_scale.json"
+    if scale.is_file():
+        for net, v in json.loads(scale.read_text()).items():
+            typer.echo(f"untrained {net}: features |f|_1 {v['l1']:.1f}, |f|_2 {v['l2']:.2f} "
+                       f"(mean over {v['decisions']} decisions of one held-out trip)")
+    typer.echo("\n".join(map(str, paths)))
