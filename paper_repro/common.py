@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolkit.repro import REPRO_MAP, REPRO_MAPS, ReproOptions
+from toolkit.repro.options import REPRO_MAP, REPRO_MAP_KINDS, ReproOptions, maps_help
 
 
 def parser(description: str | None) -> argparse.ArgumentParser:
@@ -22,9 +22,8 @@ def parser(description: str | None) -> argparse.ArgumentParser:
         default=Path("results/paper"),
         help="results and figures folder (default results/paper)",
     )
-    p.add_argument("--map", dest="map_kind", choices=list(REPRO_MAPS), default=REPRO_MAP,
-                   help="carla-town07 (CARLA's Town07, as the paper; default) or town07 (the "
-                   "generated Town07-like maps)")
+    p.add_argument("--map", dest="map_kind", choices=REPRO_MAP_KINDS, default=REPRO_MAP,
+                   help=f"{maps_help()} (default {REPRO_MAP})")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument(
         "--controllers",
@@ -35,7 +34,7 @@ def parser(description: str | None) -> argparse.ArgumentParser:
 
 
 def options(args: argparse.Namespace) -> ReproOptions:
-    """The parsed common options as :class:`toolkit.repro.ReproOptions`."""
+    """The parsed common options as :class:`toolkit.repro.options.ReproOptions`."""
     from controllers.registry import split_specs
 
     return ReproOptions(

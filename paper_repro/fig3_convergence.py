@@ -9,7 +9,7 @@ rewards are non-negative; with 2 seeds it is wide: t₀.₉₇₅,₁ = 12.7), t
 ``<out>/fig3_convergence.png`` and ``.pdf`` (one 3.5 in column). Results go to
 ``<out>/fig3_convergence.json``; the runs live in ``<out>/fig3_runs/<policy>/seed<k>/``.
 Convergence is defined in :mod:`analysis.convergence`; the training and the figure are
-:func:`toolkit.repro.fig3`.
+:func:`toolkit.repro.fig3.fig3`.
 
 Usage::
 
@@ -33,7 +33,14 @@ from analysis.convergence import (  # noqa: F401  (re-exported: the definition u
     reach_iteration,
     running_mean,
 )
-from toolkit.repro import FIG3_POLICIES, REPRO_MAP, REPRO_MAPS, Fig3Options, fig3
+from toolkit.repro.fig3 import fig3
+from toolkit.repro.options import (
+    FIG3_POLICIES,
+    REPRO_MAP,
+    REPRO_MAP_KINDS,
+    Fig3Options,
+    maps_help,
+)
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -53,8 +60,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "--reuse", action="store_true", help="reuse finished runs on disk; continue unfinished ones"
     )
     ap.add_argument("--setting", type=int, default=0, help="traffic setting index (default 0)")
-    ap.add_argument("--map", dest="map_kind", choices=list(REPRO_MAPS), default=REPRO_MAP,
-                    help="carla-town07 (CARLA's Town07; default) or town07 (generated maps)")
+    ap.add_argument("--map", dest="map_kind", choices=REPRO_MAP_KINDS, default=REPRO_MAP,
+                    help=f"{maps_help()} (default {REPRO_MAP})")
     ap.add_argument("--data-regime", choices=("pool", "fresh"), default="pool")
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--n-steps", type=int, default=20)

@@ -3,12 +3,12 @@
 from pathlib import Path
 
 from paper_repro.common import options, parser, print_paths
-from toolkit import repro
+from toolkit.repro import figures
 
 
 def main(argv: list[str] | None = None) -> list[Path]:
     args = parser(__doc__).parse_args(argv)
-    return print_paths(repro.fig4(options(args)))
+    return print_paths(figures.fig4(options(args)))
 
 
 if __name__ == "__main__":

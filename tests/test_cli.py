@@ -12,9 +12,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from toolkit import cli, repro
+from toolkit import cli
 from toolkit.cli import repro as repro_cmd
 from toolkit.cli.options import int_list
+from toolkit.repro import stages as repro_stages
 
 SHORT_ENV = {"route": {"length_m": 1500.0}}
 
@@ -128,8 +129,8 @@ def test_bad_config_files_are_one_line(tmp_path: Path) -> None:
 
 
 def test_repro_help_names_every_stage_and_the_quick_scale() -> None:
-    assert list(repro_cmd.REPRO_STAGES) == repro.stage_names()
-    assert repro_cmd.REPRO_QUICK_HELP.endswith(repro.quick_description())
+    assert list(repro_cmd.REPRO_STAGES) == repro_stages.stage_names()
+    assert repro_cmd.REPRO_QUICK_HELP.endswith(repro_stages.quick_description())
     r = invoke("repro", "--help")
     text = " ".join(r.stdout.replace("│", " ").split())  # help panels wrap in boxes
     assert r.exit_code == 0 and "fig3" in text and "1.5 km" in text and "seconds" not in text

@@ -63,16 +63,18 @@ def test_tuned_fixed_level_maximises_mean_reward(tmp_path: Path) -> None:
 
 def test_repro_runs_on_held_out_trips_with_the_tuned_baseline(monkeypatch, tmp_path: Path) -> None:
     from controllers import registry
-    from toolkit import repro
+    from toolkit.repro import lineup as repro_lineup
+    from toolkit.repro import options as repro_options
 
     test, train = get_split("test"), get_split("train")
     for quick in (True, False):
-        sc = repro.scale(quick)
+        sc = repro_options.scale(quick)
         assert set(sc["settings"]) <= set(test.settings) and set(sc["seeds"]) <= set(test.seeds)
         assert set(sc["tune"].settings) <= set(train.settings)
-    assert len(repro.scale(False)["settings"]) * len(repro.scale(False)["seeds"]) >= 100
+    full = repro_options.scale(False)
+    assert len(full["settings"]) * len(full["seeds"]) >= 100
     monkeypatch.setattr(registry, "available", lambda: {})
-    specs = repro.controllers([], tmp_path, quick=True, best_fixed="BestFixed4=actn:4")
+    specs = repro_lineup.controllers([], tmp_path, quick=True, best_fixed="BestFixed4=actn:4")
     assert specs == ["actn:2", "actn:8", "rand", "BestFixed4=actn:4"]
 
 
@@ -122,7 +124,8 @@ def test_cli_split_excludes_settings() -> None:
 def test_repro_best_fixed_spec_writes_the_tuning_table(monkeypatch, tmp_path: Path) -> None:
     import pandas as pd
 
-    from toolkit import repro
+    from toolkit.repro import lineup as repro_lineup
+    from toolkit.repro import options as repro_options
 
     seen = {}
 
@@ -131,8 +134,8 @@ def test_repro_best_fixed_spec_writes_the_tuning_table(monkeypatch, tmp_path: Pa
         return 3, pd.DataFrame({"level": [3], "reward_mean": [1.0]})
 
     monkeypatch.setattr(protocol, "tune_fixed_level", fake_tune)
-    opts = repro.ReproOptions(out=tmp_path, quick=True, workers=1)
-    assert repro.best_fixed_spec(opts) == "BestFixed3=actn:3"
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True, workers=1)
+    assert repro_lineup.best_fixed_spec(opts) == "BestFixed3=actn:3"
     assert seen["split"].n_trips == 4 and seen["out_dir"] == tmp_path / "quick" / "tune_fixed"
-    assert seen["env_config"] == repro.scale(True)["env"]
+    assert seen["env_config"] == repro_options.scale(True)["env"]
     assert (tmp_path / "quick" / "tune_fixed.csv").is_file()

@@ -13,8 +13,11 @@ from controllers.ppo import training_env
 from controllers.ppo.config import make_train_config
 from controllers.ppo.data import TripSeedWrapper, trip_pairs, trip_pool
 from envs.config import ConfigError
-from toolkit import repro
 from toolkit.protocol import get_split, setting_stratum
+from toolkit.repro import options as repro_options
+from toolkit.repro import protocols as repro_protocols
+from toolkit.repro import stages as repro_stages
+from toolkit.repro import training as repro_training
 
 SHORT = {"route": {"length_m": 600}}
 
@@ -71,17 +74,17 @@ def test_trip_pool_exclude_keeps_an_unaffected_pool() -> None:
 
 
 def test_paper_protocol_pool_and_test_trips_are_disjoint(tmp_path: Path) -> None:
-    settings = repro.paper_settings()
+    settings = repro_protocols.paper_settings()
     assert len(settings) == 3 and set(settings) <= set(get_split("train").settings)
     strata = [setting_stratum(k) for k in settings]
     assert len({c for c, _ in strata}) == 3 and len({b for _, b in strata}) == 3
     for quick in (True, False):
-        agents = repro.protocol_agents("paper", tmp_path, quick, policies=("lstm",))
+        agents = repro_protocols.protocol_agents("paper", tmp_path, quick, policies=("lstm",))
         assert len(agents) == (2 if quick else 3)
         for a in agents:
             train = a.train_trips()
             test = {(k, s) for k in a.test_settings for s in a.test_seeds}
-            assert len(train) == repro.PAPER_POOL_SIZE and not train & test
+            assert len(train) == repro_protocols.PAPER_POOL_SIZE and not train & test
             assert a.train_settings == a.test_settings  # one model per setting
             assert not {s for _, s in train} & set(get_split("test").seeds)
 
@@ -89,7 +92,8 @@ def test_paper_protocol_pool_and_test_trips_are_disjoint(tmp_path: Path) -> None
 def test_generalisation_protocol_never_trains_on_a_test_setting(tmp_path: Path) -> None:
     train, test = get_split("train"), get_split("test")
     for quick in (True, False):
-        (a,) = repro.protocol_agents("generalisation", tmp_path, quick, policies=("lstm",))
+        (a,) = repro_protocols.protocol_agents("generalisation", tmp_path, quick,
+                                               policies=("lstm",))
         trained = {k for k, _ in a.train_trips()}
         assert trained == set(train.settings) and not trained & set(test.settings)
         assert set(a.test_settings) <= set(test.settings)
@@ -107,22 +111,22 @@ def test_repro_hook_trains_and_labels_agents_by_protocol(
         (run / "model" / "model.json").write_text(json.dumps({"iterations": iterations}))
         assert cfg.data_regime == "pool"
 
-    monkeypatch.setattr(repro, "train_agent", fake_train)
-    opts = repro.ReproOptions(out=tmp_path, quick=True, agent_iterations=2,
-                              agent_policies=("lstm", "transformer"))
-    gen = repro.ensure_protocol_agents(opts, "generalisation")
-    paper = repro.ensure_protocol_agents(opts, "paper")
+    monkeypatch.setattr(repro_training, "train_agent", fake_train)
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True, agent_iterations=2,
+                                      agent_policies=("lstm", "transformer"))
+    gen = repro_protocols.ensure_protocol_agents(opts, "generalisation")
+    paper = repro_protocols.ensure_protocol_agents(opts, "paper")
     assert [a.label for a in gen] == ["LSTM-gen", "TF-gen"]
-    ks = repro.paper_settings(2)
+    ks = repro_protocols.paper_settings(2)
     assert [a.label for a in paper] == [f"{p}-s{k}" for k in ks for p in ("LSTM", "TF")]
     assert gen[0].spec == f"LSTM-gen=ppo-lstm:{opts.results_dir / 'protocols/generalisation/lstm'}"
     assert calls[0]["settings"] == tuple(get_split("train").settings)
     assert calls[2]["setting"] == ks[0] and calls[2]["settings"] is None
     n = len(calls)
-    repro.ensure_protocol_agents(opts, "paper")  # finished agents are reused
+    repro_protocols.ensure_protocol_agents(opts, "paper")  # finished agents are reused
     assert len(calls) == n
     with pytest.raises(SystemExit, match="unknown protocol"):
-        repro.run(repro.ReproOptions(out=tmp_path, protocols=("nope",)), ["reward"])
+        repro_stages.run(repro_options.ReproOptions(out=tmp_path, protocols=("nope",)), ["reward"])
 
 
 def test_multi_setting_run_resumes(tmp_path: Path) -> None:

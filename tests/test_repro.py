@@ -14,35 +14,42 @@ import pandas as pd
 import pytest
 
 from controllers.ppo.config import make_train_config
-from toolkit import repro
+from toolkit.repro import fig3 as repro_fig3
+from toolkit.repro import figures as repro_figures
+from toolkit.repro import lineup as repro_lineup
+from toolkit.repro import options as repro_options
+from toolkit.repro import results as repro_results
+from toolkit.repro import stages as repro_stages
+from toolkit.repro import training as repro_training
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_options_and_scale(tmp_path: Path) -> None:
-    o = repro.ReproOptions(out=tmp_path, quick=True)
+    o = repro_options.ReproOptions(out=tmp_path, quick=True)
     assert o.results_dir == tmp_path / "quick"
     assert o.figure_stem("x") == tmp_path / "quick" / "figures" / "x"
     assert (tmp_path / "quick" / "figures").is_dir()
-    assert repro.ReproOptions(out=tmp_path).results_dir == tmp_path / "full"
-    assert repro.scale(True)["cloud_trips"] == 6 and len(repro.scale(False)["seeds"]) == 10
+    assert repro_options.ReproOptions(out=tmp_path).results_dir == tmp_path / "full"
+    assert repro_options.scale(True)["cloud_trips"] == 6
+    assert len(repro_options.scale(False)["seeds"]) == 10
     # CARLA's Town07 by default, as the paper drove; the generated maps on request
-    assert repro.scale(False)["env"] == {"map": {"kind": "carla-town07"}}
-    assert repro.scale(True, "town07")["env"] == {"map": {"kind": "town07"},
+    assert repro_options.scale(False)["env"] == {"map": {"kind": "carla-town07"}}
+    assert repro_options.scale(True, "town07")["env"] == {"map": {"kind": "town07"},
                                                   "route": {"length_m": 1500.0}}
     with pytest.raises(ValueError, match="map = 'town08'"):
-        repro.ReproOptions(map_kind="town08")
-    assert repro.Fig3Options(quick=True).resolved() == (2, 30, 5)
-    assert repro.Fig3Options().resolved() == (3, 2000, 100)
-    assert repro.Fig3Options(iterations=40, window=3).resolved() == (3, 40, 3)
+        repro_options.ReproOptions(map_kind="town08")
+    assert repro_options.Fig3Options(quick=True).resolved() == (2, 30, 5)
+    assert repro_options.Fig3Options().resolved() == (3, 2000, 100)
+    assert repro_options.Fig3Options(iterations=40, window=3).resolved() == (3, 40, 3)
     with pytest.raises(ValueError, match="must be >= 1"):
-        repro.Fig3Options(seeds=0).resolved()
+        repro_options.Fig3Options(seeds=0).resolved()
 
 
 def test_sampled_trips_are_the_same_for_every_controller() -> None:
     df = pd.DataFrame([{"controller": c, "setting": s, "seed": k}
                        for c in ("a", "b") for s in (0, 1) for k in range(5)])
-    out = repro.sampled_trips(df, 4)
+    out = repro_results.sampled_trips(df, 4)
     keys = {c: set(map(tuple, g[["setting", "seed"]].to_numpy())) for c, g in
             out.groupby("controller")}
     assert len(keys["a"]) == 4 and keys["a"] == keys["b"]
@@ -50,7 +57,7 @@ def test_sampled_trips_are_the_same_for_every_controller() -> None:
 
 def test_run_refuses_unknown_figures(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="unknown figure"):
-        repro.run(repro.ReproOptions(out=tmp_path), ["fig7"])
+        repro_stages.run(repro_options.ReproOptions(out=tmp_path), ["fig7"])
 
 
 def test_fig3_trains_judges_and_draws(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -70,9 +77,9 @@ def test_fig3_trains_judges_and_draws(tmp_path: Path, monkeypatch: pytest.Monkey
     fake = SimpleNamespace(train=fake_train, make_train_config=make_train_config,
                            MODEL_DIR="model", MODEL_JSON="model.json",
                            REWARDS_CSV="rewards.csv", TRAIN_JSON="train.json")
-    monkeypatch.setattr(repro, "_ppo_train", lambda: fake)
-    opts = repro.Fig3Options(out=tmp_path, quick=True, iterations=40, window=1)
-    res = repro.fig3(opts)
+    monkeypatch.setattr(repro_training, "ppo_train", lambda: fake)
+    opts = repro_options.Fig3Options(out=tmp_path, quick=True, iterations=40, window=1)
+    res = repro_fig3.fig3(opts)
     assert [(p, s) for p, s, _ in calls] == [("lstm", 0), ("lstm", 1),
                                              ("transformer", 0), ("transformer", 1)]
     cfg = calls[0][2]
@@ -84,28 +91,32 @@ def test_fig3_trains_judges_and_draws(tmp_path: Path, monkeypatch: pytest.Monkey
     assert all(Path(p).stat().st_size > 1000 for p in res["figures"])
     # finished runs are reused, not retrained; without --reuse an existing run is refused
     calls.clear()
-    repro.fig3(repro.Fig3Options(out=tmp_path, quick=True, iterations=40, reuse=True))
+    repro_fig3.fig3(repro_options.Fig3Options(out=tmp_path, quick=True, iterations=40, reuse=True))
     assert calls == []
     with pytest.raises(SystemExit, match="--reuse"):
-        repro.fig3(opts)
+        repro_fig3.fig3(opts)
     # the comparison picks up the seed-0 agents
     from controllers import registry
 
     monkeypatch.setattr(registry, "available", lambda: {})
-    specs = repro.controllers([], tmp_path, quick=True)
+    specs = repro_lineup.controllers([], tmp_path, quick=True)
     assert specs == ["actn:2", "actn:8", "rand",
                      f"LSTM=ppo-lstm:{tmp_path / 'fig3_runs' / 'lstm' / 'seed0'}",
                      f"TF=ppo-transformer:{tmp_path / 'fig3_runs' / 'transformer' / 'seed0'}"]
 
 
 def test_training_is_called_from_one_place_only() -> None:
-    """PPO training (``controllers.ppo.train``) is called only by toolkit/repro.py here."""
+    """PPO training (``controllers.ppo.train``) is called only by toolkit/repro/training.py
+    here (and by the `train` command)."""
+    import re
+
+    allowed = {"toolkit/repro/training.py", "toolkit/cli/train.py"}
     hits = []
     for pkg in ("toolkit", "paper_repro", "analysis"):
         for path in (ROOT / pkg).rglob("*.py"):
-            text = path.read_text()
-            if "ppo.train" in text and path.name not in ("repro.py", "cli.py"):
-                hits.append(str(path.relative_to(ROOT)))
+            name = path.relative_to(ROOT).as_posix()
+            if re.search(r"ppo\.train\b", path.read_text()) and name not in allowed:
+                hits.append(name)
     assert not hits
 
 
@@ -125,19 +136,19 @@ def test_each_stage_does_only_its_work(tmp_path: Path, monkeypatch: pytest.Monke
     def no_eval(opts):
         raise AssertionError("evaluation ran")
 
-    monkeypatch.setattr(repro, "_build_results", no_eval)
-    opts = repro.ReproOptions(out=tmp_path, quick=True, protocols=())
-    paths = repro.run(opts, ["reward", "route"])
+    monkeypatch.setattr(repro_results, "_build_results", no_eval)
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True, protocols=())
+    paths = repro_stages.run(opts, ["reward", "route"])
     assert sorted(p.name for p in paths) == ["fig_reward.pdf", "fig_reward.png",
                                              "fig_route.pdf", "fig_route.png", "timing.json"]
     assert all(p.is_file() for p in paths)
     assert "Actn8" not in capsys.readouterr().out  # no claims printed
 
     fig3_files = [tmp_path / "quick" / "fig3_convergence.png"]
-    monkeypatch.setattr(repro, "fig3", lambda o: {"figures": [str(f) for f in fig3_files]})
+    monkeypatch.setattr(repro_fig3, "fig3", lambda o: {"figures": [str(f) for f in fig3_files]})
     timing = tmp_path / "quick" / "timing.json"
-    assert repro.run(opts, ["fig3"]) == [*fig3_files, tmp_path / "quick" / "fig3_convergence.json",
-                                         timing]
+    assert repro_stages.run(opts, ["fig3"]) == [
+        *fig3_files, tmp_path / "quick" / "fig3_convergence.json", timing]
 
     table = pd.DataFrame({"controller": ["actn:2"], "setting": [0], "seed": [0]})
 
@@ -145,12 +156,13 @@ def test_each_stage_does_only_its_work(tmp_path: Path, monkeypatch: pytest.Monke
         built.append(o)
         return table
 
-    monkeypatch.setattr(repro, "_build_results", build)
-    monkeypatch.setattr(repro, "print_claims", lambda df: print("CLAIMS", len(df)))
-    monkeypatch.setattr(repro, "fig5", lambda o: [repro.ensure_results(o) is table and
-                                                  tmp_path / "f5.png"])
-    monkeypatch.setattr(repro, "FIGURES", {**repro.FIGURES, "fig5": repro.fig5})
-    assert repro.run(opts, ["fig5", "claims"]) == [tmp_path / "f5.png", timing]
+    monkeypatch.setattr(repro_results, "_build_results", build)
+    monkeypatch.setattr(repro_stages, "print_claims", lambda df: print("CLAIMS", len(df)))
+    monkeypatch.setattr(repro_figures, "fig5", lambda o: [
+        repro_results.ensure_results(o) is table and tmp_path / "f5.png"])
+    monkeypatch.setattr(repro_stages, "FIGURES",
+                        {**repro_stages.FIGURES, "fig5": repro_figures.fig5})
+    assert repro_stages.run(opts, ["fig5", "claims"]) == [tmp_path / "f5.png", timing]
     assert len(built) == 1 and "CLAIMS 1" in capsys.readouterr().out
 
 
@@ -168,13 +180,14 @@ def test_run_writes_where_its_time_went(tmp_path: Path, monkeypatch: pytest.Monk
         time.sleep(0.2)
         return table
 
-    monkeypatch.setattr(repro, "_build_results", build)
-    monkeypatch.setattr(repro, "print_claims", lambda df: None)
-    monkeypatch.setattr(repro, "fig5", lambda o: [repro.ensure_results(o) is table
-                                                  and tmp_path / "f5.png"])
-    monkeypatch.setattr(repro, "FIGURES", {**repro.FIGURES, "fig5": repro.fig5})
-    opts = repro.ReproOptions(out=tmp_path, quick=True, protocols=())
-    repro.run(opts, ["fig5"])
+    monkeypatch.setattr(repro_results, "_build_results", build)
+    monkeypatch.setattr(repro_stages, "print_claims", lambda df: None)
+    monkeypatch.setattr(repro_figures, "fig5", lambda o: [
+        repro_results.ensure_results(o) is table and tmp_path / "f5.png"])
+    monkeypatch.setattr(repro_stages, "FIGURES",
+                        {**repro_stages.FIGURES, "fig5": repro_figures.fig5})
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True, protocols=())
+    repro_stages.run(opts, ["fig5"])
     info = json.loads((tmp_path / "quick" / "timing.json").read_text())
     assert info["parts_wall_s"]["evaluation"] >= 0.2
     assert info["parts_wall_s"]["fig5"] < 0.2  # the evaluation is not counted twice
@@ -184,46 +197,47 @@ def test_run_writes_where_its_time_went(tmp_path: Path, monkeypatch: pytest.Monk
 
 
 def test_check_request_refuses_before_work() -> None:
-    assert repro.check_request(None, ()) == repro.stage_names()
-    assert "fig3" in repro.stage_names() and "claims" in repro.stage_names()
+    assert repro_stages.check_request(None, ()) == repro_stages.stage_names()
+    assert "fig3" in repro_stages.stage_names() and "claims" in repro_stages.stage_names()
     with pytest.raises(ValueError, match="unknown figure"):
-        repro.check_request(["fig3", "fig9"], ())
+        repro_stages.check_request(["fig3", "fig9"], ())
     with pytest.raises(ValueError, match="unknown protocol"):
-        repro.check_request(["fig3"], ("nope",))
+        repro_stages.check_request(["fig3"], ("nope",))
     with pytest.raises(ValueError, match="more than once"):
-        repro.check_request(["fig4", "fig4"], ())
-    assert "1.5 km" in repro.quick_description()
+        repro_stages.check_request(["fig4", "fig4"], ())
+    assert "1.5 km" in repro_stages.quick_description()
 
 
 def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
     from controllers.ppo.shipped import shipped_agent
 
-    assert shipped_agent("lstm", repro.SHIPPED_GEN_NAME) is not None
+    assert shipped_agent("lstm", repro_training.SHIPPED_GEN_NAME) is not None
     # the shipped agents were trained on the generated maps: reused there ...
-    opts = repro.ReproOptions(out=tmp_path / "a", oracle=False, map_kind="town07")
+    opts = repro_options.ReproOptions(out=tmp_path / "a", oracle=False, map_kind="town07")
     assert opts.results_dir == tmp_path / "a" / "full-generated"
-    assert repro.pending_training(opts, ["claims"]) == []  # nothing to train: reused
+    assert repro_stages.pending_training(opts, ["claims"]) == []  # nothing to train: reused
     for policy in ("lstm", "transformer"):
         run = opts.results_dir / "protocols" / "generalisation" / policy
         assert (run / "model" / "model.json").is_file()
-    again = repro.ReproOptions(out=tmp_path / "b", oracle=False, retrain=True, map_kind="town07")
-    jobs = repro.pending_training(again, ["claims"])
+    again = repro_options.ReproOptions(out=tmp_path / "b", oracle=False, retrain=True,
+                                       map_kind="town07")
+    jobs = repro_stages.pending_training(again, ["claims"])
     assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
     assert all(j.iterations == 2000 for j in jobs)
     # Fig. 3's seed-0 runs are the shipped :paper agents, with their reward logs
-    f3_jobs = repro.pending_training(opts, ["fig3"])
+    f3_jobs = repro_stages.pending_training(opts, ["fig3"])
     assert sorted((j.policy, j.seed) for j in f3_jobs) == [
         ("lstm", 1), ("lstm", 2), ("transformer", 1), ("transformer", 2)]
-    seed0 = repro.run_dir(opts.results_dir, "transformer", 0)
+    seed0 = repro_training.run_dir(opts.results_dir, "transformer", 0)
     assert (seed0 / "rewards.csv").is_file() and (seed0 / "model" / "model.zip").is_file()
-    assert len(repro.pending_training(again, ["fig3"])) == 6  # --retrain: all of them
+    assert len(repro_stages.pending_training(again, ["fig3"])) == 6  # --retrain: all of them
     # ... but not on CARLA's Town07, the default map, where they are trained on Town07
-    town = repro.ReproOptions(out=tmp_path / "c", oracle=False)
-    jobs = repro.pending_training(town, ["claims"])
+    town = repro_options.ReproOptions(out=tmp_path / "c", oracle=False)
+    jobs = repro_stages.pending_training(town, ["claims"])
     assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
     assert all(j.opts.map_kind == "carla-town07" for j in jobs)
     assert not (town.results_dir / "protocols" / "generalisation" / "lstm").exists()
-    assert len(repro.pending_training(town, ["fig3"])) == 6
+    assert len(repro_stages.pending_training(town, ["fig3"])) == 6
 
 
 def test_quick_reproduction_drives_carla_town07_by_default(tmp_path: Path,
@@ -235,23 +249,42 @@ def test_quick_reproduction_drives_carla_town07_by_default(tmp_path: Path,
     to its end without a collision, and the printed tables name the map."""
     import json
 
-    quick_scale = repro.scale
+    quick_scale = repro_options.scale
 
-    def tiny(quick: bool, map_kind: str = repro.REPRO_MAP) -> dict:
+    def tiny(quick: bool, map_kind: str = repro_options.REPRO_MAP) -> dict:
         sc = quick_scale(quick, map_kind)
         return {**sc, "settings": sc["settings"][:1], "seeds": sc["seeds"][:2],
                 "cloud_trips": 2, "tune": sc["tune"].subset(1, 1)}
 
-    monkeypatch.setattr(repro, "scale", tiny)
-    opts = repro.ReproOptions(out=tmp_path, quick=True, protocols=(), oracle=False, workers=1)
-    paths = repro.run(opts, ["fig5"])
+    monkeypatch.setattr(repro_options, "scale", tiny)
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True, protocols=(), oracle=False,
+                                      workers=1)
+    paths = repro_stages.run(opts, ["fig5"])
     assert any(p.name == "fig5_late_rate.png" for p in paths)
     manifest = json.loads((opts.results_dir / "manifest.json").read_text())
     assert manifest["env_config"]["map"]["kind"] == "carla-town07"
-    df = repro.ensure_results(opts)
+    df = repro_results.ensure_results(opts)
     assert set(df.controller) >= {"actn:2", "actn:8", "rand"} and len(df) >= 8
     # every trip ends at the route's end or at the paper's wake-up termination
     assert (df.completed | df.woke).all() and (df.collisions == 0).all()
     assert df.query("controller == 'actn:2'").completed.all()
     out = capsys.readouterr().out
     assert "map: CARLA Town07" in out
+
+
+def test_repro_maps_read_the_map_kinds_table(tmp_path: Path) -> None:
+    """The reproduction's map labels, folder suffixes and help come from envs.map_kinds;
+    it drives CARLA Town07 and the generated maps, not a map file."""
+    from envs.map_kinds import map_kind
+
+    assert repro_options.map_name("carla-town07") == "CARLA Town07" == map_kind(
+        "carla-town07").label
+    assert repro_options.map_name("town07") == map_kind("town07").label
+    opts = repro_options.ReproOptions(out=tmp_path, map_kind="town07")
+    assert opts.results_dir == tmp_path / ("full" + map_kind("town07").results_suffix)
+    assert opts.results_dir.name == "full-generated"
+    with pytest.raises(ValueError, match="map = 'file'"):
+        repro_options.check_map("file")
+    assert map_kind("town07").help in repro_options.maps_help()
+    assert [part.split(":")[0] for part in repro_options.maps_help().split("; ")] == list(
+        repro_options.REPRO_MAP_KINDS)

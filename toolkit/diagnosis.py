@@ -29,7 +29,8 @@ import numpy as np
 import pandas as pd
 
 from envs.io import atomic_write_text
-from toolkit.repro import Fig3Options, train_agent
+from toolkit.repro.options import Fig3Options
+from toolkit.repro.training import train_agent
 
 #: variant → TrainConfig fields changed from the paper's set-up (one factor at a time).
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -94,7 +95,7 @@ class DiagnosisOptions:
                              f"iterations = {self.iterations} (or be 0: no long schedule)")
         if self.early_variants and self.early_iterations < 1:
             raise ValueError(f"early_iterations = {self.early_iterations}: must be >= 1")
-        from toolkit.repro import check_map
+        from toolkit.repro.options import check_map
 
         check_map(self.map_kind)
 

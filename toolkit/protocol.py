@@ -13,7 +13,7 @@ are visited in the Latin-square order :data:`STRATUM_ORDER`, whose every 3 conse
 cover all classes and all bands; within a stratum, settings come in the order of a seeded
 shuffle (:data:`PROTOCOL_SEED`). The splits draw in the order test, validation, train,
 round-robin over the strata, each from the settings not yet drawn; setting 0 is reserved for
-``train`` (the reproduction's agents train on it, ``toolkit.repro.Fig3Options.setting``).
+``train`` (the reproduction's agents train on it, ``toolkit.repro.options.Fig3Options.setting``).
 Every split of ≥ 3 drawn settings therefore holds every class and band the family has.
 """
 

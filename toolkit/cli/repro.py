@@ -8,15 +8,16 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.errors import fail
+from toolkit.repro.options import REPRO_MAP, maps_help, results_folders_help
 
-#: What `repro --quick` shortens (tests/test_cli.py checks it against toolkit.repro's
+#: What `repro --quick` shortens (tests/test_cli.py checks it against toolkit.repro.stages'
 #: quick_description(), which reads the scale itself; kept literal so `--help` stays fast).
 REPRO_QUICK_HELP = ("small run instead of the paper's scale: routes 1.5 km, results on 2 test "
                     "settings × 3 seeds (6 trips in Fig. 4), the constant baseline tuned on 4 "
                     "trips, PPO agents 30 iterations × 2 seeds, no nonlinear MPC")
 
 
-#: The stages of `repro` (toolkit.repro.stage_names(), checked by tests/test_cli.py).
+#: The stages of `repro` (toolkit.repro.stages.stage_names(), checked by tests/test_cli.py).
 REPRO_STAGES = ("fig3", "fig4", "fig5", "fig6", "reward", "route", "timeseries", "regret",
                 "claims", "protocols")
 
@@ -33,12 +34,9 @@ def repro(
     ] = None,
     quick: Annotated[bool, typer.Option("--quick", help=REPRO_QUICK_HELP)] = False,
     out: Annotated[Path, typer.Option(help="results and figures folder (a quick/ or full/ "
-                                      "subfolder is used; quick-generated/ or full-generated/ "
-                                      "with --map town07)")] = Path("results/paper"),
-    map_kind: Annotated[str, typer.Option(
-        "--map", help="the map: carla-town07 (CARLA's Town07, as the paper drove) or town07 "
-        "(the generated Town07-like maps, a scenario family for generalisation)")] = (
-        "carla-town07"),
+                                      f"subfolder is used; {results_folders_help()})")
+                   ] = Path("results/paper"),
+    map_kind: Annotated[str, typer.Option("--map", help=f"the map: {maps_help()}")] = REPRO_MAP,
     workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
     protocol: Annotated[str, typer.Option(
         help="agent protocol(s): generalisation (one model across the train settings, tested "
@@ -55,7 +53,9 @@ def repro(
         "on only)")] = False,
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
-    from toolkit.repro import PROTOCOLS, ReproOptions, check_map, check_request, run
+    from toolkit.repro.options import ReproOptions, check_map
+    from toolkit.repro.protocols import PROTOCOLS
+    from toolkit.repro.stages import check_request, run
 
     try:
         check_map(map_kind)

@@ -11,6 +11,7 @@ import typer
 
 from toolkit.cli.errors import fail
 from toolkit.cli.options import env_config, int_list
+from toolkit.repro.options import maps_help
 
 
 def sensitivity(
@@ -84,8 +85,8 @@ def diagnose(
     early_iterations: Annotated[int, typer.Option(
         help="PPO iterations of the early runs", min=1)] = 500,
     map_kind: Annotated[str, typer.Option(
-        "--map", help="the map of training and evaluation: town07 (the generated maps, as "
-        "the README's Fig. 3 agents) or carla-town07")] = "town07",
+        "--map", help="the map of training and evaluation (town07, the default, as the "
+        f"README's Fig. 3 agents): {maps_help()}")] = "town07",
     trip_settings: Annotated[int, typer.Option(
         help="held-out test settings each agent drives", min=1, max=10)] = 10,
     trip_seeds: Annotated[int, typer.Option(

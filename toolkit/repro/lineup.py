@@ -1,0 +1,78 @@
+"""Who is compared: the paper's baselines, the tuned constant baseline, the registered
+optional families (MPCs), the trained agents and the clairvoyant bound."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from envs.io import atomic_write_text
+from toolkit.repro import options, training
+from toolkit.repro.options import ReproOptions
+
+#: The paper's baselines (§V-B): fixed levels 2 and 8 and the random level.
+PAPER_BASELINES = ("actn:2", "actn:8", "rand")
+
+
+#: Extra controllers joined when their family is registered: family → (spec, in --quick?).
+#: The nonlinear MPC costs ~3 ms a control step (≈ 30 s a trip), so quick runs leave it out.
+OPTIONAL = {"mpc-osqp": ("mpc-osqp:level=5", True), "mpc-casadi": ("mpc-casadi:level=5", False)}
+
+
+#: The clairvoyant bound (controllers/oracle.py): every controller's regret is measured
+#: against it; it sees the trip's future and is labelled so.
+ORACLE_SPEC = "Bound-clairvoyant=oracle"
+
+
+#: The trained agents that join the comparison (Fig. 3's seed-0 runs), when on disk,
+#: with their controller labels.
+AGENT_POLICIES = {"lstm": "LSTM", "transformer": "TF"}
+
+
+def controllers(
+    extra: Sequence[str] | None = None,
+    results: Path | None = None,
+    quick: bool = False,
+    best_fixed: str | None = None,
+) -> list[str]:
+    """The paper's baselines, the tuned constant baseline ``best_fixed`` (a spec, from
+    :func:`best_fixed_spec`) if given, every registered optional family, and the agents
+    trained by :func:`~toolkit.repro.fig3.fig3` in ``results`` (if any), then ``extra``
+    specs not already listed."""
+    from controllers.registry import available
+
+    names = available()
+    specs = list(PAPER_BASELINES)
+    if best_fixed is not None:
+        specs.append(best_fixed)
+    for family, (spec, in_quick) in OPTIONAL.items():
+        if family in names and (in_quick or not quick):
+            specs.append(spec)
+    if results is not None:
+        for policy, label in AGENT_POLICIES.items():
+            if training.model_json(training.agent_dir(results, policy)).is_file():
+                specs.append(f"{label}=ppo-{policy}:{training.agent_dir(results, policy)}")
+    for spec in extra or []:
+        if spec not in specs:
+            specs.append(spec)
+    return specs
+
+
+def best_fixed_spec(opts: ReproOptions) -> str:
+    """Tune (or reuse, from ``<results_dir>/tune_fixed``) the constant baseline on the scale's
+    ``train`` trips; its labelled spec ``BestFixed<k>=actn:<k>``. Writes ``tune_fixed.csv``."""
+    from toolkit import protocol
+
+    sc = options.scale(opts.quick, opts.map_kind)
+    level, table = protocol.tune_fixed_level(
+        sc["tune"], opts.results_dir / "tune_fixed", env_config=sc["env"],
+        workers=opts.workers, progress=True)
+    atomic_write_text(opts.results_dir / "tune_fixed.csv", table.to_csv(index=False))
+    return protocol.best_fixed_spec(level)
+
+
+def oracle_label() -> str:
+    """The bound's controller label in the results (:data:`ORACLE_SPEC`)."""
+    from controllers.registry import split_label
+
+    return split_label(ORACLE_SPEC)[0]

@@ -1,0 +1,182 @@
+"""The stage runner: the stages of ``sleepcruise repro`` (:func:`stage_names`), checked
+before any work (:func:`check_request`), the agents they need trained up front
+(:func:`pending_training`), then run in order (:func:`run`)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from analysis.claims import print_claims
+from toolkit.repro import (
+    fig3,
+    figures,
+    lineup,
+    options,
+    protocols,
+    regret,
+    results,
+    tables,
+    training,
+)
+from toolkit.repro.options import Fig3Options, ReproOptions
+from toolkit.repro.protocols import PROTOCOLS
+
+
+def _fig3_in_run(opts: ReproOptions) -> list[Path]:
+    result = fig3.fig3(opts.fig3_options(out=opts.results_dir, reuse=True))
+    return [*(Path(p) for p in result["figures"]), opts.results_dir / "fig3_convergence.json"]
+
+
+#: Figure name → maker, in the order :func:`run` makes them. fig3 trains (or reuses) the
+#: agents that then join figures 4–6.
+FIGURES: dict[str, Callable[[ReproOptions], list[Path]]] = {
+    "fig3": _fig3_in_run,
+    "fig4": figures.fig4,
+    "fig5": figures.fig5,
+    "fig6": figures.fig6,
+    "reward": figures.fig_reward,
+    "route": figures.fig_route,
+    "timeseries": figures.fig_timeseries,
+    "regret": regret.fig_regret,
+}
+
+
+#: Stages that only print (they write no file): ``claims`` (the paper's claims from the
+#: results table) and ``protocols`` (each non-``generalisation`` protocol's own table).
+PRINT_STAGES = ("claims", "protocols")
+
+
+#: Stages that need the main results table (the comparison runs, or resumes, for them).
+RESULTS_STAGES = ("fig4", "fig5", "fig6", "timeseries", "regret", "claims")
+
+
+def stage_names() -> list[str]:
+    """Every stage :func:`run` knows, in the order it runs them."""
+    return [*FIGURES, *PRINT_STAGES]
+
+
+def quick_description() -> str:
+    """What ``--quick`` shortens, read from :func:`~toolkit.repro.options.scale` and
+    :class:`~toolkit.repro.options.Fig3Options`."""
+    sc = options.scale(True)
+    seeds, iterations, _ = Fig3Options(quick=True).resolved()
+    km = sc["env"]["route"]["length_m"] / 1000.0
+    casadi = "" if lineup.OPTIONAL["mpc-casadi"][1] else ", no nonlinear MPC"
+    return (f"routes {km:g} km, results on {len(sc['settings'])} test settings × "
+            f"{len(sc['seeds'])} seeds ({sc['cloud_trips']} trips in Fig. 4), the constant "
+            f"baseline tuned on {sc['tune'].n_trips} trips, PPO agents {iterations} iterations "
+            f"× {seeds} seeds{casadi}")
+
+
+def check_request(names: Sequence[str] | None, protocols: Sequence[str]) -> list[str]:
+    """The stages to run (default: all, :func:`stage_names`); ValueError naming unknown
+    stages or protocols — checked before any work starts."""
+    names = list(names or stage_names())
+    unknown = [f for f in names if f not in stage_names()]
+    if unknown:
+        raise ValueError(f"unknown figure(s) {unknown}; available: {stage_names()}")
+    bad = [p for p in protocols if p not in PROTOCOLS]
+    if bad:
+        raise ValueError(f"unknown protocol(s) {bad}; available: {list(PROTOCOLS)}")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"figure(s) {dup} named more than once")
+    return names
+
+
+def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[training.TrainJob]:
+    """Every agent the stages ``names`` will train (and not reuse): Fig. 3's runs when fig3
+    is named, the protocols' agents when a stage needs the results or ``protocols``."""
+    jobs: list[training.TrainJob] = []
+    t = training.ppo_train()
+    if "fig3" in names:
+        f3 = opts.fig3_options(out=opts.results_dir, reuse=True)
+        seeds, iterations, _ = f3.resolved()
+        for policy in f3.policies:
+            for seed in range(seeds):
+                run = training.run_dir(f3.out, policy, seed)
+                if seed == 0 and not (opts.retrain or opts.quick):
+                    training.reuse_shipped(
+                        training.SHIPPED_PAPER_NAME, policy, run,
+                        training.agent_config(policy, iterations=iterations, seed=0, opts=f3))
+                final = run / t.MODEL_DIR / t.MODEL_JSON
+                if not (final.is_file()
+                        and json.loads(final.read_text()).get("iterations") == iterations):
+                    jobs.append(training.TrainJob(policy, run, iterations, seed,
+                                         (run / t.TRAIN_JSON).is_file(), f3))
+    needs_results = any(n in RESULTS_STAGES for n in names)
+    for protocol in opts.protocols:
+        # generalisation agents join the main results; the other protocols have own tables
+        if not (needs_results if protocol == "generalisation" else "protocols" in names):
+            continue
+        iterations = opts.agent_iterations or opts.fig3_options().resolved()[1]
+        agents = protocols.protocol_agents(protocol, opts.results_dir, opts.quick,
+                                           opts.agent_policies)
+        if protocol == "generalisation":
+            training.reuse_shipped_agents(opts, agents, iterations)
+        for a in agents:
+            if not training.model_json(a.run).is_file() or json.loads(
+                    training.model_json(a.run).read_text()).get("iterations") != iterations:
+                jobs.append(training.TrainJob(a.policy, a.run, iterations, 0, True,
+                                     opts.fig3_options(),
+                                     tuple(sorted(a.overrides.items()))))
+    return jobs
+
+
+def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
+    """Run the named stages (default: all, :func:`stage_names`) and nothing else; return the
+    files written.
+
+    Each figure stage prints the paths it wrote (Fig. 3 prints its own report); the paper's
+    claims with their CIs are printed when a stage built the results table (fig4, fig5,
+    fig6, timeseries) or ``claims`` is named; ``protocols`` (in the default run) prints each
+    of ``opts.protocols`` other than ``generalisation`` (which joins the main table) as its
+    own table (:func:`~toolkit.repro.protocols.ensure_protocol_results`). ``fig3``,
+    ``reward`` and ``route`` alone run no evaluation. Unknown names or protocols: SystemExit
+    before any work.
+    """
+    default = not names
+    try:
+        names = check_request(names, opts.protocols)
+        if default and not opts.oracle:  # the default stages without the bound: no regret
+            names = [n for n in names if n != "regret"]
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
+    paths: list[Path] = []
+    print(f"map: {options.map_name(opts.map_kind)} (map.kind = {opts.map_kind!r}); results in "
+          f"{opts.results_dir}", flush=True)
+    t_run = time.perf_counter()
+    with results.one_run() as (built, clock):
+        # every agent the stages need, trained up front in opts.workers processes
+        jobs = pending_training(opts, names)
+        t0 = time.perf_counter()
+        training.train_in_parallel(jobs, opts.workers)
+        clock[f"training ({len(jobs)} agents)"] = time.perf_counter() - t0
+        for name in names:
+            if name in PRINT_STAGES:
+                continue
+            t0, before = time.perf_counter(), clock.get("evaluation", 0.0)
+            made = FIGURES[name](opts)
+            clock[name] = (time.perf_counter() - t0
+                           - (clock.get("evaluation", 0.0) - before))
+            if name != "fig3":
+                print("\n".join(map(str, made)))
+            paths += made
+        if any(n in RESULTS_STAGES for n in names):
+            print(f"\nmap: {options.map_name(opts.map_kind)}")
+            print_claims(results.ensure_results(opts))
+        if "protocols" in names:
+            for protocol in opts.protocols:
+                if protocol != "generalisation":
+                    print(f"map: {options.map_name(opts.map_kind)}")
+                    tables.print_protocol(protocols.ensure_protocol_results(opts, protocol))
+                    table = opts.results_dir / f"protocol_{protocol}.csv"
+                    print(table)
+                    paths.append(table)
+        frames = list(built.values())
+        paths.append(tables.write_timing(opts, names, time.perf_counter() - t_run, dict(clock),
+                                         frames[0] if frames else None))
+    return paths
