@@ -285,6 +285,5 @@ def test_repro_maps_read_the_map_kinds_table(tmp_path: Path) -> None:
     assert opts.results_dir.name == "full-generated"
     with pytest.raises(ValueError, match="map = 'file'"):
         repro_options.check_map("file")
-    assert map_kind("town07").help in repro_options.maps_help()
-    assert [part.split(":")[0] for part in repro_options.maps_help().split("; ")] == list(
-        repro_options.REPRO_MAP_KINDS)
+    assert repro_options.maps_help() == "; ".join(
+        f"{k}: {map_kind(k).help}" for k in ("carla-town07", "town07"))

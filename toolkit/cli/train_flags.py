@@ -1,8 +1,9 @@
 """The ``train`` flags, generated from :class:`controllers.ppo.config.TrainConfig`'s fields:
 each flag is a field (``--n-steps`` is ``n_steps``), its help the field's description and
-default, its type the field's, its floor the field's ``ge`` bound; nothing is restated here.
-Every flag defaults to unset, so that a ``--train-config`` file's value stands unless a flag
-overrides it.
+default, its type the field's, an integer's floor the field's ``ge`` bound (other ranges
+are checked by TrainConfig, whose message names them); nothing is restated here. Every flag
+defaults to unset, so that a ``--train-config`` file's value stands unless a flag overrides
+it.
 
 ``controllers.ppo`` loads torch, which ``sleepcruise --help`` or ``sleepcruise drive`` must not
 wait for: :class:`LazyFlagsCommand` builds the flags when ``train`` itself is parsed or its
@@ -25,7 +26,7 @@ from typer.core import TyperCommand
 #: --train-config file.
 FILE_ONLY_FIELDS = frozenset({"env_config", "seeds", "share_features_extractor",
                               "transformer_output_scale", "vec_env", "num_threads"})
-#: Floors stricter than the field's own (a rollout of one section has no advantage spread).
+#: Floors of the command line stricter than the field's own (``--n-steps`` refuses 1).
 FLAG_MIN = {"n_steps": 2}
 #: What the command line adds to a field's description: how to spell the value here.
 FLAG_NOTES = {
