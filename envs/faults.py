@@ -27,9 +27,49 @@ This module sits below :mod:`envs.config` (which imports it), so it imports noth
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+
+@dataclass(frozen=True)
+class KernelSetting:
+    """How one :class:`FaultsConfig` field reaches the compiled loop (its row's kernel half).
+
+    ``global_name`` is its entry in the kernel's globals (``envs.kernel.GLOBAL_FIELDS``), set
+    to ``value(field value, config, dt_s)``; ``switch``: a value other than the field's default
+    turns the kernel's fault path on (:attr:`FaultsConfig.active`); ``state``: the fault state
+    columns it keeps between ticks (``envs.kernel.FAULT_FIELDS``, all starting at 0).
+    """
+
+    global_name: str
+    value: Callable[[Any, FaultsConfig, float], float]
+    switch: bool = False
+    state: tuple[str, ...] = ()
+
+
+def _as_is(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    return value
+
+
+def _in_ticks(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    return float(latency_ticks(value, dt_s))
+
+
+def _at_least_a_tick(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    return max(value, dt_s)
+
+
+def _range_or_unlimited(value: float | None, cfg: FaultsConfig, dt_s: float) -> float:
+    return 1.0e9 if value is None else value
+
+
+def _disconnect_end(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    end = cfg.disconnect_start_s + value
+    return end if value > 0.0 else -1.0
 
 
 class FaultsConfig(BaseModel):
@@ -39,26 +79,42 @@ class FaultsConfig(BaseModel):
         extra="forbid", frozen=True, validate_default=True, strict=True, allow_inf_nan=False
     )
 
-    dropout_rate_hz: float = Field(
-        0.0, ge=0.0, le=10.0, description="dropout bursts per second of trip (Poisson)"
-    )
-    dropout_burst_s: float = Field(
+    dropout_rate_hz: Annotated[
+        float,
+        KernelSetting("fault_dropout_rate_hz", _as_is, switch=True, state=("dropout_until_s",)),
+    ] = Field(0.0, ge=0.0, le=10.0, description="dropout bursts per second of trip (Poisson)")
+    dropout_burst_s: Annotated[
+        float, KernelSetting("fault_dropout_burst_s", _at_least_a_tick)
+    ] = Field(
         0.0, ge=0.0, le=60.0, description="length of each dropout burst (at least one tick)"
     )
-    wrist_latency_s: float = Field(0.0, ge=0.0, le=0.5, description="wrist IMU stream delay")
-    car_latency_s: float = Field(0.0, ge=0.0, le=0.5, description="car IMU delay")
-    bias_drift_mps2_per_sqrt_s: float = Field(
-        0.0, ge=0.0, le=1.0, description="random walk of the wrist IMU bias per axis"
-    )
-    saturation_mps2: float | None = Field(
-        None, gt=0.0, le=500.0, description="wrist IMU range per axis (None: unlimited)"
-    )
-    disconnect_start_s: float = Field(
-        0.0, ge=0.0, le=86_400.0, description="wearable disconnected from (trip time)"
-    )
-    disconnect_duration_s: float = Field(
+    wrist_latency_s: Annotated[
+        float, KernelSetting("fault_wrist_latency_ticks", _in_ticks, switch=True)
+    ] = Field(0.0, ge=0.0, le=0.5, description="wrist IMU stream delay")
+    car_latency_s: Annotated[
+        float, KernelSetting("fault_car_latency_ticks", _in_ticks, switch=True)
+    ] = Field(0.0, ge=0.0, le=0.5, description="car IMU delay")
+    bias_drift_mps2_per_sqrt_s: Annotated[
+        float,
+        KernelSetting(
+            "fault_bias_drift_mps2_per_sqrt_s",
+            _as_is,
+            switch=True,
+            state=("bias_drift_x_mps2", "bias_drift_y_mps2", "bias_drift_z_mps2"),
+        ),
+    ] = Field(0.0, ge=0.0, le=1.0, description="random walk of the wrist IMU bias per axis")
+    saturation_mps2: Annotated[
+        float | None, KernelSetting("fault_saturation_mps2", _range_or_unlimited, switch=True)
+    ] = Field(None, gt=0.0, le=500.0, description="wrist IMU range per axis (None: unlimited)")
+    disconnect_start_s: Annotated[
+        float, KernelSetting("fault_disconnect_start_s", _as_is)
+    ] = Field(0.0, ge=0.0, le=86_400.0, description="wearable disconnected from (trip time)")
+    disconnect_duration_s: Annotated[
+        float, KernelSetting("fault_disconnect_end_s", _disconnect_end, switch=True)
+    ] = Field(
         0.0, ge=0.0, le=86_400.0, description="for this long (0: never disconnected)"
     )
+    # not the kernel's: drawn per trip in Python (draw_wrist_params), read by the env
     wrist_param_spread: float = Field(
         0.0,
         ge=0.0,
@@ -72,15 +128,37 @@ class FaultsConfig(BaseModel):
 
     @property
     def active(self) -> bool:
-        """True when any fault is on (the kernel then runs its fault path)."""
-        return bool(
-            (self.dropout_rate_hz > 0.0)
-            or self.wrist_latency_s > 0.0
-            or self.car_latency_s > 0.0
-            or self.bias_drift_mps2_per_sqrt_s > 0.0
-            or self.saturation_mps2 is not None
-            or self.disconnect_duration_s > 0.0
+        """True when any switch setting differs from its default (the kernel then runs its
+        fault path)."""
+        return any(
+            getattr(self, name) != type(self).model_fields[name].default
+            for name, setting in KERNEL_SETTINGS.items()
+            if setting.switch
         )
+
+
+def _kernel_settings() -> dict[str, KernelSetting]:
+    out = {}
+    for name, info in FaultsConfig.model_fields.items():
+        for meta in info.metadata:
+            if isinstance(meta, KernelSetting):
+                out[name] = meta
+    return out
+
+
+#: FaultsConfig field name → its :class:`KernelSetting`, in field order (a field without one
+#: is not the kernel's).
+KERNEL_SETTINGS: dict[str, KernelSetting] = _kernel_settings()
+
+#: The kernel globals the fault settings fill (``envs.kernel.GLOBAL_FIELDS`` holds them after
+#: ``faults_on``), in field order.
+KERNEL_GLOBAL_FIELDS: tuple[str, ...] = tuple(s.global_name for s in KERNEL_SETTINGS.values())
+
+#: The fault state columns the settings keep (``envs.kernel.FAULT_FIELDS`` after the wrist
+#: sample's age), in field order.
+KERNEL_STATE_FIELDS: tuple[str, ...] = tuple(
+    column for s in KERNEL_SETTINGS.values() for column in s.state
+)
 
 
 def draw_wrist_params(
@@ -104,18 +182,10 @@ def buffer_length(cfg: FaultsConfig, dt_s: float) -> int:
 
 def kernel_globals(cfg: FaultsConfig, dt_s: float) -> dict[str, float]:
     """The fault settings as the kernel's globals (``envs.kernel.GLOBAL_FIELDS``)."""
-    end = cfg.disconnect_start_s + cfg.disconnect_duration_s
-    return {
-        "faults_on": 1.0 if cfg.active else 0.0,
-        "fault_wrist_latency_ticks": float(latency_ticks(cfg.wrist_latency_s, dt_s)),
-        "fault_car_latency_ticks": float(latency_ticks(cfg.car_latency_s, dt_s)),
-        "fault_dropout_rate_hz": cfg.dropout_rate_hz,
-        "fault_dropout_burst_s": max(cfg.dropout_burst_s, dt_s),
-        "fault_bias_drift_mps2_per_sqrt_s": cfg.bias_drift_mps2_per_sqrt_s,
-        "fault_saturation_mps2": 1.0e9 if cfg.saturation_mps2 is None else cfg.saturation_mps2,
-        "fault_disconnect_start_s": cfg.disconnect_start_s,
-        "fault_disconnect_end_s": end if cfg.disconnect_duration_s > 0.0 else -1.0,
-    }
+    values = {"faults_on": 1.0 if cfg.active else 0.0}
+    for name, setting in KERNEL_SETTINGS.items():
+        values[setting.global_name] = setting.value(getattr(cfg, name), cfg, dt_s)
+    return values
 
 
 def stale(age_s: np.ndarray, cfg: FaultsConfig) -> np.ndarray:
