@@ -21,6 +21,27 @@ it used grows (the per-tick column ``wrist_sample_age_s``); an estimate older th
 ``stale_after_s`` is stale (:func:`stale`). Every draw comes from the trip's own fault stream
 (seeded from the trip seed).
 
+**One table.** :class:`FaultsConfig`'s fields are the table of fault settings: each field the
+compiled loop reads carries a :class:`KernelSetting` in its annotation (its kernel global's
+name, how the value converts, whether it switches the fault path on, the state columns it
+keeps). From it follow :attr:`FaultsConfig.active`, :func:`kernel_globals`,
+:data:`KERNEL_GLOBAL_FIELDS` (the fault entries of ``envs.kernel.GLOBAL_FIELDS``) and
+:data:`KERNEL_STATE_FIELDS` (those of ``envs.kernel.FAULT_FIELDS``).
+
+Adding a wearable fault:
+
+1. here, one field of :class:`FaultsConfig` (per setting) with its ``Field`` (default: off,
+   bounds, description) and a ``KernelSetting("fault_<name>", converter, switch=True,
+   state=(...))`` in its ``Annotated`` type (converters: ``_as_is``, ``_in_ticks``,
+   ``_at_least_a_tick``, … or a new one of (value, config, dt_s));
+2. in ``envs/kernel/sensing.py``, one ``@njit(cache=True, _nrt=False)`` function reading
+   ``g.fault_<name>`` (and its ``F_*`` state column), called from
+   :func:`envs.kernel.sensing.wrist_sample_lost` if it loses wrist samples, or where
+   :func:`envs.kernel.sensing.wrist_fault_tick` forms the wrist IMU reading if it distorts it.
+
+Nothing else changes: the kernel's globals record, its fault state, the backend's globals and
+numba's cache (keyed on this file too, ``envs.kernel.cache``) follow.
+
 This module sits below :mod:`envs.config` (which imports it), so it imports nothing of envs.
 """
 

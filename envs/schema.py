@@ -9,8 +9,8 @@ tick, in column order: the kernel's ``O_*`` indices are derived from this tuple.
 A backend hands a section's ticks over as :class:`SectionTicks`, keyed by these names, so
 nothing outside the kernel and its backend indexes kernel columns.
 
-Numba's on-disk cache does not notice edits to this module: after changing a tuple here,
-delete the compiled cache of :mod:`envs.kernel` (``envs/__pycache__/kernel.*.nbi|nbc``).
+Numba's on-disk cache of :mod:`envs.kernel` is keyed on this module too
+(:mod:`envs.kernel.cache`): after changing a tuple here the kernel recompiles by itself.
 """
 
 from __future__ import annotations

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from envs import faults
 from envs import kernel as K
 from envs.config import ConfigError, make_env_config
-from envs.faults import FaultsConfig, latency_ticks, stale
+from envs.faults import FaultsConfig, kernel_globals, latency_ticks, stale
 from envs.gym.env import SleepCruiseEnv
 
 ROUTE = {"route__length_m": 900.0, "sleep__on_wake": "continue", "record_ticks": True}
@@ -126,3 +127,54 @@ def test_wrist_parameters_drawn_per_trip_around_the_filters_nominal():
     log_ratio = np.log(many / np.array([0.4, 50.0, 1.0]))
     assert np.all(np.abs(log_ratio.mean(axis=0)) < 0.1)
     assert np.all((log_ratio.std(axis=0) > 0.12) & (log_ratio.std(axis=0) < 0.3))
+
+
+def test_the_fault_table_gives_the_switches_the_kernel_globals_and_the_state():
+    """Each kernel setting of FaultsConfig (its KernelSetting) is a kernel global, in field
+    order after faults_on; a switch alone turns the fault path on; its state is a fault column."""
+    settings = faults.KERNEL_SETTINGS
+    assert list(settings) == [name for name in FaultsConfig.model_fields if name in settings]
+    assert set(FaultsConfig.model_fields) - set(settings) == {"wrist_param_spread", "stale_after_s"}
+    names = tuple(s.global_name for s in settings.values())
+    assert names == faults.KERNEL_GLOBAL_FIELDS
+    i = K.GLOBAL_FIELDS.index("faults_on")
+    assert K.GLOBAL_FIELDS[i + 1 : i + 1 + len(names)] == names
+    assert set(kernel_globals(FaultsConfig(), 0.01)) == {"faults_on", *names}
+    assert ("wrist_sample_age_s", *faults.KERNEL_STATE_FIELDS) == K.FAULT_FIELDS
+    assert {"dropout_until_s", "bias_drift_x_mps2"} <= set(faults.KERNEL_STATE_FIELDS)
+    one_on = {
+        "dropout_rate_hz": 0.1,
+        "dropout_burst_s": 1.0,
+        "wrist_latency_s": 0.1,
+        "car_latency_s": 0.1,
+        "bias_drift_mps2_per_sqrt_s": 0.01,
+        "saturation_mps2": 3.0,
+        "disconnect_start_s": 5.0,
+        "disconnect_duration_s": 2.0,
+    }
+    assert set(one_on) == set(settings)
+    for name, value in one_on.items():
+        cfg = FaultsConfig(**{name: value})
+        assert cfg.active == settings[name].switch, name
+        assert kernel_globals(cfg, 0.01)["faults_on"] == (1.0 if cfg.active else 0.0)
+    assert {n for n, s in settings.items() if not s.switch} == {
+        "dropout_burst_s",
+        "disconnect_start_s",
+    }
+
+
+def test_kernel_globals_convert_the_settings():
+    off = kernel_globals(FaultsConfig(), 0.01)
+    assert off["faults_on"] == 0.0
+    assert off["fault_dropout_burst_s"] == 0.01  # at least one tick
+    assert off["fault_saturation_mps2"] == 1.0e9  # None: unlimited
+    assert off["fault_disconnect_end_s"] == -1.0  # never disconnected
+    cfg = FaultsConfig(
+        wrist_latency_s=0.2, car_latency_s=0.104, dropout_burst_s=0.5, saturation_mps2=3.0,
+        disconnect_start_s=20.0, disconnect_duration_s=15.0,
+    )
+    on = kernel_globals(cfg, 0.01)
+    assert on["faults_on"] == 1.0
+    assert on["fault_wrist_latency_ticks"] == 20.0 and on["fault_car_latency_ticks"] == 10.0
+    assert on["fault_dropout_burst_s"] == 0.5 and on["fault_saturation_mps2"] == 3.0
+    assert on["fault_disconnect_start_s"] == 20.0 and on["fault_disconnect_end_s"] == 35.0
