@@ -278,7 +278,7 @@ def final_approach_command(u, s, v, a, stop_line, amax, b, max_brake, hold_accel
     return u, v < STOP_HOLD_MPS and u <= 0.0 and abs(a) <= hold_accel
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def ego_command(ego, params, g, route, external, s, v, t, seg, lead_gap, lead_v, stop_line):
     """The ego's longitudinal command this tick at s (m), v (m/s), time t (s), segment ``seg``,
     seeing the lead at ``lead_gap`` (m) with speed ``lead_v`` and the stop line ``stop_line``
@@ -396,7 +396,7 @@ def ego_lane_decision(state, params, g, route, n_active, s, v, t, seg, lane, lea
     return lane, lead, gap, lead_v
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def aeb_command(ego, veh, params, g, lead, lead_gap, lead_v, s, v, u):
     """The safety layer over the command ``u`` (m/s²): full braking when the time to collision
     with the perceived lead falls below ``aeb_ttc_s``, the gap below 0.3 × the level's gap, or

@@ -42,7 +42,7 @@ TURN_SIGNAL_BEFORE_M = 30.0  # the signal is on this close before a turning junc
 TURN_SIGNAL_AFTER_M = 15.0  # and this far after it (m)
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def ego_longitudinal(ego, s, v, u, hold, dt, tau, ed):
     """One tick of the lagged longitudinal motion from s (m), v (m/s) and ``ego[E_A]`` under the
     held command u (m/s²); ``ed`` = exp(−dt/τ). ``hold``: the brakes hold the car (a stop).
@@ -72,7 +72,7 @@ def ego_longitudinal(ego, s, v, u, hold, dt, tau, ed):
     return s1, v1, a1, a_mean
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def ego_lateral(ego, g, seg_start_m, seg_end_m, seg_curvature_1pm, s, s1, v1, seg, t):
     """The tick from s to s1 (m) at the new speed v1 (m/s), starting at time t (s) in segment
     ``seg``: the lane change's offset (``ego[E_Y]``, ending the manoeuvre at its duration) and
@@ -102,7 +102,7 @@ def ego_lateral(ego, g, seg_start_m, seg_end_m, seg_curvature_1pm, s, s1, v1, se
     return ydd, a_lat, steer
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def ego_collision(ego, veh, lead, veh_len):
     """The ego's own collisions, every tick: it overlaps its lead row ``lead`` (−1: none) in
     its lane; counts each start of one (``ego[E_COLL]``)."""
@@ -115,7 +115,7 @@ def ego_collision(ego, veh, lead, veh_len):
             ego[E_IN_COLL] = 0.0
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def turn_signal(ego, veh, jct_s_m, jct_maneuver, s1):
     """1 during a lane change or within TURN_SIGNAL_BEFORE_M before / TURN_SIGNAL_AFTER_M after
     a junction where the route turns, at the ego's position s1 (m); else 0."""

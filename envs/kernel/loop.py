@@ -37,6 +37,7 @@ from envs.kernel.autopilot import aeb_command, ego_command, ego_lane_decision, p
 from envs.kernel.ego import ego_collision, ego_lateral, ego_longitudinal, turn_signal
 from envs.kernel.layout import (
     E_LANE,
+    E_NEXT_SPAWN,
     E_S,
     E_SEG,
     E_T,
@@ -121,6 +122,8 @@ def run(
     """
     ego = state.ego
     veh = state.veh
+    order = state.order
+    rank = state.rank
     qc_x = state.qc_x
     # route and trip arrays as locals: each read of a NamedTuple member costs a reference count
     seg_start_m = route.seg_start_m
@@ -143,7 +146,7 @@ def run(
     route_len = route.length_m
     n_out = 0
     reason = STOP_PERIOD
-    n_active = rebuild_order(veh, state.order, state.rank)
+    n_active = rebuild_order(veh, order, rank)
     tick_in_call = 0
     while True:
         t = ego[E_T]
@@ -176,12 +179,12 @@ def run(
         veh[0, V_B] = params[P_B]
 
         # traffic window: vehicles leave behind the ego and spawn, every 0.5 s
-        n_active = traffic_window_step(state, n_active, g, route, trip, s, t)
+        if t >= ego[E_NEXT_SPAWN] and g.external_traffic < 0.5:
+            n_active = traffic_window_step(state, g, route, trip, s, t)
 
         # the ego: perception, command, lane change at decision instants, AEB
         lead, lead_gap, lead_v, stop_line = perceive(
-            veh, state.order, state.rank, n_active, s, v, t, lane, seg, params[P_B], g, route,
-            trip,
+            veh, order, rank, n_active, s, v, t, lane, seg, params[P_B], g, route, trip
         )
         u, hold, decide = ego_command(
             ego, params, g, route, external, s, v, t, seg, lead_gap, lead_v, stop_line

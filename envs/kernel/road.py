@@ -132,7 +132,7 @@ def junction_stop_line(s, v, t, j, cleared, jct_s_m, jct_control, signals, dwell
     return INF
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def road_height_m(road_z_m, s, road_dx_m):
     """Road height (m) at s (m): linear between the points of the ``road_dx_m`` (m) grid."""
     pos = s / road_dx_m

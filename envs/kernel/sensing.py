@@ -233,7 +233,7 @@ def wrist_fault_tick(state, imu_bias, c, gains, gi, u_x, u_y, u_z, g, t, tick, o
     return math.sqrt(wt2), math.sqrt(ws2), math.sqrt(wi2), update
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def wrist_tick(state, trip, kalman, wk, g, a_x, a_y, a_z, t, out, row):
     """One tick of the wrist, both IMUs and the Kalman filter under the car's acceleration
     (a_x along the path, a_y lateral, a_z vertical; m/s²) over the tick from time t (s).

@@ -427,25 +427,23 @@ def traffic_bookkeeping(state, n_active, g, t, dt_tr, route, trip):
 
 
 @njit(cache=True, _nrt=False)
-def traffic_window_step(state, n_active, g, route, trip, s, t):
-    """Every 0.5 s, unless traffic is driven from outside: vehicles behind the window around
-    the ego at s (m) or past the route's end leave, and one may spawn (:func:`try_spawn`).
-    Returns the number of active vehicles."""
+def traffic_window_step(state, g, route, trip, s, t):
+    """The traffic window every 0.5 s (the next at ``ego[E_NEXT_SPAWN]``, called then): vehicles
+    behind the window around the ego at s (m) or past the route's end leave, and one may spawn
+    (:func:`try_spawn`). Returns the number of active vehicles."""
     ego = state.ego
     veh = state.veh
-    if t >= ego[E_NEXT_SPAWN] and g.external_traffic < 0.5:
-        ego[E_NEXT_SPAWN] = t + 0.5
-        for k in range(1, veh.shape[0]):
-            if veh[k, V_ACTIVE] > 0.5:
-                if veh[k, V_S] < s - g.window_behind_m or veh[k, V_S] > route.length_m:
-                    veh[k, V_ACTIVE] = 0.0
-        if count_active(veh) < g.target_vehicles:
-            try_spawn(veh, g, state.rng, route, trip.drivers, s, t)
-        n_active = rebuild_order(veh, state.order, state.rank)
-    return n_active
+    ego[E_NEXT_SPAWN] = t + 0.5
+    for k in range(1, veh.shape[0]):
+        if veh[k, V_ACTIVE] > 0.5:
+            if veh[k, V_S] < s - g.window_behind_m or veh[k, V_S] > route.length_m:
+                veh[k, V_ACTIVE] = 0.0
+    if count_active(veh) < g.target_vehicles:
+        try_spawn(veh, g, state.rng, route, trip.drivers, s, t)
+    return rebuild_order(veh, state.order, state.rank)
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, forceinline=True)
 def traffic_motion_step(state, n_active, g, route, trip, t, traffic_tick):
     """One tick of traffic after the ego moved: row 0 takes the ego's new state; at a traffic
     tick every vehicle's acceleration (:func:`traffic_accel`, from the state at time t, s);
