@@ -73,22 +73,27 @@ class KernelSetting:
 
 
 def _as_is(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    """The value itself."""
     return value
 
 
 def _in_ticks(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    """A latency (s) in whole ticks (:func:`latency_ticks`)."""
     return float(latency_ticks(value, dt_s))
 
 
 def _at_least_a_tick(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    """A duration (s), at least one tick."""
     return max(value, dt_s)
 
 
 def _range_or_unlimited(value: float | None, cfg: FaultsConfig, dt_s: float) -> float:
+    """A range (m/s²); None (unlimited) as 1e9."""
     return 1.0e9 if value is None else value
 
 
 def _disconnect_end(value: float, cfg: FaultsConfig, dt_s: float) -> float:
+    """The disconnect's end (trip time, s) from its duration; −1 when it never happens."""
     end = cfg.disconnect_start_s + value
     return end if value > 0.0 else -1.0
 
@@ -135,7 +140,7 @@ class FaultsConfig(BaseModel):
     ] = Field(
         0.0, ge=0.0, le=86_400.0, description="for this long (0: never disconnected)"
     )
-    # not the kernel's: drawn per trip in Python (draw_wrist_params), read by the env
+    # not the kernel's: drawn per trip in Python (draw_wrist_params) and read by the backend
     wrist_param_spread: float = Field(
         0.0,
         ge=0.0,

@@ -15,9 +15,16 @@ operations that can dominate a tick. The steps allocate nothing and are compiled
 ``_nrt=False`` (no reference counting inside them, so they take the NamedTuples
 :class:`~envs.kernel.layout.KernelState`, :class:`~envs.kernel.layout.TripArrays`,
 :class:`envs.maps.route.RouteArrays` whole and read their members freely; the
-``inline="always"`` ones become part of their caller). Only :func:`run`, which needs the runtime
-for the inlined ``envs.linear`` kernels of the quarter car, counts references, and it reads the
-members it uses every tick into locals once before the loop.
+``inline="always"`` ones become part of their caller at numba's level). Only :func:`run`, which
+needs the runtime for the inlined ``envs.linear`` kernels of the quarter car, counts
+references, and it reads the members it uses every tick into locals once before the loop.
+
+Calls: a call passes each NamedTuple flattened into its arrays' pointers, shapes and strides
+(``KernelState`` + ``TripArrays`` + ``KalmanArrays`` are some 200 scalars), which per tick cost
+as much as the tick itself. The steps run every tick are therefore also ``forceinline=True``:
+LLVM inlines them into :func:`run` (they stay compiled without reference counting), and the
+loop runs as fast as when it was written as one function. Steps run at decisions or traffic
+ticks only are plain calls.
 
 Models (sources): the ego's longitudinal and lateral motion :mod:`envs.kernel.ego`; traffic
 IDM and MOBIL :mod:`envs.kernel.traffic`; the quarter car (exact ZOH, envs.vehicle.roughness),
