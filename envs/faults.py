@@ -35,7 +35,7 @@ Adding a wearable fault:
    state=(...))`` in its ``Annotated`` type (converters: ``_as_is``, ``_in_ticks``,
    ``_at_least_a_tick``, … or a new one of (value, config, dt_s));
 2. in ``envs/kernel/sensing.py``, one ``@njit(cache=True, _nrt=False)`` function reading
-   ``g.fault_<name>`` (and its ``F_*`` state column), called from
+   ``g.fault_<name>`` (and its state, ``fault_x[FAULT["<column>"]]``), called from
    :func:`envs.kernel.sensing.wrist_sample_lost` if it loses wrist samples, or where
    :func:`envs.kernel.sensing.wrist_fault_tick` forms the wrist IMU reading if it distorts it.
 

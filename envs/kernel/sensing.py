@@ -12,7 +12,7 @@ from :func:`wrist_sample_lost` (:func:`dropout_lost`, :func:`disconnect_lost`), 
 distorts the wrist IMU's reading where :func:`wrist_fault_tick` forms it
 (:func:`drifted_bias_mps2`, :func:`saturated`); latency is the delay line itself. A fault's
 settings reach it as globals ``g.<global_name>`` (its :class:`envs.faults.KernelSetting`), its
-state as the columns ``F_*`` of ``fault_x``. Accelerations in m/s², times in s.
+state as its columns of ``fault_x`` (``FAULT[name]``, ``F_*``). Accelerations in m/s², times in s.
 """
 
 from __future__ import annotations
