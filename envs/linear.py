@@ -15,8 +15,9 @@ times exactly, whatever the tick.
 The kernels are ``@njit(cache=True, inline="always")``: numba inlines them into the calling
 @njit loop, which avoids a call with array reference counting on every tick (a 2-state
 step + output is several times cheaper inlined than called). They remain callable from
-Python. Numba's cache does not track callees: after editing a kernel, clear the callers'
-``__pycache__`` entries.
+Python. Numba's cache does not track callees; the compiled world's cache is keyed on this
+file too (envs/kernel/cache.py), so an edit here recompiles the kernel. Another caller must
+clear its own ``__pycache__`` entries after such an edit.
 """
 
 from __future__ import annotations

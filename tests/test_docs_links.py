@@ -143,3 +143,51 @@ def test_code_points_at_docs_that_exist() -> None:
                 elif m.group(2) and m.group(2) not in anchors(doc):
                     broken.append(f"{rel}:{n}: docs/{m.group(1)}#{m.group(2)} (no such heading)")
     assert not broken, "\n".join(broken)
+
+
+_PACKAGES = ("envs", "controllers", "analysis", "toolkit", "paper_repro", "sleepcruise")
+#: `envs/kernel/road.py` or `envs/kernel/road.py::braking_gap_m` in a doc
+_DOC_PATH_REF = re.compile(r"`((?:%s)/[\w/]+\.py)(?:::(\w+))?" % "|".join(_PACKAGES))
+#: `envs.sim.scenario.build_scenario` (a whole code span, optionally called)
+_DOC_DOTTED_REF = re.compile(r"`((?:%s)(?:\.\w+)+)(?:\(\))?`" % "|".join(_PACKAGES))
+#: dotted names that are not code: the entry-point group of controller plugins
+_NOT_CODE = {"sleepcruise.controllers"}
+
+
+def _resolves(dotted: str) -> bool:
+    """The longest importable module prefix of ``dotted`` has the remaining attributes."""
+    import importlib
+
+    parts = dotted.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        try:
+            for name in parts[i:]:
+                obj = getattr(obj, name)
+        except AttributeError:
+            return False
+        return True
+    return False
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_code_named_in_docs_exists(page: Path) -> None:
+    """A doc that names a module file, a file's definition or a dotted name names a real one,
+    so a move of code cannot leave the docs pointing at nothing."""
+    text = page.read_text(encoding="utf-8")
+    broken = []
+    for m in _DOC_PATH_REF.finditer(text):
+        path = ROOT / m.group(1)
+        if not path.is_file():
+            broken.append(f"{m.group(0)}` (no such file)")
+        elif m.group(2) and not re.search(
+                rf"^\s*(?:def|class)\s+{m.group(2)}\b|^\s*{m.group(2)}\s*[:=]",
+                path.read_text(encoding="utf-8"), re.M):
+            broken.append(f"{m.group(0)}` ({m.group(2)} is not defined there)")
+    for m in _DOC_DOTTED_REF.finditer(text):
+        if m.group(1) not in _NOT_CODE and not _resolves(m.group(1)):
+            broken.append(f"`{m.group(1)}` (does not resolve)")
+    assert not broken, f"{page.relative_to(ROOT)}:\n" + "\n".join(broken)

@@ -12,7 +12,7 @@
   horizon's reach, :func:`is_straight`, where both models agree up to the lateral axis).
 
 The closed-loop solve times on default trips are :func:`toolkit.bench.mpc.bench_mpc_env`; both run
-from ``sleepcruise bench mpc``. Measured figures belong in the README's benchmark table.
+from ``sleepcruise bench mpc``. Measured figures belong in docs/performance.md.
 """
 
 from __future__ import annotations

@@ -86,7 +86,7 @@ def diagnose(
         help="PPO iterations of the early runs", min=1)] = 500,
     map_kind: Annotated[str, typer.Option(
         "--map", help="the map of training and evaluation (town07, the default, as the "
-        f"README's Fig. 3 agents): {maps_help()}")] = "town07",
+        f"Fig. 3 agents of docs/results.md): {maps_help()}")] = "town07",
     trip_settings: Annotated[int, typer.Option(
         help="held-out test settings each agent drives", min=1, max=10)] = 10,
     trip_seeds: Annotated[int, typer.Option(
