@@ -1,4 +1,5 @@
-"""Independent random streams for trips and controllers (docs/evaluation.md#crossed-trips-and-paired-comparisons).
+"""Independent random streams for trips and controllers
+(docs/evaluation.md#crossed-trips-and-paired-comparisons).
 
 A trip is (traffic setting, trip seed). Its route is drawn from both, so settings × seeds
 trips have settings × seeds routes; a random controller draws from a stream keyed by

@@ -147,9 +147,10 @@ def test_code_points_at_docs_that_exist() -> None:
 
 _PACKAGES = ("envs", "controllers", "analysis", "toolkit", "paper_repro", "sleepcruise")
 #: `envs/kernel/road.py` or `envs/kernel/road.py::braking_gap_m` in a doc
-_DOC_PATH_REF = re.compile(r"`((?:%s)/[\w/]+\.py)(?:::(\w+))?" % "|".join(_PACKAGES))
+_ALT = "|".join(_PACKAGES)
+_DOC_PATH_REF = re.compile(rf"`((?:{_ALT})/[\w/]+\.py)(?:::(\w+))?")
 #: `envs.sim.scenario.build_scenario` (a whole code span, optionally called)
-_DOC_DOTTED_REF = re.compile(r"`((?:%s)(?:\.\w+)+)(?:\(\))?`" % "|".join(_PACKAGES))
+_DOC_DOTTED_REF = re.compile(rf"`((?:{_ALT})(?:\.\w+)+)(?:\(\))?`")
 #: dotted names that are not code: the entry-point group of controller plugins
 _NOT_CODE = {"sleepcruise.controllers"}
 
