@@ -188,7 +188,7 @@ def _curve_problem(mpc):
 
 
 def test_blocking_option_and_grid() -> None:
-    from controllers.mpc.osqp_mpc import input_blocks
+    from controllers.mpc.problem import input_blocks
     from controllers.registry import make
 
     graded = CasadiMPC()

@@ -167,7 +167,7 @@ def test_graded_and_full_grids_share_the_exact_model_and_cost() -> None:
     """The graded grid: the first periods single, blocks summing to the horizon; its plan,
     rolled out through the exact ZOH model, lands on the QP's own node states; ``"full"``
     is one block per period."""
-    from controllers.mpc.osqp_mpc import FINE_STEPS, input_blocks
+    from controllers.mpc.problem import FINE_STEPS, input_blocks
 
     for n in (5, 10, 50, 200):
         blocks = input_blocks(n, "graded")

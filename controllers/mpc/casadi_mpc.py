@@ -19,7 +19,7 @@ Same longitudinal model, cost and constraints as :mod:`controllers.mpc.osqp_mpc`
   written in CasADi over a fixed number of preview-segment slots).
 
 Input blocking (option ``blocking``, as the linear MPC's,
-:func:`controllers.mpc.osqp_mpc.input_blocks`): ``"graded"`` (default) holds the command
+:func:`controllers.mpc.problem.input_blocks`): ``"graded"`` (default) holds the command
 over M = 13 blocks of the N = 50 periods (the first 5 single, then 2, 3, 3, 4, 6, 7, 10, 10);
 ``"full"`` is one period per block (M = N, the period-by-period NLP). The NLP is multiple
 shooting on the block nodes: one shooting interval per block, integrated *period by period
@@ -71,31 +71,6 @@ multipliers (speed envelopes: max(−v_env″, 0) at the predicted position; the
 sqrt(α_lon² + α_lat²) where α is linear, i.e. the physical wrist form), plus a proximal
 ``HESSIAN_PROX``·I; the v²κ dynamics' curvature is left out, so every QP is convex.
 
-Speed (``sleepcruise bench mpc --solvers mpc-casadi --no-replay --json``, level 5, 3
-sections × seeds 0–1, 2-core machine with other jobs running; per decision): before this
-grid, the full 50-stage RTI ran at 28–41 sim-s/wall-s (decision median 2.1 ms: HPIPM 1.2 ms,
-``lin`` 0.31 ms, ``g`` 0.14 ms, Python 0.5 ms). Each step of the change, measured:
-
-* the graded grid (13 stages): QP and ``lin`` about 3× smaller (89 sim-s/wall-s, median
-  0.71 ms, under load);
-* HPIPM "speed_abs" instead of "speed" (:data:`HPIPM_DEFAULTS`): 4.8 instead of 6.0
-  iterations per QP on the same trips, HPIPM's own time 0.22 against 0.32 ms; a
-  warm start (``warm_start=1`` with the previous primal and dual) did not save an iteration
-  on sampled QPs (5 → 5, 4 → 4) and is off; looser tolerances saved under one iteration;
-  with ``iter_max=1`` a QP still costs 0.17 ms — the interface's fixed cost per call
-  (workspace set-up and conversion) is most of what is left;
-* function buffers: ``lin`` 0.045 ms in C but 0.08–0.18 ms through ``Function.__call__``
-  with numpy arguments; the QP 0.27 against 0.36 ms a call; HPIPM's stats dict 0.04 ms;
-* the cached library loaded without the graph: the first decision of a process 0.5 s →
-  0.03 s (it counted 20 % of the benchmark's wall time).
-
-Now: **165–197 sim-s/wall-s** over four runs (the old code right after each: 39.5–42.0),
-decision median 0.44–0.48 ms, p95 0.63–0.80 ms, solve median 0.36–0.39 ms, 0 fallbacks in
-3,660 decisions. On six full default trips at level 5 (seeds 0–5, 20 sections each) it
-never woke the infant (nor did ``mpc-osqp``), its late rate was within ±0.002 of the linear
-MPC's on five and 0.013 later on one (mean +0.0015; the full-grid NMPC: −0.0013), its peak
-wrist acceleration lower on all six.
-
 Restarts: at a trip's start and after a fallback or a standstill hold the iteration starts
 from a consistent point, never a stale iterate: the last applied plan shifted to now (or
 holding the current acceleration), clipped to the command and jerk bounds, rolled out from
@@ -131,13 +106,14 @@ from pydantic import Field
 from controllers.mpc.base import MpcBase, Plan
 from controllers.mpc.model import NX, A, LinearModel, S, V
 from controllers.mpc.options import MpcOptions
-from controllers.mpc.osqp_mpc import BlockingName, input_blocks
 from controllers.mpc.problem import (
     BIG,
     STOP_CRAWL_SPEED_MPS,
     STOP_SMOOTH_M,
+    BlockingName,
     StepProblem,
     curvature_profile,
+    input_blocks,
 )
 
 NXC = NX + 2  # longitudinal states + lateral wrist [y_w, ẏ_w]
@@ -476,7 +452,7 @@ def _build_nlp(
     model: LinearModel, blocks: tuple[int, ...], m: int, lateral_cost: bool = True
 ) -> tuple[dict[str, ca.SX], ca.SX, ca.SX, _Layout]:
     """The NLP (stage order) on the input-block grid ``blocks`` (periods per block, see
-    :func:`controllers.mpc.osqp_mpc.input_blocks`) as SX: ``{"x", "p", "f", "g"}``, the
+    :func:`controllers.mpc.problem.input_blocks`) as SX: ``{"x", "p", "f", "g"}``, the
     multipliers' symbol, the Hessian approximation and the layout. Each block is one shooting
     interval integrated period by period inside (longitudinal: exact ZOH; lateral: a_lat =
     v²κ(s) held over each period, at that period's own predicted state), so a block of L
@@ -588,7 +564,7 @@ class _Shift:
     Node j (period K_j = L_1 + … + L_j) of the new plan lies at period K_j + 1 of the old
     one: its states and slacks are interpolated linearly between the old nodes around it
     (the longitudinal ones are then exact up to the model's curvature inside a block; the
-    first :data:`controllers.mpc.osqp_mpc.FINE_STEPS` blocks are single periods, so there
+    first :data:`controllers.mpc.problem.FINE_STEPS` blocks are single periods, so there
     the shift is exact), the last node is stepped on one period through the model; block
     j's command is the old block's that holds at the new block's first period. Multipliers
     of node rows come from the old node at or after K_j + 1, those of block rows (dynamics,

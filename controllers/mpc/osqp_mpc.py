@@ -1,8 +1,9 @@
 """Linear MPC of the longitudinal axis as a sparse QP solved by OSQP (registry: ``mpc-osqp``).
 
 The horizon's N = horizon_s / period_s periods are grouped into M *input blocks* of L_j
-periods each (option ``blocking``: ``"graded"``, the default, keeps the first
-:data:`FINE_STEPS` periods single and lengthens the blocks further out, M = 13 for N = 50;
+periods each (option ``blocking``, :func:`controllers.mpc.problem.input_blocks`:
+``"graded"``, the default, keeps the first :data:`~controllers.mpc.problem.FINE_STEPS`
+periods single and lengthens the blocks further out, M = 13 for N = 50;
 ``"full"`` is one period per block, M = N). The command is held over a block. Decision
 variables (sparse, non-condensed), at the block boundaries (nodes) j = 0..M::
 
@@ -24,7 +25,7 @@ Cost (½ zᵀPz + qᵀz), with τ the lag and C the wrist row of :mod:`controlle
   + Σ_j L_j (l1 · σ + l2 · σ²)                      exact (L1) penalties of the soft rows, each
                                                   node's weighted by the periods it stands for
 
-Constraints, at the nodes (each period for the first :data:`FINE_STEPS`)::
+Constraints, at the nodes (each period for the first :data:`~controllers.mpc.problem.FINE_STEPS`)::
 
     X_0 = measured;  node dynamics (exact ZOH, hard)
     u_lo ≤ U_j ≤ u_hi;  |U_j − a_{j−1}| ≤ j_max τ                  (accel and jerk, hard; with
@@ -54,7 +55,7 @@ their blocks, states rolled out through the exact model).
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import osqp
@@ -65,7 +66,14 @@ from pydantic import Field
 from controllers.mpc.base import MpcBase, Plan
 from controllers.mpc.model import NX, VW, XW, A, LinearModel, S, V
 from controllers.mpc.options import MpcOptions
-from controllers.mpc.problem import BIG, RELAX_TOL, StepProblem, warm_up_kernels
+from controllers.mpc.problem import (
+    BIG,
+    RELAX_TOL,
+    BlockingName,
+    StepProblem,
+    input_blocks,
+    warm_up_kernels,
+)
 
 #: OSQP settings: absolute and relative tolerance 1e-3 keep the first move's error below the
 #: car IMU's noise (0.02 m/s²) (measurements: the README's benchmark table,
@@ -107,34 +115,6 @@ SLOPE_TOL_TIME_S = 1.0
 STATE_SCALE = np.array([10.0, 10.0, 1.0, 0.01, 0.1])
 #: OSQP's infinity (its ``OSQP_INFTY``)
 OSQP_INF = 1e30
-#: ``blocking="graded"``: this many single periods first (the first second of the plan that
-#: the next decisions act on), then blocks growing by :data:`BLOCK_GROWTH` per block
-FINE_STEPS = 5
-BLOCK_GROWTH = 1.3
-BlockingName = Literal["graded", "full"]
-
-
-def input_blocks(n: int, blocking: str) -> np.ndarray:
-    """Block lengths L_1..L_M (periods, sum n): ``"full"`` all 1; ``"graded"``
-    :data:`FINE_STEPS` ones, then lengths 2, 2.6, 3.4 … (rounded; ×:data:`BLOCK_GROWTH`),
-    the last block taking the rest if less than half a block would be left."""
-    if blocking == "full":
-        return np.ones(n, dtype=np.int64)
-    if blocking != "graded":
-        raise ValueError(f"blocking = {blocking!r}: allowed one of ('graded', 'full')")
-    out = [1] * min(FINE_STEPS, n)
-    rest = n - len(out)
-    length = 2.0
-    while rest > 0:
-        b = min(max(int(round(length)), 1), rest)
-        if rest - b < 0.5 * b * BLOCK_GROWTH:
-            b = rest
-        out.append(b)
-        rest -= b
-        length *= BLOCK_GROWTH
-    return np.asarray(out, dtype=np.int64)
-
-
 class _Pattern:
     """Sparse matrix entries keyed by (row, col), accumulated, with positions in CSC data.
 

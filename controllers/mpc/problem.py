@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numba import njit
@@ -82,6 +83,32 @@ PIN_ROOM_M = 1.0
 #: of an envelope over the reachable range
 ACTIVITY_MARGIN = 0.05
 ACTIVITY_GRID = 33
+#: ``blocking="graded"``: this many single periods first (the first second of the plan that
+#: the next decisions act on), then blocks growing by :data:`BLOCK_GROWTH` per block
+FINE_STEPS = 5
+BLOCK_GROWTH = 1.3
+BlockingName = Literal["graded", "full"]
+
+
+def input_blocks(n: int, blocking: str) -> np.ndarray:
+    """Block lengths L_1..L_M (periods, sum n): ``"full"`` all 1; ``"graded"``
+    :data:`FINE_STEPS` ones, then lengths 2, 2.6, 3.4 … (rounded; ×:data:`BLOCK_GROWTH`),
+    the last block taking the rest if less than half a block would be left."""
+    if blocking == "full":
+        return np.ones(n, dtype=np.int64)
+    if blocking != "graded":
+        raise ValueError(f"blocking = {blocking!r}: allowed one of ('graded', 'full')")
+    out = [1] * min(FINE_STEPS, n)
+    rest = n - len(out)
+    length = 2.0
+    while rest > 0:
+        b = min(max(int(round(length)), 1), rest)
+        if rest - b < 0.5 * b * BLOCK_GROWTH:
+            b = rest
+        out.append(b)
+        rest -= b
+        length *= BLOCK_GROWTH
+    return np.asarray(out, dtype=np.int64)
 
 
 def segment_speed_bounds_mps(ctx: LongitudinalContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
