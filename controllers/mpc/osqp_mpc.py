@@ -44,10 +44,12 @@ With ``blocking="full"`` this is exactly the period-by-period QP (every row at e
 
 Both envelopes are linearised at the previous plan's shifted positions ŝ (tangent slopes
 g, h ≤ 0), so the QP keeps them to first order in the position error. The problem is set up
-once per trip; each step writes q, l and u in place (compiled, :func:`_fill_vectors`) and
-hands them to OSQP (its compiled solver object directly, no per-call wrapping); the matrices
-change only when an envelope slope of a row that is on has moved by more than
-:data:`SLOPE_TOL`, the headway or the level's weights change (each a KKT refactorisation).
+once per trip; each step writes q, l and u in place (compiled, :func:`_fill_vectors`, which
+takes the records :class:`QpVectors`, :class:`NodeGrid`, :class:`StepBounds` and
+:class:`controllers.mpc.problem.LinearRows`) and hands them to OSQP (its compiled solver
+object directly, no per-call wrapping); the matrices change only when an envelope slope of a
+row that is on has moved by more than :data:`SLOPE_TOL`, the headway or the level's weights
+change (each a KKT refactorisation).
 Each solve warm-starts from the previous primal/dual solution moved on by the time elapsed.
 The returned :class:`controllers.mpc.base.Plan` is on the period grid (commands held over
 their blocks, states rolled out through the exact model).
@@ -55,7 +57,7 @@ their blocks, states rolled out through the exact model).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import osqp
@@ -64,12 +66,13 @@ from numba import njit
 from pydantic import Field
 
 from controllers.mpc.base import MpcBase, Plan
-from controllers.mpc.model import NX, VW, XW, A, LinearModel, S, V
+from controllers.mpc.model import NX, VW, XW, A, LinearModel, S, V, rollout_into
 from controllers.mpc.options import MpcOptions
 from controllers.mpc.problem import (
     BIG,
     RELAX_TOL,
     BlockingName,
+    LinearRows,
     StepProblem,
     input_blocks,
     warm_up_kernels,
@@ -169,18 +172,64 @@ class OsqpOptions(MpcOptions):
     osqp_settings: dict[str, Any] = Field(default_factory=dict)
 
 
+class QpVectors(NamedTuple):
+    """The QP's vectors one step writes in place (scaled variables, row order of
+    :meth:`OsqpMPC._layout`) and the envelope slopes its matrix holds."""
+
+    q: np.ndarray  # (nz,) linear cost
+    lo: np.ndarray  # (m,) lower bounds l
+    up: np.ndarray  # (m,) upper bounds u
+    lim_h: np.ndarray  # (M,) limit-row slopes h_j in the matrix (1/s)
+    env_g: np.ndarray  # (M,) comfort-row slopes g_j in the matrix (1/s)
+
+
+class NodeGrid(NamedTuple):
+    """Where the M block nodes sit (fixed by the layout)."""
+
+    node_k: np.ndarray  # (M,) int64: period index of node j = 1..M (0-based, into (N,) arrays)
+    slope_tol: np.ndarray  # (M,) slope change (1/s) that renews a node's matrix entries
+    v_end_index: int  # index of v_M in z (the terminal-speed entry of q)
+
+
+class StepBounds(NamedTuple):
+    """The numbers of one :class:`controllers.mpc.problem.StepProblem` the bounds read."""
+
+    x0: np.ndarray  # (5,) measured state [0, v, a, x_w, ẋ_w]
+    du_max_mps2: float  # |U_j − a_{j−1}| ≤ du_max (jerk bound × lag)
+    u_lo_mps2: float  # command box
+    u_hi_mps2: float
+    limit_on: np.ndarray  # (N,) bool: rows that can bind (others get infinite bounds)
+    comfort_on: np.ndarray
+    vmin_on: np.ndarray
+    stop_on: np.ndarray
+    gap_rhs_m: np.ndarray  # (N,) gap rows' right-hand side (relative m; BIG: no lead)
+    stop_rel_m: float  # stop bound (relative m)
+    wake_bound_mps2: float  # |C X_j| ≤ wake_bound + σ_w
+    s_req_rel_m: float  # ETA row s_M + σ_e ≥ s_req (relative m; −BIG: none)
+    q_v_end: float  # terminal-speed entry of q: −2 w_term v_ref (scaled)
+
+
 @njit(cache=True)
 def _fill_vectors(
-    q, lo, up, m_blocks, node_k, x0, du_max, u_lo, u_hi, lim_v, lim_slope, s_lin, s_g, v_g,
-    limit_on, env_v, env_slope, comfort_on, vmin_on, gap_rhs, stop_on, stop_rel, wake_bound,
-    s_req_rel, q_v_index, q_v_value, lim_h, env_g, renew, slope_tol,
-):  # pragma: no cover - compiled
-    """Bounds l, u of one step in place (row order of :meth:`OsqpMPC._layout`) and the
-    terminal-speed entry of q; ``node_k`` the period index (0-based, of the problem's (N,)
-    arrays) of each node. ``lim_h``/``env_g`` (per node) are the slopes in the matrix: they
-    are first renewed from ``lim_slope``/``env_slope`` if ``renew`` or if one moved by more
-    than its node's ``slope_tol`` in a row that is on (an off row has infinite bounds, so its
-    coefficient does not matter); returns True when they were (the matrix must change)."""
+    vec: QpVectors, grid: NodeGrid, step: StepBounds, lin: LinearRows, renew: bool
+) -> bool:  # pragma: no cover - compiled
+    """Bounds l, u of one step into ``vec`` (row order of :meth:`OsqpMPC._layout`) and the
+    terminal-speed entry of q. ``vec.lim_h``/``vec.env_g`` (per node) are the slopes in the
+    matrix: they are first renewed from ``lin.lim_slope``/``lin.env_slope`` if ``renew`` or
+    if one moved by more than its node's ``grid.slope_tol`` in a row that is on (an off row
+    has infinite bounds, so its coefficient does not matter); returns True when they were
+    (the matrix must change)."""
+    q, lo, up, lim_h, env_g = vec.q, vec.lo, vec.up, vec.lim_h, vec.env_g
+    node_k, slope_tol, q_v_index = grid.node_k, grid.slope_tol, grid.v_end_index
+    m_blocks = node_k.shape[0]
+    x0, du_max, u_lo, u_hi = step.x0, step.du_max_mps2, step.u_lo_mps2, step.u_hi_mps2
+    limit_on, comfort_on, vmin_on, stop_on = (
+        step.limit_on, step.comfort_on, step.vmin_on, step.stop_on
+    )
+    gap_rhs, stop_rel, wake_bound = step.gap_rhs_m, step.stop_rel_m, step.wake_bound_mps2
+    s_req_rel, q_v_value = step.s_req_rel_m, step.q_v_end
+    lim_v, lim_slope, env_v, env_slope = lin.lim_v, lin.lim_slope, lin.env_v, lin.env_slope
+    s_lin, s_g, v_g = lin.s_lin, lin.s_greedy, lin.v_greedy
     inf = OSQP_INF
     mb = m_blocks
     changed = renew
@@ -253,21 +302,14 @@ def _expand_plan(
     a_d, b_d, x0, z, iu, d, lengths, u_out, x_out
 ):  # pragma: no cover - compiled
     """Commands U_j = z[iu_j] · d[iu_j] (unscaled) held over their blocks (N,) and the exact
-    rollout x_0..x_N (N+1, 5)."""
+    rollout x_0..x_N (N+1, 5) (:func:`controllers.mpc.model.rollout_into`)."""
     k = 0
     for j in range(iu.shape[0]):
         u_j = z[iu[j]] * d[iu[j]]
         for _ in range(lengths[j]):
             u_out[k] = u_j
             k += 1
-    for i in range(NX):
-        x_out[0, i] = x0[i]
-    for k in range(u_out.shape[0]):
-        for i in range(NX):
-            acc = 0.0
-            for j in range(NX):
-                acc += a_d[i, j] * x_out[k, j]
-            x_out[k + 1, i] = acc + b_d[i] * u_out[k]
+    rollout_into(a_d, b_d, x0, u_out, x_out)
 
 
 @njit(cache=True)
@@ -340,9 +382,12 @@ def _warm_up_once() -> None:
     node_k = np.array([0, 2], dtype=np.int64)
     rows = NX + 17 * mb + 2  # the layout of OsqpMPC._layout
     _fill_vectors(
-        np.zeros(NX * (mb + 1) + 4 * mb + 1), np.zeros(rows), np.zeros(rows), mb, node_k,
-        np.zeros(NX), 1.0, -1.0, 1.0, f, f, f, f, f, on, f, f, on, on, f, on, 1.0, 1.0, 0.0,
-        0, 0.0, np.zeros(mb), np.zeros(mb), True, np.zeros(mb),
+        QpVectors(np.zeros(NX * (mb + 1) + 4 * mb + 1), np.zeros(rows), np.zeros(rows),
+                  np.zeros(mb), np.zeros(mb)),
+        NodeGrid(node_k, np.zeros(mb), 0),
+        StepBounds(np.zeros(NX), 1.0, -1.0, 1.0, on, on, on, on, f, 1.0, 1.0, 0.0, 0.0),
+        LinearRows(f, f, f, f, f, f, f),
+        True,
     )
     _expand_plan(np.eye(NX), np.zeros(NX), np.zeros(NX), np.zeros(mb), np.arange(mb),
                  np.ones(mb), np.array([1, 2], dtype=np.int64), np.zeros(n),
@@ -419,6 +464,7 @@ class OsqpMPC(MpcBase):
         self._z0 = np.empty(self.nz)  # warm-start buffers, reused every step
         self._v_end = int(self.ix[-1, V])
         self._slope_tol = SLOPE_TOL * np.maximum(1.0, self.node_t[1:] / SLOPE_TOL_TIME_S)
+        self._grid = NodeGrid(self.node_k, self._slope_tol, self._v_end)
         # Typical magnitudes (variable z = D z̃, OSQP sees z̃ = O(1)): s 10 m, v 10 m/s,
         # a 1 m/s², wrist x 1 cm, wrist ẋ 0.1 m/s, u 1 m/s², slacks 1, ETA slack 10 m.
         d = np.ones(self.nz)
@@ -591,17 +637,15 @@ class OsqpMPC(MpcBase):
         ``renew`` or one of a row that is on moved by more than its node's tolerance
         (:data:`SLOPE_TOL`; then True: A must change — in between, the rows stay
         tangent-through-the-point linearisations, exact at ŝ)."""
-        lin = problem.linear
         v_idx = self._v_end
-        return _fill_vectors(
-            self.q, self.l, self.u, self.n_blocks, self.node_k, problem.x0, problem.du_max,
-            problem.u_lo, problem.u_hi, lin.lim_v, lin.lim_slope, lin.s_lin, lin.s_greedy,
-            lin.v_greedy, problem.limit_on, lin.env_v, lin.env_slope, problem.comfort_on,
-            problem.vmin_on, problem.gap_rhs, problem.stop_on, problem.stop_rel,
-            problem.wake_bound, problem.s_req_rel, v_idx,
+        step = StepBounds(
+            problem.x0, problem.du_max, problem.u_lo, problem.u_hi, problem.limit_on,
+            problem.comfort_on, problem.vmin_on, problem.stop_on, problem.gap_rhs,
+            problem.stop_rel, problem.wake_bound, problem.s_req_rel,
             -2.0 * problem.weights["terminal_speed"] * problem.v_ref * self.d[v_idx],
-            self._lim_slope, self._env_slope, renew, self._slope_tol,
         )
+        vec = QpVectors(self.q, self.l, self.u, self._lim_slope, self._env_slope)
+        return _fill_vectors(vec, self._grid, step, problem.linear, renew)
 
     # -- one step ----------------------------------------------------------------------------
     def _prepare(self, problem: StepProblem) -> None:

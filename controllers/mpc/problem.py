@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -277,10 +277,11 @@ def eta_required_position_m(ctx: LongitudinalContext, horizon_s: float) -> float
     return float(ctx.position_m + np.max(dist[valid] * frac))
 
 
-@dataclass
-class LinearRows:
+class LinearRows(NamedTuple):
     """``mpc-osqp``'s part: both envelopes linearised at the previous plan's shifted
-    positions ŝ_k, and braking as hard as allowed (to relax the limit rows). Shapes (N,)."""
+    positions ŝ_k, and braking as hard as allowed (to relax the limit rows). Shapes (N,).
+    A NamedTuple of arrays, so the compiled step of :mod:`controllers.mpc.osqp_mpc` takes it
+    as it is."""
 
     s_lin: np.ndarray  # linearisation positions of k = 1..N (relative m)
     env_v: np.ndarray  # comfort envelope at s_lin (m/s)
@@ -418,7 +419,8 @@ def build_step_problem(
 ) -> StepProblem:
     """The numbers of this step; ``s_lin_abs`` (N,) are the previous plan's shifted positions.
 
-    The arrays are computed in one compiled pass (:func:`_step_arrays`); the formulas are
+    The arrays are computed in one compiled pass (:func:`_step_arrays`, which takes the
+    records :class:`EgoStep`, :class:`Obstacles`, :class:`RoutePreview`); the formulas are
     those of the module docstring and of the helpers above (:func:`lead_positions_m`,
     :func:`eta_required_position_m`, :func:`segment_speed_bounds_mps`,
     :func:`extend_segments`, :func:`speed_envelope`, :func:`greedy_braking`).
@@ -462,22 +464,24 @@ def build_step_problem(
     decel_lim = float(options.max_decel_mps2)
     has_plan = s_lin_abs is not None
     s_lin_in = _NO_PLAN if s_lin_abs is None else np.asarray(s_lin_abs, dtype=np.float64)
-    seg, rows, flags, scalars = (
-        _step_arrays(
-            n, dt, x0, model.a_d, model.b_d, u_lo, u_hi, du_max,
-            float(ctx.lead_gap_m), float(ctx.lead_speed_mps), float(ctx.lead_accel_mps2),
-            float(ctx.standstill_gap_m), headway, stop_rel, stop_point, has_plan, s_lin_in,
-            s0, float(ctx.time_s),
-            np.asarray(ctx.checkpoint_s_m, dtype=np.float64),
-            np.asarray(ctx.checkpoint_eta_s, dtype=np.float64),
-            np.asarray(ctx.seg_start_m, dtype=np.float64),
-            np.asarray(ctx.seg_end_m, dtype=np.float64),
-            np.asarray(ctx.seg_limit_mps, dtype=np.float64),
-            np.asarray(ctx.seg_curvature_1pm, dtype=np.float64),
-            float(params.speed_factor), float(params.curve_lat_accel_mps2),
-            decel, decel_lim, float(params.max_accel_mps2),
-        )
+    ego = EgoStep(
+        n, dt, x0, model.a_d, model.b_d, u_lo, u_hi, du_max, float(params.max_accel_mps2), s0,
+        float(ctx.time_s), has_plan, s_lin_in,
     )
+    ahead = Obstacles(
+        float(ctx.lead_gap_m), float(ctx.lead_speed_mps), float(ctx.lead_accel_mps2),
+        float(ctx.standstill_gap_m), headway, stop_rel, stop_point,
+    )
+    route = RoutePreview(
+        np.asarray(ctx.checkpoint_s_m, dtype=np.float64),
+        np.asarray(ctx.checkpoint_eta_s, dtype=np.float64),
+        np.asarray(ctx.seg_start_m, dtype=np.float64),
+        np.asarray(ctx.seg_end_m, dtype=np.float64),
+        np.asarray(ctx.seg_limit_mps, dtype=np.float64),
+        np.asarray(ctx.seg_curvature_1pm, dtype=np.float64),
+        float(params.speed_factor), float(params.curve_lat_accel_mps2), decel, decel_lim,
+    )
+    seg, rows, flags, scalars = _step_arrays(ego, ahead, route)
     start, end, bound, kappa_start, kappa_end = seg
     gap_rhs, s_lin, env_v, env_slope, lim_v, lim_slope, s_g, v_g, lim_relax = rows
     limit_on, comfort_on, stop_on, vmin_on = flags
@@ -539,18 +543,73 @@ def build_step_problem(
 _NO_PLAN = np.zeros(0)
 
 
+class EgoStep(NamedTuple):
+    """The ego now and its prediction model, as :func:`_step_arrays` reads them."""
+
+    n: int  # horizon periods N
+    dt_s: float  # period
+    x0: np.ndarray  # (5,) [0, v, a, x_w, ẋ_w]
+    a_d: np.ndarray  # (5, 5) exact ZOH model (:mod:`controllers.mpc.model`)
+    b_d: np.ndarray  # (5,)
+    u_lo_mps2: float  # command bounds
+    u_hi_mps2: float
+    du_max_mps2: float  # |u − a| ≤ du_max (jerk bound × lag)
+    max_accel_mps2: float  # the car's acceleration limit (the reachable position)
+    s0_m: float  # absolute position the relative coordinates start from
+    time_s: float  # trip time now
+    has_plan: bool  # whether ``s_lin_prev_m`` holds a previous plan
+    s_lin_prev_m: np.ndarray  # (N,) previous plan's shifted positions (absolute); else empty
+
+
+class Obstacles(NamedTuple):
+    """The lead vehicle and the stop bound ahead (relative positions)."""
+
+    lead_gap_m: float  # now; inf with no lead
+    lead_speed_mps: float
+    lead_accel_mps2: float
+    standstill_gap_m: float
+    headway_s: float  # time headway T_h
+    stop_rel_m: float  # hard stop bound; BIG with no stop line
+    stop_point_m: float  # stop line − margin; inf if none
+
+
+class RoutePreview(NamedTuple):
+    """The next checkpoints and the preview segments (absolute positions, as the context
+    gives them) with the parameters their speed bounds use."""
+
+    checkpoint_s_m: np.ndarray
+    checkpoint_eta_s: np.ndarray
+    seg_start_m: np.ndarray
+    seg_end_m: np.ndarray
+    seg_limit_mps: np.ndarray
+    seg_kappa_1pm: np.ndarray  # signed curvature
+    speed_factor: float  # posted limit × speed_factor
+    curve_lat_accel_mps2: float  # curve speed sqrt(a_lat / |κ|)
+    comfort_decel_mps2: float  # comfort envelope's deceleration
+    limit_decel_mps2: float  # limit envelope's deceleration
+
+
 @njit(cache=True)
 def _step_arrays(
-    n, dt, x0, a_d, b_d, u_lo, u_hi, du_max, lead_gap, lead_v, lead_a, standstill_gap,
-    headway, stop_rel, stop_point, has_plan, s_lin_in, s0, time_s, cp_s, cp_eta,
-    seg_start_abs, seg_end_abs, seg_limit, seg_kappa, speed_factor, curve_lat, decel,
-    decel_lim, max_accel,
-):  # pragma: no cover - compiled
+    ego: EgoStep, ahead: Obstacles, route: RoutePreview
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     """:func:`build_step_problem`'s arrays in one compiled pass (same formulas as the numpy
     helpers of this module), packed to keep the call cheap: ``seg`` (5, S) = start, end,
     bound, kappa_start, kappa_end; ``rows`` (9, N) = gap_rhs, s_lin, env_v, env_slope, lim_v,
     lim_slope, s_g, v_g, lim_relax; ``flags`` (4, N) = limit_on, comfort_on, stop_on,
     vmin_on; ``scalars`` = [feasible, pinned, s_req_rel, v_ref]."""
+    n, dt, x0, a_d, b_d = ego.n, ego.dt_s, ego.x0, ego.a_d, ego.b_d
+    u_lo, u_hi, du_max = ego.u_lo_mps2, ego.u_hi_mps2, ego.du_max_mps2
+    max_accel = ego.max_accel_mps2
+    s0, time_s, has_plan, s_lin_in = ego.s0_m, ego.time_s, ego.has_plan, ego.s_lin_prev_m
+    lead_gap, lead_v, lead_a = ahead.lead_gap_m, ahead.lead_speed_mps, ahead.lead_accel_mps2
+    standstill_gap, headway = ahead.standstill_gap_m, ahead.headway_s
+    stop_rel, stop_point = ahead.stop_rel_m, ahead.stop_point_m
+    cp_s, cp_eta = route.checkpoint_s_m, route.checkpoint_eta_s
+    seg_start_abs, seg_end_abs = route.seg_start_m, route.seg_end_m
+    seg_limit, seg_kappa = route.seg_limit_mps, route.seg_kappa_1pm
+    speed_factor, curve_lat = route.speed_factor, route.curve_lat_accel_mps2
+    decel, decel_lim = route.comfort_decel_mps2, route.limit_decel_mps2
     rows = np.empty((9, n))
     flags = np.empty((4, n), dtype=np.bool_)
     times = dt * np.arange(1, n + 1)
@@ -692,9 +751,10 @@ def warm_up_kernels() -> None:
     b = np.zeros(NX)
     seg = np.array([0.0])
     _step_arrays(
-        n, 0.1, x0, eye, b, -6.0, 2.0, 3.5, 10.0, 1.0, 0.0, 2.0, 1.5, 5.0, 4.0, False,
-        _NO_PLAN, 0.0, 0.0, seg + 100.0, seg + 10.0, seg, seg + 500.0, seg + 10.0, seg,
-        1.0, 2.0, 2.0, 6.0, 1.5,
+        EgoStep(n, 0.1, x0, eye, b, -6.0, 2.0, 3.5, 1.5, 0.0, 0.0, False, _NO_PLAN),
+        Obstacles(10.0, 1.0, 0.0, 2.0, 1.5, 5.0, 4.0),
+        RoutePreview(seg + 100.0, seg + 10.0, seg, seg + 500.0, seg + 10.0, seg, 1.0, 2.0,
+                     2.0, 6.0),
     )
     speed_envelope(np.zeros(1), seg, seg + 1.0, seg + 10.0, np.inf, 2.0)
 
