@@ -52,8 +52,9 @@ from the previous solution moved on one period (:class:`_Shift`: on the graded g
 node states are interpolated at t_j + Δt, the blocks' commands taken from the old block
 that holds then; with ``"full"`` the plain one-stage shift): a CasADi Function (one per NLP
 structure, cached per process; generated C compiled once and cached on disk by a hash of
-the structure and of this module's source, and loaded from there without building the
-graph again, option ``compile``; the model's matrices are parameters) evaluates the
+the structure and of the source that defines the Functions, and loaded from there without
+building the graph again, option ``compile``, :mod:`controllers.mpc.compiled_cache`; the
+model's matrices are parameters) evaluates the
 constraints, their Jacobian, the cost gradient and a convex Hessian approximation at that
 point, and the QP in the step is solved by HPIPM (``ca.conic``, the stage layout above,
 "speed_abs" mode, retried once in "robust" mode when it fails). The compiled Functions are
@@ -88,13 +89,6 @@ drops them, ``_unpicklable_attrs``) or a reset object repeats a trip bit for bit
 
 from __future__ import annotations
 
-import fcntl
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-import warnings
 from pathlib import Path
 from time import perf_counter
 from typing import Any, ClassVar, Literal
@@ -104,6 +98,7 @@ import numpy as np
 from pydantic import Field
 
 from controllers.mpc.base import MpcBase, Plan
+from controllers.mpc.compiled_cache import compiled_functions, load_compiled, source_digest
 from controllers.mpc.model import NX, A, LinearModel, S, V
 from controllers.mpc.options import MpcOptions
 from controllers.mpc.problem import (
@@ -229,8 +224,9 @@ class CasadiOptions(MpcOptions):
     ``lateral_cost``: weight of the lateral wrist acceleration in the cost relative to the
     longitudinal (the wake bound always holds the combined one). ``compile``: generate C for
     the linearisation Functions and compile it with the system C compiler (cached on disk,
-    :func:`compiled_functions`); without a compiler, or with ``compile=False``, CasADi's
-    virtual machine evaluates them (same numbers to rounding, about twice as slow)."""
+    :func:`controllers.mpc.compiled_cache.compiled_functions`); without a compiler, or with
+    ``compile=False``, CasADi's virtual machine evaluates them (same numbers to rounding,
+    about twice as slow)."""
 
     solver: SolverName = "rti-hpipm"
     blocking: BlockingName = "graded"
@@ -243,83 +239,16 @@ class CasadiOptions(MpcOptions):
 
 
 
-def cache_dir() -> Path:
-    """Where compiled CasADi Functions are kept: ``$SLEEPCRUISE_CACHE/casadi`` or
-    ``$XDG_CACHE_HOME/sleepcruise/casadi`` (default ``~/.cache/sleepcruise/casadi``)."""
-    root = os.environ.get("SLEEPCRUISE_CACHE")
-    if root:
-        return Path(root) / "casadi"
-    xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(xdg) / "sleepcruise" / "casadi"
-
-
 def _structure_digest(model: LinearModel, key: tuple) -> str:
     """Hash of everything the generated C code depends on: the structure key (model
     pattern, block grid, segment slots, …), CasADi's version, the constants of
-    :mod:`controllers.mpc.problem` the envelopes use and this module's source, bytes as
-    they are (any edit here makes a new library, so a stale one is never loaded; hashing the
-    file takes well under a millisecond, parsing out the NLP code with :mod:`inspect` 70 ms)."""
+    :mod:`controllers.mpc.problem` and :mod:`controllers.mpc.model` the NLP uses, and the
+    source of the code that defines the compiled Functions — this module (the NLP graph) and
+    :mod:`controllers.mpc.compiled_cache` (how it is generated and compiled), bytes as they
+    are (:func:`controllers.mpc.compiled_cache.source_digest`)."""
     text = repr((key, model_pattern(model), ca.__version__, STOP_CRAWL_SPEED_MPS,
-                 STOP_SMOOTH_M, WAKE_EPS_MPS2, HESSIAN_PROX, CA_BIG))
-    return hashlib.sha256(text.encode() + Path(__file__).read_bytes()).hexdigest()[:16]
-
-
-def load_compiled(names: tuple[str, ...], tag: str, digest: str) -> list[ca.Function] | None:
-    """The Functions ``names`` from the cached library ``<tag>_<digest>.so``, or ``None``
-    when it is not there yet (:func:`compiled_functions` builds it)."""
-    lib = cache_dir() / f"{tag}_{digest}.so"
-    if not lib.exists():
-        return None
-    return [ca.external(n, str(lib)) for n in names]
-
-
-def compiled_functions(
-    fns: dict[str, ca.Function], tag: str, digest: str | None = None
-) -> dict[str, ca.Function] | None:
-    """``fns`` as one compiled shared library (C from CasADi's code generator, ``cc -O1``),
-    loaded with ``ca.external``; the library is cached under :func:`cache_dir` by
-    ``digest`` (default: the hash of its source), so it is compiled once per structure and a
-    process with a cached one loads it without building the graph (:func:`load_compiled`).
-    ``None`` (with a warning) when no C compiler is found or the build fails."""
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        warnings.warn("mpc-casadi: no C compiler found; evaluating in CasADi's VM", stacklevel=2)
-        return None
-    gen = ca.CodeGenerator(f"{tag}.c", {"with_header": False})
-    for f in fns.values():
-        gen.add(f)
-    src = gen.dump()
-    if digest is None:
-        digest = hashlib.sha256((src + ca.__version__).encode()).hexdigest()[:16]
-    folder = cache_dir()
-    lib = folder / f"{tag}_{digest}.so"
-    if not lib.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / f"{tag}_{digest}.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles, the others wait for it
-            if not lib.exists() and not _compile(cc, src, lib, tag):
-                return None
-    return {k: ca.external(f.name(), str(lib)) for k, f in fns.items()}
-
-
-def _compile(cc: str, src: str, lib: Path, tag: str) -> bool:
-    """Compile C source ``src`` into the shared library ``lib`` (atomically); False (with a
-    warning) when the compiler fails."""
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        c_file = Path(tmp) / f"{tag}.c"
-        c_file.write_text(src)
-        out = Path(tmp) / lib.name
-        cmd = [cc, "-O1", "-fPIC", "-shared", "-o", str(out), str(c_file), "-lm"]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            warnings.warn(
-                f"mpc-casadi: compiling the RTI Functions failed ({done.stderr[:200]}); "
-                "evaluating in CasADi's VM",
-                stacklevel=3,
-            )
-            return False
-        os.replace(out, lib)  # atomic: readers never see a half-written library
-    return True
+                 STOP_SMOOTH_M, WAKE_EPS_MPS2, HESSIAN_PROX, CA_BIG, NX, S, V, A))
+    return source_digest(text, (Path(__file__),))
 
 
 class _Layout:
