@@ -5,6 +5,13 @@ A spec is ``NAME`` or ``NAME:ARG`` or ``NAME:key=value,key=value``, optionally l
 figures. Users register their own
 controllers from their own module (``register("mine", factory)``) and load that module with
 the CLI's ``--plugin MODULE`` or the entry-point group ``sleepcruise.controllers``.
+
+The built-in families are one table, :data:`controllers.families.BUILTINS` (name, factory
+entry point ``"module:factory"``, help); each factory is imported when its first spec is built,
+as the plugins' entry points are, and no controller module imports this one back. The spec
+grammar is :mod:`controllers.specs` (:func:`split_label` and :func:`parse_spec` re-exported
+here). At import this module lends its :func:`make` to :mod:`controllers.seats`, where a PPO
+agent's low-level spec is built.
 """
 
 from __future__ import annotations
@@ -12,13 +19,18 @@ from __future__ import annotations
 import importlib
 import re
 import types
-from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 
+from controllers import seats
 from controllers.base import Controller
+from controllers.families import BUILTINS, Factory, LazyFactory
+from controllers.specs import parse_spec, split_label
 
-Factory = Callable[[str | None, dict[str, str]], Controller]
+__all__ = [
+    "ENTRY_POINT_GROUP", "Entry", "Factory", "available", "load_plugins", "make", "parse_spec",
+    "register", "split_label", "split_specs",
+]
 
 
 @dataclass(frozen=True)
@@ -36,18 +48,6 @@ def register(name: str, factory: Factory, help: str = "", *, overwrite: bool = F
     if name in _REGISTRY and not overwrite:
         raise ValueError(f"controller {name!r} is already registered")
     _REGISTRY[name] = Entry(factory, help)
-
-
-_LABEL = re.compile(r"^([A-Za-z][\w.+-]*)=(.+)$")
-
-
-def split_label(spec: str) -> tuple[str, str]:
-    """``'LSTM=ppo-lstm:DIR'`` → ('LSTM', 'ppo-lstm:DIR'); an unlabelled spec is its own label."""
-    spec = spec.strip()
-    m = _LABEL.match(spec)
-    if m and ":" not in m.group(1):
-        return m.group(1), m.group(2)
-    return spec, spec
 
 
 _OPTION_KEY = re.compile(r"^[a-z_][a-z0-9_]*$")
@@ -76,31 +76,6 @@ def split_specs(text: str) -> list[str]:
         else:
             specs.append(token)
     return specs
-
-
-def parse_spec(spec: str) -> tuple[str, str | None, dict[str, str]]:
-    """``'name:arg'`` → (name, arg, {}); ``'name:k=v,k2=v2'`` → (name, None, {k: v, …})."""
-    spec = spec.strip()
-    if not spec:
-        raise ValueError("controller spec is empty")
-    name, _, rest = spec.partition(":")
-    if not rest:
-        return name, None, {}
-    if "=" not in rest:
-        return name, rest, {}
-    opts: dict[str, str] = {}
-    for part in rest.split(","):
-        key, eq, value = part.partition("=")
-        if not eq or not key.strip():
-            raise ValueError(f"controller spec {spec!r}: option {part!r} is not key=value")
-        key = key.strip()
-        if key in opts:
-            raise ValueError(
-                f"controller spec {spec!r}: option {key!r} is given twice "
-                f"({key}={opts[key]!r} and {key}={value.strip()!r}); give each option once"
-            )
-        opts[key] = value.strip()
-    return name, None, opts
 
 
 def load_plugins(modules: list[str] | None = None) -> None:
@@ -161,75 +136,20 @@ def make(spec: str) -> Controller:
     return ctrl
 
 
-def _float(value: str, what: str, lo: float, hi: float) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise ValueError(f"{what} = {value!r}: must be a number in [{lo}, {hi}]") from None
-    if not lo <= x <= hi:
-        raise ValueError(f"{what} = {x}: allowed [{lo}, {hi}]")
-    return x
-
-
-def _actn(arg: str | None, opts: dict[str, str]) -> Controller:
-    from controllers.baselines import FixedLevel
-
-    if arg is None and set(opts) - {"level"}:
-        raise ValueError(f"actn: unknown options {sorted(set(opts) - {'level'})}; use actn:LEVEL")
-    value = arg if arg is not None else opts.get("level")
-    if value is None:
-        raise ValueError("actn needs a level: actn:8 (any level 0..10)")
-    return FixedLevel(_float(value, "actn level", 0.0, 10.0))
-
-
-def _rand(arg: str | None, opts: dict[str, str]) -> Controller:
-    from controllers.baselines import RandomLevel
-
-    bad = set(opts) - {"discrete"}
-    if arg is not None or bad:
-        raise ValueError(
-            f"rand: unknown options {sorted(bad) or arg!r}; allowed: discrete=true|false"
-        )
-    discrete = opts.get("discrete", "true").lower()
-    if discrete not in ("true", "false"):
-        raise ValueError(f"rand discrete = {discrete!r}: allowed true|false")
-    return RandomLevel(discrete=discrete == "true")
-
-
 _BUILTINS_DONE = False
 
 
 def _ensure_builtins() -> None:
+    """Register every family of :data:`controllers.families.BUILTINS` (its factory imported
+    on first use), once, then the entry-point plugins."""
     global _BUILTINS_DONE
     if _BUILTINS_DONE:
         _load_entry_points()
         return
     _BUILTINS_DONE = True
-    register(
-        "actn",
-        _actn,
-        "fixed level at every checkpoint: actn:8 (paper Actn8), actn:2, …",
-        overwrite=True,
-    )
-    register(
-        "rand",
-        _rand,
-        "uniform random level each checkpoint (paper Rand); rand:discrete=false for [0,10]",
-        overwrite=True,
-    )
-    from controllers.oracle import make_oracle
-
-    register(
-        "oracle",
-        make_oracle,
-        "CLAIRVOYANT bound (sees the trip's future; not a real controller): best level "
-        "sequence by beam search, oracle:beam=16,levels=11,objective=reward|late",
-        overwrite=True,
-    )
-    for module in ("controllers.mpc.registration", "controllers.ppo.registration"):
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as err:
-            if err.name != module:  # a real missing dependency must not pass silently
-                raise
+    for family in BUILTINS:
+        register(family.name, LazyFactory(family.entry_point), family.help, overwrite=True)
     _load_entry_points()
+
+
+seats.attach(make, lambda: list(available()))

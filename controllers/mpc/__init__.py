@@ -7,8 +7,9 @@
 * :class:`MpcController`: the :class:`controllers.base.Controller` wrapper (``act`` → level,
   ``low_level`` → the MPC).
 
-The spec names are registered once, in :mod:`controllers.mpc.registration` (loaded by
-:mod:`controllers.registry`); build one with ``controllers.registry.make("mpc-osqp:level=5")``.
+The spec factories are in :mod:`controllers.mpc.registration` (rows of
+:data:`controllers.families.BUILTINS`); build one with
+``controllers.registry.make("mpc-osqp:level=5")``.
 """
 
 from controllers.mpc.base import MpcBase

@@ -1,4 +1,4 @@
-"""The one registration table of the MPCs: spec name → MPC class, registered once.
+"""The spec factories of the MPCs: spec name → MPC class, one table.
 
 Specs are ``NAME`` or ``NAME:key=value,...``: ``mpc-osqp``, ``mpc-osqp:level=5,horizon=6``,
 ``mpc-casadi:level=8,w_jerk=2,solver=ipopt``. Option names are the fields of the MPC's
@@ -7,30 +7,21 @@ options model (:class:`controllers.mpc.options.MpcOptions` and the solver's own,
 ``horizon`` and ``period`` stand for ``horizon_s`` and ``period_s``, and ``w_NAME=value``
 overrides one cost weight (names in :data:`controllers.mpc.options.WEIGHT_NAMES`). A bad option
 is refused with one message naming the option, the value and the allowed range.
+
+:func:`make_osqp` and :func:`make_casadi` are the factories of the rows ``mpc-osqp`` and
+``mpc-casadi`` of :data:`controllers.families.BUILTINS` (which holds their help lines).
 """
 
 from __future__ import annotations
-
-from functools import partial
 
 from controllers.base import Controller
 from controllers.mpc.base import MpcBase
 from controllers.mpc.casadi_mpc import CasadiMPC
 from controllers.mpc.controller import MpcController
 from controllers.mpc.osqp_mpc import OsqpMPC
-from controllers.registry import register
 
-#: spec name → (MPC class, help line)
-MPCS: dict[str, tuple[type[MpcBase], str]] = {
-    OsqpMPC.name: (
-        OsqpMPC,
-        "linear MPC (OSQP) in the autopilot's seat: mpc-osqp:level=5,horizon=5",
-    ),
-    CasadiMPC.name: (
-        CasadiMPC,
-        "nonlinear MPC (CasADi) with the lateral axis: mpc-casadi:level=5,horizon=5",
-    ),
-}
+#: spec name → MPC class
+MPCS: dict[str, type[MpcBase]] = {OsqpMPC.name: OsqpMPC, CasadiMPC.name: CasadiMPC}
 
 
 def make_mpc(name: str, arg: str | None = None, opts: dict[str, str] | None = None) -> Controller:
@@ -39,10 +30,16 @@ def make_mpc(name: str, arg: str | None = None, opts: dict[str, str] | None = No
         raise ValueError(
             f"{name}: options are key=value, e.g. {name}:level=5,horizon=6 (got {arg!r})"
         )
-    cls, _ = MPCS[name]
+    cls = MPCS[name]
     options = cls.options_model.from_spec(name, opts or {})
     return MpcController(cls(options))
 
 
-for _name, (_cls, _help) in MPCS.items():
-    register(_name, partial(make_mpc, _name), _help)
+def make_osqp(arg: str | None, opts: dict[str, str]) -> Controller:
+    """``mpc-osqp:key=value,…`` → the linear MPC in the autopilot's seat."""
+    return make_mpc(OsqpMPC.name, arg, opts)
+
+
+def make_casadi(arg: str | None, opts: dict[str, str]) -> Controller:
+    """``mpc-casadi:key=value,…`` → the nonlinear MPC in the autopilot's seat."""
+    return make_mpc(CasadiMPC.name, arg, opts)

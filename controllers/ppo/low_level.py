@@ -9,14 +9,19 @@ training (:mod:`controllers.ppo.training_env`) and in evaluation
 force in each section, which is the level the agent chose (the env passes it as
 ``ctx.level``; :mod:`controllers.mpc.problem`), so the spec must not fix a ``level`` itself.
 
-A spec is validated here once (config time) by building it through the registry: it must
-name a controller with a low level (:meth:`controllers.base.Controller.low_level`).
+A spec is validated here once (config time) by building it: it must name a controller with
+a low level (:meth:`controllers.base.Controller.low_level`). Specs are built through
+:mod:`controllers.seats` (the registry's ``make`` once the registry is imported, the table
+of built-in families before), so this module does not import the registry, which lists the
+PPO families itself.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from controllers import seats
+from controllers.specs import parse_spec, split_label
 from envs.vehicle.longitudinal import LongitudinalController
 
 #: what names the autopilot (no low-level controller) where a spec is expected
@@ -26,16 +31,12 @@ EXAMPLES = "'mpc-osqp', 'mpc-casadi', 'mpc-osqp:horizon=6,w_jerk=2'"
 
 
 def _build(spec: str) -> Any:
-    """The controller the registry builds from ``spec``."""
-    from controllers import registry
-
-    return registry.make(spec)
+    """The controller ``spec`` builds (:func:`controllers.seats.build`)."""
+    return seats.build(spec)
 
 
 def _registered() -> list[str]:
-    from controllers import registry
-
-    return list(registry.available())
+    return seats.names()
 
 
 def check_low_level(spec: str | None) -> str | None:
@@ -52,8 +53,6 @@ def check_low_level(spec: str | None) -> str | None:
     text = spec.strip()
     if text.lower() in AUTOPILOT_NAMES or not text:
         return None
-    from controllers.registry import parse_spec, split_label
-
     label, bare = split_label(text)
     if label != bare:
         raise ValueError(f"a low-level spec takes no label ({label!r}=…); give {bare!r}")

@@ -10,7 +10,9 @@ refused if it differs::
     ppo-lstm:path=runs/lstm,low_level=mpc-osqp,horizon=6     (options after low_level are the MPC's)
     ppo-lstm:path=runs/lstm,low_level=autopilot
 
-Imported by :mod:`controllers.registry`; torch is imported only when a model is loaded.
+:func:`make_lstm`, :func:`make_transformer` and :func:`make_mlp` are the factories of the
+rows ``ppo-*`` of :data:`controllers.families.BUILTINS` (which holds their help lines);
+torch is imported only when a model is loaded.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from controllers.base import Controller
-from controllers.registry import register
+from controllers.families import Factory
 
 
 def resolve_agent_path(policy: str, name: str) -> Path:
@@ -42,7 +44,7 @@ def resolve_agent_path(policy: str, name: str) -> Path:
         f"(train one with `sleepcruise train --policy {policy} --out PATH`)")
 
 
-def _factory(policy: str):
+def _factory(policy: str) -> Factory:
     def make(arg: str | None, opts: dict[str, str]) -> Controller:
         from controllers.ppo.agent import SAVED, load_agent
         from controllers.ppo.low_level import spec_from_options
@@ -61,9 +63,7 @@ def _factory(policy: str):
     return make
 
 
-for _policy in ("lstm", "transformer", "mlp"):
-    register(f"ppo-{_policy}", _factory(_policy),
-             f"trained PPO agent with the {_policy} network: ppo-{_policy}:MODEL_DIR or a "
-             f"shipped agent's name (ppo-{_policy}:paper); "
-             f"ppo-{_policy}:path=DIR,low_level=mpc-osqp states its longitudinal seat",
-             overwrite=True)
+#: the factories of ``ppo-lstm:…``, ``ppo-transformer:…``, ``ppo-mlp:…``
+make_lstm = _factory("lstm")
+make_transformer = _factory("transformer")
+make_mlp = _factory("mlp")
