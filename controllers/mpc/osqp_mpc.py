@@ -221,7 +221,6 @@ def _fill_vectors(
     (the matrix must change)."""
     q, lo, up, lim_h, env_g = vec.q, vec.lo, vec.up, vec.lim_h, vec.env_g
     node_k, slope_tol, q_v_index = grid.node_k, grid.slope_tol, grid.v_end_index
-    m_blocks = node_k.shape[0]
     x0, du_max, u_lo, u_hi = step.x0, step.du_max_mps2, step.u_lo_mps2, step.u_hi_mps2
     limit_on, comfort_on, vmin_on, stop_on = (
         step.limit_on, step.comfort_on, step.vmin_on, step.stop_on
@@ -231,7 +230,7 @@ def _fill_vectors(
     lim_v, lim_slope, env_v, env_slope = lin.lim_v, lin.lim_slope, lin.env_v, lin.env_slope
     s_lin, s_g, v_g = lin.s_lin, lin.s_greedy, lin.v_greedy
     inf = OSQP_INF
-    mb = m_blocks
+    mb = node_k.shape[0]  # M nodes
     changed = renew
     if not changed:  # only rows that are on count: an off row's coefficient is irrelevant
         for j in range(mb):
