@@ -211,14 +211,22 @@ class StepBounds(NamedTuple):
 
 @njit(cache=True)
 def _fill_vectors(
-    vec: QpVectors, grid: NodeGrid, step: StepBounds, lin: LinearRows, renew: bool
+    vec: tuple, grid: tuple, step: tuple, lin: tuple, renew: bool
 ) -> bool:  # pragma: no cover - compiled
     """Bounds l, u of one step into ``vec`` (row order of :meth:`OsqpMPC._layout`) and the
     terminal-speed entry of q. ``vec.lim_h``/``vec.env_g`` (per node) are the slopes in the
     matrix: they are first renewed from ``lin.lim_slope``/``lin.env_slope`` if ``renew`` or
     if one moved by more than its node's ``grid.slope_tol`` in a row that is on (an off row
     has infinite bounds, so its coefficient does not matter); returns True when they were
-    (the matrix must change)."""
+    (the matrix must change).
+
+    The records :class:`QpVectors`, :class:`NodeGrid`, :class:`StepBounds` and
+    :class:`controllers.mpc.problem.LinearRows` arrive as plain tuples of their fields, in
+    order, and are named again here (a wrong field count fails to compile): numba types a
+    plain tuple argument in C, a NamedTuple through Python on every call (about 0.25 µs a
+    field, measured: the four records as NamedTuples cost 7.7 µs a call)."""
+    vec, grid = QpVectors(*vec), NodeGrid(*grid)
+    step, lin = StepBounds(*step), LinearRows(*lin)
     q, lo, up, lim_h, env_g = vec.q, vec.lo, vec.up, vec.lim_h, vec.env_g
     node_k, slope_tol, q_v_index = grid.node_k, grid.slope_tol, grid.v_end_index
     x0, du_max, u_lo, u_hi = step.x0, step.du_max_mps2, step.u_lo_mps2, step.u_hi_mps2
@@ -381,11 +389,11 @@ def _warm_up_once() -> None:
     node_k = np.array([0, 2], dtype=np.int64)
     rows = NX + 17 * mb + 2  # the layout of OsqpMPC._layout
     _fill_vectors(
-        QpVectors(np.zeros(NX * (mb + 1) + 4 * mb + 1), np.zeros(rows), np.zeros(rows),
-                  np.zeros(mb), np.zeros(mb)),
-        NodeGrid(node_k, np.zeros(mb), 0),
-        StepBounds(np.zeros(NX), 1.0, -1.0, 1.0, on, on, on, on, f, 1.0, 1.0, 0.0, 0.0),
-        LinearRows(f, f, f, f, f, f, f),
+        tuple(QpVectors(np.zeros(NX * (mb + 1) + 4 * mb + 1), np.zeros(rows), np.zeros(rows),
+                        np.zeros(mb), np.zeros(mb))),
+        tuple(NodeGrid(node_k, np.zeros(mb), 0)),
+        tuple(StepBounds(np.zeros(NX), 1.0, -1.0, 1.0, on, on, on, on, f, 1.0, 1.0, 0.0, 0.0)),
+        tuple(LinearRows(f, f, f, f, f, f, f)),
         True,
     )
     _expand_plan(np.eye(NX), np.zeros(NX), np.zeros(NX), np.zeros(mb), np.arange(mb),
@@ -463,7 +471,7 @@ class OsqpMPC(MpcBase):
         self._z0 = np.empty(self.nz)  # warm-start buffers, reused every step
         self._v_end = int(self.ix[-1, V])
         self._slope_tol = SLOPE_TOL * np.maximum(1.0, self.node_t[1:] / SLOPE_TOL_TIME_S)
-        self._grid = NodeGrid(self.node_k, self._slope_tol, self._v_end)
+        self._grid_fields = tuple(NodeGrid(self.node_k, self._slope_tol, self._v_end))
         # Typical magnitudes (variable z = D z̃, OSQP sees z̃ = O(1)): s 10 m, v 10 m/s,
         # a 1 m/s², wrist x 1 cm, wrist ẋ 0.1 m/s, u 1 m/s², slacks 1, ETA slack 10 m.
         d = np.ones(self.nz)
@@ -637,14 +645,14 @@ class OsqpMPC(MpcBase):
         (:data:`SLOPE_TOL`; then True: A must change — in between, the rows stay
         tangent-through-the-point linearisations, exact at ŝ)."""
         v_idx = self._v_end
-        step = StepBounds(
+        step = (  # the fields of StepBounds, in order
             problem.x0, problem.du_max, problem.u_lo, problem.u_hi, problem.limit_on,
             problem.comfort_on, problem.vmin_on, problem.stop_on, problem.gap_rhs,
             problem.stop_rel, problem.wake_bound, problem.s_req_rel,
             -2.0 * problem.weights["terminal_speed"] * problem.v_ref * self.d[v_idx],
         )
-        vec = QpVectors(self.q, self.l, self.u, self._lim_slope, self._env_slope)
-        return _fill_vectors(vec, self._grid, step, problem.linear, renew)
+        vec = (self.q, self.l, self.u, self._lim_slope, self._env_slope)  # QpVectors
+        return _fill_vectors(vec, self._grid_fields, step, tuple(problem.linear), renew)
 
     # -- one step ----------------------------------------------------------------------------
     def _prepare(self, problem: StepProblem) -> None:

@@ -464,15 +464,16 @@ def build_step_problem(
     decel_lim = float(options.max_decel_mps2)
     has_plan = s_lin_abs is not None
     s_lin_in = _NO_PLAN if s_lin_abs is None else np.asarray(s_lin_abs, dtype=np.float64)
-    ego = EgoStep(
+    # the fields of EgoStep, Obstacles and RoutePreview, in order (:func:`_step_arrays`)
+    ego = (
         n, dt, x0, model.a_d, model.b_d, u_lo, u_hi, du_max, float(params.max_accel_mps2), s0,
         float(ctx.time_s), has_plan, s_lin_in,
     )
-    ahead = Obstacles(
+    ahead = (
         float(ctx.lead_gap_m), float(ctx.lead_speed_mps), float(ctx.lead_accel_mps2),
         float(ctx.standstill_gap_m), headway, stop_rel, stop_point,
     )
-    route = RoutePreview(
+    route = (
         np.asarray(ctx.checkpoint_s_m, dtype=np.float64),
         np.asarray(ctx.checkpoint_eta_s, dtype=np.float64),
         np.asarray(ctx.seg_start_m, dtype=np.float64),
@@ -591,13 +592,19 @@ class RoutePreview(NamedTuple):
 
 @njit(cache=True)
 def _step_arrays(
-    ego: EgoStep, ahead: Obstacles, route: RoutePreview
+    ego: tuple, ahead: tuple, route: tuple
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     """:func:`build_step_problem`'s arrays in one compiled pass (same formulas as the numpy
     helpers of this module), packed to keep the call cheap: ``seg`` (5, S) = start, end,
     bound, kappa_start, kappa_end; ``rows`` (9, N) = gap_rhs, s_lin, env_v, env_slope, lim_v,
     lim_slope, s_g, v_g, lim_relax; ``flags`` (4, N) = limit_on, comfort_on, stop_on,
-    vmin_on; ``scalars`` = [feasible, pinned, s_req_rel, v_ref]."""
+    vmin_on; ``scalars`` = [feasible, pinned, s_req_rel, v_ref].
+
+    The records :class:`EgoStep`, :class:`Obstacles` and :class:`RoutePreview` arrive as
+    plain tuples of their fields, in order, and are named again here (a wrong field count
+    fails to compile): numba types a plain tuple argument in C, a NamedTuple through Python
+    on every call (about 0.25 µs a field)."""
+    ego, ahead, route = EgoStep(*ego), Obstacles(*ahead), RoutePreview(*route)
     n, dt, x0, a_d, b_d = ego.n, ego.dt_s, ego.x0, ego.a_d, ego.b_d
     u_lo, u_hi, du_max = ego.u_lo_mps2, ego.u_hi_mps2, ego.du_max_mps2
     max_accel = ego.max_accel_mps2
@@ -751,10 +758,10 @@ def warm_up_kernels() -> None:
     b = np.zeros(NX)
     seg = np.array([0.0])
     _step_arrays(
-        EgoStep(n, 0.1, x0, eye, b, -6.0, 2.0, 3.5, 1.5, 0.0, 0.0, False, _NO_PLAN),
-        Obstacles(10.0, 1.0, 0.0, 2.0, 1.5, 5.0, 4.0),
-        RoutePreview(seg + 100.0, seg + 10.0, seg, seg + 500.0, seg + 10.0, seg, 1.0, 2.0,
-                     2.0, 6.0),
+        tuple(EgoStep(n, 0.1, x0, eye, b, -6.0, 2.0, 3.5, 1.5, 0.0, 0.0, False, _NO_PLAN)),
+        tuple(Obstacles(10.0, 1.0, 0.0, 2.0, 1.5, 5.0, 4.0)),
+        tuple(RoutePreview(seg + 100.0, seg + 10.0, seg, seg + 500.0, seg + 10.0, seg, 1.0,
+                           2.0, 2.0, 6.0)),
     )
     speed_envelope(np.zeros(1), seg, seg + 1.0, seg + 10.0, np.inf, 2.0)
 
