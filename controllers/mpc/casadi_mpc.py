@@ -19,7 +19,7 @@ Same longitudinal model, cost and constraints as :mod:`controllers.mpc.osqp_mpc`
   written in CasADi over a fixed number of preview-segment slots).
 
 Input blocking (option ``blocking``, as the linear MPC's,
-:func:`controllers.mpc.osqp_mpc.input_blocks`): ``"graded"`` (default) holds the command
+:func:`controllers.mpc.problem.input_blocks`): ``"graded"`` (default) holds the command
 over M = 13 blocks of the N = 50 periods (the first 5 single, then 2, 3, 3, 4, 6, 7, 10, 10);
 ``"full"`` is one period per block (M = N, the period-by-period NLP). The NLP is multiple
 shooting on the block nodes: one shooting interval per block, integrated *period by period
@@ -52,8 +52,9 @@ from the previous solution moved on one period (:class:`_Shift`: on the graded g
 node states are interpolated at t_j + Δt, the blocks' commands taken from the old block
 that holds then; with ``"full"`` the plain one-stage shift): a CasADi Function (one per NLP
 structure, cached per process; generated C compiled once and cached on disk by a hash of
-the structure and of this module's source, and loaded from there without building the
-graph again, option ``compile``; the model's matrices are parameters) evaluates the
+the structure and of the source that defines the Functions, and loaded from there without
+building the graph again, option ``compile``, :mod:`controllers.mpc.compiled_cache`; the
+model's matrices are parameters) evaluates the
 constraints, their Jacobian, the cost gradient and a convex Hessian approximation at that
 point, and the QP in the step is solved by HPIPM (``ca.conic``, the stage layout above,
 "speed_abs" mode, retried once in "robust" mode when it fails). The compiled Functions are
@@ -70,31 +71,6 @@ least-squares cost, plus the curvature of the convex constraint rows weighted by
 multipliers (speed envelopes: max(−v_env″, 0) at the predicted position; the wake row's
 sqrt(α_lon² + α_lat²) where α is linear, i.e. the physical wrist form), plus a proximal
 ``HESSIAN_PROX``·I; the v²κ dynamics' curvature is left out, so every QP is convex.
-
-Speed (``sleepcruise bench mpc --solvers mpc-casadi --no-replay --json``, level 5, 3
-sections × seeds 0–1, 2-core machine with other jobs running; per decision): before this
-grid, the full 50-stage RTI ran at 28–41 sim-s/wall-s (decision median 2.1 ms: HPIPM 1.2 ms,
-``lin`` 0.31 ms, ``g`` 0.14 ms, Python 0.5 ms). Each step of the change, measured:
-
-* the graded grid (13 stages): QP and ``lin`` about 3× smaller (89 sim-s/wall-s, median
-  0.71 ms, under load);
-* HPIPM "speed_abs" instead of "speed" (:data:`HPIPM_DEFAULTS`): 4.8 instead of 6.0
-  iterations per QP on the same trips, HPIPM's own time 0.22 against 0.32 ms; a
-  warm start (``warm_start=1`` with the previous primal and dual) did not save an iteration
-  on sampled QPs (5 → 5, 4 → 4) and is off; looser tolerances saved under one iteration;
-  with ``iter_max=1`` a QP still costs 0.17 ms — the interface's fixed cost per call
-  (workspace set-up and conversion) is most of what is left;
-* function buffers: ``lin`` 0.045 ms in C but 0.08–0.18 ms through ``Function.__call__``
-  with numpy arguments; the QP 0.27 against 0.36 ms a call; HPIPM's stats dict 0.04 ms;
-* the cached library loaded without the graph: the first decision of a process 0.5 s →
-  0.03 s (it counted 20 % of the benchmark's wall time).
-
-Now: **165–197 sim-s/wall-s** over four runs (the old code right after each: 39.5–42.0),
-decision median 0.44–0.48 ms, p95 0.63–0.80 ms, solve median 0.36–0.39 ms, 0 fallbacks in
-3,660 decisions. On six full default trips at level 5 (seeds 0–5, 20 sections each) it
-never woke the infant (nor did ``mpc-osqp``), its late rate was within ±0.002 of the linear
-MPC's on five and 0.013 later on one (mean +0.0015; the full-grid NMPC: −0.0013), its peak
-wrist acceleration lower on all six.
 
 Restarts: at a trip's start and after a fallback or a standstill hold the iteration starts
 from a consistent point, never a stale iterate: the last applied plan shifted to now (or
@@ -113,13 +89,6 @@ drops them, ``_unpicklable_attrs``) or a reset object repeats a trip bit for bit
 
 from __future__ import annotations
 
-import fcntl
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-import warnings
 from pathlib import Path
 from time import perf_counter
 from typing import Any, ClassVar, Literal
@@ -129,15 +98,17 @@ import numpy as np
 from pydantic import Field
 
 from controllers.mpc.base import MpcBase, Plan
+from controllers.mpc.compiled_cache import compiled_functions, load_compiled, source_digest
 from controllers.mpc.model import NX, A, LinearModel, S, V
 from controllers.mpc.options import MpcOptions
-from controllers.mpc.osqp_mpc import BlockingName, input_blocks
 from controllers.mpc.problem import (
     BIG,
     STOP_CRAWL_SPEED_MPS,
     STOP_SMOOTH_M,
+    BlockingName,
     StepProblem,
     curvature_profile,
+    input_blocks,
 )
 
 NXC = NX + 2  # longitudinal states + lateral wrist [y_w, ẏ_w]
@@ -253,8 +224,9 @@ class CasadiOptions(MpcOptions):
     ``lateral_cost``: weight of the lateral wrist acceleration in the cost relative to the
     longitudinal (the wake bound always holds the combined one). ``compile``: generate C for
     the linearisation Functions and compile it with the system C compiler (cached on disk,
-    :func:`compiled_functions`); without a compiler, or with ``compile=False``, CasADi's
-    virtual machine evaluates them (same numbers to rounding, about twice as slow)."""
+    :func:`controllers.mpc.compiled_cache.compiled_functions`); without a compiler, or with
+    ``compile=False``, CasADi's virtual machine evaluates them (same numbers to rounding,
+    about twice as slow)."""
 
     solver: SolverName = "rti-hpipm"
     blocking: BlockingName = "graded"
@@ -267,83 +239,16 @@ class CasadiOptions(MpcOptions):
 
 
 
-def cache_dir() -> Path:
-    """Where compiled CasADi Functions are kept: ``$SLEEPCRUISE_CACHE/casadi`` or
-    ``$XDG_CACHE_HOME/sleepcruise/casadi`` (default ``~/.cache/sleepcruise/casadi``)."""
-    root = os.environ.get("SLEEPCRUISE_CACHE")
-    if root:
-        return Path(root) / "casadi"
-    xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(xdg) / "sleepcruise" / "casadi"
-
-
 def _structure_digest(model: LinearModel, key: tuple) -> str:
     """Hash of everything the generated C code depends on: the structure key (model
     pattern, block grid, segment slots, …), CasADi's version, the constants of
-    :mod:`controllers.mpc.problem` the envelopes use and this module's source, bytes as
-    they are (any edit here makes a new library, so a stale one is never loaded; hashing the
-    file takes well under a millisecond, parsing out the NLP code with :mod:`inspect` 70 ms)."""
+    :mod:`controllers.mpc.problem` and :mod:`controllers.mpc.model` the NLP uses, and the
+    source of the code that defines the compiled Functions — this module (the NLP graph) and
+    :mod:`controllers.mpc.compiled_cache` (how it is generated and compiled), bytes as they
+    are (:func:`controllers.mpc.compiled_cache.source_digest`)."""
     text = repr((key, model_pattern(model), ca.__version__, STOP_CRAWL_SPEED_MPS,
-                 STOP_SMOOTH_M, WAKE_EPS_MPS2, HESSIAN_PROX, CA_BIG))
-    return hashlib.sha256(text.encode() + Path(__file__).read_bytes()).hexdigest()[:16]
-
-
-def load_compiled(names: tuple[str, ...], tag: str, digest: str) -> list[ca.Function] | None:
-    """The Functions ``names`` from the cached library ``<tag>_<digest>.so``, or ``None``
-    when it is not there yet (:func:`compiled_functions` builds it)."""
-    lib = cache_dir() / f"{tag}_{digest}.so"
-    if not lib.exists():
-        return None
-    return [ca.external(n, str(lib)) for n in names]
-
-
-def compiled_functions(
-    fns: dict[str, ca.Function], tag: str, digest: str | None = None
-) -> dict[str, ca.Function] | None:
-    """``fns`` as one compiled shared library (C from CasADi's code generator, ``cc -O1``),
-    loaded with ``ca.external``; the library is cached under :func:`cache_dir` by
-    ``digest`` (default: the hash of its source), so it is compiled once per structure and a
-    process with a cached one loads it without building the graph (:func:`load_compiled`).
-    ``None`` (with a warning) when no C compiler is found or the build fails."""
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        warnings.warn("mpc-casadi: no C compiler found; evaluating in CasADi's VM", stacklevel=2)
-        return None
-    gen = ca.CodeGenerator(f"{tag}.c", {"with_header": False})
-    for f in fns.values():
-        gen.add(f)
-    src = gen.dump()
-    if digest is None:
-        digest = hashlib.sha256((src + ca.__version__).encode()).hexdigest()[:16]
-    folder = cache_dir()
-    lib = folder / f"{tag}_{digest}.so"
-    if not lib.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / f"{tag}_{digest}.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles, the others wait for it
-            if not lib.exists() and not _compile(cc, src, lib, tag):
-                return None
-    return {k: ca.external(f.name(), str(lib)) for k, f in fns.items()}
-
-
-def _compile(cc: str, src: str, lib: Path, tag: str) -> bool:
-    """Compile C source ``src`` into the shared library ``lib`` (atomically); False (with a
-    warning) when the compiler fails."""
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        c_file = Path(tmp) / f"{tag}.c"
-        c_file.write_text(src)
-        out = Path(tmp) / lib.name
-        cmd = [cc, "-O1", "-fPIC", "-shared", "-o", str(out), str(c_file), "-lm"]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            warnings.warn(
-                f"mpc-casadi: compiling the RTI Functions failed ({done.stderr[:200]}); "
-                "evaluating in CasADi's VM",
-                stacklevel=3,
-            )
-            return False
-        os.replace(out, lib)  # atomic: readers never see a half-written library
-    return True
+                 STOP_SMOOTH_M, WAKE_EPS_MPS2, HESSIAN_PROX, CA_BIG, NX, S, V, A))
+    return source_digest(text, (Path(__file__),))
 
 
 class _Layout:
@@ -476,7 +381,7 @@ def _build_nlp(
     model: LinearModel, blocks: tuple[int, ...], m: int, lateral_cost: bool = True
 ) -> tuple[dict[str, ca.SX], ca.SX, ca.SX, _Layout]:
     """The NLP (stage order) on the input-block grid ``blocks`` (periods per block, see
-    :func:`controllers.mpc.osqp_mpc.input_blocks`) as SX: ``{"x", "p", "f", "g"}``, the
+    :func:`controllers.mpc.problem.input_blocks`) as SX: ``{"x", "p", "f", "g"}``, the
     multipliers' symbol, the Hessian approximation and the layout. Each block is one shooting
     interval integrated period by period inside (longitudinal: exact ZOH; lateral: a_lat =
     v²κ(s) held over each period, at that period's own predicted state), so a block of L
@@ -588,7 +493,7 @@ class _Shift:
     Node j (period K_j = L_1 + … + L_j) of the new plan lies at period K_j + 1 of the old
     one: its states and slacks are interpolated linearly between the old nodes around it
     (the longitudinal ones are then exact up to the model's curvature inside a block; the
-    first :data:`controllers.mpc.osqp_mpc.FINE_STEPS` blocks are single periods, so there
+    first :data:`controllers.mpc.problem.FINE_STEPS` blocks are single periods, so there
     the shift is exact), the last node is stepped on one period through the model; block
     j's command is the old block's that holds at the new block's first period. Multipliers
     of node rows come from the old node at or after K_j + 1, those of block rows (dynamics,
