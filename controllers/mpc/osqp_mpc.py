@@ -79,7 +79,7 @@ from controllers.mpc.problem import (
 )
 
 #: OSQP settings: absolute and relative tolerance 1e-3 keep the first move's error below the
-#: car IMU's noise (0.02 m/s²) (measurements: the README's benchmark table,
+#: car IMU's noise (0.02 m/s²) (measurements: docs/performance.md,
 #: ``sleepcruise bench mpc``); pass ``osqp_settings={"eps_abs": 1e-4, "eps_rel": 3e-4}`` for
 #: a tighter solve. No polishing (it rarely pays here); warm start moved on in time.
 #: ``check_termination`` 5 ends a warm-started solve early; the ρ adaptation runs on OSQP's

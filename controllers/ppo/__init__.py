@@ -14,25 +14,63 @@ Modules: ``config`` (TrainConfig), ``training_env``, ``model``, ``callbacks``, `
 longitudinal seat under the agent: the autopilot or an MPC, ``TrainConfig.low_level``),
 ``shipped`` (agents loadable by name, ``ppo-lstm:paper``), ``registration`` (the specs).
 
-``bench_train`` lives in :mod:`controllers.ppo.bench` (imports torch and runs training).
+The training benchmark lives in :mod:`toolkit.bench.train`. The names below are imported on
+first use, so that reading :class:`TrainConfig` (``sleepcruise train --help``) loads no torch.
 """
 
-from controllers.ppo.agent import PPOController, controller_from_model, load_agent
-from controllers.ppo.config import POLICIES, TrainConfig, make_train_config, resolve_env_config
-from controllers.ppo.data import LevelAction, TripSeedWrapper, level_from_action, trip_pool
-from controllers.ppo.evaluation import evaluate_rewards
-from controllers.ppo.extractors import (
-    EXTRACTORS,
-    FEATURE_SCALES,
-    LSTMExtractor,
-    MLPExtractor,
-    TransformerExtractor,
-    feature_scales,
-)
-from controllers.ppo.model import make_model
-from controllers.ppo.persistence import save_agent
-from controllers.ppo.train import train
-from controllers.ppo.training_env import make_vec_env
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+#: public name → the module that defines it (imported on first use)
+_LAZY = {
+    "PPOController": "controllers.ppo.agent",
+    "controller_from_model": "controllers.ppo.agent",
+    "load_agent": "controllers.ppo.agent",
+    "POLICIES": "controllers.ppo.config",
+    "TrainConfig": "controllers.ppo.config",
+    "make_train_config": "controllers.ppo.config",
+    "resolve_env_config": "controllers.ppo.config",
+    "LevelAction": "controllers.ppo.data",
+    "TripSeedWrapper": "controllers.ppo.data",
+    "level_from_action": "controllers.ppo.data",
+    "trip_pool": "controllers.ppo.data",
+    "evaluate_rewards": "controllers.ppo.evaluation",
+    "EXTRACTORS": "controllers.ppo.extractors",
+    "FEATURE_SCALES": "controllers.ppo.extractors",
+    "LSTMExtractor": "controllers.ppo.extractors",
+    "MLPExtractor": "controllers.ppo.extractors",
+    "TransformerExtractor": "controllers.ppo.extractors",
+    "feature_scales": "controllers.ppo.extractors",
+    "make_model": "controllers.ppo.model",
+    "save_agent": "controllers.ppo.persistence",
+    "train": "controllers.ppo.train",
+    "make_vec_env": "controllers.ppo.training_env",
+}
+
+if TYPE_CHECKING:
+    from controllers.ppo.agent import PPOController, controller_from_model, load_agent
+    from controllers.ppo.config import (
+        POLICIES,
+        TrainConfig,
+        make_train_config,
+        resolve_env_config,
+    )
+    from controllers.ppo.data import LevelAction, TripSeedWrapper, level_from_action, trip_pool
+    from controllers.ppo.evaluation import evaluate_rewards
+    from controllers.ppo.extractors import (
+        EXTRACTORS,
+        FEATURE_SCALES,
+        LSTMExtractor,
+        MLPExtractor,
+        TransformerExtractor,
+        feature_scales,
+    )
+    from controllers.ppo.model import make_model
+    from controllers.ppo.persistence import save_agent
+    from controllers.ppo.train import train
+    from controllers.ppo.training_env import make_vec_env
 
 __all__ = [
     "EXTRACTORS", "FEATURE_SCALES", "LSTMExtractor", "MLPExtractor", "TransformerExtractor",
@@ -41,3 +79,15 @@ __all__ = [
     "make_model", "make_vec_env", "resolve_env_config", "save_agent", "train", "TrainConfig",
     "make_train_config",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'controllers.ppo' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
