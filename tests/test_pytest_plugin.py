@@ -9,7 +9,6 @@ import shutil
 import subprocess
 import sys
 import tomllib
-from importlib.metadata import entry_points
 from pathlib import Path
 
 import pytest
@@ -29,10 +28,6 @@ class Reckless(sleepcruise.Controller):
 def test_reckless_keeps_the_contract(sleepcruise_check):
     sleepcruise_check(Reckless)
 '''
-
-
-def entry_point_installed() -> bool:
-    return any(ep.value == PLUGIN for ep in entry_points(group="pytest11"))
 
 
 def declared_entry_points() -> dict[str, str]:
@@ -60,11 +55,15 @@ def test_the_entry_point_is_named_after_the_module() -> None:
     assert declared_entry_points() == {PLUGIN: PLUGIN}
 
 
-def run_pytest(folder: Path, *args: str, site: Path | None = None
+def run_pytest(folder: Path, *args: str, site: Path | None = None, autoload: bool = True
                ) -> subprocess.CompletedProcess[str]:
+    """pytest on ``folder`` in a subprocess; ``autoload=False``: no entry-point plugins load
+    (``PYTEST_DISABLE_PLUGIN_AUTOLOAD``), as in an environment without the package's."""
     env = dict(os.environ)
     env.pop("PYTEST_DISABLE_PLUGIN_AUTOLOAD", None)
     env.pop("PYTEST_ADDOPTS", None)
+    if not autoload:
+        env["PYTEST_DISABLE_PLUGIN_AUTOLOAD"] = "1"
     paths = [str(ROOT)] + ([str(site)] if site else [])
     env["PYTHONPATH"] = os.pathsep.join(paths + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return subprocess.run(
@@ -93,9 +92,9 @@ def test_a_users_test_file_passes_and_a_broken_controller_fails(user_tests: Path
 
 
 def test_the_fixtures_are_missing_without_the_plugin(user_tests: Path) -> None:
-    if entry_point_installed():
-        pytest.skip("the entry point is installed: the plugin loads without -p")
-    done = run_pytest(user_tests, "-k", "fixture or short_trip")
+    """Installed or not, the fixtures come from the plugin alone: with entry-point plugins
+    switched off and no ``-p``, a user's test that asks for one finds none."""
+    done = run_pytest(user_tests, "-k", "fixture or short_trip", autoload=False)
     assert "fixture 'sleepcruise_check' not found" in done.stdout, done.stdout
 
 
