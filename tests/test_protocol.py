@@ -68,9 +68,10 @@ def test_repro_runs_on_held_out_trips_with_the_tuned_baseline(monkeypatch, tmp_p
 
     test, train = get_split("test"), get_split("train")
     for quick in (True, False):
-        sc = repro_options.scale(quick)
-        assert set(sc["settings"]) <= set(test.settings) and set(sc["seeds"]) <= set(test.seeds)
-        assert set(sc["tune"].settings) <= set(train.settings)
+        scaled = repro_options.scale(quick)
+        assert set(scaled["settings"]) <= set(test.settings)
+        assert set(scaled["seeds"]) <= set(test.seeds)
+        assert set(scaled["tune"].settings) <= set(train.settings)
     full = repro_options.scale(False)
     assert len(full["settings"]) * len(full["seeds"]) >= 100
     monkeypatch.setattr(registry, "available", lambda: {})

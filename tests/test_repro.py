@@ -252,9 +252,9 @@ def test_quick_reproduction_drives_carla_town07_by_default(tmp_path: Path,
     quick_scale = repro_options.scale
 
     def tiny(quick: bool, map_kind: str = repro_options.REPRO_MAP) -> dict:
-        sc = quick_scale(quick, map_kind)
-        return {**sc, "settings": sc["settings"][:1], "seeds": sc["seeds"][:2],
-                "cloud_trips": 2, "tune": sc["tune"].subset(1, 1)}
+        scaled = quick_scale(quick, map_kind)
+        return {**scaled, "settings": scaled["settings"][:1], "seeds": scaled["seeds"][:2],
+                "cloud_trips": 2, "tune": scaled["tune"].subset(1, 1)}
 
     monkeypatch.setattr(repro_options, "scale", tiny)
     opts = repro_options.ReproOptions(out=tmp_path, quick=True, protocols=(), oracle=False,

@@ -89,8 +89,8 @@ def test_first_vehicles_are_placed_where_they_can_stop():
     )
     checked = 0
     for seed in range(30):
-        sc = build_scenario(cfg, seed)
-        veh, a = sc.initial_vehicles, sc.arrays
+        scenario = build_scenario(cfg, seed)
+        veh, a = scenario.initial_vehicles, scenario.arrays
         rows = sorted((k for k in range(1, len(veh)) if veh[k, K.V_ACTIVE] > 0.5),
                       key=lambda k: veh[k, K.V_S])
         for q, k in enumerate(rows):

@@ -156,17 +156,17 @@ def test_built_trips_never_creep_through_a_red_light():
                 {"route": {"length_m": 3000.0}, "traffic": {"density_veh_per_km": 10.0}}
             )
             b = NumbaBackend(cfg)
-            sc = b.reset(seed)
-            parts = [b.drive_section(level).ticks for _ in range(sc.route.n_sections)]
+            scenario = b.reset(seed)
+            parts = [b.drive_section(level).ticks for _ in range(scenario.route.n_sections)]
             t = np.concatenate([p["time_s"] for p in parts])
             s = np.concatenate([p["position_m"] for p in parts])
             v = np.concatenate([p["speed_mps"] for p in parts])
-            a = sc.arrays
+            a = scenario.arrays
             for j in np.flatnonzero(a.jct_control == sig):
                 i = int(np.searchsorted(s, a.jct_s_m[j], side="right"))
                 if i >= len(s):
                     continue
                 crossings += 1
-                if K.signal_phase(j, t[i], sc.signals) == 2:
+                if K.signal_phase(j, t[i], scenario.signals) == 2:
                     assert v[i] > 2.0, f"seed {seed} level {level} junction {j}: crept on red"
     assert crossings >= 40

@@ -63,9 +63,9 @@ def best_fixed_spec(opts: ReproOptions) -> str:
     ``train`` trips; its labelled spec ``BestFixed<k>=actn:<k>``. Writes ``tune_fixed.csv``."""
     from toolkit import protocol
 
-    sc = options.scale(opts.quick, opts.map_kind)
+    scaled = options.scale(opts.quick, opts.map_kind)
     level, table = protocol.tune_fixed_level(
-        sc["tune"], opts.results_dir / "tune_fixed", env_config=sc["env"],
+        scaled["tune"], opts.results_dir / "tune_fixed", env_config=scaled["env"],
         workers=opts.workers, progress=True)
     atomic_write_text(opts.results_dir / "tune_fixed.csv", table.to_csv(index=False))
     return protocol.best_fixed_spec(level)

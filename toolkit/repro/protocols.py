@@ -88,8 +88,8 @@ def protocol_agents(protocol: str, results: Path, quick: bool = False,
 
     if protocol not in PROTOCOLS:
         raise SystemExit(f"protocol {protocol!r}: unknown; available: {list(PROTOCOLS)}")
-    sc = options.scale(quick)
-    test_settings, test_seeds = tuple(sc["settings"]), tuple(int(s) for s in sc["seeds"])
+    scaled = options.scale(quick)
+    test_settings, test_seeds = tuple(scaled["settings"]), tuple(int(s) for s in scaled["seeds"])
     root = Path(results) / "protocols" / protocol
     agents: list[ProtocolAgent] = []
     if protocol == "generalisation":

@@ -56,17 +56,17 @@ def ensure_results(opts: ReproOptions) -> pd.DataFrame:
 def _build_results(opts: ReproOptions) -> pd.DataFrame:
     from toolkit.runner import run_comparison
 
-    sc = options.scale(opts.quick, opts.map_kind)
+    scaled = options.scale(opts.quick, opts.map_kind)
     agents = ([a.spec for a in protocols.ensure_protocol_agents(opts, "generalisation")]
               if "generalisation" in opts.protocols else [])
     oracle = [lineup.ORACLE_SPEC] if opts.oracle else []
     return run_comparison(
         lineup.controllers(list(opts.extra_controllers) + agents + oracle, opts.results_dir,
                     opts.quick, best_fixed=lineup.best_fixed_spec(opts)),
-        sc["settings"],
-        sc["seeds"],
+        scaled["settings"],
+        scaled["seeds"],
         opts.results_dir,
-        env_config=sc["env"],
+        env_config=scaled["env"],
         workers=opts.workers,
         progress=True,
     )

@@ -61,13 +61,13 @@ def stage_names() -> list[str]:
 def quick_description() -> str:
     """What ``--quick`` shortens, read from :func:`~toolkit.repro.options.scale` and
     :class:`~toolkit.repro.options.Fig3Options`."""
-    sc = options.scale(True)
+    scaled = options.scale(True)
     seeds, iterations, _ = Fig3Options(quick=True).resolved()
-    km = sc["env"]["route"]["length_m"] / 1000.0
+    km = scaled["env"]["route"]["length_m"] / 1000.0
     casadi = "" if lineup.OPTIONAL["mpc-casadi"][1] else ", no nonlinear MPC"
-    return (f"routes {km:g} km, results on {len(sc['settings'])} test settings × "
-            f"{len(sc['seeds'])} seeds ({sc['cloud_trips']} trips in Fig. 4), the constant "
-            f"baseline tuned on {sc['tune'].n_trips} trips, PPO agents {iterations} iterations "
+    return (f"routes {km:g} km, results on {len(scaled['settings'])} test settings × "
+            f"{len(scaled['seeds'])} seeds ({scaled['cloud_trips']} trips in Fig. 4), the constant "
+            f"baseline tuned on {scaled['tune'].n_trips} trips, PPO agents {iterations} iterations "
             f"× {seeds} seeds{casadi}")
 
 
