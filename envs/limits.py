@@ -8,14 +8,18 @@ limit
 is generous for real use; inputs beyond it are refused at the boundary with a message that says
 the limit.
 
-Physical bounds: a posted speed limit of at most 70 m/s (252 km/h, above any public road's);
+Physical bounds: a posted speed limit of at least 1 m/s (3.6 km/h, below the walking-pace
+limits of living streets and the 5 mph of car parks) and at most 70 m/s (252 km/h, above any
+public road's);
 a path curvature of at most 1/3 m⁻¹ (a 3 m turn radius, tighter than any car's ~5 m minimum
 turning circle radius); map coordinates within ±1000 km of the origin.
 """
 
 from __future__ import annotations
 
-#: Posted speed limit, m/s (70 m/s = 252 km/h ≈ 156.6 mph).
+#: Posted speed limit, m/s: [1, 70] (3.6–252 km/h ≈ 2.2–156.6 mph). Below 1 m/s a "road" is
+#: not driven but crept along (a trip's ETA grows as 1/limit: 1e-300 m/s gives 3e302 s).
+SPEED_LIMIT_MIN_MPS = 1.0
 SPEED_LIMIT_MAX_MPS = 70.0
 #: Smallest radius of any path (m): curvature |κ| ≤ 1 / MIN_TURN_RADIUS_M.
 MIN_TURN_RADIUS_M = 3.0

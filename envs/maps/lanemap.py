@@ -38,7 +38,7 @@ import numpy as np
 
 from envs import limits as L
 from envs.maps.roadmap import Edge, Node, RoadMap, validate_nodes
-from envs.maps.route import CONTROLS, MANEUVERS
+from envs.maps.route import CONTROLS, MANEUVERS, check_speed_limit
 
 LANE_MAP_VERSION = 2
 DIRECTIONS = ("forward", "backward")
@@ -170,6 +170,11 @@ def _check_path(path: LanePath, where: str) -> None:
                 f"{w} curvature_1pm = {kappa}: allowed |curvature| <= "
                 f"{L.CURVATURE_MAX_1PM:.6g} 1/m (turn radius >= {L.MIN_TURN_RADIUS_M:g} m)"
             )
+    if path.length_m > L.ROUTE_LENGTH_MAX_M:
+        raise ValueError(
+            f"{where}.pieces: {path.length_m:.6g} m long in all, allowed at most "
+            f"{L.ROUTE_LENGTH_MAX_M:g} m (the longest route)"
+        )
     for k, (x, y) in enumerate(path.points_xy_m):
         if not (math.isfinite(x) and math.isfinite(y) and max(abs(x), abs(y)) <= L.MAP_COORD_MAX_M):
             raise ValueError(
@@ -182,9 +187,11 @@ def validate_lane_map(lane_map: LaneMap) -> None:
     """Raise ValueError naming the field, value and what is allowed if the map is unusable.
 
     Nodes and edges get the bounds of :func:`envs.maps.roadmap.validate_road_map` (ids, coordinates,
-    lanes, speed limits); every edge has a driving path in at least one direction, every edge
-    path has pieces, turns join existing directed edges at the node they share, and some
-    directed edges form a strongly connected set (so routes can be chained forever).
+    lanes, speed limits in [1, 70] m/s); paths get pieces of curvature ≤ 1/3 m⁻¹, at most 100 km
+    long in all, and points within the map's coordinates; every edge has a driving path in at
+    least one direction, every edge path has pieces, turns join existing directed edges at the
+    node they share, and some directed edges form a strongly connected set (so routes can be
+    chained forever).
     """
     if len(lane_map.nodes) < 2:
         raise ValueError(f"nodes: {len(lane_map.nodes)} node(s), a map needs at least 2")
@@ -209,13 +216,7 @@ def validate_lane_map(lane_map: LaneMap) -> None:
                 raise ValueError(f"{w}.{end} = {getattr(e, end)}: no node with this id")
         if e.lanes not in (1, 2):
             raise ValueError(f"{w}.lanes = {e.lanes}: allowed 1 or 2")
-        if not (
-            math.isfinite(e.speed_limit_mps) and 0 < e.speed_limit_mps <= L.SPEED_LIMIT_MAX_MPS
-        ):
-            raise ValueError(
-                f"{w}.speed_limit_mps = {e.speed_limit_mps}: allowed "
-                f"(0, {L.SPEED_LIMIT_MAX_MPS:g}] m/s"
-            )
+        check_speed_limit(e.speed_limit_mps, f"{w}.speed_limit_mps")
         if fwd is None and bwd is None:
             raise ValueError(f"{w}: neither 'forward' nor 'backward' has a path; give one")
         for name, p in (("forward", fwd), ("backward", bwd)):

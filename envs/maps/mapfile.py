@@ -16,8 +16,9 @@ import`` from OpenDRIVE, :mod:`envs.maps.opendrive`); it loads as a
 A route file holds a planned :class:`envs.maps.route.Route` exactly (floats round-trip bit for bit).
 Bad content is refused with a :class:`envs.config.ConfigError` (a ValueError) naming the file,
 the field (``edges[3].lanes``), its value and what is allowed. Files get the bounds of
-:mod:`envs.limits` (the config's): speed limits ≤ 70 m/s, curvature ≤ 1/3 m⁻¹, a route at most
-100 km long with at most 2000 sections, bounded counts of nodes, edges, segments and points.
+:mod:`envs.limits` (the config's): posted speed limits in [1, 70] m/s, curvature ≤ 1/3 m⁻¹, a
+route at most 100 km long with at most 2000 sections, bounded counts of nodes, edges, segments
+and points.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from envs.config import ConfigError, read_text_file
 from envs.io import atomic_write_text
 from envs.maps.lanemap import LANE_MAP_VERSION, LaneMap, lane_map_from_dict, lane_map_to_dict
 from envs.maps.roadmap import Edge, Node, RoadMap, validate_road_map
-from envs.maps.route import CONTROLS, MANEUVERS, Junction, Route, Segment
+from envs.maps.route import CONTROLS, MANEUVERS, Junction, Route, Segment, check_speed_limit
 from envs.units import MPH_TO_MPS
 
 MAP_FORMAT = "sleepcruise-map"
@@ -208,14 +209,12 @@ def map_from_dict(data: dict[str, Any]) -> RoadMap:
                 "give exactly one of speed_limit_mps or speed_limit_mph"
             )
         if has_mps:
-            limit_mps = _bounded(
-                raw["speed_limit_mps"], f"{w}.speed_limit_mps", L.SPEED_LIMIT_MAX_MPS, "m/s"
-            )
+            where = f"{w}.speed_limit_mps"
+            limit_mps = check_speed_limit(_float(raw["speed_limit_mps"], where), where)
         else:
-            max_mph = L.SPEED_LIMIT_MAX_MPS / MPH_TO_MPS
-            limit_mps = (
-                _bounded(raw["speed_limit_mph"], f"{w}.speed_limit_mph", max_mph, "mph")
-                * MPH_TO_MPS
+            where = f"{w}.speed_limit_mph"
+            limit_mps = check_speed_limit(
+                _float(raw["speed_limit_mph"], where), where, "mph", MPH_TO_MPS
             )
         edges.append(
             Edge(
@@ -335,11 +334,9 @@ def route_from_dict(data: dict[str, Any]) -> Route:
                     _get(raw, "length_m", w), f"{w}.length_m", L.ROUTE_LENGTH_MAX_M, "m"
                 ),
                 curvature_1pm=_float(_get(raw, "curvature_1pm", w), f"{w}.curvature_1pm"),
-                speed_limit_mps=_bounded(
-                    _get(raw, "speed_limit_mps", w),
+                speed_limit_mps=check_speed_limit(
+                    _float(_get(raw, "speed_limit_mps", w), f"{w}.speed_limit_mps"),
                     f"{w}.speed_limit_mps",
-                    L.SPEED_LIMIT_MAX_MPS,
-                    "m/s",
                 ),
                 lanes=lanes,
                 edge_id=_int(_get(raw, "edge_id", w, -1), f"{w}.edge_id"),

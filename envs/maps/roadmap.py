@@ -21,7 +21,7 @@ from functools import cached_property
 import numpy as np
 
 from envs import limits as L
-from envs.maps.route import CONTROLS
+from envs.maps.route import CONTROLS, check_speed_limit
 
 
 @dataclass(frozen=True)
@@ -209,7 +209,7 @@ def validate_road_map(road_map: RoadMap) -> None:
 
     Routes are random walks without U-turns, so every node needs at least two edges and the
     graph must be connected. Bounds (:mod:`envs.limits`): at most 100 000 nodes and 200 000
-    edges; |x_m|, |y_m| ≤ 1000 km; chords 1 m … 100 km; speed limits in (0, 70] m/s; arc
+    edges; |x_m|, |y_m| ≤ 1000 km; chords 1 m … 100 km; speed limits in [1, 70] m/s; arc
     curvature ≤ 1/3 m⁻¹ (turn radius ≥ 3 m).
     """
     if len(road_map.nodes) < 2:
@@ -236,13 +236,7 @@ def validate_road_map(road_map: RoadMap) -> None:
             raise ValueError(f"edges[{i}].v = {e.v}: equals u, an edge needs two distinct nodes")
         if e.lanes not in (1, 2):
             raise ValueError(f"edges[{i}].lanes = {e.lanes}: allowed 1 or 2")
-        if not (
-            math.isfinite(e.speed_limit_mps) and 0 < e.speed_limit_mps <= L.SPEED_LIMIT_MAX_MPS
-        ):
-            raise ValueError(
-                f"edges[{i}].speed_limit_mps = {e.speed_limit_mps}: allowed "
-                f"(0, {L.SPEED_LIMIT_MAX_MPS:g}] m/s"
-            )
+        check_speed_limit(e.speed_limit_mps, f"edges[{i}].speed_limit_mps")
         chord_m = road_map.edge_chord_m(e)
         if chord_m < L.EDGE_CHORD_MIN_M:
             raise ValueError(

@@ -20,6 +20,24 @@ CONTROLS = ("none", "signal", "stop", "yield")
 MANEUVERS = ("straight", "left", "right")
 
 
+def check_speed_limit(value: float, where: str, unit: str = "m/s", unit_mps: float = 1.0) -> float:
+    """A posted speed limit ``value`` (in ``unit``, one of which is ``unit_mps`` m/s) in m/s;
+    ValueError naming ``where``, the value and the range [1, 70] m/s
+    (``limits.SPEED_LIMIT_MIN_MPS``, ``limits.SPEED_LIMIT_MAX_MPS``) in ``unit`` if outside."""
+    lo, hi = L.SPEED_LIMIT_MIN_MPS / unit_mps, L.SPEED_LIMIT_MAX_MPS / unit_mps
+    allowed = f"allowed a posted limit in [{lo:.6g}, {hi:.6g}] {unit}"
+    if not math.isfinite(value):
+        raise ValueError(f"{where} = {value!r}: must be finite; {allowed}")
+    if not 0.0 < value <= hi:
+        raise ValueError(f"{where} = {value!r}: not a speed in (0, {hi:.6g}] {unit}; {allowed}")
+    if value < lo:
+        raise ValueError(
+            f"{where} = {value!r}: below {lo:.6g} {unit} ({L.SPEED_LIMIT_MIN_MPS * 3.6:g} km/h), "
+            f"slower than any posted limit; {allowed}"
+        )
+    return value * unit_mps
+
+
 @dataclass(frozen=True)
 class Segment:
     """A stretch of route with constant properties.
@@ -90,7 +108,7 @@ class Route:
     def validate(self) -> None:
         """Raise ValueError if segments do not tile the route or values are out of range.
 
-        Bounds (:mod:`envs.limits`): route length ≤ 100 km; speed limits in (0, 70] m/s;
+        Bounds (:mod:`envs.limits`): route length ≤ 100 km; speed limits in [1, 70] m/s;
         |curvature| ≤ 1/3 m⁻¹ (3 m turn radius); at most 100 000 segments and junctions and
         2000 sections, each section ≥ 1 m; all numbers finite.
         """
@@ -117,11 +135,7 @@ class Route:
                 )
             if seg.length_m <= 0:
                 raise ValueError(f"{w}.length_m = {seg.length_m}: must be > 0")
-            if not 0.0 < seg.speed_limit_mps <= L.SPEED_LIMIT_MAX_MPS:
-                raise ValueError(
-                    f"{w}.speed_limit_mps = {seg.speed_limit_mps}: allowed "
-                    f"(0, {L.SPEED_LIMIT_MAX_MPS:g}] m/s"
-                )
+            check_speed_limit(seg.speed_limit_mps, f"{w}.speed_limit_mps")
             if abs(seg.curvature_1pm) > L.CURVATURE_MAX_1PM:
                 raise ValueError(
                     f"{w}.curvature_1pm = {seg.curvature_1pm}: allowed |curvature| <= "
