@@ -3,6 +3,7 @@ commands, registered in the order ``--help`` lists them."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from typing import Annotated, Any
 
@@ -10,7 +11,7 @@ import typer
 
 from toolkit.cli import drive, evaluate, listing, repro, results, soak, studies, train
 from toolkit.cli.bench import bench_app
-from toolkit.cli.errors import STATE, ErrorBoundary
+from toolkit.cli.errors import STATE, ErrorBoundary, closed_output, output_closed
 from toolkit.cli.maps import maps_app
 
 app = typer.Typer(
@@ -68,5 +69,14 @@ app.add_typer(maps_app, name="maps")
 
 
 def main() -> None:
-    """The console script ``sleepcruise``."""
-    app()
+    """The console script ``sleepcruise``. Output to a closed pipe ends quietly, exit 141
+    (:func:`toolkit.cli.errors.output_closed`), also when it shows only as the last flush."""
+    try:
+        try:
+            app()
+        finally:
+            sys.stdout.flush()
+    except (BrokenPipeError, SystemExit) as err:
+        if not closed_output(err):
+            raise
+        raise SystemExit(output_closed().exit_code) from None
