@@ -17,7 +17,8 @@ import pandas as pd
 from gymnasium import spaces
 
 from envs import kernel as K
-from envs.config import EnvConfig, make_env_config
+from envs import limits as L
+from envs.config import ConfigError, EnvConfig, make_env_config
 from envs.gym.features import FeatureCarry, state_vector
 from envs.gym.record import SECTION_FIELDS, STATE_FIELDS, TripRecord
 from envs.gym.reward import eps_ratio, late_rate, reward
@@ -30,6 +31,20 @@ from envs.vehicle.longitudinal import LongitudinalController
 from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
 
 N_STATE = len(STATE_FIELDS)
+
+
+def _checked_seed(seed: Any, name: str) -> int | None:
+    """``seed`` (None, or an integer in [0, limits.SEED_MAX], the int64 range the kernel and
+    numpy's seed sequences take) as an int; ConfigError naming it, its value and the range."""
+    if seed is None:
+        return None
+    if (isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
+            or not 0 <= seed <= L.SEED_MAX):
+        raise ConfigError(
+            f"{name} = {seed!r}: allowed None or an integer in [0, {L.SEED_MAX}] (2**63 - 1), "
+            "not a bool"
+        )
+    return int(seed)
 
 
 class SleepCruiseEnv(gym.Env):
@@ -96,22 +111,24 @@ class SleepCruiseEnv(gym.Env):
         self.low_level = controller
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        # ours before gymnasium's check (a gymnasium.error.Error); without options' trip_seed
+        # the seed is the trip seed too
+        own_trip_seed = isinstance(options, dict) and "trip_seed" in options
+        seed = _checked_seed(seed, "seed" if own_trip_seed else "seed = trip_seed")
         super().reset(seed=seed)
         options = dict(options or {})
         unknown = set(options) - {"trip_seed", "low_level"}
         if unknown:
             raise ValueError(
                 f"reset options {sorted(unknown)}: unknown; allowed: "
-                "'trip_seed' (int >= 0), 'low_level' (LongitudinalController)"
+                "'trip_seed' (int in [0, 2**63 - 1]), 'low_level' (LongitudinalController)"
             )
         if "low_level" in options:
             self.set_low_level(options["low_level"])
         trip_seed = options.get("trip_seed", seed)
         if trip_seed is None:
             trip_seed = int(self.np_random.integers(0, 2**31 - 1))
-        if (isinstance(trip_seed, (bool, np.bool_))
-                or not isinstance(trip_seed, (int, np.integer)) or trip_seed < 0):
-            raise ValueError(f"trip_seed = {trip_seed!r}: must be an int >= 0 (not a bool)")
+        trip_seed = _checked_seed(trip_seed, "trip_seed")
         scenario = self.backend.reset(int(trip_seed))
         self.sleep_model.reset()
         if self.low_level is not None:
