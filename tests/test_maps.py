@@ -403,3 +403,117 @@ def test_a_cut_just_past_a_segment_end_leaves_no_tiny_segment() -> None:
         assert len(cut.segments) == 6
         assert cut.segments[:5] == full.segments[:5]
         assert all(j.s_m < cut.segments[-1].s_end_m for j in cut.junctions)
+
+
+# --- physical bounds: a posted speed limit in [1, 70] m/s, paths at most 100 km ----------------
+
+SHIPPED_TOWN07 = Path(__file__).resolve().parents[1] / "envs" / "data" / "town07" / "town07.json"
+
+
+def _write(tmp_path: Path, data: dict, name: str = "bad.json") -> Path:
+    path = tmp_path / name
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "expected"),
+    [
+        ("speed_limit_mps", 1e-300, ["= 1e-300", "below 1 m/s", "[1, 70] m/s"]),
+        ("speed_limit_mps", 0.999, ["= 0.999", "[1, 70] m/s"]),
+        ("speed_limit_mps", 0.0, ["= 0.0", "[1, 70] m/s"]),
+        ("speed_limit_mps", 70.001, ["= 70.001", "[1, 70] m/s"]),
+        ("speed_limit_mph", 1e-300, ["= 1e-300", "[2.23694, 156.586] mph"]),
+        ("speed_limit_mph", 2.0, ["= 2.0", "[2.23694, 156.586] mph"]),
+    ],
+)
+def test_map_file_speed_limit_outside_posted_range_is_refused(
+    tmp_path: Path, field: str, value: float, expected: list[str]
+) -> None:
+    def edit(d: dict) -> None:
+        d["edges"][4].pop("speed_limit_mps")
+        d["edges"][4][field] = value
+
+    bad = _corrupt(tmp_path, edit)
+    with pytest.raises(ConfigError) as info:
+        load_map(bad)
+    msg = str(info.value)
+    assert len(msg.splitlines()) == 1 and f"map file {str(bad)!r}" in msg
+    for text in [f"edges[4].{field}", *expected]:
+        assert text in msg, (text, msg)
+
+
+@pytest.mark.parametrize("limit_mps", [1.0, 70.0])
+def test_map_file_speed_limits_at_the_bounds_load(tmp_path: Path, limit_mps: float) -> None:
+    bad = _corrupt(tmp_path, _set(("edges", 4, "speed_limit_mps"), limit_mps))
+    assert load_map(bad).edges[4].speed_limit_mps == limit_mps
+
+
+@pytest.mark.parametrize("value", [1e-300, 0.5])
+def test_route_file_speed_limit_below_a_walking_pace_is_refused(tmp_path: Path, value) -> None:
+    save_route(_route(7, 1000.0), tmp_path / "r.json")
+    data = json.loads((tmp_path / "r.json").read_text())
+    data["segments"][3]["speed_limit_mps"] = value
+    bad = _write(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        load_route(bad)
+    msg = str(info.value)
+    assert len(msg.splitlines()) == 1 and f"route file {str(bad)!r}" in msg
+    assert f"segments[3].speed_limit_mps = {value!r}" in msg and "[1, 70] m/s" in msg
+
+
+def test_route_at_one_metre_per_second_still_loads(tmp_path: Path) -> None:
+    save_route(_route(7, 1000.0), tmp_path / "r.json")
+    data = json.loads((tmp_path / "r.json").read_text())
+    for seg in data["segments"]:
+        seg["speed_limit_mps"] = 1.0
+    route = load_route(_write(tmp_path, data))
+    assert {s.speed_limit_mps for s in route.segments} == {1.0}
+
+
+def test_segment_built_in_code_gets_the_same_bound() -> None:
+    route = Route((Segment(0.0, 500.0, 0.0, 1e-300, 1),), (), np.array([0.0, 500.0]))
+    with pytest.raises(ValueError, match=r"segments\[0\]\.speed_limit_mps = 1e-300: .*\[1, 70\]"):
+        route.validate()
+
+
+def test_lane_map_speed_limit_and_path_length_are_bounded(tmp_path: Path) -> None:
+    data = json.loads(SHIPPED_TOWN07.read_text())
+    slow = json.loads(json.dumps(data))
+    slow["edges"][2]["speed_limit_mps"] = 1e-300
+    with pytest.raises(ConfigError) as info:
+        load_map(_write(tmp_path, slow, "slow.json"))
+    assert "edges[2].speed_limit_mps = 1e-300" in str(info.value)
+    assert "[1, 70] m/s" in str(info.value) and "slow.json" in str(info.value)
+    long = json.loads(json.dumps(data))
+    path = next(p for p in (long["edges"][0]["forward"], long["edges"][0]["backward"]) if p)
+    path["pieces"] = [[60_000.0, 0.0], [60_000.0, 0.0]]
+    with pytest.raises(ConfigError, match=r"edges\[0\]\.(forward|backward)\.pieces: 120000 m "
+                                          r"long in all, allowed at most 100000 m"):
+        load_map(_write(tmp_path, long, "long.json"))
+
+
+GENERATED_SEEDS = (*range(40), 2**31 - 1, 2**63 - 1)
+
+
+@pytest.mark.parametrize("seed", GENERATED_SEEDS)
+def test_every_generated_map_and_its_routes_pass_the_bounds(tmp_path: Path, seed: int) -> None:
+    """What the generator makes (and the planner plans on it) loads from a file unchanged."""
+    m = generate_town07_map(seed)
+    save_map(m, tmp_path / "map.json")
+    assert load_map(tmp_path / "map.json") == m
+    for length_m, spacing_m in ((6000.0, 300.0), (1234.5, 50.0)):
+        route = plan_route(m, np.random.default_rng(seed), length_m, spacing_m)
+        save_route(route, tmp_path / "route.json")
+        assert routes_equal(load_route(tmp_path / "route.json"), route)
+
+
+def test_shipped_town07_and_its_routes_pass_the_bounds(tmp_path: Path) -> None:
+    from envs.maps.planner import plan_nav_route
+
+    town = load_map(SHIPPED_TOWN07)
+    assert min(e.speed_limit_mps for e in town.edges) >= 1.0
+    for seed in range(5):
+        route = plan_nav_route(town, np.random.default_rng(seed), 6000.0, 300.0)
+        save_route(route, tmp_path / "route.json")
+        assert routes_equal(load_route(tmp_path / "route.json"), route)
