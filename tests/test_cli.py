@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from envs.config import ConfigError
 from toolkit import cli
 from toolkit.cli import repro as repro_cmd
 from toolkit.cli.options import int_list
@@ -220,3 +221,115 @@ def test_help_needs_no_torch() -> None:
             "assert 'torch' not in sys.modules and 'controllers.ppo' not in sys.modules")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+# --- output to a closed pipe; which exceptions are the user's; physically wrong route files ----
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run_into_closed_pipe(argv: list[str]) -> tuple[int, str]:
+    """Run ``argv`` (a python command line) with stdout a pipe whose reader has already
+    closed (``... | head -0``), in this checkout; its exit status and stderr."""
+    import os
+    import subprocess
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader is gone before the first byte is written
+    paths = [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
+    try:
+        proc = subprocess.run([sys.executable, *argv], stdout=write_end, stderr=subprocess.PIPE,
+                              text=True, env=env, cwd=REPO, timeout=300)
+    finally:
+        os.close(write_end)
+    return proc.returncode, proc.stderr
+
+
+@pytest.mark.parametrize("args", [["--help"], ["drive", "--help"], ["maps", "--help"],
+                                  ["controllers"], []])
+def test_output_into_a_closed_pipe_ends_quietly_with_141(args: list[str]) -> None:
+    """`sleepcruise --help | head -1`, `sleepcruise controllers | head -1`: no error line,
+    exit 128 + SIGPIPE (the help is printed by typer/rich while parsing, inside main)."""
+    code, err = _run_into_closed_pipe(["-m", "toolkit.cli", *args])
+    assert (code, err) == (141, ""), err
+
+
+def test_a_broken_pipe_at_the_last_flush_ends_quietly_too() -> None:
+    """Output still buffered when the command returns fails only at the final flush."""
+    script = ("import sys\nimport toolkit.cli.app\na = sys.modules['toolkit.cli.app']\n"
+              "def app():\n"
+              "    sys.stdout.write('buffered, not flushed\\n')\n"
+              "    raise SystemExit(0)\n"
+              "a.app = app\na.main()\n")
+    code, err = _run_into_closed_pipe(["-c", script])
+    assert (code, err) == (141, ""), err
+
+
+class _ClusterDown(RuntimeError):
+    """A RuntimeError a lower module marks as the user's to fix."""
+
+    user_error = True
+
+
+def _raise(exc: BaseException) -> None:
+    raise exc
+
+
+def _broken_pipe_seen_by_rich() -> None:
+    try:
+        raise BrokenPipeError(32, "Broken pipe")
+    except BrokenPipeError:
+        raise SystemExit(1) from None  # rich.console.Console.on_broken_pipe does this
+
+
+@pytest.mark.parametrize(("make", "code", "needle"), [
+    (lambda: _raise(ConfigError("route.length_m = 5: allowed [200, 100000]")), 2, "length_m = 5"),
+    (lambda: _raise(ValueError("--ray = 'x': not an address")), 2, "--ray = 'x'"),
+    (lambda: _raise(ConnectionError("ray at 10.0.0.1:6379 does not answer")), 2, "10.0.0.1"),
+    (lambda: _raise(_ClusterDown("--ray local: the Ray head did not start")), 2, "did not start"),
+    (lambda: _raise(RuntimeError("a bug")), 1, "internal error (RuntimeError: a bug)"),
+    (lambda: _raise(BrokenPipeError(32, "Broken pipe")), 141, None),
+    (_broken_pipe_seen_by_rich, 141, None),
+])
+def test_error_boundary_maps_exception_types_to_exit_codes(
+    make, code: int, needle: str | None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import typer
+
+    from toolkit.cli.errors import STATE, ErrorBoundary
+
+    monkeypatch.setitem(STATE, "debug", False)
+    app = typer.Typer(cls=ErrorBoundary)
+
+    @app.callback()
+    def _root() -> None:
+        """Root."""
+
+    @app.command("go")
+    def _go() -> None:
+        make()
+
+    r = CliRunner().invoke(app, ["go"], prog_name="sleepcruise")
+    assert r.exit_code == code, (r.output, r.exception)
+    if needle is None:
+        assert r.stdout == "" and r.stderr == ""
+    else:
+        assert_one_line_error(r, needle)
+
+
+def test_a_route_file_with_a_creeping_speed_limit_is_refused(tmp_path: Path) -> None:
+    """A route whose segments are posted at 1e-300 m/s was driven (ETA 3e302 s, reward 1.00):
+    now one line naming the file, the field, the value and the range; exit 2."""
+    route = {"format": "sleepcruise-route", "version": 1, "junctions": [],
+             "segments": [{"s_start_m": 0.0, "length_m": 600.0, "curvature_1pm": 0.0,
+                           "speed_limit_mps": 1e-300, "lanes": 1}],
+             "checkpoints_m": [0.0, 300.0, 600.0]}
+    path = tmp_path / "route.json"
+    path.write_text(json.dumps(route))
+    env = tmp_path / "env.json"
+    env.write_text(json.dumps({"route": {"path": str(path)}}))
+    r = invoke("drive", "--config", env)
+    assert r.exit_code == 2
+    assert_one_line_error(r, f"route file {str(path)!r}", "segments[0].speed_limit_mps = 1e-300",
+                          "[1, 70] m/s")
