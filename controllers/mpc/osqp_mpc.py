@@ -53,6 +53,18 @@ change (each a KKT refactorisation).
 Each solve warm-starts from the previous primal/dual solution moved on by the time elapsed.
 The returned :class:`controllers.mpc.base.Plan` is on the period grid (commands held over
 their blocks, states rolled out through the exact model).
+
+Copies (snapshots): the built OSQP solver cannot be copied, and its state is not a function
+of this object's arrays alone: each matrix update re-runs OSQP's scaling on data unscaled
+from the previous scaling (so the scaled data carry the rounding of every update since the
+setup, and the cost scaling the linear cost of that moment), the adaptive ρ moves during
+solves, and a solve that is not warm-started (after a fallback or a standstill hold) starts
+from the last solve's final iterates. The MPC therefore keeps a :class:`_SolverLog` of the
+calls the solver's state depends on — the setup's data, every matrix update with the vector
+update before it, and, since the last warm start, that warm start, ρ then and the solves and
+updates that followed — and a copy replays it into a fresh solver before its first solve
+(:meth:`OsqpMPC._replay`), which then continues bit for bit as the original would (with a
+``time_budget_s`` a solve's iterations depend on the wall clock, so no copy can repeat them).
 """
 
 from __future__ import annotations
@@ -409,6 +421,80 @@ def _warm_up_once() -> None:
     _WARM[0] = True
 
 
+def _frozen(a: np.ndarray | None) -> np.ndarray | None:
+    """A read-only copy (log entries are shared between copies of an MPC, never modified)."""
+    if a is None:
+        return None
+    out = np.array(a, dtype=np.float64 if a.dtype.kind == "f" else a.dtype)
+    out.setflags(write=False)
+    return out
+
+
+def _csc_parts(mat: sp.csc_matrix) -> tuple[Any, ...]:
+    """A CSC matrix as read-only (data, indices, indptr) and its shape."""
+    return (_frozen(mat.data), _frozen(mat.indices), _frozen(mat.indptr), mat.shape)
+
+
+def _csc_of(parts: tuple[Any, ...]) -> sp.csc_matrix:
+    """The CSC matrix of :func:`_csc_parts` (fresh arrays; explicit zeros kept)."""
+    data, indices, indptr, shape = parts
+    return sp.csc_matrix((data.copy(), indices.copy(), indptr.copy()), shape=shape)
+
+
+class _SolverLog:
+    """The OSQP calls a solver's state depends on, to build an identical solver in a copy.
+
+    ``setup``: the setup's (P, q, A, l, u), P and A as CSC (data, indices, indptr, shape).
+    ``history``: ``("vec", q, l, u)`` and ``("mat", P_x, A_x, A_i)`` updates in call order,
+    a vector update kept only when a matrix update follows it, or when it is the last one
+    (a later vector update overwrites q, l, u and the constraint types; a solve changes only
+    ρ and the iterates). ``tail``: the calls since the last warm start, which set the
+    iterates: ``("rho", ρ)`` (the solver's ρ then), ``("warm", x, y)``, ``("solve",)`` and
+    the updates after it, in order (a solve that is not warm-started starts from the
+    previous one's end). Entries are tuples of read-only arrays, shared by copies.
+    """
+
+    def __init__(self, setup: tuple[Any, ...]) -> None:
+        self.setup = setup
+        self.history: list[tuple[Any, ...]] = []
+        self.tail: list[tuple[Any, ...]] = []
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _SolverLog:
+        new = _SolverLog(self.setup)  # entries are immutable: share them, copy the lists
+        new.history = list(self.history)
+        new.tail = list(self.tail)
+        return new
+
+    def _keep(self, entry: tuple[Any, ...]) -> None:
+        hist = self.history
+        if entry[0] == "vec" and hist and hist[-1][0] == "vec":
+            hist[-1] = entry  # overwritten before any matrix update saw it
+        else:
+            hist.append(entry)
+
+    def vec(self, q: np.ndarray, lo: np.ndarray, up: np.ndarray) -> None:
+        self.tail.append(("vec", _frozen(q), _frozen(lo), _frozen(up)))
+
+    def mat(self, p_x: np.ndarray | None, a_x: np.ndarray | None,
+            a_i: np.ndarray | None) -> None:
+        self.tail.append(("mat", _frozen(p_x), _frozen(a_x), _frozen(a_i)))
+
+    def warm(self, x: np.ndarray, y: np.ndarray, rho: float) -> None:
+        """A warm start: the iterates no longer depend on earlier solves; the updates since
+        the last warm start move to the history."""
+        for entry in self.tail:
+            if entry[0] in ("vec", "mat"):
+                self._keep(entry)
+        self.tail = [("rho", float(rho)), ("warm", _frozen(x), _frozen(y))]
+
+    def solve(self) -> None:
+        self.tail.append(("solve",))
+
+    def entries(self) -> list[tuple[Any, ...]]:
+        """Every call after the setup, in the order to replay them."""
+        return self.history + self.tail
+
+
 class OsqpMPC(MpcBase):
     """Linear MPC in OSQP (see module docstring). Options: :class:`OsqpOptions`."""
 
@@ -423,6 +509,7 @@ class OsqpMPC(MpcBase):
         self._built_model: LinearModel | None = None
         self._lim_slope: np.ndarray | None = None
         self._env_slope: np.ndarray | None = None
+        self._log: _SolverLog | None = None
         super().__init__(options, **kwargs)
         assert isinstance(self.options, OsqpOptions)
         self.osqp_settings = {**DEFAULT_OSQP_SETTINGS, **self.options.osqp_settings}
@@ -434,14 +521,16 @@ class OsqpMPC(MpcBase):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
-        self._built_key = None  # rebuilt on the next solve
-        self._built_model = None
+        self._built_model = None  # the solver is replayed from its log on the next solve
+        if getattr(self, "_log", None) is None:
+            self._built_key = None  # no log (never built): built on the next solve
 
     def _reset_solver(self) -> None:
         self._solver = None
         self._ext = None
         self._built_key = None
         self._built_model = None
+        self._log = None
 
     def _reset_warm_start(self) -> None:
         self._last_z: np.ndarray | None = None  # scaled primal (OSQP's z̃)
@@ -576,11 +665,42 @@ class OsqpMPC(MpcBase):
         self._fill(problem, renew=True)
         a_csc.data[self.a_idx_slope] = self._slope_values()
         self.a_data = a_csc.data.copy()
+        setup = (_csc_parts(p_csc), _frozen(self.q), _csc_parts(a_csc), _frozen(self.l),
+                 _frozen(self.u))
+        self._setup_solver(setup)
+        self._log = _SolverLog(setup)
+        self._built_key = model.key
+        self._built_model = model
+
+    def _setup_solver(self, setup: tuple[Any, ...]) -> None:
+        """A fresh OSQP solver set up with ``setup`` (the parts :class:`_SolverLog` keeps)."""
+        p_parts, q, a_parts, lo, up = setup
         solver = osqp.OSQP()
-        solver.setup(p_csc, self.q, a_csc, self.l, self.u, **self.osqp_settings)
+        solver.setup(_csc_of(p_parts), q.copy(), _csc_of(a_parts), lo.copy(), up.copy(),
+                     **self.osqp_settings)
         self._solver = solver
         self._ext = solver._solver  # the compiled solver: vectors in, no per-call wrapping
-        self._built_key = model.key
+
+    def _replay(self, model: LinearModel) -> None:
+        """Rebuild the solver of a copy from its :class:`_SolverLog`: the same setup, the
+        same updates, ρ and warm start and the solves since, so that its scaled data,
+        scaling, ρ, factorisation and iterates are the original's, bit for bit."""
+        log = self._log
+        assert log is not None
+        self._setup_solver(log.setup)
+        ext = self._ext
+        for entry in log.entries():
+            kind = entry[0]
+            if kind == "vec":
+                ext.update_data_vec(q=entry[1], l=entry[2], u=entry[3])
+            elif kind == "mat":
+                ext.update_data_mat(P_x=entry[1], P_i=None, A_x=entry[2], A_i=entry[3])
+            elif kind == "rho":
+                ext.update_rho(entry[1])
+            elif kind == "warm":
+                ext.warm_start(entry[1], entry[2])
+            else:
+                ext.solve()
         self._built_model = model
 
     def _slope_values(self) -> np.ndarray:
@@ -657,6 +777,8 @@ class OsqpMPC(MpcBase):
     # -- one step ----------------------------------------------------------------------------
     def _prepare(self, problem: StepProblem) -> None:
         model = problem.model
+        if self._solver is None and self._log is not None and self._built_key == model.key:
+            self._replay(model)  # a copy: the original's solver, rebuilt call for call
         if self._solver is None or (model is not self._built_model
                                     and self._built_key != model.key):
             self._build(problem)
@@ -678,7 +800,9 @@ class OsqpMPC(MpcBase):
             _shift_dual(self._last_y, self.node_t, problem.time_s - self._last_time_s,
                         self._block_rows, y0)
             ext.warm_start(z0, y0)
+            self._log.warm(z0, y0, ext.get_settings().rho)
         ext.solve()
+        self._log.solve()
         info = ext.info
         status = str(info.status)
         if status not in OK_STATUSES:
@@ -712,10 +836,13 @@ class OsqpMPC(MpcBase):
         if problem.level != self._weights_level:
             p_csc, _ = self._p_pattern(problem).csc()
             self.q = self._q_vector(problem)
-            ext.update_data_mat(P_x=p_csc.data.copy(), P_i=None, A_x=None, A_i=None)
+            p_x = p_csc.data.copy()
+            ext.update_data_mat(P_x=p_x, P_i=None, A_x=None, A_i=None)
+            self._log.mat(p_x, None, None)
             self._weights_level = problem.level
         slopes_changed = self._fill(problem)
         ext.update_data_vec(q=self.q, l=self.l, u=self.u)
+        self._log.vec(self.q, self.l, self.u)
         ax_vals = [self._slope_values()] if slopes_changed else []
         ax_idx = [self.a_idx_slope] if slopes_changed else []
         if problem.headway_s != self._headway:
@@ -728,3 +855,4 @@ class OsqpMPC(MpcBase):
             if np.any(self.a_data[idx] != vals):
                 self.a_data[idx] = vals
                 ext.update_data_mat(P_x=None, P_i=None, A_x=vals, A_i=idx)
+                self._log.mat(None, vals, idx)
