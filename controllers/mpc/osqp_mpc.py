@@ -425,8 +425,8 @@ def _frozen(a: np.ndarray | None) -> np.ndarray | None:
     """A read-only copy (log entries are shared between copies of an MPC, never modified)."""
     if a is None:
         return None
-    out = np.array(a, dtype=np.float64 if a.dtype.kind == "f" else a.dtype)
-    out.setflags(write=False)
+    out = a.copy()
+    out.flags.writeable = False
     return out
 
 
@@ -448,32 +448,41 @@ class _SolverLog:
     ``history``: ``("vec", q, l, u)`` and ``("mat", P_x, A_x, A_i)`` updates in call order,
     a vector update kept only when a matrix update follows it, or when it is the last one
     (a later vector update overwrites q, l, u and the constraint types; a solve changes only
-    ρ and the iterates). ``tail``: the calls since the last warm start, which set the
-    iterates: ``("rho", ρ)`` (the solver's ρ then), ``("warm", x, y)``, ``("solve",)`` and
-    the updates after it, in order (a solve that is not warm-started starts from the
-    previous one's end). Entries are tuples of read-only arrays, shared by copies.
+    ρ and the iterates), and its bounds only while it is the last one (OSQP's scaling, which
+    a matrix update re-runs, reads P, A and q, not the bounds). ``tail``: the calls since the
+    last warm start, which set the iterates: ``("rho", ρ)`` (the solver's ρ then),
+    ``("warm", x, y)``, ``("solve",)`` and the updates after it, in order (a solve that is
+    not warm-started starts from the previous one's end). Entries are tuples of arrays that
+    are never written to after they are logged, so copies share them.
     """
 
     def __init__(self, setup: tuple[Any, ...]) -> None:
         self.setup = setup
         self.history: list[tuple[Any, ...]] = []
         self.tail: list[tuple[Any, ...]] = []
+        self._bounds_at: int | None = None  # the history's vector update that keeps l, u
 
     def __deepcopy__(self, memo: dict[int, Any]) -> _SolverLog:
         new = _SolverLog(self.setup)  # entries are immutable: share them, copy the lists
         new.history = list(self.history)
         new.tail = list(self.tail)
+        new._bounds_at = self._bounds_at
         return new
 
     def _keep(self, entry: tuple[Any, ...]) -> None:
         hist = self.history
-        if entry[0] == "vec" and hist and hist[-1][0] == "vec":
-            hist[-1] = entry  # overwritten before any matrix update saw it
-        else:
-            hist.append(entry)
+        if entry[0] == "vec":
+            if hist and hist[-1][0] == "vec":
+                hist[-1] = entry  # overwritten before any matrix update saw it
+                return
+            if self._bounds_at is not None:  # superseded: only its q still matters
+                hist[self._bounds_at] = ("vec", hist[self._bounds_at][1], None, None)
+            self._bounds_at = len(hist)
+        hist.append(entry)
 
     def vec(self, q: np.ndarray, lo: np.ndarray, up: np.ndarray) -> None:
-        self.tail.append(("vec", _frozen(q), _frozen(lo), _frozen(up)))
+        """A vector update (every step: plain copies, never written to)."""
+        self.tail.append(("vec", q.copy(), lo.copy(), up.copy()))
 
     def mat(self, p_x: np.ndarray | None, a_x: np.ndarray | None,
             a_i: np.ndarray | None) -> None:
@@ -483,9 +492,9 @@ class _SolverLog:
         """A warm start: the iterates no longer depend on earlier solves; the updates since
         the last warm start move to the history."""
         for entry in self.tail:
-            if entry[0] in ("vec", "mat"):
+            if entry[0] == "vec" or entry[0] == "mat":
                 self._keep(entry)
-        self.tail = [("rho", float(rho)), ("warm", _frozen(x), _frozen(y))]
+        self.tail = [("rho", rho), ("warm", x.copy(), y.copy())]
 
     def solve(self) -> None:
         self.tail.append(("solve",))
@@ -680,6 +689,7 @@ class OsqpMPC(MpcBase):
                      **self.osqp_settings)
         self._solver = solver
         self._ext = solver._solver  # the compiled solver: vectors in, no per-call wrapping
+        self._rho = self._ext.get_settings().rho  # OSQP's ρ now (the adaptation moves it)
 
     def _replay(self, model: LinearModel) -> None:
         """Rebuild the solver of a copy from its :class:`_SolverLog`: the same setup, the
@@ -701,6 +711,7 @@ class OsqpMPC(MpcBase):
                 ext.warm_start(entry[1], entry[2])
             else:
                 ext.solve()
+        self._rho = ext.get_settings().rho  # the original's ρ (the replayed solves moved it)
         self._built_model = model
 
     def _slope_values(self) -> np.ndarray:
@@ -800,10 +811,12 @@ class OsqpMPC(MpcBase):
             _shift_dual(self._last_y, self.node_t, problem.time_s - self._last_time_s,
                         self._block_rows, y0)
             ext.warm_start(z0, y0)
-            self._log.warm(z0, y0, ext.get_settings().rho)
+            self._log.warm(z0, y0, self._rho)
         ext.solve()
         self._log.solve()
         info = ext.info
+        if info.rho_updates:  # ρ moved in this solve (read only then: the settings are copied)
+            self._rho = ext.get_settings().rho
         status = str(info.status)
         if status not in OK_STATUSES:
             self._last_failure = f"{STATUS_CATEGORY.get(status, 'numerical')}: osqp {status}"
