@@ -4,6 +4,7 @@ gives up, and bad MPC options from the command line."""
 
 from __future__ import annotations
 
+import copy
 import pickle
 import subprocess
 import sys
@@ -105,6 +106,29 @@ def test_snapshot_restore_with_mpc_seated(spec: str) -> None:
         env.step(np.array([5.0]))
         tables.append(env.unwrapped.trip_record().sections.drop(columns="decision_time_s"))
     pd.testing.assert_frame_equal(tables[0], tables[1])
+
+
+@pytest.mark.parametrize("osqp_settings", [{}, {"max_iter": 25}], ids=["nominal", "max_iter=25"])
+def test_osqp_copy_at_any_call_continues_bit_for_bit(osqp_settings: dict[str, Any]) -> None:
+    """A deep copy or a pickle of ``mpc-osqp`` taken between any two calls gives the commands
+    the original gives on the same contexts: its solver is replayed (scaling, ρ, warm start,
+    and, after a failed solve or a standstill hold, the iterates the next solve starts
+    from). ``max_iter=25`` makes solves fail (iteration limit) so the cold restarts are
+    copied too."""
+    contexts = [ctx for ctx, _, _ in _drive_spy(oracle=False).seen]
+    mpc = OsqpMPC(level=5.0, osqp_settings=osqp_settings, max_consecutive_fallbacks=10_000)
+    copies: dict[int, OsqpMPC] = {}
+    commands = []
+    for k, ctx in enumerate(contexts):
+        if k % 23 == 0:
+            copies[k] = copy.deepcopy(mpc) if k % 2 else pickle.loads(pickle.dumps(mpc))
+        commands.append(mpc.command(ctx))
+    assert mpc.holds > 0
+    if osqp_settings:
+        assert mpc.fallbacks_by_category["iteration_limit"] > 10
+    for k, clone in copies.items():
+        again = [clone.command(ctx) for ctx in contexts[k:k + 40]]
+        assert again == commands[k:k + 40], f"copy taken at call {k}"
 
 
 def _sections(ctrl: Any, sections: int = 2) -> pd.DataFrame:
