@@ -108,7 +108,9 @@ class MpcBase(ABC):
 
     Snapshots: pickling or deep-copying an MPC drops the attributes named in
     :attr:`_unpicklable_attrs` (built solvers; they are set to ``None`` on restore, and the
-    subclass rebuilds them on the next solve when its solver attribute is ``None``).
+    subclass rebuilds them on the next solve when its solver attribute is ``None``). A copy
+    must continue exactly as the original would: a solver whose state is not a function of
+    the object's arrays is rebuilt to that state (``mpc-osqp`` replays a log of its calls).
     """
 
     compiled = False
