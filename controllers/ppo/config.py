@@ -22,7 +22,15 @@ from pathlib import Path
 from typing import Any, Literal
 
 from annotated_types import Ge, Gt, Le, Lt
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from controllers.ppo.data import DataRegime
 from envs.config import ConfigError, EnvConfig, load_config_file, make_env_config
@@ -39,6 +47,21 @@ DEFAULT_LOG_STD_INIT = -1.5
 EXECUTION_FIELDS: frozenset[str] = frozenset(
     {"iterations", "checkpoint_every", "keep_checkpoints", "vec_env", "num_threads", "device"}
 )
+#: Upper bounds of the fields that size what a run (or a loaded model) allocates: generous for
+#: real use (the paper: 2000 iterations of 20 sections × 1 env), far below what would exhaust
+#: memory. A rollout buffer holds n_steps × n_envs observations of K × 14 float32 (at most
+#: 65 536 × 64 × 14 × 4 B ≈ 235 MB at the largest history_length); seeds stay below 2**32
+#: (numpy's seed range) even with the iteration added on resume.
+ITERATIONS_MAX = 10_000_000
+N_STEPS_MAX = 10_000
+N_ENVS_MAX = 256
+ROLLOUT_STEPS_MAX = 65_536
+N_EPOCHS_MAX = 1_000
+POOL_SIZE_MAX = 1_000_000
+SEED_MAX = 2**31 - 1
+KEEP_CHECKPOINTS_MAX = 1_000
+NUM_THREADS_MAX = 1_024
+SETTINGS_MAX = 1_000
 _INT_FIELDS = ("iterations", "n_steps", "setting", "seed", "pool_size", "pool_seed", "n_envs",
                "n_epochs", "batch_size", "checkpoint_every", "keep_checkpoints", "num_threads")
 
@@ -52,9 +75,13 @@ class TrainConfig(BaseModel):
         description="feature extractor: lstm, transformer (the paper's) or mlp (ablation)"
     )
     iterations: int = Field(
-        2000, ge=1, description="PPO iterations (paper: 2000); each = one rollout + one update"
+        2000, ge=1, le=ITERATIONS_MAX,
+        description="PPO iterations (paper: 2000); each = one rollout + one update"
     )
-    n_steps: int = Field(20, ge=1, description="sections per env per iteration (paper: 20)")
+    n_steps: int = Field(
+        20, ge=1, le=N_STEPS_MAX,
+        description="sections per env per iteration (paper: 20)"
+    )
     setting: int | None = Field(
         None, ge=0, description="traffic setting index (one model per setting); None: the env "
         "config's own"
@@ -63,24 +90,35 @@ class TrainConfig(BaseModel):
         None, description="a multi-setting pool: each episode draws one of these traffic "
         "settings (with its trip); None: the one setting of `setting` / the env config"
     )
-    seed: int = Field(0, ge=0, description="seeds the weights, the action noise and the trip draw")
+    seed: int = Field(
+        0, ge=0, le=SEED_MAX,
+        description="seeds the weights, the action noise and the trip draw"
+    )
     lr: float = Field(1e-4, gt=0.0, lt=1.0, description="Adam learning rate (paper: 1e-4)")
     gamma: float = Field(0.99, gt=0.0, le=1.0, description="discount γ (paper: 0.99)")
     data_regime: DataRegime = Field(
         "fresh", description="pool: the paper's fixed pool of trips; fresh: a new trip each episode"
     )
-    pool_size: int = Field(100, ge=1, description="trips in the pool (paper: 100)")
+    pool_size: int = Field(
+        100, ge=1, le=POOL_SIZE_MAX,
+        description="trips in the pool (paper: 100)"
+    )
     pool_seed: int = Field(
-        0, ge=0, description="which pool (controllers.ppo.data.trip_pool); independent of seed"
+        0, ge=0, le=SEED_MAX,
+        description="which pool (controllers.ppo.data.trip_pool); independent of seed"
     )
     seeds: tuple[int, ...] | None = Field(
         None, description="the pool's trip seeds, given explicitly (data_regime 'pool'); None: "
         "the pool_size seeds of pool pool_seed"
     )
-    n_envs: int = Field(1, ge=1, description="parallel training envs")
-    n_epochs: int = Field(10, ge=1, description="passes over each rollout per update")
+    n_envs: int = Field(1, ge=1, le=N_ENVS_MAX, description="parallel training envs")
+    n_epochs: int = Field(
+        10, ge=1, le=N_EPOCHS_MAX,
+        description="passes over each rollout per update"
+    )
     batch_size: int | None = Field(
-        None, ge=1, description="minibatch in sections; None: the whole rollout (n_steps × n_envs)"
+        None, ge=1, le=ROLLOUT_STEPS_MAX,
+        description="minibatch in sections; None: the whole rollout (n_steps × n_envs)"
     )
     share_features_extractor: bool = Field(
         True, description="one feature extractor for actor and critic"
@@ -119,13 +157,20 @@ class TrainConfig(BaseModel):
         "'mpc-osqp' or 'mpc-casadi:horizon=6' (the MPC plans at each level the agent picks); "
         "None: the autopilot (controllers.ppo.low_level)",
     )
-    checkpoint_every: int = Field(100, ge=1, description="iterations between checkpoints")
-    keep_checkpoints: int = Field(3, ge=1, description="checkpoints kept (the latest ones)")
+    checkpoint_every: int = Field(
+        100, ge=1, le=ITERATIONS_MAX,
+        description="iterations between checkpoints"
+    )
+    keep_checkpoints: int = Field(
+        3, ge=1, le=KEEP_CHECKPOINTS_MAX,
+        description="checkpoints kept (the latest ones)"
+    )
     vec_env: Literal["dummy", "subproc"] = Field(
         "dummy", description="dummy: all envs in this process; subproc: one worker process each"
     )
     num_threads: int | None = Field(
-        1, ge=1, description="torch threads of this process; None leaves torch's setting"
+        1, ge=1, le=NUM_THREADS_MAX,
+        description="torch threads of this process; None leaves torch's setting"
     )
     device: str = Field("cpu", min_length=1, description="torch device")
 
@@ -141,8 +186,9 @@ class TrainConfig(BaseModel):
 
     @field_validator("settings", "seeds", mode="before")
     @classmethod
-    def _int_list(cls, value: Any) -> Any:
-        """None, or a non-empty list of distinct integers >= 0 (bools refused)."""
+    def _int_list(cls, value: Any, info: ValidationInfo) -> Any:
+        """None, or a non-empty list of distinct integers >= 0 (bools refused), at most
+        :data:`POOL_SIZE_MAX` seeds or :data:`SETTINGS_MAX` settings."""
         if value is None:
             return None
         if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
@@ -150,6 +196,9 @@ class TrainConfig(BaseModel):
         items = list(value)
         if not items:
             raise ValueError("must be None or a non-empty list")
+        most = POOL_SIZE_MAX if info.field_name == "seeds" else SETTINGS_MAX
+        if len(items) > most:
+            raise ValueError(f"{len(items)} entries: allowed at most {most}")
         out = []
         for v in items:
             if hasattr(v, "dtype") and getattr(v.dtype, "kind", "") in "iu":
@@ -180,6 +229,9 @@ class TrainConfig(BaseModel):
     @model_validator(mode="after")
     def _consistent(self) -> TrainConfig:
         rollout = self.n_steps * self.n_envs
+        if rollout > ROLLOUT_STEPS_MAX:
+            raise ValueError(f"n_steps * n_envs = {self.n_steps} * {self.n_envs} = {rollout}: "
+                             f"allowed at most {ROLLOUT_STEPS_MAX} sections per iteration")
         if self.batch_size is not None and self.batch_size > rollout:
             raise ValueError(
                 f"batch_size = {self.batch_size}: must be None or 1..n_steps*n_envs = {rollout}"
