@@ -13,7 +13,7 @@ from controllers.base import Controller
 from controllers.ppo.config import observation_shape
 from controllers.ppo.data import level_from_action
 from controllers.ppo.low_level import check_low_level, describe, make_low_level, same_low_level
-from controllers.ppo.persistence import load_model
+from controllers.ppo.persistence import find_model, load_found_model, loading
 from envs.config import EnvConfig, make_env_config
 from envs.vehicle.longitudinal import LongitudinalController
 from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
@@ -115,14 +115,21 @@ def load_agent(path: str | Path, env_config: EnvConfig | dict | None = None, *,
         FileNotFoundError: no model at ``path``.
         ValueError: the model does not fit: names each mismatch, expected (the caller's env)
             vs found (the model); or ``low_level`` differs from the agent's (names both).
+        controllers.ppo.safe_zip.UnsafeModelError (a ValueError): a hostile model folder
+            (a file too large, a link or special file, a corrupt zip) or a ``low_level``
+            chain that refers back to this agent or is deeper than
+            :data:`controllers.ppo.persistence.MAX_LOW_LEVEL_DEPTH`.
     """
     if num_threads is not None:
         torch.set_num_threads(num_threads)
-    model, meta = load_model(path, env_config, policy=policy, strict=strict, device=device)
-    if low_level != SAVED:
-        check_seat(meta, low_level, str(path))
-    meta = {**meta, "low_level": saved_low_level(meta)}
-    return PPOController(model, meta)
+    zip_path, json_path = find_model(Path(path))
+    with loading(zip_path.parent):  # the agent's low level is built inside: chain checked
+        model, meta = load_found_model(zip_path, json_path, env_config, policy=policy,
+                                       strict=strict, device=device)
+        if low_level != SAVED:
+            check_seat(meta, low_level, str(path))
+        meta = {**meta, "low_level": saved_low_level(meta)}
+        return PPOController(model, meta)
 
 
 def controller_from_model(model: PPO, env_config: EnvConfig | dict | None = None,

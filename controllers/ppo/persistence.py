@@ -18,13 +18,24 @@ plain JSON, nothing pickled. Loading rebuilds the network from the validated
 stable-baselines3's ``PPO.load``, which un-pickles the zip's ``data`` entry, is never called.
 Models of format ``sleepcruise-ppo/1`` (plain sb3 zips) are refused;
 :func:`convert_legacy_model` rewrites a trusted one without un-pickling it.
+
+Hostile folders: ``model.zip``, ``model.json``, ``train.json`` and a checkpoint's ``.json``
+must be regular files (no symbolic links, FIFOs, devices) and are read with a size cap
+(:mod:`controllers.ppo.safe_zip`); the stored training config is validated with
+:class:`TrainConfig`'s bounds before any network or buffer is allocated; an agent whose
+``low_level`` chain refers back to itself (A → A, A → B → A) or holds more than
+:data:`MAX_LOW_LEVEL_DEPTH` agents is refused (:func:`loading`).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import Any
 
@@ -43,11 +54,14 @@ from controllers.ppo.config import (
 from controllers.ppo.extractors import FEATURE_SCALES
 from controllers.ppo.model import model_from_config
 from controllers.ppo.safe_zip import (
+    MAX_JSON_BYTES,
     OPTIMIZER,
     POLICY,
     UnsafeModelError,
     load_into,
+    read_json_file,
     read_model_zip,
+    read_regular_file,
     read_tensors,
     write_model_zip,
 )
@@ -66,6 +80,64 @@ MODEL_JSON = "model.json"
 TRAIN_JSON = "train.json"
 CHECKPOINT_DIR = "checkpoints"
 _CKPT_RE = re.compile(r"^iter_(\d{6,})\.zip$")
+#: most agents in a low-level chain (an agent driving over an agent … over an MPC)
+MAX_LOW_LEVEL_DEPTH = 4
+
+
+class _Chain:
+    """The model folders being loaded in this context, outermost first, and the first
+    refusal of the chain (re-raised as is by the outermost load)."""
+
+    def __init__(self) -> None:
+        self.folders: list[Path] = []
+        self.error: UnsafeModelError | None = None
+
+
+_CHAIN: ContextVar[_Chain | None] = ContextVar("sleepcruise_low_level_chain", default=None)
+
+
+def _chain_text(folders: list[Path]) -> str:
+    return " -> ".join(repr(str(f)) for f in folders)
+
+
+@contextmanager
+def loading(model_dir: Path) -> Iterator[None]:
+    """Mark ``model_dir`` as being loaded while the block runs: loading it again inside (its
+    ``low_level`` names itself, directly or through other agents), or more than
+    :data:`MAX_LOW_LEVEL_DEPTH` agents deep, raises :class:`UnsafeModelError` naming the
+    chain. The outermost load re-raises that refusal unwrapped (the inner loads' messages
+    would otherwise nest it once per level)."""
+    chain = _CHAIN.get()
+    outermost = chain is None
+    if chain is None:
+        chain = _Chain()
+        token = _CHAIN.set(chain)
+    folder = Path(os.path.abspath(model_dir)).resolve()
+    try:
+        if folder in chain.folders:
+            chain.error = UnsafeModelError(
+                f"model {str(folder)!r}: low_level chain {_chain_text([*chain.folders, folder])}"
+                " refers back to an agent in it; an agent cannot drive over itself, refusing "
+                "to load it")
+            raise chain.error
+        if len(chain.folders) >= MAX_LOW_LEVEL_DEPTH:
+            chain.error = UnsafeModelError(
+                f"model {str(folder)!r}: low_level chain {_chain_text([*chain.folders, folder])}"
+                f" holds more than {MAX_LOW_LEVEL_DEPTH} agents; allowed at most "
+                f"{MAX_LOW_LEVEL_DEPTH}, refusing to load it")
+            raise chain.error
+        chain.folders.append(folder)
+        try:
+            yield
+        finally:
+            chain.folders.pop()
+    except Exception as err:
+        if outermost and chain.error is not None and err is not chain.error:
+            raise chain.error from None
+        raise
+    finally:
+        if outermost:
+            _CHAIN.reset(token)
 
 
 def ml_versions() -> dict[str, str]:
@@ -127,7 +199,10 @@ def write_train_config(out_dir: str | Path, config: TrainConfig) -> Path:
 def read_train_config(out_dir: str | Path) -> TrainConfig | None:
     """The config stored in ``out_dir/train.json`` (older files too), or None if there is none."""
     path = Path(out_dir) / TRAIN_JSON
-    return load_train_config(path) if path.exists() else None
+    if not os.path.lexists(path):
+        return None
+    read_regular_file(path, TRAIN_JSON, MAX_JSON_BYTES)  # a link, FIFO or huge file: refused
+    return load_train_config(path)
 
 
 # ------------------------------------------------------------------------------ checkpoints
@@ -167,8 +242,8 @@ def load_checkpoint(zip_path: Path, env: VecEnv, config: TrainConfig) -> PPO:
     data, params = read_model_zip(zip_path, device=config.device)
     model = load_into(build_model(config, env), zip_path, params, data)
     side_path = zip_path.with_suffix(".json")
-    side = json.loads(side_path.read_text())
-    states = side.get("rng_states")
+    side = read_json_file(side_path, "checkpoint side file")
+    states = side.get("rng_states") if isinstance(side, dict) else None
     if not isinstance(states, list) or len(states) != env.num_envs:
         raise ValueError(f"checkpoint {str(side_path)!r}: expected {env.num_envs} trip-draw "
                          f"states (rng_states), found {states!r:.200}")
@@ -220,8 +295,8 @@ def save_agent(model: PPO, model_dir: str | Path, env_config: EnvConfig | dict |
 def find_model(path: Path) -> tuple[Path, Path]:
     """(model.zip, model.json) from a model dir, a run dir or the zip itself."""
     candidates = [path / MODEL_DIR, path] if path.is_dir() else [path.parent]
-    for d in candidates:
-        if (d / MODEL_JSON).is_file() and (d / MODEL_ZIP).is_file():
+    for d in candidates:  # a link or special file is found here and refused when read
+        if os.path.lexists(d / MODEL_JSON) and os.path.lexists(d / MODEL_ZIP):
             return d / MODEL_ZIP, d / MODEL_JSON
     raise FileNotFoundError(
         f"no PPO model at {str(path)!r}: expected a directory holding {MODEL_ZIP} and "
@@ -287,6 +362,16 @@ def load_model(path: str | Path, env_config: EnvConfig | dict | None = None, *,
         ValueError: an unknown format, or the model does not fit (each mismatch named).
     """
     zip_path, json_path = find_model(Path(path))
+    with loading(zip_path.parent):
+        return load_found_model(zip_path, json_path, env_config, policy=policy, strict=strict,
+                                device=device)
+
+
+def load_found_model(zip_path: Path, json_path: Path,
+                     env_config: EnvConfig | dict | None = None, *, policy: str | None = None,
+                     strict: bool = False, device: str = "cpu") -> tuple[PPO, dict[str, Any]]:
+    """:func:`load_model` of the files :func:`find_model` found, inside the caller's
+    :func:`loading` block."""
     meta = _read_meta(json_path)
     problems = fit_problems(meta, env_config, policy=policy, strict=strict)
     if problems:
@@ -300,10 +385,7 @@ def load_model(path: str | Path, env_config: EnvConfig | dict | None = None, *,
 
 def _read_meta(json_path: Path) -> dict[str, Any]:
     """``model.json`` as a dict; a legacy (pickling) or unknown format is refused."""
-    try:
-        meta = json.loads(json_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"model {str(json_path)!r}: not JSON ({err})") from None
+    meta = read_json_file(json_path, MODEL_JSON)
     if not isinstance(meta, dict):
         raise ValueError(f"model {str(json_path)!r}: expected a JSON object")
     if meta.get("format") == LEGACY_MODEL_FORMAT:
@@ -358,7 +440,7 @@ def convert_legacy_model(path: str | Path) -> Path:
     """
     p = Path(path)
     mdir = p / MODEL_DIR if (p / MODEL_DIR / MODEL_JSON).is_file() else p
-    meta = json.loads((mdir / MODEL_JSON).read_text())
+    meta = read_json_file(mdir / MODEL_JSON, MODEL_JSON)
     if meta.get("format") != LEGACY_MODEL_FORMAT:
         raise ValueError(f"model {str(mdir / MODEL_JSON)!r}: format {meta.get('format')!r}, "
                          f"not the legacy {LEGACY_MODEL_FORMAT!r}: nothing to convert")
@@ -368,7 +450,7 @@ def convert_legacy_model(path: str | Path) -> Path:
     stored = read_train_config(run) if run is not None else None
     if stored is not None:
         for _, ckpt in checkpoints(run):
-            side = json.loads(ckpt.with_suffix(".json").read_text())
+            side = read_json_file(ckpt.with_suffix(".json"), "checkpoint side file")
             _convert_zip(ckpt, stored, int(side["num_timesteps"]))
     meta["format"] = MODEL_FORMAT
     meta.setdefault("share_features_extractor", config.share_features_extractor)
