@@ -429,3 +429,28 @@ def test_shipped_agents_act_as_a_plain_read_of_their_tensors(name: str) -> None:
     for got, want in zip(outputs[0], outputs[1], strict=True):
         assert torch.equal(got, want)
     assert float(outputs[0][1].std()) > 0  # the observations exercise the network
+
+
+@pytest.mark.parametrize("key, value", [("observation_shape", 5), ("state_fields", "m_max"),
+                                        ("train_config", [1]), ("low_level", 3)])
+def test_model_json_fields_of_the_wrong_type_are_one_line(tmp_path: Path, key: str,
+                                                          value: Any) -> None:
+    folder = _copy(tmp_path)
+    meta = json.loads(_meta_path(folder).read_text())
+    meta[key] = value
+    _meta_path(folder).write_text(json.dumps(meta))
+    with pytest.raises(ValueError) as err:
+        load_agent(folder)
+    _one_line(err, MODEL_JSON, f"{key} = {value!r}", "allowed:")
+
+
+def test_data_counters_that_are_not_numbers_are_refused(tmp_path: Path) -> None:
+    folder = _copy(tmp_path)
+    entries = _entries(PAPER)
+    data = json.loads(entries[DATA])
+    data["ep_info_buffer"] = [1, 2]
+    entries[DATA] = json.dumps(data).encode()
+    _write_zip(folder / "model" / MODEL_ZIP, list(entries.items()))
+    with pytest.raises(UnsafeModelError) as err:
+        load_agent(folder)
+    _one_line(err, MODEL_ZIP, "counters are not numbers")

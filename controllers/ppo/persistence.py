@@ -342,7 +342,7 @@ def fit_problems(meta: dict[str, Any], env_config: EnvConfig | dict | None = Non
                             f"found {meta.get('action_type')!r}")
         if strict:
             want = cfg.model_dump(mode="json")
-            have = dict(meta.get("env_config", {}))
+            have = dict(meta.get("env_config") or {})
             want.pop("record_ticks", None)
             have.pop("record_ticks", None)
             problems += [f"env config {d}" for d in _config_diff(want, have)]
@@ -401,7 +401,31 @@ def _read_meta(json_path: Path) -> dict[str, Any]:
                if k not in meta]
     if missing:
         raise ValueError(f"model {str(json_path)!r}: missing fields {missing}")
+    for key, ok, allowed in _META_TYPES:
+        if key in meta and not ok(meta[key]):
+            raise ValueError(f"model {str(json_path)!r}: {key} = {meta[key]!r:.100}; "
+                             f"allowed: {allowed}")
     return meta
+
+
+def _ints(value: Any, n: int) -> bool:
+    return (isinstance(value, list) and len(value) == n
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in value))
+
+
+#: the types of model.json's fields that are read before the stored config is validated
+_META_TYPES = (
+    ("policy", lambda v: isinstance(v, str), "a policy name"),
+    ("observation_shape", lambda v: _ints(v, 2), "a list of 2 integers [K, 14]"),
+    ("state_fields", lambda v: isinstance(v, list) and all(isinstance(f, str) for f in v),
+     "a list of field names"),
+    ("action_type", lambda v: isinstance(v, str), "'continuous' or 'discrete'"),
+    ("low_level", lambda v: v is None or isinstance(v, str), "a controller spec or null"),
+    ("train_config", lambda v: v is None or isinstance(v, dict),
+     "an object of TrainConfig fields or null"),
+    ("env_config", lambda v: v is None or isinstance(v, dict),
+     "an object of EnvConfig sections or null"),
+)
 
 
 def config_from_meta(meta: dict[str, Any], json_path: Path, device: str = "cpu") -> TrainConfig:

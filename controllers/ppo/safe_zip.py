@@ -396,12 +396,16 @@ def load_into(model: PPO, path: str | Path, params: dict[str, Any],
         raise ValueError(f"model file {str(path)!r}: its weights do not fit the network "
                          f"rebuilt from its config: {' '.join(msg[:3])[:600]}") from None
     if data is not None:
-        model.num_timesteps = int(data.get("num_timesteps", 0))
-        model._n_updates = int(data.get("n_updates", 0))
-        model._episode_num = int(data.get("episode_num", 0))
-        buf = deque(maxlen=model._stats_window_size)
-        buf.extend({"r": float(e["r"]), "l": int(e["l"]), "t": float(e.get("t", 0.0))}
-                   for e in data.get("ep_info_buffer", []))
+        try:
+            counters = [int(data.get(k, 0)) for k in ("num_timesteps", "n_updates",
+                                                       "episode_num")]
+            buf = deque(maxlen=model._stats_window_size)
+            buf.extend({"r": float(e["r"]), "l": int(e["l"]), "t": float(e.get("t", 0.0))}
+                       for e in data.get("ep_info_buffer", []))
+        except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as err:
+            raise _refuse(Path(path), f"its {DATA!r} entry's counters are not numbers "
+                                      f"({type(err).__name__}: {str(err)[:200]})") from None
+        model.num_timesteps, model._n_updates, model._episode_num = counters
         model.ep_info_buffer = buf
         model.ep_success_buffer = deque(maxlen=model._stats_window_size)
     return model
