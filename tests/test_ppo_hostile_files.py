@@ -330,8 +330,7 @@ def test_an_unbounded_stored_config_is_refused_fast(tmp_path: Path, field: str, 
     with pytest.raises(ConfigError) as err:
         load_agent(folder)
     assert time.perf_counter() - start < 5.0
-    msg = str(err.value)
-    assert str(_meta_path(folder)) in msg and f"{field} = " in msg and allowed in msg
+    _one_line(err, str(_meta_path(folder)), f"{field} = ", allowed)
 
 
 def test_a_rollout_too_large_for_memory_is_refused(tmp_path: Path) -> None:

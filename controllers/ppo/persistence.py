@@ -441,8 +441,10 @@ def config_from_meta(meta: dict[str, Any], json_path: Path, device: str = "cpu")
         "share_features_extractor": meta.get("share_features_extractor", True)}
     try:
         config = make_train_config(data, device=device)
-    except ConfigError as err:
-        raise ConfigError(f"model {str(json_path)!r}: {err}") from None
+    except ConfigError as err:  # one line: "invalid training configuration: field = …; …"
+        head, *fields = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+        raise ConfigError(f"model {str(json_path)!r}: {head} {'; '.join(fields)}".rstrip()) \
+            from None
     if config.policy != meta["policy"]:
         raise ValueError(f"model {str(json_path)!r}: policy {meta['policy']!r} disagrees with "
                          f"its train_config's {config.policy!r}")
