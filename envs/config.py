@@ -524,7 +524,13 @@ def read_text_file(path: str | Path, kind: str) -> str:
             raise ConfigError(
                 f"{kind} file {str(p)!r} is {size} bytes: allowed at most {MAX_TEXT_FILE_BYTES}"
             )
-        data = p.read_bytes()
+        with p.open("rb") as f:  # bounded: a /proc file can report 0 bytes and never end
+            data = f.read(MAX_TEXT_FILE_BYTES + 1)
+        if len(data) > MAX_TEXT_FILE_BYTES:
+            raise ConfigError(
+                f"{kind} file {str(p)!r} is over {MAX_TEXT_FILE_BYTES} bytes: allowed at most "
+                f"{MAX_TEXT_FILE_BYTES}"
+            )
     except FileNotFoundError:
         raise ConfigError(f"{kind} file {str(p)!r} does not exist") from None
     except OSError as err:
