@@ -23,8 +23,9 @@ This module is the single source of both: :func:`late_rate` and :func:`comfort_c
 the summaries, the claims and the figures use.
 
 Beyond the paper (docs/evaluation.md): accumulated reward, RMS jerk, ISO 2631-1
-vibration total value, safety (collisions, minimum time-to-collision) and compute
-cost (decision time per checkpoint).
+vibration total value, safety (collisions, minimum time-to-collision), compute
+cost (decision time per checkpoint) and the sections that ended early (a deadlock or the
+time wall, docs/robustness.md#no-silent-cut-off).
 """
 
 from __future__ import annotations
@@ -252,6 +253,12 @@ METRICS: tuple[Metric, ...] = (
            doc="ISO 2631-1 vibration total value of accel_long/lat/vert; NaN without ticks"),
     Metric("mean_speed_mps", _mean_speed, "m/s", None,
            doc="time-averaged speed; NaN without ticks"),
+    Metric("early_ends", lambda t: t.record.early_ends, "count", "lower",
+           doc="sections cut before their checkpoint (end_reason deadlock or time_wall; "
+               "their ATA is no arrival)"),
+    Metric("early_end", lambda t: t.record.early_ends > 0, "bool", "lower", "rate",
+           rate_name="early_end_rate", doc="some section of the trip ended early "
+                                           "(early_ends > 0)"),
 )
 
 #: Keys of :func:`trip_metrics`, in order (the names of :data:`METRICS`).
@@ -302,7 +309,10 @@ def trip_metrics(
     * ``decision_time_ms_mean`` / ``_max`` — controller compute time per decision (ms);
     * from the ticks, NaN without them: ``rms_jerk_mps3`` (:func:`rms_jerk_mps3`),
       ``iso_awv_mps2`` (ISO 2631-1 vibration total value of accel_long/lat/vert, x/y/z),
-      ``mean_speed_mps`` (time average).
+      ``mean_speed_mps`` (time average);
+    * ``early_ends`` — sections cut before their checkpoint (``end_reason`` ``deadlock`` or
+      ``time_wall``; :attr:`envs.gym.record.TripRecord.early_ends`), ``early_end`` — whether
+      any was (summarised as ``n_early_end`` / ``early_end_rate``).
     """
     if not wake_threshold_mps2 > 0:
         raise ValueError(f"wake_threshold_mps2 must be positive, got {wake_threshold_mps2}")

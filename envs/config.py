@@ -62,7 +62,8 @@ class SimConfig(_Model):
         900.0,
         ge=1.0,
         le=L.MAX_SECTION_TIME_S,
-        description="a section not finished after this long is cut (timeout)",
+        description="the base of a section's time wall: a section is cut (end_reason "
+        "'time_wall') after this plus 10 × its ETA; one stuck for 300 s ends as 'deadlock'",
     )
     backend: Literal["numba", "sumo"] = Field(
         "numba",

@@ -270,7 +270,7 @@ def test_a_row_added_to_the_table_reaches_trip_metrics_and_the_summary(
     cols = list(summary.columns)
     # the ci row after the table's other ci metrics, the rate row after it, both before the
     # class counts; the max row after the class counts, last
-    i = cols.index("iso_awv_mps2_hi")
+    i = cols.index("early_end_rate_cp_hi")  # the table's last ci / rate metric
     assert cols[i + 1:i + 12] == [
         "max_level_mean", "max_level_lo", "max_level_hi", "n_slow", "slow_rate",
         "slow_rate_lo", "slow_rate_hi", "slow_rate_cluster_lo", "slow_rate_cluster_hi",

@@ -216,7 +216,7 @@ class SleepCruiseEnv(gym.Env):
         eta = float(scenario.eta_s[i + 1])
         eps = eps_ratio(eta, res.ata_s)
         r = float(reward(eps, cfg.reward.eps_threshold, cfg.reward.rise_rate))
-        timeout = res.reason == K.STOP_TIMEOUT
+        timeout = res.reason in (K.STOP_TIMEOUT, K.STOP_DEADLOCK)  # cut before its checkpoint
         row = {
             "section": i,
             "level": level,
@@ -241,6 +241,7 @@ class SleepCruiseEnv(gym.Env):
             else np.nan,
             "aeb_events": res.aeb_events,
             "controller_failed": failed,
+            "end_reason": res.end_reason,
             **{name: float(x) for name, x in zip(STATE_FIELDS, vec, strict=True)},
         }
         ep["rows"].append(row)
@@ -274,6 +275,7 @@ class SleepCruiseEnv(gym.Env):
             "aeb_events": res.aeb_events,
             "min_ttc_s": res.min_ttc_s,
             "timeout": timeout,
+            "end_reason": res.end_reason,
             "fallbacks": res.fallbacks,
             "controller_failed": failed,
             "wake_count": ep["wake_count"],

@@ -22,7 +22,15 @@ import pandas as pd
 from envs.io import atomic_write_npz, atomic_write_parquet, atomic_write_text
 from envs.schema import TICK_FIELDS
 
-__all__ = ["SECTION_FIELDS", "STATE_FIELDS", "TICK_FIELDS", "TripRecord"]
+__all__ = [
+    "EARLY_END_REASONS",
+    "END_REASONS",
+    "SECTION_FIELDS",
+    "STATE_FIELDS",
+    "TICK_FIELDS",
+    "TripRecord",
+    "early_end_mask",
+]
 
 #: The paper's state vector V_i (eq. state), in order, with SI units in the names.
 STATE_FIELDS = (
@@ -41,6 +49,13 @@ STATE_FIELDS = (
     "n_rt_next",
     "n_st_next",
 )
+
+#: Why a section ended (its ``end_reason``): at its checkpoint, at the route's end, on a
+#: deadlock (the ego did not advance 1 m in 300 s), at its time wall (``sim.max_section_time_s``
+#: + 10 × its ETA; envs.sim.backend), or because the low-level controller gave up.
+END_REASONS = ("checkpoint", "route_end", "deadlock", "time_wall", "controller_failed")
+#: The reasons that cut a section before its checkpoint (an early end: its ATA is no arrival).
+EARLY_END_REASONS = ("deadlock", "time_wall")
 
 #: Further per-section columns.
 SECTION_FIELDS = (
@@ -65,8 +80,19 @@ SECTION_FIELDS = (
     "aeb_events",
     "decision_time_s",
     "controller_failed",  # the low-level controller gave up in this section (episode ended)
+    "end_reason",  # END_REASONS; "timeout" is True for the EARLY_END_REASONS
     *STATE_FIELDS,
 )
+
+
+def early_end_mask(sections: pd.DataFrame) -> np.ndarray:
+    """Per section row: it ended early (:data:`EARLY_END_REASONS`). A record written before
+    the ``end_reason`` column counts its ``timeout`` sections."""
+    if "end_reason" in sections.columns:
+        return np.isin(sections["end_reason"].astype(str).to_numpy(), EARLY_END_REASONS)
+    if "timeout" in sections.columns:
+        return np.asarray(sections["timeout"], dtype=bool)
+    return np.zeros(len(sections), dtype=bool)
 
 
 @dataclass
@@ -81,6 +107,11 @@ class TripRecord:
     @property
     def woke(self) -> bool:
         return bool(self.sections["woke"].any()) if len(self.sections) else False
+
+    @property
+    def early_ends(self) -> int:
+        """Sections that ended early (:func:`early_end_mask`): a deadlock or the time wall."""
+        return int(early_end_mask(self.sections).sum())
 
     @property
     def final_row(self) -> int:

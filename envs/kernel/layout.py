@@ -60,7 +60,11 @@ GLOBAL_FIELDS = (
     "imu_noise_mps2",  # wrist IMU white noise σ
     "car_noise_mps2",  # car IMU white noise σ
     "safe_decel_mps2",  # MOBIL safety criterion
-    "timeout_s",  # absolute trip time at which the current call must stop
+    "timeout_s",  # absolute trip time at which the current call must stop (the time wall)
+    # the deadlock detector: a section ends (STOP_DEADLOCK) when the ego has not advanced
+    # deadlock_progress_m within deadlock_window_s of simulated time
+    "deadlock_window_s",
+    "deadlock_progress_m",
     # wearable faults (envs.faults.kernel_globals): faults_on = 0 runs the fault-free path,
     # then one global per kernel setting of envs.faults.FaultsConfig, in its field order
     "faults_on",
@@ -105,6 +109,8 @@ EGO_FIELDS = (
     "next_spawn_s",
     "tick",
     "path_curvature_1pm",
+    "progress_anchor_m",  # where the ego last advanced deadlock_progress_m (set per section)
+    "progress_anchor_s",  # when it was there (trip time)
 )
 EGO = {name: i for i, name in enumerate(EGO_FIELDS)}
 E_S = EGO["position_m"]
@@ -133,6 +139,8 @@ E_TR_COLL = EGO["traffic_collisions"]
 E_NEXT_SPAWN = EGO["next_spawn_s"]
 E_TICK = EGO["tick"]
 E_KAPPA = EGO["path_curvature_1pm"]
+E_PROG_S = EGO["progress_anchor_m"]
+E_PROG_T = EGO["progress_anchor_s"]
 N_EGO = len(EGO_FIELDS)
 
 # --- vehicle table (row 0 is the ego's mirror) -----------------------------------------------
@@ -231,11 +239,13 @@ F_DRIFT_X = FAULT["bias_drift_x_mps2"]  # the wrist IMU bias's drift per axis (y
 N_FAULT = len(FAULT_FIELDS)
 assert FAULT["bias_drift_z_mps2"] == F_DRIFT_X + 2
 
-# stop reasons
+# stop reasons (STOP_NAMES: their names, as the section table's ``end_reason`` writes them)
 STOP_CHECKPOINT = 0
 STOP_PERIOD = 1
-STOP_TIMEOUT = 2
+STOP_TIMEOUT = 2  # the section's time wall
 STOP_ROUTE_END = 3
+STOP_DEADLOCK = 4  # no forward progress (deadlock_progress_m within deadlock_window_s)
+STOP_NAMES = ("checkpoint", "period", "time_wall", "route_end", "deadlock")
 
 # junction controls (envs.maps.route.CONTROLS order)
 J_NONE = 0

@@ -3,7 +3,8 @@ command, its motion, the quarter car, the wrist and its sensors, then traffic's 
 
 This is the one place written by hand for speed (``docs/architecture.md#performance-intent``):
 the loop advances the whole world tick by tick without returning to Python, until the ego
-crosses a checkpoint, the external controller's period ends, or the section times out. State
+crosses a checkpoint, the external controller's period ends, the ego makes no forward progress
+for ``g.deadlock_window_s`` (a deadlock) or the section reaches its time wall. State
 lives in flat float64 arrays (so a snapshot is a copy of a few arrays); every random draw comes
 from xorshift streams whose states are part of that state (:mod:`envs.kernel.layout`). The
 steps live by concern: :mod:`~envs.kernel.road`, :mod:`~envs.kernel.traffic`,
@@ -45,6 +46,8 @@ from envs.kernel.ego import ego_collision, ego_lateral, ego_longitudinal, turn_s
 from envs.kernel.layout import (
     E_LANE,
     E_NEXT_SPAWN,
+    E_PROG_S,
+    E_PROG_T,
     E_S,
     E_SEG,
     E_T,
@@ -74,6 +77,7 @@ from envs.kernel.layout import (
     P_SPEED,
     P_T,
     STOP_CHECKPOINT,
+    STOP_DEADLOCK,
     STOP_PERIOD,
     STOP_ROUTE_END,
     STOP_TIMEOUT,
@@ -118,9 +122,11 @@ def run(
     external: int,
 ) -> tuple[int, int]:
     """Advance the world until the ego reaches ``stop_s`` (m, a checkpoint), ``max_ticks``
-    ticks have run (external controller period), the trip time reaches ``g.timeout_s``, or
-    the route ends. Writes one row of ``out`` (columns O_*) per tick. Returns (ticks written,
-    stop reason STOP_*).
+    ticks have run (external controller period), the ego has not advanced
+    ``g.deadlock_progress_m`` (m) past ``ego[E_PROG_S]`` within ``g.deadlock_window_s`` (s) of
+    ``ego[E_PROG_T]`` (a deadlock; the anchor moves on each time it has), the trip time
+    reaches ``g.timeout_s`` (the section's time wall), or the route ends. Writes one row of
+    ``out`` (columns O_*) per tick. Returns (ticks written, stop reason STOP_*).
 
     ``state`` is advanced in place; ``params``: the level's autopilot parameters
     (envs.vehicle.profiles.PARAM_NAMES order); ``g``: the globals record (GLOBALS_DTYPE).
@@ -164,6 +170,12 @@ def run(
             break
         if s >= route_len:
             reason = STOP_ROUTE_END
+            break
+        if s - ego[E_PROG_S] >= g.deadlock_progress_m:
+            ego[E_PROG_S] = s
+            ego[E_PROG_T] = t
+        elif t - ego[E_PROG_T] >= g.deadlock_window_s:
+            reason = STOP_DEADLOCK
             break
         if t >= g.timeout_s:
             reason = STOP_TIMEOUT

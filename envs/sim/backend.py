@@ -18,6 +18,22 @@ from envs.schema import SectionTicks
 from envs.sim.scenario import Scenario
 from envs.vehicle.longitudinal import LongitudinalController
 
+#: A section's time wall (s after its start): ``sim.max_section_time_s`` plus this many times
+#: the section's ETA, so that a long section still moving is never cut (docs/robustness.md,
+#: "No silent cut-off").
+WALL_ETA_FACTOR = 10.0
+#: The deadlock detector: a section ends with ``end_reason = "deadlock"`` when the ego has not
+#: advanced DEADLOCK_PROGRESS_M (m) within DEADLOCK_WINDOW_S (s) of simulated time.
+DEADLOCK_WINDOW_S = 300.0
+DEADLOCK_PROGRESS_M = 1.0
+
+
+def section_wall_s(max_section_time_s: float, section_eta_s: float) -> float:
+    """The time wall of a section (s from its start): ``max_section_time_s`` (s) plus
+    :data:`WALL_ETA_FACTOR` times the section's ETA (s; a negative or NaN ETA counts 0)."""
+    eta = section_eta_s if section_eta_s > 0.0 else 0.0
+    return float(max_section_time_s + WALL_ETA_FACTOR * eta)
+
 
 @dataclass
 class SectionResult:
@@ -37,6 +53,18 @@ class SectionResult:
     #: the low-level controller gave up (:class:`envs.vehicle.longitudinal.ControllerGaveUp`): the
     #: section ended there and the episode ends
     controller_failed: bool = False
+
+    @property
+    def end_reason(self) -> str:
+        """Why the section ended, by name: ``"controller_failed"`` if the low-level controller
+        gave up, else :data:`envs.kernel.STOP_NAMES` of :attr:`reason` (``"checkpoint"``,
+        ``"route_end"``, ``"deadlock"``, ``"time_wall"``)."""
+        return "controller_failed" if self.controller_failed else K.STOP_NAMES[self.reason]
+
+    @property
+    def early_end(self) -> bool:
+        """The section was cut before its checkpoint: a deadlock or its time wall."""
+        return self.reason in (K.STOP_DEADLOCK, K.STOP_TIMEOUT) and not self.controller_failed
 
 
 @dataclass
@@ -68,7 +96,8 @@ class BackendSnapshot:
 @dataclass
 class SectionStart:
     """What a section's driving starts from: the trip's ego row, the level's parameters, the
-    stop position and timeout, and the counters the section's result is measured from."""
+    stop position and time wall (``timeout_s``, absolute trip time, s), and the counters the
+    section's result is measured from."""
 
     index: int
     ego: np.ndarray

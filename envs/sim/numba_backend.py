@@ -21,7 +21,15 @@ from envs.faults import kernel_globals as fault_globals
 from envs.infant.wrist import discrete_wrist
 from envs.schema import SectionTicks
 from envs.settings import apply_setting
-from envs.sim.backend import BackendSnapshot, BackendState, SectionResult, SectionStart
+from envs.sim.backend import (
+    DEADLOCK_PROGRESS_M,
+    DEADLOCK_WINDOW_S,
+    BackendSnapshot,
+    BackendState,
+    SectionResult,
+    SectionStart,
+    section_wall_s,
+)
 from envs.sim.scenario import (
     LEAVE_PROBABILITY,
     ROAD_DX_M,
@@ -50,6 +58,8 @@ class NumbaBackend:
         self._wrist = self.models.wrist.arrays
         self._kalman = self.models.kalman.arrays
         cfg = self.config
+        #: ticks per kernel call of the built-in autopilot (the buffer grows by as many when a
+        #: section runs longer: :meth:`_rows`)
         self._max_ticks = int(np.ceil(cfg.sim.max_section_time_s / cfg.sim.dt_s)) + 2
         self._out = np.zeros((self._max_ticks, K.N_OUT))  # one row per tick
         self.scenario: Scenario | None = None
@@ -88,6 +98,8 @@ class NumbaBackend:
             "car_noise_mps2": cfg.imu.car_noise_std_mps2,
             "safe_decel_mps2": SAFE_DECEL_MPS2,
             "timeout_s": 0.0,  # set before each call
+            "deadlock_window_s": DEADLOCK_WINDOW_S,
+            "deadlock_progress_m": DEADLOCK_PROGRESS_M,
             "external_traffic": 0.0,  # the kernel's own traffic (envs.sim.sumo_backend sets 1)
             **fault_globals(cfg.faults, cfg.sim.dt_s),
         }
@@ -134,6 +146,14 @@ class NumbaBackend:
         return self.profile.params(level)
 
     # ---- driving ------------------------------------------------------------------------
+    def _rows(self, n_rows: int) -> None:
+        """Make the tick buffer hold at least ``n_rows`` rows (the rows written are kept)."""
+        have = self._out.shape[0]
+        if have < n_rows:
+            grown = np.zeros((max(n_rows, 2 * have), K.N_OUT))
+            grown[:have] = self._out
+            self._out = grown
+
     def _run(
         self,
         params: np.ndarray,
@@ -173,7 +193,13 @@ class NumbaBackend:
         decision_times: list[float] = []
         failed = False
         if low_level is None or getattr(low_level, "compiled", False):
-            n, reason = self._run(params, stop_s, self._max_ticks, 0, 0, timeout)
+            n = 0
+            while True:  # one call unless the section runs past _max_ticks ticks
+                self._rows(n + self._max_ticks)
+                k, reason = self._run(params, stop_s, self._max_ticks, 0, n, timeout)
+                n += k
+                if reason != K.STOP_PERIOD:
+                    break
         else:
             dt = self.config.sim.dt_s
             period_ticks = max(int(round(low_level.period_s / dt)), 1)
@@ -186,15 +212,15 @@ class NumbaBackend:
                 except ControllerGaveUp:
                     failed = True
                     if n == 0:  # nothing driven yet: one period at the command held
+                        self._rows(period_ticks)
                         n, _ = self._run(params, stop_s, period_ticks, 1, 0, timeout)
                     reason = K.STOP_PERIOD  # not a timeout: ``controller_failed`` says why
                     break
                 decision_times.append(time.perf_counter() - t0)
+                self._rows(n + period_ticks)
                 k, reason = self._run(params, stop_s, period_ticks, 1, n, timeout)
                 n += k
-                if reason != K.STOP_PERIOD or n >= self._max_ticks - period_ticks:
-                    if reason == K.STOP_PERIOD:
-                        reason = K.STOP_TIMEOUT
+                if reason != K.STOP_PERIOD:  # the kernel ends it at the wall or a deadlock
                     break
         return self._finish_section(sec, n, reason, decision_times, low_level, failed)
 
@@ -202,7 +228,8 @@ class NumbaBackend:
         self, level: float, low_level: LongitudinalController | None
     ) -> SectionStart:
         """Set up driving the current section at ``level``: its stop position, parameters,
-        timeout and the counters its result is measured from (every backend's
+        time wall (:func:`envs.sim.backend.section_wall_s` of its ETA), the deadlock detector's
+        anchor and the counters its result is measured from (every backend's
         ``drive_section`` starts here)."""
         st, scenario = self.state, self.scenario
         if st is None or scenario is None:
@@ -214,15 +241,19 @@ class NumbaBackend:
         stop_s = float(cp[i + 1]) if i + 1 < len(cp) - 1 else float(scenario.arrays.length_m)
         ego = st.ego
         t_start = float(ego[K.E_T])
+        eta = scenario.eta_s
+        wall = section_wall_s(self.config.sim.max_section_time_s, float(eta[i + 1] - eta[i]))
         sec = SectionStart(
             index=i, ego=ego, params=self.params_at(level).as_array(), stop_s=stop_s,
             t_start_s=t_start, s_start_m=float(ego[K.E_S]),
-            timeout_s=t_start + self.config.sim.max_section_time_s,
+            timeout_s=t_start + wall,
             collisions0=ego[K.E_COLL], aeb0=ego[K.E_AEB], traffic_collisions0=ego[K.E_TR_COLL],
             fallbacks0=getattr(low_level, "fallbacks", 0),
         )
         ego[K.E_MIN_TTC] = K.INF
         ego[K.E_NEXT_DEC] = t_start  # a new level acts at once
+        ego[K.E_PROG_S] = ego[K.E_S]  # the deadlock detector starts afresh
+        ego[K.E_PROG_T] = t_start
         return sec
 
     def _finish_section(
@@ -258,7 +289,7 @@ class NumbaBackend:
         if n == 0:
             return float(t_start)
         t1, s1 = time_s[-1], pos_m[-1]
-        if s1 < stop_s:  # timed out before the checkpoint
+        if s1 < stop_s:  # ended early (time wall, deadlock) before the checkpoint
             return float(t1)
         t0 = time_s[-2] if n > 1 else t_start
         s0 = pos_m[-2] if n > 1 else s_start

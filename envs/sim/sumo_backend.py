@@ -443,7 +443,6 @@ class SumoBackend(NumbaBackend):
         n = 0
         next_cmd = 0
         reason = K.STOP_PERIOD
-        limit = self._max_ticks - self._substeps
         while True:
             tick = int(round(ego[K.E_TICK]))
             if tick % self._substeps == 0:
@@ -457,6 +456,7 @@ class SumoBackend(NumbaBackend):
                 except ControllerGaveUp:
                     failed = True
                     if n == 0:
+                        self._rows(period)
                         k, _ = self._run(params, stop_s, period, 1, 0, timeout)
                         n += k
                     reason = K.STOP_PERIOD
@@ -466,12 +466,10 @@ class SumoBackend(NumbaBackend):
             chunk = self._substeps - tick % self._substeps
             if external:
                 chunk = min(chunk, next_cmd - n)
+            self._rows(n + chunk)
             k, reason = self._run(params, stop_s, chunk, int(external), n, timeout)
             n += k
-            if reason != K.STOP_PERIOD:
-                break
-            if n >= limit:
-                reason = K.STOP_TIMEOUT
+            if reason != K.STOP_PERIOD:  # the kernel ends it at the wall or a deadlock
                 break
         result = self._finish_section(sec, n, reason, decision_times, low_level, failed)
         if self.state.section >= self.scenario.route.n_sections:

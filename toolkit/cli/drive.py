@@ -29,7 +29,9 @@ def drive(
     from controllers.baselines import FixedLevel
     from controllers.episode import run_episode
     from envs.gym.env import SleepCruiseEnv
+    from envs.gym.record import early_end_mask
     from envs.gym.reward import late_rate
+    from toolkit.early_end import echo_warning, trip_warning
 
     if not 0.0 <= level <= 10.0:
         fail(f"--level = {level}: allowed 0..10")
@@ -63,7 +65,10 @@ def drive(
         "mean_speed_mps": float(sec.s_avg_mps.mean()),
         "collisions": int(sec.collisions.sum()),
         "aeb_events": int(sec.aeb_events.sum()),
+        "end_reason": str(sec.end_reason.iloc[-1]),
+        "early_ends": int(early_end_mask(sec).sum()),
     }
+    echo_warning(trip_warning(sec))  # stderr: an early end's ATA is no arrival
     if json_out:
         typer.echo(json.dumps(summary))
         return
@@ -84,3 +89,5 @@ def drive(
     typer.echo(f"  accumulated reward: {total:.2f}")
     typer.echo(f"  mean speed:         {summary['mean_speed_mps']:.1f} m/s")
     typer.echo(f"  collisions / AEB:   {summary['collisions']} / {summary['aeb_events']}")
+    typer.echo(f"  ended:              {summary['end_reason']} "
+               f"(early ends: {summary['early_ends']})")

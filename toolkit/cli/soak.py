@@ -18,15 +18,20 @@ def soak_cmd(
     Each trip draws (from --seed and its index) a third default traffic, a third a traffic
     setting 0–9,999, a third custom traffic, vehicle and autopilot values in their validated
     ranges; dt from {0.01, 0.02, 0.05, 0.1} s (one in five from 0.0125–0.08 s); a 200–1,200 m
-    route with checkpoints every 50–400 m; wearable faults in one trip in five; the built-in
+    route with checkpoints every 50–400 m, one trip in twenty a 1.2–10 km route with
+    checkpoints every 400 m up to its length; wearable faults in one trip in five; the built-in
     autopilot at a random level per section. Counts: ego and traffic–traffic collisions,
-    sections cut at sim.max_section_time_s (stuck), ticks in which the ego moved backwards,
-    trips with NaN, exceptions; and the drawn configurations refused at validation
-    (docs/robustness.md). Exit status 1 if any count of a failure is not zero.
+    sections that ended early (deadlocks: no progress of 1 m in 300 s; time walls:
+    sim.max_section_time_s + 10 × the section's ETA), the silent cut-offs among them (a time
+    wall while the ego still moved), ticks in which the ego moved backwards, trips with NaN,
+    exceptions; and the drawn configurations refused at validation (docs/robustness.md).
+    Exit status 1 if any count of a failure is not zero.
     """
-    from toolkit.soak import soak
+    from toolkit.early_end import echo_warning
+    from toolkit.soak import soak, soak_warning
 
     counts = soak(trips, seed)
+    echo_warning(soak_warning(counts))  # stderr
     out = counts.as_dict()
     if json_out:
         typer.echo(json.dumps(out))
