@@ -192,3 +192,31 @@ def test_early_ends_metric_and_summary() -> None:
     line = results_warning(table)
     assert line is not None and line.startswith("warning: 1 of 6 trips had an early end")
     assert results_warning(table[table["controller"] == "B"]) is None
+
+
+def test_drive_prints_one_warning_line_for_an_early_end(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object
+) -> None:
+    """``sleepcruise drive``: the early end in the summary (text and JSON) and one warning
+    line on stderr; none for a trip that arrives."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from toolkit import cli
+
+    monkeypatch.setattr(backend_module, "WALL_ETA_FACTOR", 0.0)
+    cfg = tmp_path / "cut.json"
+    cfg.write_text(json.dumps({"sim": {"max_section_time_s": 20.0},
+                               "route": {"length_m": 1000.0, "checkpoint_spacing_m": 1000.0}}))
+    runner = CliRunner()
+    r = runner.invoke(cli.app, ["drive", "--config", str(cfg), "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["end_reason"] == "time_wall" and summary["early_ends"] == 1
+    warnings = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and "section 0 time_wall at 20.0 s" in warnings[0]
+    monkeypatch.setattr(backend_module, "WALL_ETA_FACTOR", WALL_ETA_FACTOR)
+    r = runner.invoke(cli.app, ["drive", "--config", str(cfg)])
+    assert r.exit_code == 0 and "warning" not in r.stderr
+    assert "ended:              checkpoint (early ends: 0)" in r.stdout

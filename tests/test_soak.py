@@ -1,4 +1,5 @@
-"""The world on random valid configurations: no collision, no deadlock, no reversal, no NaN.
+"""The world on random valid configurations: no collision, no deadlock, no silent cut-off, no
+reversal, no NaN.
 
 A small seeded soak (toolkit.soak, ``sleepcruise soak``) must count zeros; the fixes it
 guards are tested one by one below (docs/robustness.md).
@@ -22,6 +23,26 @@ def test_small_soak_counts_zeros():
     assert counts.sections > 300
     assert counts.ok(), counts.failures
     assert counts.max_reversal_m == 0.0
+    # long routes and sections of several km are drawn and driven to their checkpoints
+    assert counts.long_trips >= 5 and counts.max_section_m > 5000.0
+    assert counts.section_timeouts == counts.deadlocks + counts.time_walls == 0
+    assert counts.silent_cutoffs == 0
+
+
+def test_long_draws_change_no_other_trip():
+    """The long-route draw has its own stream: the other trips draw what they drew before."""
+    n_long = 0
+    for i in range(400):
+        overrides, _ = reproduce(5, i)
+        plain = draw_overrides(np.random.default_rng([5, i]))
+        if overrides["route"] != plain["route"]:
+            n_long += 1
+            route = overrides["route"]
+            assert 1200.0 <= route["length_m"] <= 10_000.0
+            assert 400.0 <= route["checkpoint_spacing_m"] <= route["length_m"]
+            plain["route"] = route
+        assert overrides == plain
+    assert 5 <= n_long <= 40  # one trip in twenty
 
 
 def test_draws_are_seeded_and_valid_or_refused():
