@@ -52,6 +52,11 @@ Range = Annotated[
 ]
 
 
+#: SUMO's step (s), the traffic decision period of the SUMO backend
+#: (``envs.sim.sumo_backend.SUMO_STEP_S``): with ``sim.backend = "sumo"`` the tick must divide it.
+SUMO_STEP_S = 0.1
+
+
 class SimConfig(_Model):
     """Time stepping of the simulation core."""
 
@@ -80,6 +85,14 @@ class SimConfig(_Model):
                 f"{L.MAX_SECTION_TICKS} (the per-section buffer); raise dt_s or lower "
                 "max_section_time_s"
             )
+        if self.backend == "sumo":
+            substeps = round(SUMO_STEP_S / self.dt_s)
+            if substeps < 1 or abs(substeps * self.dt_s - SUMO_STEP_S) > 1e-9:
+                raise ValueError(
+                    f"sim.dt_s = {self.dt_s!r} with sim.backend = 'sumo': the SUMO backend steps "
+                    f"every {SUMO_STEP_S} s and needs a tick that divides it; allowed "
+                    f"{SUMO_STEP_S} / n, e.g. 0.1, 0.05, 0.025, 0.02, 0.01"
+                )
         return self
 
 
