@@ -1,8 +1,10 @@
 """Registry entries ``ppo-lstm:PATH``, ``ppo-transformer:PATH``, ``ppo-mlp:PATH``.
 
 ``PATH`` is a model folder (or run folder, or the zip), or the name of an agent shipped with
-the package (``ppo-lstm:paper`` → :func:`controllers.ppo.shipped.shipped_agent`); an
-existing path wins over a shipped name. The longitudinal seat is the one the agent was
+the package (``ppo-lstm:paper`` → :func:`controllers.ppo.shipped.shipped_agent`). A bare
+name that is both a shipped agent and an existing path (a folder ``./gen`` beside the shipped
+``gen``) is refused naming both: ``ppo-lstm:./gen`` (or an absolute path) means the path.
+The longitudinal seat is the one the agent was
 trained over (``model.json``'s ``low_level``); the options form states it explicitly and is
 refused if it differs::
 
@@ -24,16 +26,22 @@ from controllers.families import Factory
 
 
 def resolve_agent_path(policy: str, name: str) -> Path:
-    """The folder ``name`` names: an existing path, else a shipped agent of ``policy``.
+    """The folder ``name`` names: an existing path, or a shipped agent of ``policy``.
 
-    Raises FileNotFoundError naming ``name`` and listing the shipped agents of ``policy``.
+    Raises FileNotFoundError naming ``name`` and listing the shipped agents of ``policy``;
+    ValueError naming both meanings when ``name`` is a shipped agent and an existing path.
     """
     from controllers.ppo.shipped import shipped_agent, shipped_names
 
     path = Path(name).expanduser()
+    found = shipped_agent(policy, name)
+    if found is not None and path.exists():
+        raise ValueError(
+            f"ppo-{policy}:{name} is ambiguous: the shipped {policy} agent {name!r} ({found}) "
+            f"or the path {str(path.resolve())!r}; write ppo-{policy}:./{name} for the path, "
+            f"or ppo-{policy}:{found} for the shipped agent")
     if path.exists():
         return path
-    found = shipped_agent(policy, name)
     if found is not None:
         return found
     names = shipped_names(policy)
