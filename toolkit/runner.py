@@ -30,7 +30,7 @@ import re
 import socket
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -364,7 +364,11 @@ def output_lock(out: Path) -> Iterator[None]:
     naming the folder and, if known, the holder's pid."""
     import fcntl
 
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"output folder {str(out)!r}: cannot create it "
+                         f"({err.strerror or err}); give a folder you can write to") from None
     fh = open(out / LOCK_NAME, "a+")  # noqa: SIM115 (held across the yield)
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -461,15 +465,20 @@ def run_comparison(
     progress: bool = True,
     ray_address: str | None = None,
     plugins: tuple[str, ...] = (),
+    names: Mapping[str, str] | None = None,
 ) -> pd.DataFrame:
     """Run (or resume) a comparison and return the results table (one row per trip).
 
-    Refused before any work: unknown or repeated controllers (same label or same spec),
-    repeated settings or seeds, a missing file named by the config, an output folder another
-    run holds (:class:`OutputFolderBusy`)."""
+    Refused before any work, with nothing written (the output folder is not even created):
+    unknown or repeated controllers (same label or same spec), repeated settings or seeds,
+    a missing or bad file named by the config, an unknown profile, everything
+    :func:`toolkit.preflight.preflight` checks (output folder, Ray), and an output folder
+    another run holds (:class:`OutputFolderBusy`). ``names``: what messages call ``out``,
+    ``ray``, ``controllers`` and ``env_config`` (the CLI's flags)."""
     from tqdm import tqdm
 
     from controllers.registry import load_plugins, make
+    from toolkit.preflight import preflight
 
     controllers = [c.strip() for c in controllers]
     seeds = [int(s) for s in seeds]
@@ -478,6 +487,7 @@ def run_comparison(
     for spec in controllers:  # refuse bad specs before any work starts
         make(spec)
     cfg = make_env_config(env_config)
+    preflight(controllers, settings, seeds, out_dir, cfg, ray_address, names)
     config_json = cfg.model_dump_json()
     identity = config_identity(cfg)
     cfg_id = _id_of(identity)

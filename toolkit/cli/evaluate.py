@@ -13,6 +13,16 @@ from toolkit.cli.options import ConfigOpt, env_config, int_list
 #: Experiment keys → the evaluate flags that give them (for error messages).
 _FLAG_KEYS = {"controllers": "--controllers", "settings": "--settings", "seeds": "--seeds",
               "env_config": "--config"}
+#: What the runner's pre-flight calls its inputs (toolkit.preflight): the flags that give them.
+_FLAG_NAMES = {"out": "--out", "ray": "--ray", "controllers": "--controllers",
+               "env_config": "--config"}
+
+
+def _given(value: str | None, flag: str) -> str | None:
+    """A flag's text; an empty or blank one is refused (it must not mean the default)."""
+    if value is not None and not value.strip():
+        fail(f"{flag} = {value!r}: empty; give a value or leave {flag} out for the default")
+    return value
 
 
 def _check_ray() -> None:
@@ -69,6 +79,8 @@ def evaluate(
     )
     from toolkit.runner import run_comparison
 
+    controllers, settings, seeds = (_given(v, f) for v, f in (
+        (controllers, "--controllers"), (settings, "--settings"), (seeds, "--seeds")))
     if experiment is not None:
         given = [f for f, v in (("--controllers", controllers), ("--settings", settings),
                                 ("--seeds", seeds), ("--split", split), ("--config", config),
@@ -123,6 +135,8 @@ def evaluate(
         keep_records=r.keep_records,
         ray_address=r.ray,
         plugins=tuple(r.plugins),
+        names={**_FLAG_NAMES, "env_config": f"--config {config}" if config else
+               (f"--experiment {experiment}: env_config" if experiment else "--config")},
     )
     print_claims(df)
     o = r.out
