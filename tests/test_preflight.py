@@ -234,3 +234,32 @@ def test_ray_address_that_is_not_an_address_is_refused(tmp_path):
     refused(invoke("evaluate", *RUN, "--out", tmp_path / "o", "--ray", "nonsense"),
             "--ray = 'nonsense'", "HOST:PORT")
     assert not (tmp_path / "o").exists()
+
+
+def test_ray_that_does_not_start_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+
+    def fail_init(*args, **kwargs):
+        raise RuntimeError("The current node timed out during startup.\nsee the log")
+
+    monkeypatch.setattr(ray, "init", fail_init)
+    out = tmp_path / "out"
+    refused(invoke("evaluate", *RUN, "--out", out, "--ray", "local"),
+            "--ray = 'local'", "Ray did not start", "timed out during startup")
+    assert not out.exists()
+
+
+def test_experiment_file_refusals_name_its_keys(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    exp = tmp_path / "exp.json"
+    exp.write_text(json.dumps({"controllers": ["rand"], "settings": [0], "seeds": [0],
+                               "runner": {"out": str(f)}}))
+    refused(invoke("evaluate", "--experiment", exp), f"--experiment {exp}: runner.out", "file")
+    cfg = json.loads(_map_config(tmp_path, "dangle", _dangling()).read_text())
+    exp.write_text(json.dumps({"controllers": ["rand"], "settings": [0], "seeds": [0],
+                               "env_config": cfg}))
+    out = tmp_path / "out"
+    refused(invoke("evaluate", "--experiment", exp, "--out", out),
+            f"--experiment {exp}: env_config: map file", "edges[1].v = 99")
+    assert not out.exists()

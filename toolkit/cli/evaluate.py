@@ -33,6 +33,17 @@ def _check_ray() -> None:
         fail("--ray needs Ray, which is not installed: pip install 'sleepcruise[ray]'")
 
 
+def _names(experiment: Path | None, config: Path | None, out: Path | None,
+           ray: str | None) -> dict[str, str]:
+    """What the pre-flight's messages call each input: the flag, or the experiment file's key."""
+    if experiment is None:
+        return {**_FLAG_NAMES, "env_config": f"--config {config}" if config else "--config"}
+    src = f"--experiment {experiment}:"
+    return {"controllers": f"{src} controllers", "env_config": f"{src} env_config",
+            "out": "--out" if out is not None else f"{src} runner.out",
+            "ray": "--ray" if ray is not None else f"{src} runner.ray"}
+
+
 def evaluate(
     controllers: Annotated[
         str | None, typer.Option(help="controller specs, comma-separated (see `sleepcruise "
@@ -135,8 +146,7 @@ def evaluate(
         keep_records=r.keep_records,
         ray_address=r.ray,
         plugins=tuple(r.plugins),
-        names={**_FLAG_NAMES, "env_config": f"--config {config}" if config else
-               (f"--experiment {experiment}: env_config" if experiment else "--config")},
+        names=_names(experiment, config, out, ray),
     )
     print_claims(df)
     o = r.out
