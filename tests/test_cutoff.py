@@ -220,3 +220,30 @@ def test_drive_prints_one_warning_line_for_an_early_end(
     r = runner.invoke(cli.app, ["drive", "--config", str(cfg)])
     assert r.exit_code == 0 and "warning" not in r.stderr
     assert "ended:              checkpoint (early ends: 0)" in r.stdout
+
+
+def test_evaluate_prints_one_warning_line_for_early_ends(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object
+) -> None:
+    """Every command that drives trips through the runner (``evaluate`` here) warns in one
+    line when a trip had an early end, and not otherwise."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from toolkit import cli
+
+    monkeypatch.setattr(backend_module, "WALL_ETA_FACTOR", 0.0)
+    cfg = tmp_path / "cut.json"
+    cfg.write_text(json.dumps({"sim": {"max_section_time_s": 20.0},
+                               "route": {"length_m": 1000.0, "checkpoint_spacing_m": 1000.0}}))
+    args = ["evaluate", "--config", str(cfg), "--controllers", "actn:5", "--settings", "0",
+            "--seeds", "0", "--workers", "1"]
+    runner = CliRunner()
+    r = runner.invoke(cli.app, [*args, "--out", str(tmp_path / "cut")])
+    assert r.exit_code == 0, r.output
+    warnings = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and warnings[0].startswith("warning: 1 of 1 trips had an early end")
+    monkeypatch.setattr(backend_module, "WALL_ETA_FACTOR", WALL_ETA_FACTOR)
+    r = runner.invoke(cli.app, [*args, "--out", str(tmp_path / "arrives")])
+    assert r.exit_code == 0 and "warning:" not in r.stderr

@@ -277,7 +277,6 @@ def test_a_symlink_to_a_proc_file_is_refused_without_reading_it(tmp_path: Path) 
     assert isinstance(err, UnsafeModelError) and "is a symbolic link" in str(err)
 
 
-@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs here")
 def test_a_fifo_as_model_json_is_refused_without_blocking(tmp_path: Path) -> None:
     folder = _copy(tmp_path)
     fifo = _meta_path(folder)
@@ -288,7 +287,6 @@ def test_a_fifo_as_model_json_is_refused_without_blocking(tmp_path: Path) -> Non
     assert "not a regular file" in str(err) and str(fifo) in str(err)
 
 
-@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs here")
 def test_a_fifo_as_train_json_is_refused_without_blocking(tmp_path: Path) -> None:
     os.mkfifo(tmp_path / "train.json")
     with pytest.raises(UnsafeModelError, match="not a regular file"):

@@ -136,8 +136,7 @@ def test_sumo_tick_is_checked_by_config_validation():
 
 @pytest.fixture
 def gen_folder(tmp_path, monkeypatch) -> Path:
-    if shipped_agent("lstm", "gen") is None:
-        pytest.skip("no shipped lstm agent 'gen'")
+    assert shipped_agent("lstm", "gen") is not None, "the package ships ppo-lstm:gen"
     monkeypatch.chdir(tmp_path)
     return tmp_path
 
@@ -207,9 +206,9 @@ def test_read_only_out_is_refused_naming_the_flag(tmp_path, monkeypatch):
     assert os.listdir(ro) == []
 
 
-@pytest.mark.skipif(os.access("/proc/sys", os.W_OK) or not os.path.isdir("/proc/sys"),
-                    reason="needs a folder the system refuses to write (/proc/sys read-only)")
 def test_out_on_a_read_only_file_system_is_refused():
+    # /proc/sys is read-only to every user on Linux, root included (the machines this runs on)
+    assert os.path.isdir("/proc/sys") and not os.access("/proc/sys", os.W_OK)
     with pytest.raises(PreflightError, match=r"^out_dir = '/proc/sys/sc-out'.*not writable"):
         check_out_dir("/proc/sys/sc-out")
 
@@ -217,7 +216,6 @@ def test_out_on_a_read_only_file_system_is_refused():
 # --- Ray -------------------------------------------------------------------------------------
 
 def test_ray_address_with_nothing_listening_is_refused_quickly(tmp_path):
-    pytest.importorskip("ray")
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -230,14 +228,13 @@ def test_ray_address_with_nothing_listening_is_refused_quickly(tmp_path):
 
 
 def test_ray_address_that_is_not_an_address_is_refused(tmp_path):
-    pytest.importorskip("ray")
     refused(invoke("evaluate", *RUN, "--out", tmp_path / "o", "--ray", "nonsense"),
             "--ray = 'nonsense'", "HOST:PORT")
     assert not (tmp_path / "o").exists()
 
 
 def test_ray_that_does_not_start_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
-    ray = pytest.importorskip("ray")
+    import ray  # the dev extra installs it
 
     def fail_init(*args, **kwargs):
         raise RuntimeError("The current node timed out during startup.\nsee the log")

@@ -531,6 +531,10 @@ def run_comparison(
         bar.close()
         df = collect(out, keys, cfg_id)
         write_tables(out, df, cfg, controllers, settings, seeds, identity)
+    if progress:  # every command that drives trips through the runner says so in one line
+        from toolkit.early_end import echo_warning, results_warning
+
+        echo_warning(results_warning(df))
     return df
 
 

@@ -57,12 +57,14 @@ def figures(
         tradeoff_curves,
     )
     from analysis.stats import controller_summary
+    from toolkit.early_end import echo_warning, results_warning
     from toolkit.runner import load_results
 
     try:
         df = load_results(results_dir)
     except FileNotFoundError as err:
         fail(str(err))
+    echo_warning(results_warning(df))
     summary = controller_summary(df)
     fig_dir = results_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
