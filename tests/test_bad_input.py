@@ -693,7 +693,7 @@ def test_reset_refuses_a_bool_trip_seed_and_mpc_option_given_twice() -> None:
     from envs.gym.env import SleepCruiseEnv
 
     env = SleepCruiseEnv(config={"route": {"length_m": 600.0}})
-    with pytest.raises(ValueError, match="trip_seed = True"):
+    with pytest.raises(ValueError, match=r"seed \(the trip seed\) = True: .*a bool is not a seed"):
         env.reset(seed=True)
     with pytest.raises(ValueError, match="'horizon_s' given twice"):
         make_controller("mpc-osqp:horizon=5,horizon_s=6")

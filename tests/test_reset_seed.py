@@ -23,7 +23,7 @@ def test_a_seed_outside_the_range_or_not_an_integer_is_a_config_error(env, seed)
     with pytest.raises(ConfigError) as err:
         env.reset(seed=seed)
     msg = str(err.value)
-    assert msg.startswith(f"seed = trip_seed = {seed!r}: ") and len(msg.splitlines()) == 1
+    assert msg.startswith(f"seed (the trip seed) = {seed!r}: ") and len(msg.splitlines()) == 1
     assert f"[0, {L.SEED_MAX}]" in msg
 
 

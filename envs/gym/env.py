@@ -40,9 +40,10 @@ def _checked_seed(seed: Any, name: str) -> int | None:
         return None
     if (isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
             or not 0 <= seed <= L.SEED_MAX):
+        why = "; a bool is not a seed" if isinstance(seed, (bool, np.bool_)) else ""
         raise ConfigError(
-            f"{name} = {seed!r}: allowed None or an integer in [0, {L.SEED_MAX}] (2**63 - 1), "
-            "not a bool"
+            f"{name} = {seed!r}: allowed None or an integer in [0, {L.SEED_MAX}] "
+            f"(2**63 - 1){why}"
         )
     return int(seed)
 
@@ -114,7 +115,7 @@ class SleepCruiseEnv(gym.Env):
         # ours before gymnasium's check (a gymnasium.error.Error); without options' trip_seed
         # the seed is the trip seed too
         own_trip_seed = isinstance(options, dict) and "trip_seed" in options
-        seed = _checked_seed(seed, "seed" if own_trip_seed else "seed = trip_seed")
+        seed = _checked_seed(seed, "seed" if own_trip_seed else "seed (the trip seed)")
         super().reset(seed=seed)
         options = dict(options or {})
         unknown = set(options) - {"trip_seed", "low_level"}
