@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -413,6 +413,13 @@ def controller_summary(
     return pd.DataFrame(rows)
 
 
+def _union_bound(pick: Callable[..., float], a: float, b: float) -> float:
+    """The bound of the union of two intervals (``pick`` is min for the lower, max for the
+    upper), ignoring a NaN one; NaN when both are (a results table without the metric)."""
+    finite = [float(x) for x in (a, b) if not math.isnan(x)]
+    return pick(finite) if finite else math.nan
+
+
 def _rate_columns(m: metrics.Metric, g: pd.DataFrame, ci: object, level: float
                   ) -> dict[str, object]:
     """A 0/1 metric's summary: ``n_NAME``, the rate and its intervals (cluster bootstrap,
@@ -426,8 +433,8 @@ def _rate_columns(m: metrics.Metric, g: pd.DataFrame, ci: object, level: float
         c_lo = c_hi = math.nan
     cp_lo, cp_hi = clopper_pearson_ci(n_hits, len(g), level) if present else (math.nan,) * 2
     return {f"n_{m.name}": n_hits, rate: n_hits / len(g) if present else math.nan,
-            f"{rate}_lo": float(np.nanmin([c_lo, cp_lo])),
-            f"{rate}_hi": float(np.nanmax([c_hi, cp_hi])),
+            f"{rate}_lo": _union_bound(min, c_lo, cp_lo),
+            f"{rate}_hi": _union_bound(max, c_hi, cp_hi),
             f"{rate}_cluster_lo": c_lo, f"{rate}_cluster_hi": c_hi,
             f"{rate}_cp_lo": cp_lo, f"{rate}_cp_hi": cp_hi}
 

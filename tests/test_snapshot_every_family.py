@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 
 from controllers.base import Controller
+from controllers.families import BUILTINS
 from controllers.registry import available, make
 from envs.gym.env import SleepCruiseEnv
 
@@ -70,8 +71,10 @@ CASES: list[tuple[str, Any]] = [
 
 
 def test_every_registered_family_is_covered() -> None:
+    """Every built-in family (the registry's table; other tests register their own)."""
     families = {case_id for case_id, _ in CASES}
-    assert set(available()) <= families, sorted(set(available()) - families)
+    builtins = {family.name for family in BUILTINS}
+    assert builtins <= set(available()) and builtins <= families, sorted(builtins - families)
 
 
 def _drive(ctrl: Controller, env: SleepCruiseEnv, obs: np.ndarray, info: dict[str, Any],
