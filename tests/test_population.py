@@ -192,6 +192,11 @@ def _specs(its: int) -> list[MemberSpec]:
             for s in (0, 1)]
 
 
+def _without_wall_s(rows: list[str]) -> list[str]:
+    """rewards.csv rows without their last column (wall_s)."""
+    return [r.rsplit(",", 1)[0] for r in rows]
+
+
 def test_killed_and_resumed_equals_uninterrupted(tmp_path: Path) -> None:
     its = 40
     whole = tmp_path / "whole"
@@ -224,14 +229,27 @@ def test_killed_and_resumed_equals_uninterrupted(tmp_path: Path) -> None:
         rows_a = (whole / name / "rewards.csv").read_text().splitlines()
         rows_b = (killed / name / "rewards.csv").read_text().splitlines()
         assert len(rows_a) == len(rows_b) == its + 1
-        strip = [lambda rows: [r.rsplit(",", 1)[0] for r in rows]][0]  # drop wall_s
-        assert strip(rows_a) == strip(rows_b)
+        assert _without_wall_s(rows_a) == _without_wall_s(rows_b)
         meta = json.loads((killed / name / "model" / "model.json").read_text())
         assert meta["resumed_from_iteration"] == stopped_at
     # a finished population resumes at once
     t0 = time.perf_counter()
     train_population(_specs(its), killed, resume=True, progress=False)
     assert time.perf_counter() - t0 < 5
+
+
+def test_a_population_of_one_is_a_single_run(tmp_path: Path) -> None:
+    from controllers.ppo.train import train
+
+    cfg = make_train_config("mlp", iterations=3, n_steps=8, seed=4)
+    (model,) = train_population([MemberSpec("seed4", cfg)], tmp_path / "pop", progress=False)
+    assert model == tmp_path / "pop" / "seed4" / "model"
+    assert not (tmp_path / "pop" / "population.json").exists()
+    train(cfg, tmp_path / "single", progress=False)
+    a = load_model(tmp_path / "pop" / "seed4")[0].policy.parameters()
+    b = load_model(tmp_path / "single")[0].policy.parameters()
+    assert torch.equal(torch.nn.utils.parameters_to_vector(a),
+                       torch.nn.utils.parameters_to_vector(b))
 
 
 def test_members_that_cannot_train_together_are_refused(tmp_path: Path) -> None:

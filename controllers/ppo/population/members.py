@@ -48,8 +48,8 @@ def member_name(config: TrainConfig, vary: Sequence[str]) -> str:
     return "-".join(parts)
 
 
-def check_members(members: Sequence[MemberSpec]) -> None:
-    """Refuse a population whose members cannot train together, naming field and values."""
+def check_names(members: Sequence[MemberSpec]) -> None:
+    """Refuse member names that are not distinct plain folder names."""
     if not members:
         raise ValueError("a population needs at least one member")
     names = [m.name for m in members]
@@ -60,6 +60,11 @@ def check_members(members: Sequence[MemberSpec]) -> None:
         if not n or "/" in n or "\\" in n or n in (".", "..") or n.startswith("."):
             raise ValueError(f"member name {n!r}: allowed a plain folder name (no '/', not "
                              "'.', '..' or hidden)")
+
+
+def check_members(members: Sequence[MemberSpec]) -> None:
+    """Refuse a population whose members cannot train together, naming field and values."""
+    check_names(members)
     first = members[0].config
     for field in SHARED_FIELDS:
         values = {repr(getattr(m.config, field)) for m in members}

@@ -52,6 +52,7 @@ from controllers.ppo.population import checkpoint as ckpt
 from controllers.ppo.population.members import (
     MemberSpec,
     check_members,
+    check_names,
     population_record,
 )
 from controllers.ppo.population.networks import StackedNetwork, StackedParameters
@@ -524,11 +525,24 @@ def train_population(members: Sequence[MemberSpec], out_dir: str | Path, *,
                      env_step_times: list[float] | None = None) -> list[Path]:
     """Train a population (:class:`PopulationTrainer`); returns the members' model folders.
 
+    One member is trained as a single run (:func:`controllers.ppo.train.train` into
+    ``out_dir/<name>``: FastPPO, today's numbers and checkpoints), unless ``out_dir`` already
+    holds a population of one (trained by :class:`PopulationTrainer` directly).
+
     Raises:
         ValueError: members that cannot train together (named field and values), or a resume
             whose members differ from the stored population's.
         FileExistsError: ``out_dir`` holds a population (or member runs) and not ``resume``.
     """
+    if len(members) == 1 and not (Path(out_dir) / POPULATION_JSON).exists():
+        # a population of one is a single run: FastPPO is faster than one stacked member
+        # (the LSTM's oneDNN kernel beats the stacked steps at M = 1), bit for bit today's
+        from controllers.ppo.train import train
+
+        (only,) = members
+        check_names(members)
+        return [train(only.config, Path(out_dir) / only.name, resume=resume,
+                      progress=progress)]
     return PopulationTrainer(members, out_dir, progress=progress,
                              env_step_times=env_step_times).train(resume=resume)
 
