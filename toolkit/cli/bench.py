@@ -56,15 +56,39 @@ def bench_sim_cmd(
 
 @bench_app.command("train")
 def bench_train_cmd(
-    iterations: Annotated[int, typer.Option(help="iterations timed per policy", min=2)] = 50,
+    iterations: Annotated[int | None, typer.Option(
+        help="iterations timed per policy (default 50; with --population 20 per population, "
+        "the first min(3, N - 1) left out)", min=2)] = None,
     policies: Annotated[str, typer.Option(help="comma-separated policies")
                         ] = "lstm,transformer,mlp",
+    population: Annotated[str | None, typer.Option(
+        help="population sizes K, comma-separated (e.g. 4 or 1,2,4,8,16; each 1..64): time "
+        "the population trainer (K members in one process) instead, reporting the paper "
+        "schedule's CPU seconds per member against the env floor measured in the same run")
+    ] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
     """PPO training speed per policy, extrapolated to the paper's 2000 × 20 schedule."""
+    names = tuple(p for p in policies.split(",") if p)
+    if population is not None:
+        from toolkit.bench.train import bench_population, parse_populations, population_table
+
+        try:
+            sizes = parse_populations(population, "--population")
+        except ValueError as err:
+            fail(str(err))
+        n = 20 if iterations is None else iterations
+        res = bench_population(policies=names, populations=sizes, iterations=n,
+                               warmup=min(3, n - 1))
+        if json_out:
+            typer.echo(json.dumps(res))
+            return
+        for line in population_table(res):
+            typer.echo(line)
+        return
     from toolkit.bench.train import bench_train
 
-    res = bench_train(policies=tuple(p for p in policies.split(",") if p), iterations=iterations)
+    res = bench_train(policies=names, iterations=50 if iterations is None else iterations)
     if json_out:
         typer.echo(json.dumps(res))
         return
