@@ -160,3 +160,23 @@ def test_module_entry_point(capsys: pytest.CaptureFixture[str]) -> None:
         bench.main(["--population", "0"])
     assert exit_info.value.code == 2
     assert "--population = '0'" in capsys.readouterr().err
+
+
+def test_stacking_bench_times_the_three_ways() -> None:
+    from toolkit.bench.stacking import bench_stacking
+
+    res = bench_stacking(("mlp",), members=2, repeats=2)
+    row = res["mlp"]
+    assert row["members"] == 2 and row["batch_per_member"] == 20
+    for way in ("stacked_s", "vmap_s", "sequential_s"):
+        assert 0 < row[way] < 5.0, (way, row[way])
+
+
+def test_cli_stacking_refuses_an_unknown_policy() -> None:
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+
+    result = CliRunner().invoke(app, ["bench", "stacking", "--policies", "gru"])
+    assert result.exit_code == 2
+    assert "--policies = 'gru'" in result.output

@@ -98,6 +98,40 @@ def bench_train_cmd(
                        f"{r['seconds_for_paper_schedule']:7.0f} s")
 
 
+@bench_app.command("stacking")
+def bench_stacking_cmd(
+    members: Annotated[int, typer.Option(help="members M of the population", min=1, max=64)
+                       ] = 4,
+    policies: Annotated[str, typer.Option(help="comma-separated policies")
+                        ] = "lstm,transformer,mlp",
+    repeats: Annotated[int, typer.Option(help="passes timed per way", min=1)] = 20,
+    json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """One PPO minibatch pass (forward + backward, 20 samples per member) of M members: the
+    population trainer's stacked layers against torch.func.vmap and M single policies."""
+    import warnings
+
+    from controllers.ppo.config import POLICIES
+    from toolkit.bench.stacking import bench_stacking
+
+    names = tuple(p for p in policies.split(",") if p)
+    bad = [p for p in names if p not in POLICIES]
+    if bad or not names:
+        fail(f"--policies = {policies!r}: allowed a comma-separated subset of "
+             f"{', '.join(POLICIES)}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # vmap's per-sample fallback for nn.LSTM warns
+        res = bench_stacking(names, members, repeats)
+    if json_out:
+        typer.echo(json.dumps(res))
+        return
+    typer.echo(f"{'policy':<12} {'stacked':>9} {'vmap':>9} {'sequential':>11}  (ms per pass, "
+               f"M = {members})")
+    for name, r in res.items():
+        typer.echo(f"{name:<12} {1e3 * r['stacked_s']:9.2f} {1e3 * r['vmap_s']:9.2f} "
+                   f"{1e3 * r['sequential_s']:11.2f}")
+
+
 @bench_app.command("oracle")
 def bench_oracle_cmd(
     seeds: Annotated[str, typer.Option(help="trip seeds, e.g. 0-1")] = "0-1",
