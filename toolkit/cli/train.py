@@ -1,6 +1,9 @@
-"""``sleepcruise train``: one PPO training run; its hyper-parameter flags are TrainConfig's
-fields (:mod:`toolkit.cli.train_flags`), the rest (``--out``, ``--train-config``, ``--resume``,
-``--config``) are stated here."""
+"""``sleepcruise train``: one PPO training run, or a population of runs of one network trained
+together in one process (``--each-seed`` / ``--each-setting``,
+:func:`controllers.ppo.population.train_population`); its hyper-parameter flags are
+TrainConfig's fields (:mod:`toolkit.cli.train_flags`), the rest (``--out``,
+``--train-config``, ``--each-seed``, ``--each-setting``, ``--resume``, ``--config``) are
+stated here."""
 
 from __future__ import annotations
 
@@ -57,14 +60,130 @@ def _train_base(train_config: Path | None, policy: str | None) -> dict[str, Any]
     return {k: getattr(cfg, k) for k in (*raw, "policy") if k in TrainConfig.model_fields}
 
 
+#: The population flags: option name → the TrainConfig field each member gets one value of.
+POPULATION_FLAGS = {"--each-seed": "seed", "--each-setting": "setting"}
+
+
+def _population_axes(each_seed: str | None, each_setting: str | None,
+                     flags: dict[str, Any]) -> dict[str, list[int]]:
+    """``{"seed": [...], "setting": [...]}`` of the population flags given (empty: a single
+    run); a flag that clashes with its single-valued one, or a bad list, exits 2 naming it."""
+    axes: dict[str, list[int]] = {}
+    if each_seed is not None:
+        if flags.get("seed") is not None:
+            fail(f"--seed {flags['seed']} and --each-seed {each_seed}: give one training seed "
+                 "or one member per seed, not both")
+        axes["seed"] = int_list(each_seed, "--each-seed")
+    if each_setting is not None:
+        for single in ("setting", "settings"):
+            if flags.get(single) is not None:
+                fail(f"--{single} {flags[single]} and --each-setting {each_setting}: "
+                     "--each-setting trains one member per setting; give it or "
+                     f"--{single}, not both")
+        axes["setting"] = int_list(each_setting, "--each-setting")
+    return axes
+
+
+def _population_members(base: Any, axes: dict[str, list[int]],
+                        texts: dict[str, str]) -> list[Any]:
+    """One :class:`MemberSpec` per (setting, seed) of ``axes`` (settings outer), named by
+    :func:`~controllers.ppo.population.member_name`; a value TrainConfig refuses exits 2
+    naming the flag."""
+    import re
+    from itertools import product
+
+    from controllers.ppo.config import make_train_config
+    from controllers.ppo.population import MemberSpec, member_name
+
+    flag_of = {f: n for n, f in POPULATION_FLAGS.items()}
+    vary = [f for f in ("setting", "seed") if f in axes]
+    members = []
+    for values in product(*(axes[f] for f in vary)):
+        change = dict(zip(vary, values, strict=True))
+        if "setting" in change:
+            change["settings"] = None
+        try:
+            cfg = make_train_config(base, **change)
+        except ConfigError as err:
+            bad = ", ".join(f"{f} {v}" for f, v in zip(vary, values, strict=True))
+            flags = " / ".join(f"{flag_of[f]} = {texts[f]!r}" for f in vary)
+            why = re.sub(r"invalid (training )?configuration:\s*", "", str(err)).strip()
+            fail(f"{flags}: the member with {bad}: {why}")
+        members.append(MemberSpec(member_name(cfg, vary), cfg))
+    return members
+
+
+def _train_population(members: list[Any], out: Path, resume: bool, texts: dict[str, str]
+                      ) -> None:
+    """Train ``members`` into ``out`` and print each member's controller spec."""
+    from controllers.ppo.population import check_members, train_population
+    from controllers.ppo.population.trainer import POPULATION_JSON
+    from controllers.ppo.train import TRAIN_JSON
+
+    flags = " ".join(f"{n} {texts[f]}" for n, f in POPULATION_FLAGS.items() if f in texts)
+    try:
+        check_members(members)
+    except ValueError as err:
+        fail(f"{flags}: these members cannot train as one population: {err}")
+    if (out / TRAIN_JSON).is_file():
+        fail(f"--out {out} holds a single training run ({TRAIN_JSON}); a population needs "
+             "its own folder: choose another --out")
+    try:
+        train_population(members, out, resume=resume, progress=True)
+    except FileExistsError:
+        if (out / POPULATION_JSON).is_file():
+            fail(f"--out {out} already holds a population ({POPULATION_JSON}): pass --resume "
+                 "to continue it, or choose another --out")
+        held = [m.name for m in members if (out / m.name / TRAIN_JSON).is_file()]
+        fail(f"--out {out}: member folder(s) {held} already hold training runs "
+             f"({TRAIN_JSON}) of no population: choose another --out")
+    except ValueError as err:
+        if not (resume and str(err).startswith("resume in")):
+            raise
+        fail(f"--resume in --out {out}: {flags} and the other flags must be those the "
+             f"population was started with ({POPULATION_JSON}): {err}")
+    policy = members[0].config.policy
+    typer.echo(f"population of {len(members)} in {out} ({POPULATION_JSON}, checkpoints/; "
+               f"TensorBoard: tensorboard --logdir {out})")
+    for m in members:
+        typer.echo(f"{m.name}: ppo-{policy}:{out / m.name}")
+
+
+def _population_member(run: Path) -> bool:
+    """``run`` is a member folder of the population in its parent folder."""
+    import json
+
+    from controllers.ppo.population.trainer import POPULATION_JSON
+
+    record = run.parent / POPULATION_JSON
+    try:
+        members = json.loads(record.read_text()).get("members", [])
+    except (OSError, ValueError, AttributeError):
+        return False
+    return any(isinstance(m, dict) and m.get("name") == run.name for m in members)
+
+
 def train_cmd(
     out: Annotated[Path, typer.Option(help="run folder (train.json, logs/ with TensorBoard "
-                                      "events, checkpoints, model/)")],
+                                      "events, checkpoints, model/); with --each-seed / "
+                                      "--each-setting the population's folder "
+                                      "(population.json, checkpoints/, one run folder per "
+                                      "member: OUT/seed2, OUT/setting5, OUT/setting5-seed2)")],
     train_config: Annotated[Path | None, typer.Option(
         "--train-config", help="training config file (TOML/JSON) of TrainConfig fields, e.g. "
         "a run's train.json; the flags below override it")] = None,
+    each_seed: Annotated[str | None, typer.Option(
+        "--each-seed", help="a population: one member per training seed (each member's "
+        "--seed), e.g. 0-2 or 0,3,5, trained together in one process into OUT/seed<k>; not "
+        "the trip pool's `seeds` of a --train-config file; instead of --seed")] = None,
+    each_setting: Annotated[str | None, typer.Option(
+        "--each-setting", help="a population: one member per traffic setting (each member's "
+        "--setting), e.g. 0,5,7 or 0-4, into OUT/setting<k> (with --each-seed: "
+        "OUT/setting<k>-seed<s>, settings × seeds); unlike --settings, which trains ONE "
+        "agent on a pool mixing those settings; instead of --setting / --settings")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="continue from the last checkpoint "
-                                         "(the settings must match the run's train.json)")
+                                         "(the settings must match the run's train.json; a "
+                                         "population: the same members and flags)")
                       ] = False,
     config: ConfigOpt = None,
     **flags: Any,
@@ -72,9 +191,13 @@ def train_cmd(
     """Train a PPO aggressiveness policy (paper §IV–V); the registry loads it as ppo-POLICY:OUT.
 
     Hyper-parameters come from --train-config FILE (if given), then the flags; TensorBoard
-    logs go to OUT/logs/ (tensorboard --logdir OUT/logs)."""
+    logs go to OUT/logs/ (tensorboard --logdir OUT/logs). --each-seed / --each-setting train a
+    population of one network (one member per seed / setting, in one process), each member
+    loadable as ppo-POLICY:OUT/MEMBER."""
     from controllers.ppo.config import make_train_config
 
+    axes = _population_axes(each_seed, each_setting, flags)
+    texts = {f: t for f, t in (("seed", each_seed), ("setting", each_setting)) if t is not None}
     setting, settings = flags.pop("setting", None), flags.pop("settings", None)
     fields = _train_base(train_config, flags.get("policy"))
     fields.update({k: v for k, v in flags.items() if v is not None})
@@ -95,8 +218,20 @@ def train_cmd(
         fail(str(err).replace("invalid training configuration:",
                               "invalid training configuration (flags / --train-config):"))
     _check_device(train_config_obj.device)
+    if axes:
+        _train_population(_population_members(train_config_obj, axes, texts), out, resume,
+                          texts)
+        return
+    from controllers.ppo.population.trainer import POPULATION_JSON
     from controllers.ppo.train import train
 
+    if (out / POPULATION_JSON).is_file():
+        fail(f"--out {out} holds a population ({POPULATION_JSON}): give the --each-seed / "
+             "--each-setting it was started with (and --resume), or choose another --out")
+    if resume and _population_member(out):
+        fail(f"--out {out} is a member of the population in {out.parent} "
+             f"({POPULATION_JSON}): resume the population (--out {out.parent} with the "
+             "--each-seed / --each-setting it was started with, and --resume)")
     try:
         model_dir = train(train_config_obj, out, resume=resume, progress=True)
     except FileExistsError:
@@ -108,12 +243,14 @@ def train_cmd(
 
 def full_train_command() -> Any:
     """:func:`train_cmd` with its whole signature: ``--out``, ``--policy``,
-    ``--train-config``, the other TrainConfig flags, ``--resume``, ``--config``."""
+    ``--train-config``, the other TrainConfig flags, ``--each-seed``, ``--each-setting``,
+    ``--resume``, ``--config``."""
     own = {n: p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
            for n, p in inspect.signature(train_cmd).parameters.items()}
     fields = flag_fields()
     ordered = [own["out"], *(flag_parameter(n) for n in fields[:1]), own["train_config"],
-               *(flag_parameter(n) for n in fields[1:]), own["resume"], own["config"]]
+               *(flag_parameter(n) for n in fields[1:]), own["each_seed"], own["each_setting"],
+               own["resume"], own["config"]]
     train_cmd.__signature__ = inspect.Signature(ordered)  # type: ignore[attr-defined]
     return train_cmd
 

@@ -31,7 +31,8 @@ FLAG_MIN = {"n_steps": 2}
 #: What the command line adds to a field's description: how to spell the value here.
 FLAG_NOTES = {
     "policy": "(or the --train-config file's)",
-    "settings": "(comma-separated, e.g. 0,5,7 or 0-4; instead of --setting)",
+    "settings": "(comma-separated, e.g. 0,5,7 or 0-4; instead of --setting; ONE agent on the "
+                "mixed pool: one agent per setting is --each-setting)",
     "device": "(cpu, cuda, cuda:N or mps)",
 }
 

@@ -89,7 +89,11 @@ def check_request(names: Sequence[str] | None, protocols: Sequence[str]) -> list
 
 def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[training.TrainJob]:
     """Every agent the stages ``names`` will train (and not reuse): Fig. 3's runs when fig3
-    is named, the protocols' agents when a stage needs the results or ``protocols``."""
+    is named, the protocols' agents when a stage needs the results or ``protocols``.
+    A run folder that already holds its final model (a shipped agent copied in by
+    :func:`~toolkit.repro.training.reuse_shipped`, or a finished run) is no job;
+    :func:`~toolkit.repro.training.train_in_parallel` groups the jobs into populations
+    (:func:`~toolkit.repro.training.plan_training`: Fig. 3's pending seeds of a policy)."""
     jobs: list[training.TrainJob] = []
     t = training.ppo_train()
     if "fig3" in names:
@@ -150,7 +154,8 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
           f"{opts.results_dir}", flush=True)
     t_run = time.perf_counter()
     with results.one_run() as (built, clock):
-        # every agent the stages need, trained up front in opts.workers processes
+        # every agent the stages need, trained up front (as populations: Fig. 3's seeds of a
+        # policy in one process) in opts.workers processes
         jobs = pending_training(opts, names)
         t0 = time.perf_counter()
         training.train_in_parallel(jobs, opts.workers)
