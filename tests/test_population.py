@@ -280,21 +280,19 @@ def test_a_resume_with_other_members_is_refused(tmp_path: Path) -> None:
 
 def test_a_checkpoint_whose_replay_diverges_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "pop"
-    specs = [MemberSpec("seed0", make_train_config("mlp", iterations=8, n_steps=3, seed=0,
-                                                   checkpoint_every=1, keep_checkpoints=8))]
+    specs = [MemberSpec(f"seed{s}", make_train_config("mlp", iterations=3, n_steps=5, seed=s,
+                                                      checkpoint_every=1, keep_checkpoints=5))
+             for s in (0, 1)]
     train_population(specs, out, progress=False)
-    (out / "seed0" / "model" / "model.json").unlink()  # as if killed after the checkpoints
-    # resume from the last checkpoint with a trip in flight that has actions to replay
+    (out / "seed0" / "model" / "model.json").unlink()  # as if killed after the checkpoint
     found = checkpoints(out)
-    sides = [json.loads(p.with_suffix(".json").read_text()) for _, p in found]
-    usable = [i for i, side in enumerate(sides) if side["members"][0]["trips"][0]["actions"]]
-    assert usable, "no checkpoint holds a trip in flight with actions"
-    pick = usable[-1]
-    for _, p in found[pick + 1:]:
-        p.with_suffix(".json").unlink()
-    side = sides[pick]
-    trip = side["members"][0]["trips"][0]
-    trip["actions"][0] = [-1.0 if trip["actions"][0][0] > 0 else 1.0]
-    found[pick][1].with_suffix(".json").write_text(json.dumps(side))
-    with pytest.raises(ValueError, match="did not reproduce the stored observation"):
+    for _, p in found[2:]:
+        p.with_suffix(".json").unlink()  # resume from the checkpoint after 2 iterations
+    pt = found[1][1]
+    # the env or map changed since: what the replay rebuilds is not what the run saw
+    tensors = torch.load(pt, weights_only=True)
+    tensors["last_obs"][1] += 0.5
+    torch.save(tensors, pt)
+    with pytest.raises(ValueError, match="'seed1': replaying its trips in flight did not "
+                                         "reproduce the stored observation"):
         train_population(specs, out, resume=True, progress=False)
