@@ -206,16 +206,21 @@ def read_train_config(out_dir: str | Path) -> TrainConfig | None:
 
 
 # ------------------------------------------------------------------------------ checkpoints
-def checkpoints(out_dir: str | Path) -> list[tuple[int, Path]]:
-    """Complete checkpoints in ``out_dir`` as (iterations done, zip path), oldest first."""
-    d = Path(out_dir) / CHECKPOINT_DIR
+def complete_checkpoints(folder: Path, pattern: re.Pattern[str]) -> list[tuple[int, Path]]:
+    """Files in ``folder`` whose name matches ``pattern`` (group 1: the iterations done) and
+    that have their ``.json`` side file (written last), as (iterations, path), oldest first."""
     found = []
-    if d.is_dir():
-        for p in d.iterdir():
-            m = _CKPT_RE.match(p.name)
+    if folder.is_dir():
+        for p in folder.iterdir():
+            m = pattern.match(p.name)
             if m and p.with_suffix(".json").is_file():
                 found.append((int(m.group(1)), p))
     return sorted(found)
+
+
+def checkpoints(out_dir: str | Path) -> list[tuple[int, Path]]:
+    """Complete checkpoints in ``out_dir`` as (iterations done, zip path), oldest first."""
+    return complete_checkpoints(Path(out_dir) / CHECKPOINT_DIR, _CKPT_RE)
 
 
 def save_checkpoint(model: PPO, out_dir: str | Path, iteration: int, keep: int) -> Path:
@@ -290,6 +295,27 @@ def save_agent(model: PPO, model_dir: str | Path, env_config: EnvConfig | dict |
     atomic_save_model(model, mdir / MODEL_ZIP)
     atomic_write_text(mdir / MODEL_JSON, json.dumps(meta, indent=2))
     return mdir
+
+
+def agent_metadata(config: TrainConfig, wall_s: float,
+                   resumed_from_iteration: int | None) -> dict[str, Any]:
+    """What a trained agent's ``model.json`` records about its training (beside what
+    :func:`~controllers.ppo.persistence.save_agent` adds): setting(s), seed, iterations, the
+    low-level seat, the whole config, the trip pool, the last segment's wall time and the
+    iteration it resumed from (None: trained in one go)."""
+    pool = config.pool_seeds()
+    return {
+        "setting": config.setting,
+        "settings": None if config.settings is None else list(config.settings),
+        "seed": config.seed,
+        "iterations": config.iterations,
+        "low_level": config.low_level,
+        "train_args": {**config.run_key(), "iterations": config.iterations},
+        "train_config": config.model_dump(mode="json"),
+        "trip_pool": None if pool is None else [int(s) for s in pool],
+        "wall_s_last_segment": wall_s,
+        "resumed_from_iteration": resumed_from_iteration,
+    }
 
 
 def find_model(path: Path) -> tuple[Path, Path]:

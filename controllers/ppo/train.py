@@ -46,6 +46,7 @@ from controllers.ppo.persistence import (
     MODEL_JSON,
     MODEL_ZIP,
     TRAIN_JSON,
+    agent_metadata,
     checkpoints,
     load_checkpoint,
     read_train_config,
@@ -157,18 +158,8 @@ def train(config: TrainConfig | dict | str, out_dir: str | Path, *, resume: bool
             log.iteration = cfg.iterations
             log.save_checkpoint()
         wall_s = time.perf_counter() - t0
-        mdir = save_agent(model, out / MODEL_DIR, cfg.env_config, cfg.policy, {
-            "setting": cfg.setting,
-            "settings": None if cfg.settings is None else list(cfg.settings),
-            "seed": cfg.seed,
-            "iterations": cfg.iterations,
-            "low_level": cfg.low_level,
-            "train_args": {**cfg.run_key(), "iterations": cfg.iterations},
-            "train_config": cfg.model_dump(mode="json"),
-            "trip_pool": None if pool is None else [int(s) for s in pool],
-            "wall_s_last_segment": wall_s,
-            "resumed_from_iteration": start_iteration if ckpt is not None else None,
-        })
+        mdir = save_agent(model, out / MODEL_DIR, cfg.env_config, cfg.policy, agent_metadata(
+            cfg, wall_s, start_iteration if ckpt is not None else None))
     finally:
         env.close()
     return mdir

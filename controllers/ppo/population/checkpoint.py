@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import VecEnv
 
+from controllers.ppo.persistence import complete_checkpoints
 from controllers.ppo.safe_zip import MAX_JSON_BYTES, read_json_file, read_regular_file
 from envs.io import atomic_write_bytes, atomic_write_text
 
@@ -43,14 +44,7 @@ def _paths(out: Path, iteration: int) -> tuple[Path, Path]:
 def checkpoints(out: str | Path) -> list[tuple[int, Path]]:
     """Complete population checkpoints in ``out``: (iterations done, tensor file), oldest
     first."""
-    d = Path(out) / CHECKPOINT_DIR
-    found = []
-    if d.is_dir():
-        for p in d.iterdir():
-            m = _CKPT_RE.match(p.name)
-            if m and p.with_suffix(".json").is_file():
-                found.append((int(m.group(1)), p))
-    return sorted(found)
+    return complete_checkpoints(Path(out) / CHECKPOINT_DIR, _CKPT_RE)
 
 
 def latest(out: str | Path) -> Path | None:

@@ -44,6 +44,7 @@ from controllers.ppo.model import model_from_config
 from controllers.ppo.persistence import (
     MODEL_DIR,
     MODEL_JSON,
+    agent_metadata,
     read_train_config,
     save_agent,
     write_train_config,
@@ -491,21 +492,10 @@ class PopulationTrainer:
                                                 m.model.policy.parameters())
             m.model.num_timesteps = m.num_timesteps
             m.model._n_updates = m.n_updates
-            pool = cfg.pool_seeds()
-            out.append(save_agent(m.model, m.out / MODEL_DIR, cfg.env_config, cfg.policy, {
-                "setting": cfg.setting,
-                "settings": None if cfg.settings is None else list(cfg.settings),
-                "seed": cfg.seed,
-                "iterations": cfg.iterations,
-                "low_level": cfg.low_level,
-                "train_args": {**cfg.run_key(), "iterations": cfg.iterations},
-                "train_config": cfg.model_dump(mode="json"),
-                "trip_pool": None if pool is None else [int(s) for s in pool],
-                "wall_s_last_segment": wall_s,
-                "resumed_from_iteration": start if resumed else None,
-                "population": {"members": names, "member": m.spec.name,
-                               "trainer": "controllers.ppo.population"},
-            }))
+            meta = agent_metadata(cfg, wall_s, start if resumed else None)
+            meta["population"] = {"members": names, "member": m.spec.name,
+                                  "trainer": "controllers.ppo.population"}
+            out.append(save_agent(m.model, m.out / MODEL_DIR, cfg.env_config, cfg.policy, meta))
         return out
 
 
@@ -536,7 +526,9 @@ def train_population(members: Sequence[MemberSpec], out_dir: str | Path, *,
     """
     if len(members) == 1 and not (Path(out_dir) / POPULATION_JSON).exists():
         # a population of one is a single run: FastPPO is faster than one stacked member
-        # (the LSTM's oneDNN kernel beats the stacked steps at M = 1), bit for bit today's
+        # (the LSTM's oneDNN kernel beats the stacked steps at M = 1), bit for bit today's.
+        # Imported here: importing the module ``controllers.ppo.train`` binds that name on the
+        # package, over the lazily re-exported function ``controllers.ppo.train``.
         from controllers.ppo.train import train
 
         (only,) = members
