@@ -264,6 +264,8 @@ def test_members_that_cannot_train_together_are_refused(tmp_path: Path) -> None:
                            MemberSpec("a", _config("mlp", 1))], tmp_path)
     with pytest.raises(ValueError, match="plain folder name"):
         PopulationTrainer([MemberSpec("../x", _config("mlp", 0))], tmp_path)
+    with pytest.raises(ValueError, match="vec_env = 'subproc'"):
+        PopulationTrainer([MemberSpec("a", _config("mlp", 0, vec_env="subproc"))], tmp_path)
     with pytest.raises(ValueError, match="device"):
         PopulationTrainer([MemberSpec("a", _config("mlp", 0, device="cuda"))], tmp_path)
 

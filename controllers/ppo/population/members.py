@@ -74,6 +74,9 @@ def check_members(members: Sequence[MemberSpec]) -> None:
     if not first.share_features_extractor:
         raise ValueError("share_features_extractor = False: the population trainer stacks the "
                          "shared-extractor network only; train such a run on its own")
+    if first.vec_env != "dummy":
+        raise ValueError(f"vec_env = {first.vec_env!r}: a population steps its members' envs "
+                         "in its own process (allowed 'dummy'); the members are its parallelism")
     if first.device != "cpu":
         raise ValueError(f"device = {first.device!r}: the population trainer runs on cpu")
     shapes = {(observation_shape(m.config.env_config), m.config.env_config.action_type)
