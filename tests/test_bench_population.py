@@ -180,3 +180,17 @@ def test_cli_stacking_refuses_an_unknown_policy() -> None:
     result = CliRunner().invoke(app, ["bench", "stacking", "--policies", "gru"])
     assert result.exit_code == 2
     assert "--policies = 'gru'" in result.output
+
+
+def test_repro_training_bench_builds_the_reproductions_jobs(tmp_path) -> None:
+    from toolkit.bench.repro_training import training_jobs
+    from toolkit.repro.training import PopulationJob, plan_training
+
+    jobs = training_jobs(tmp_path, iterations=7)
+    assert len(jobs) == 8 and {j.iterations for j in jobs} == {7}
+    kinds = sorted((j.policy, j.run.parent.name) for j in jobs)
+    assert kinds.count(("lstm", "lstm")) == 3 and kinds.count(("transformer", "transformer")) == 3
+    plan = plan_training(jobs)
+    populations = [u for u in plan if isinstance(u, PopulationJob)]
+    assert sorted(len(u.jobs) for u in populations) == [3, 3]
+    assert len(plan) == 4  # and the two generalisation agents as single runs
