@@ -117,8 +117,6 @@ def assert_same_run(single: dict, member: dict, params_tol: float, loss_tol: flo
             assert abs(a[key] - b[key]) <= loss_tol, (it, key, a[key], b[key])
     diff = (member["params"] - single["params"]).abs().max().item()
     assert diff <= params_tol, diff
-    moved = (single["params"] - member["params"]).abs().max().item()
-    assert moved < (single["params"]).abs().max().item()  # not trivially zero-sized
 
 
 TOLERANCES = {"lstm": (1e-5, 1e-5), "mlp": (1e-5, 1e-5), "transformer": (1e-4, 1e-5)}

@@ -85,7 +85,6 @@ class _Member:
     logger: Logger | None = None
     rewards_file: Any = None
     rewards_writer: Any = None
-    last_row: dict[str, float] = field(default_factory=dict)
 
     @property
     def config(self) -> TrainConfig:
@@ -319,7 +318,6 @@ class PopulationTrainer:
                 "ep_length_mean": float(np.mean([e["l"] for e in eps])) if eps else math.nan,
                 "wall_s": wall,
             }
-            m.last_row = row
             m.rewards_writer.writerow(row)
             m.rewards_file.flush()
             recent.append(row["ep_reward_mean_100"])
