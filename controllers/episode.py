@@ -6,7 +6,9 @@ seated the same way: its low-level controller (if any) takes the autopilot's sea
 reset, the controller is reset with its own seed (``controller_seed``; the trip seed when not
 given — the runner passes :func:`envs.seeding.controller_seed` of (setting, seed, spec)), and
 each section's level comes from
-:meth:`controllers.base.Controller.act` on the latest observation.
+:meth:`controllers.base.Controller.act` on the latest observation and the info the controller
+may see (:func:`controllers.observable.controller_info`: the observable keys only, unless the
+controller is clairvoyant; :attr:`Episode.info` stays the full info).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from controllers.base import Controller
+from controllers.observable import controller_info
 from envs.gym.record import TripRecord
 
 
@@ -33,7 +36,7 @@ class Episode:
     act_times_s: list[float] = field(default_factory=list)  # wall time of each act()
     step_times_s: list[float] = field(default_factory=list)  # wall time of each env.step()
     wall_s: float = 0.0  # wall time of the whole episode
-    info: dict[str, Any] = field(default_factory=dict)  # the last step's info
+    info: dict[str, Any] = field(default_factory=dict)  # the last step's full info (truth too)
 
 
 def run_episode(
@@ -76,8 +79,9 @@ def run_episode(
         if max_sections is not None and n >= max_sections:
             truncated = True  # the section cap
             break
+        seen = controller_info(controller, info)  # outside act's timing
         t0 = time.perf_counter()
-        level = float(controller.act(obs, info))
+        level = float(controller.act(obs, seen))
         t1 = time.perf_counter()
         act_times_s.append(t1 - t0)
         obs, reward, terminated, truncated, info = env.step(np.array([level], dtype=action_dtype))

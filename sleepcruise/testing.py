@@ -59,6 +59,7 @@ import numpy as np
 
 from controllers.base import Controller
 from controllers.episode import Episode, run_episode
+from controllers.observable import controller_info
 from envs.config import EnvConfig, make_env_config
 from envs.vehicle.longitudinal import LongitudinalController
 from envs.vehicle.profiles import LEVEL_MAX, LEVEL_MIN
@@ -281,6 +282,7 @@ def _check_levels(ctrl: Controller, name: str, env: Any, seed: int, n_obs: int) 
         ctrl.bind_env(base)
         ctrl.reset(seed=trip_seed)
         obs, info = env.reset(seed=trip_seed)
+        info = controller_info(ctrl, info)  # what the trip loop would hand it
         where = f"the env's first observation of trip seed {trip_seed}"
         _checked_level(ctrl, obs, info, name, "levels", where)
         if k:

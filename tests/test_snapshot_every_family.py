@@ -16,6 +16,7 @@ import pytest
 
 from controllers.base import Controller
 from controllers.families import BUILTINS
+from controllers.observable import controller_info
 from controllers.registry import available, make
 from envs.gym.env import SleepCruiseEnv
 
@@ -83,7 +84,7 @@ def _drive(ctrl: Controller, env: SleepCruiseEnv, obs: np.ndarray, info: dict[st
     the last observation and info."""
     n = 0
     while sections is None or n < sections:
-        level = float(ctrl.act(obs, info))
+        level = float(ctrl.act(obs, controller_info(ctrl, info)))
         obs, _, terminated, truncated, info = env.step(np.array([level], dtype=np.float32))
         n += 1
         if terminated or truncated:
