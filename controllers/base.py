@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from envs.config import ShieldConfig
 from envs.vehicle.longitudinal import LongitudinalController
 
 
@@ -40,4 +41,10 @@ class Controller(ABC):
 
     def low_level(self) -> LongitudinalController | None:
         """A controller for the autopilot's longitudinal seat, or None for the autopilot's own."""
+        return None
+
+    def shield(self) -> ShieldConfig | None:
+        """The comfort shield this controller drives behind (:class:`envs.config.ShieldConfig`),
+        or None for the env config's own ``shield`` (off by default); see
+        :class:`controllers.shielded.Shielded`."""
         return None

@@ -2,7 +2,8 @@
 
 Every place that drives a whole trip — the runner, training-time evaluation, the benchmarks,
 ``sleepcruise drive`` and the tests — calls :func:`run_episode`, so a controller is always
-seated the same way: its low-level controller (if any) takes the autopilot's seat *before* the
+seated the same way: its low-level controller (if any) takes the autopilot's seat and its
+comfort shield (if any, :meth:`controllers.base.Controller.shield`) goes on *before* the
 reset, the controller is reset with its own seed (``controller_seed``; the trip seed when not
 given — the runner passes :func:`envs.seeding.controller_seed` of (setting, seed, spec)), and
 each section's level comes from
@@ -64,6 +65,7 @@ def run_episode(
     """
     base = env.unwrapped
     base.set_low_level(controller.low_level())
+    base.set_shield(controller.shield())
     controller.bind_env(base)
     if controller_seed is None:
         controller_seed = seed if seed is not None else (options or {}).get("trip_seed")

@@ -25,6 +25,7 @@ from importlib.metadata import entry_points
 from controllers import seats
 from controllers.base import Controller
 from controllers.families import BUILTINS, Factory, LazyFactory
+from controllers.shielded import Shielded, parse_shield_spec, shield_options
 from controllers.specs import parse_spec, split_label
 
 __all__ = [
@@ -69,6 +70,9 @@ def split_specs(text: str) -> list[str]:
     specs: list[str] = []
     for token in (t.strip() for t in text.split(",")):
         if not token:
+            continue
+        if specs and specs[-1].count("(") > specs[-1].count(")"):
+            specs[-1] += "," + token  # inside shield(...): the wrapped spec's own options
             continue
         if (specs and "=" in token and ":" not in token and ":" in specs[-1]
                 and not _is_labelled_spec(token)):
@@ -126,6 +130,13 @@ def make(spec: str) -> Controller:
     """The controller a spec names; unknown names and bad options are refused clearly."""
     _ensure_builtins()
     label, spec = split_label(spec)
+    wrapped = parse_shield_spec(spec)
+    if wrapped is not None:  # shield(INNER)[:options]: INNER behind the comfort shield
+        inner, shield_opts = wrapped
+        ctrl = Shielded(make(inner), shield_options(shield_opts, spec))
+        ctrl.spec = spec
+        ctrl.label = label
+        return ctrl
     name, arg, opts = parse_spec(spec)
     if name not in _REGISTRY:
         lines = "\n  ".join(f"{k}: {v}" for k, v in available().items())

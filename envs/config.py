@@ -308,6 +308,52 @@ class EtaConfig(_Model):
     curve_lat_accel_mps2: float = Field(2.0, ge=0.1, le=10.0, description="planner's curve cap")
 
 
+class ShieldConfig(_Model):
+    """The comfort shield on the low-level seat (``envs.kernel.shield``;
+    docs/model.md#comfort-shield).
+
+    Off by default. On, every ``period_s`` (and whenever the seated controller's command
+    changes) it takes the command and returns the closest one under which the wrist's
+    longitudinal acceleration, predicted from the Kalman estimate over ``horizon_s`` with the
+    command held, stays within ``margin`` × the wake threshold; the hard constraints (stop
+    lines, the gap to the leader, the speed bounds ahead) always win. ``preempt_stops``: the
+    comfort set also asks that a required stop line ahead can still be met braking at the
+    comfortable deceleration the bound allows, so braking starts early instead of hard.
+    The same for the point where the lead would stop braking at ``lead_decel_mps2``.
+    ``robust``: the bound must hold for a set of wrist models besides the nominal one (the
+    nominal × exp(±``robust_spread``) in m, k and c, the 8 corners), each predicted from its
+    own wrist state driven by the car's acceleration.
+    """
+
+    enabled: bool = Field(False, description="filter the low-level command through the shield")
+    margin: float = Field(0.8, gt=0.0, le=1.0, description="comfort bound = wake threshold × this")
+    horizon_s: float = Field(1.5, gt=0.0, le=5.0, description="prediction horizon (command held)")
+    period_s: float = Field(0.1, gt=0.0, le=1.0, description="decision period (s)")
+    check_step_s: float = Field(0.05, gt=0.0, le=0.5, description="prediction sample step (s)")
+    preempt_stops: bool = Field(True, description="brake early enough for a comfortable stop")
+    lead_decel_mps2: float = Field(
+        3.0, gt=0.0, le=12.0, description="preemption: the lead is assumed to brake this hard"
+    )
+    robust: bool = Field(False, description="bound over 8 corner wrist models besides the nominal")
+    robust_spread: float = Field(
+        0.2, gt=0.0, le=1.0, description="corner models: nominal m, k, c × exp(±this)"
+    )
+
+    @model_validator(mode="after")
+    def _steps_fit(self) -> ShieldConfig:
+        if self.check_step_s > self.horizon_s:
+            raise ValueError(
+                f"shield.check_step_s = {self.check_step_s}: above shield.horizon_s = "
+                f"{self.horizon_s}; allowed a step at most the horizon"
+            )
+        if self.horizon_s / self.check_step_s > 200.0 + 1e-9:
+            raise ValueError(
+                f"shield.horizon_s / shield.check_step_s = {self.horizon_s / self.check_step_s:g}"
+                " prediction samples: allowed at most 200"
+            )
+        return self
+
+
 MAX_LANE_OCCUPANCY = 0.5  # vehicles + standstill gaps may fill at most this share of a lane
 
 
@@ -327,6 +373,7 @@ class EnvConfig(_Model):
     reward: RewardConfig = RewardConfig()
     eta: EtaConfig = EtaConfig()
     faults: FaultsConfig = FaultsConfig()  # wearable faults, all off (envs.faults)
+    shield: ShieldConfig = ShieldConfig()  # the comfort shield on the low-level seat, off
     history_length: int = Field(5, ge=1, le=64, description="K: state vectors per observation")
     action_type: Literal["continuous", "discrete"] = "continuous"
     record_ticks: bool = Field(False, description="keep per-tick arrays in the trip record")

@@ -18,7 +18,7 @@ from gymnasium import spaces
 
 from envs import kernel as K
 from envs import limits as L
-from envs.config import ConfigError, EnvConfig, make_env_config
+from envs.config import ConfigError, EnvConfig, ShieldConfig, make_env_config
 from envs.gym.features import FeatureCarry, state_vector
 from envs.gym.record import SECTION_FIELDS, STATE_FIELDS, TripRecord
 from envs.gym.reward import eps_ratio, late_rate, reward
@@ -110,6 +110,13 @@ class SleepCruiseEnv(gym.Env):
                 "LongitudinalController (period_s, compiled, reset, command)"
             )
         self.low_level = controller
+
+    def set_shield(self, shield: ShieldConfig | None) -> None:
+        """Drive the next trips behind the comfort shield ``shield`` (:class:`envs.config.
+        ShieldConfig`; None: the config's own ``shield``); takes effect at the next reset."""
+        if shield is not None and not isinstance(shield, ShieldConfig):
+            raise TypeError(f"shield = {shield!r}: must be an envs.config.ShieldConfig or None")
+        self.backend.set_shield(shield)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         # ours before gymnasium's check (a gymnasium.error.Error); without options' trip_seed
@@ -260,6 +267,9 @@ class SleepCruiseEnv(gym.Env):
             "aeb_events": res.aeb_events,
             "controller_failed": failed,
             "end_reason": res.end_reason,
+            "shield_decisions": res.shield_decisions,
+            "shield_interventions": res.shield_interventions,
+            "shield_infeasible": res.shield_infeasible,
             **{name: float(x) for name, x in zip(STATE_FIELDS, vec, strict=True)},
         }
         ep["rows"].append(row)

@@ -81,6 +81,9 @@ SECTION_FIELDS = (
     "decision_time_s",
     "controller_failed",  # the low-level controller gave up in this section (episode ended)
     "end_reason",  # END_REASONS; "timeout" is True for the EARLY_END_REASONS
+    "shield_decisions",  # the comfort shield's decisions in the section (0: shield off)
+    "shield_interventions",  # ... those that changed the seated command
+    "shield_infeasible",  # ... those where no command met the comfort bound
     *STATE_FIELDS,
 )
 

@@ -9,7 +9,7 @@ first keys numba's on-disk cache of all of them on all their sources
 (:mod:`envs.kernel.cache`).
 """
 
-from envs.kernel import autopilot, ego, layout, loop, road, sensing, traffic
+from envs.kernel import autopilot, ego, layout, loop, road, sensing, shield, traffic
 from envs.kernel.autopilot import (
     STOP_TAPER_MPS,
     autopilot_command,
@@ -41,6 +41,12 @@ from envs.kernel.layout import (
     E_PROG_T,
     E_S,
     E_SEG,
+    E_SH_DEC,
+    E_SH_INF,
+    E_SH_INT,
+    E_SH_NEXT,
+    E_SH_U,
+    E_SH_UNOM,
     E_T,
     E_TICK,
     E_TR_COLL,
@@ -124,6 +130,7 @@ from envs.kernel.layout import (
     VEH,
     VEHICLE_FIELDS,
     KernelState,
+    ShieldArrays,
     TripArrays,
     make_globals,
     rng_normal_pair,
@@ -158,7 +165,7 @@ from envs.kernel.traffic import (
 )
 
 key_on_sources(
-    dispatchers((layout, road, traffic, autopilot, ego, sensing, loop)),
+    dispatchers((layout, road, traffic, autopilot, ego, sensing, shield, loop)),
     sources_digest(kernel_sources()),
 )
 
@@ -184,6 +191,12 @@ __all__ = [
     "E_NEXT_SPAWN",
     "E_PROG_S",
     "E_PROG_T",
+    "E_SH_DEC",
+    "E_SH_INF",
+    "E_SH_INT",
+    "E_SH_NEXT",
+    "E_SH_U",
+    "E_SH_UNOM",
     "E_S",
     "E_SEG",
     "E_T",
@@ -206,6 +219,7 @@ __all__ = [
     "J_STOP",
     "J_YIELD",
     "KernelState",
+    "ShieldArrays",
     "LANE_END_LC_M",
     "LANE_END_PERCEPTION_M",
     "M_STRAIGHT",

@@ -72,6 +72,16 @@ GLOBAL_FIELDS = (
     # 1: traffic is driven from outside (envs.sim.sumo_backend): no spawning, no traffic
     # accelerations or bookkeeping; rows keep their given acceleration (kinematics only)
     "external_traffic",
+    # the comfort shield (envs.kernel.shield; envs.config.ShieldConfig): 1 = on
+    "shield_on",
+    "shield_period_s",  # decision period
+    "shield_bound_mps2",  # wrist bound: wake threshold × margin
+    "shield_preempt",  # 1: brake early enough for a comfortable stop at a required stop line
+    "shield_comfort_decel_mps2",  # the deceleration whose lagged step keeps the wrist at the bound
+    "shield_robust",  # 1: the corner wrist models are advanced every tick
+    "shield_lead_decel_mps2",  # the lead's braking the stop preemption assumes
+    "shield_wrist_cx",  # the nominal wrist's α = cx·x + cv·ẋ (−k/m, −c/m), for the other axes
+    "shield_wrist_cv",
 )
 GLOBALS_DTYPE = np.dtype([(name, np.float64) for name in GLOBAL_FIELDS], align=True)
 
@@ -111,6 +121,12 @@ EGO_FIELDS = (
     "path_curvature_1pm",
     "progress_anchor_m",  # where the ego last advanced deadlock_progress_m (set per section)
     "progress_anchor_s",  # when it was there (trip time)
+    "shield_next_s",  # the comfort shield's next periodic decision (trip time)
+    "shield_nominal_mps2",  # the seated command at its last decision
+    "shield_command_mps2",  # the command it returned then (held until the next decision)
+    "shield_decisions",  # its decisions (count)
+    "shield_interventions",  # decisions that changed the command (count)
+    "shield_infeasible",  # decisions where no command met the comfort bound (count)
 )
 EGO = {name: i for i, name in enumerate(EGO_FIELDS)}
 E_S = EGO["position_m"]
@@ -141,6 +157,12 @@ E_TICK = EGO["tick"]
 E_KAPPA = EGO["path_curvature_1pm"]
 E_PROG_S = EGO["progress_anchor_m"]
 E_PROG_T = EGO["progress_anchor_s"]
+E_SH_NEXT = EGO["shield_next_s"]
+E_SH_UNOM = EGO["shield_nominal_mps2"]
+E_SH_U = EGO["shield_command_mps2"]
+E_SH_DEC = EGO["shield_decisions"]
+E_SH_INT = EGO["shield_interventions"]
+E_SH_INF = EGO["shield_infeasible"]
 N_EGO = len(EGO_FIELDS)
 
 # --- vehicle table (row 0 is the ego's mirror) -----------------------------------------------
@@ -217,6 +239,15 @@ class KernelState(NamedTuple):
     fault_buf: np.ndarray  # (n, 6): delay line of wrist IMU (3) and car IMU (3) samples
     fault_x: np.ndarray  # (N_FAULT,) float64, columns F_*: fault state
     fault_rng: np.ndarray  # (1,) uint64: the fault stream
+    shield_x: np.ndarray  # (n_models, 2): the comfort shield's corner wrist models [x, ẋ]
+
+
+class ShieldArrays(NamedTuple):
+    """The comfort shield's prediction (envs.sim.comfort_shield.shield_arrays)."""
+
+    rows: np.ndarray  # (n_models, n_samples, 4): α_k = rows·(a, x_w, ẋ_w, u) per model
+    bank_a: np.ndarray  # (n_models, 2, 2): each corner model's wrist over one tick (ZOH)
+    bank_b: np.ndarray  # (n_models, 2): ... and its input column (the car's acceleration)
 
 
 class TripArrays(NamedTuple):

@@ -88,10 +88,12 @@ from envs.kernel.layout import (
     V_T,
     V_V0F,
     KernelState,
+    ShieldArrays,
     TripArrays,
 )
 from envs.kernel.road import road_height_m, seg_at
 from envs.kernel.sensing import wrist_coefficients, wrist_tick
+from envs.kernel.shield import shield_bank_tick, shield_tick
 from envs.kernel.traffic import (
     TRAFFIC_DECISION_S,
     rebuild_order,
@@ -120,6 +122,7 @@ def run(
     stop_s: float,
     max_ticks: int,
     external: int,
+    shield: ShieldArrays,
 ) -> tuple[int, int]:
     """Advance the world until the ego reaches ``stop_s`` (m, a checkpoint), ``max_ticks``
     ticks have run (external controller period), the ego has not advanced
@@ -131,13 +134,22 @@ def run(
     ``state`` is advanced in place; ``params``: the level's autopilot parameters
     (envs.vehicle.profiles.PARAM_NAMES order); ``g``: the globals record (GLOBALS_DTYPE).
     ``external``: 0 → the built-in autopilot decides the command every P_u; 1 → the command is
-    ``ego[E_EXT_U]``, held (the seat's external controller).
+    ``ego[E_EXT_U]``, held (the seat's external controller). ``shield``: the comfort shield's
+    prediction, used when ``g.shield_on`` (:mod:`envs.kernel.shield`; it filters either
+    command before the AEB).
     """
     ego = state.ego
     veh = state.veh
     order = state.order
     rank = state.rank
     qc_x = state.qc_x
+    kf_x = state.kf_x
+    shield_x = state.shield_x
+    sh_rows = shield.rows
+    sh_bank_a = shield.bank_a
+    sh_bank_b = shield.bank_b
+    shield_on = g.shield_on > 0.5
+    shield_bank = g.shield_robust > 0.5
     # route and trip arrays as locals: each read of a NamedTuple member costs a reference count
     seg_start_m = route.seg_start_m
     seg_end_m = route.seg_end_m
@@ -208,6 +220,9 @@ def run(
         u, hold, decide = ego_command(
             ego, params, g, route, external, s, v, t, seg, lead_gap, lead_v, stop_line
         )
+        if shield_on and not hold:
+            u = shield_tick(ego, kf_x, shield_x, sh_rows, g, params, route, u, t, s, v, seg,
+                            lead_gap, lead_v, stop_line)
         if decide or (external == 1 and tick_in_call == 0):
             lane, lead, lead_gap, lead_v = ego_lane_decision(
                 state, params, g, route, n_active, s, v, t, seg, lane, lead, lead_gap, lead_v
@@ -216,6 +231,8 @@ def run(
 
         # the ego's motion
         s1, v1, a_long, a_mean = ego_longitudinal(ego, s, v, u, hold, dt, tau, ed)
+        if shield_bank:
+            shield_bank_tick(shield_x, sh_bank_a, sh_bank_b, a_mean)
         ydd, a_lat, steer = ego_lateral(
             ego, g, seg_start_m, seg_end_m, seg_curvature_1pm, s, s1, v1, seg, t
         )

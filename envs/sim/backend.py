@@ -53,6 +53,10 @@ class SectionResult:
     #: the low-level controller gave up (:class:`envs.vehicle.longitudinal.ControllerGaveUp`): the
     #: section ended there and the episode ends
     controller_failed: bool = False
+    #: the comfort shield's decisions, interventions and infeasible decisions in the section
+    shield_decisions: int = 0
+    shield_interventions: int = 0
+    shield_infeasible: int = 0
 
     @property
     def end_reason(self) -> str:
@@ -83,6 +87,9 @@ class BackendState:
     fault_buf: np.ndarray = field(default_factory=lambda: np.zeros((1, 6)))
     fault_x: np.ndarray = field(default_factory=lambda: np.zeros(K.N_FAULT))
     fault_rng: np.ndarray = field(default_factory=lambda: np.ones(1, dtype=np.uint64))
+    #: the comfort shield's corner wrist models [x, ẋ] (row 0 unused: the nominal model
+    #: predicts from the Kalman estimate)
+    shield_x: np.ndarray = field(default_factory=lambda: np.zeros((1, 2)))
 
 
 @dataclass(frozen=True)
@@ -110,6 +117,8 @@ class SectionStart:
     aeb0: float
     traffic_collisions0: float
     fallbacks0: int
+    #: the shield's counters at the start (decisions, interventions, infeasible)
+    shield0: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class SimulationBackend(Protocol):

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from envs import kernel as K
-from envs.config import EnvConfig
+from envs.config import EnvConfig, ShieldConfig
 from envs.faults import buffer_length as fault_buffer_length
 from envs.faults import kernel_globals as fault_globals
 from envs.infant.wrist import discrete_wrist
@@ -30,6 +30,7 @@ from envs.sim.backend import (
     SectionStart,
     section_wall_s,
 )
+from envs.sim.comfort_shield import shield_arrays, shield_globals
 from envs.sim.scenario import (
     LEAVE_PROBABILITY,
     ROAD_DX_M,
@@ -58,6 +59,11 @@ class NumbaBackend:
         self._wrist = self.models.wrist.arrays
         self._kalman = self.models.kalman.arrays
         cfg = self.config
+        #: the comfort shield's prediction (a fixed one when the shield is off: the kernel
+        #: takes the argument either way) and its config in force (:meth:`set_shield`)
+        self._shield_config = cfg.shield
+        self._shield = shield_arrays(cfg)
+        self._shield_globals = shield_globals(cfg)
         #: ticks per kernel call of the built-in autopilot (the buffer grows by as many when a
         #: section runs longer: :meth:`_rows`)
         self._max_ticks = int(np.ceil(cfg.sim.max_section_time_s / cfg.sim.dt_s)) + 2
@@ -102,6 +108,7 @@ class NumbaBackend:
             "deadlock_progress_m": DEADLOCK_PROGRESS_M,
             "external_traffic": 0.0,  # the kernel's own traffic (envs.sim.sumo_backend sets 1)
             **fault_globals(cfg.faults, cfg.sim.dt_s),
+            **self._shield_globals,
         }
         missing = set(K.GLOBAL_FIELDS) ^ set(values)
         if missing:
@@ -110,6 +117,21 @@ class NumbaBackend:
         for name, value in values.items():
             g[name] = value
         return g
+
+    def set_shield(self, shield: ShieldConfig | None) -> None:
+        """Drive the next trips behind the comfort shield ``shield`` (``None``: the config's
+        own ``shield``); takes effect at the next :meth:`reset`."""
+        chosen = self.config.shield if shield is None else shield
+        if chosen != self._shield_config:
+            self._shield_config = chosen
+            shielded = self.config.model_copy(update={"shield": chosen})
+            self._shield = shield_arrays(shielded)
+            self._shield_globals = shield_globals(shielded)
+
+    @property
+    def shield_config(self) -> ShieldConfig:
+        """The comfort shield in force for the trips driven from the next reset on."""
+        return self._shield_config
 
     def reset(self, trip_seed: int) -> Scenario:
         scenario = build_scenario(self.config, trip_seed)
@@ -137,6 +159,7 @@ class NumbaBackend:
             fault_buf=np.zeros((fault_buffer_length(self.config.faults, self.config.sim.dt_s), 6)),
             fault_x=np.zeros(K.N_FAULT),
             fault_rng=scenario.fault_rng_state.copy(),
+            shield_x=np.zeros((self._shield.rows.shape[0], 2)),
         )
         self._order = np.zeros(self.config.traffic.max_vehicles + 1, dtype=np.int64)
         self._rank = np.full(self.config.traffic.max_vehicles + 1, -1, dtype=np.int64)
@@ -167,7 +190,7 @@ class NumbaBackend:
         self._g["timeout_s"] = timeout_s
         state = K.KernelState(
             st.ego, st.veh, st.rng, self._order, self._rank, st.qc_x, st.w_x, st.kf_x,
-            st.fault_buf, st.fault_x, st.fault_rng,
+            st.fault_buf, st.fault_x, st.fault_rng, st.shield_x,
         )
         return K.run(
             state,
@@ -182,6 +205,7 @@ class NumbaBackend:
             stop_s,
             max_ticks,
             external,
+            self._shield,
         )
 
     def drive_section(
@@ -249,6 +273,7 @@ class NumbaBackend:
             timeout_s=t_start + wall,
             collisions0=ego[K.E_COLL], aeb0=ego[K.E_AEB], traffic_collisions0=ego[K.E_TR_COLL],
             fallbacks0=getattr(low_level, "fallbacks", 0),
+            shield0=(ego[K.E_SH_DEC], ego[K.E_SH_INT], ego[K.E_SH_INF]),
         )
         ego[K.E_MIN_TTC] = K.INF
         ego[K.E_NEXT_DEC] = t_start  # a new level acts at once
@@ -278,6 +303,9 @@ class NumbaBackend:
             decision_times_s=decision_times,
             fallbacks=int(getattr(low_level, "fallbacks", 0) - sec.fallbacks0),
             controller_failed=failed,
+            shield_decisions=int(ego[K.E_SH_DEC] - sec.shield0[0]),
+            shield_interventions=int(ego[K.E_SH_INT] - sec.shield0[1]),
+            shield_infeasible=int(ego[K.E_SH_INF] - sec.shield0[2]),
         )
         return self.last_result
 
