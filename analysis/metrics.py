@@ -167,6 +167,21 @@ Summary = Literal["ci", "rate", "mean", "max"]
 Better = Literal["lower", "higher"]
 
 
+def _shield_total(t: Trip, column: str) -> float:
+    """Sum of a shield counter over the driven sections; NaN for a record without it."""
+    if column not in t.sections.columns:
+        return _NAN
+    return float(np.sum(np.asarray(t.sections[column], dtype=float)))
+
+
+def _shield_intervention_rate(t: Trip) -> float:
+    """Interventions / decisions of the comfort shield over the trip; NaN without it."""
+    decisions = _shield_total(t, "shield_decisions")
+    if not decisions > 0:
+        return _NAN
+    return _shield_total(t, "shield_interventions") / decisions
+
+
 @dataclass(frozen=True)
 class Metric:
     """One row of the metric table :data:`METRICS`: a per-trip metric, how it is computed and
@@ -253,6 +268,15 @@ METRICS: tuple[Metric, ...] = (
            doc="ISO 2631-1 vibration total value of accel_long/lat/vert; NaN without ticks"),
     Metric("mean_speed_mps", _mean_speed, "m/s", None,
            doc="time-averaged speed; NaN without ticks"),
+    Metric("shield_decisions", lambda t: _shield_total(t, "shield_decisions"), "count", None,
+           doc="the comfort shield's decisions (0 without the shield; NaN for records "
+               "without the column)"),
+    Metric("shield_intervention_rate", _shield_intervention_rate, "1", None, "mean",
+           doc="share of the comfort shield's decisions that changed the command (NaN "
+               "without the shield)"),
+    Metric("shield_infeasible", lambda t: _shield_total(t, "shield_infeasible"), "count",
+           "lower", "mean", doc="the shield's decisions where no command met the comfort "
+                                "bound (the least violation applied)"),
     Metric("early_ends", lambda t: t.record.early_ends, "count", "lower",
            doc="sections cut before their checkpoint (end_reason deadlock or time_wall; "
                "their ATA is no arrival)"),

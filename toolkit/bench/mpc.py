@@ -79,6 +79,9 @@ def bench_mpc_env(
     * ``decisions``, ``solves``, ``holds``, ``fallbacks`` and
       ``fallbacks_per_1000_decisions`` by category.
 
+    ``shield``: the comfort shield behind the autopilot at ``level`` on the same trips, its
+    throughput beside the autopilot's and its decision time (:mod:`toolkit.bench.shield`).
+
     A solver that raises is reported with ``error`` instead.
     """
     from controllers.baselines import FixedLevel
@@ -95,6 +98,10 @@ def bench_mpc_env(
         "sim_seconds_per_wall_second": ref["sim_s"] / max(ref["wall_s"], 1e-12),
         "simulated_s": ref["sim_s"],
     }
+    from toolkit.bench.shield import bench_shield
+
+    out["shield"] = bench_shield(level, seeds, n_sections, out["autopilot"], _closed_loop,
+                                 progress)
     for name in solvers:
         try:
             spec = f"{name}:level={level},horizon={horizon_s}"

@@ -53,6 +53,7 @@ COMMANDS: dict[str, tuple[Callable[..., Any], dict[str, Any]]] = {
     "evaluate": (evaluate.evaluate, {}),
     "sensitivity": (studies.sensitivity, {}),
     "diagnose": (studies.diagnose, {}),
+    "shield": (studies.shield, {}),
     "compare": (results.compare_cmd, {}),
     "splits": (listing.splits_cmd, {}),
     "figures": (results.figures, {}),

@@ -128,3 +128,63 @@ def diagnose(
             typer.echo(f"untrained {net}: features |f|_1 {v['l1']:.1f}, |f|_2 {v['l2']:.2f} "
                        f"(mean over {v['decisions']} decisions of one held-out trip)")
     typer.echo("\n".join(map(str, paths)))
+
+
+def shield(
+    out: Annotated[Path, typer.Option(help="results folder: main/ (with and without the "
+                                      "shield), mismatch/, robust/, the tables and the "
+                                      "figure (re-running resumes)")] = Path("results/shield"),
+    quick: Annotated[bool, typer.Option(
+        "--quick", help="small run: 2 held-out settings × 2 seeds on 1.5 km routes, the fixed "
+        "levels 3 and 8 and mpc-osqp only")] = False,
+    settings: Annotated[str | None, typer.Option(
+        help="traffic settings, e.g. 0-9 (default: the held-out test split's)")] = None,
+    seeds: Annotated[str | None, typer.Option(
+        help="trip seeds, e.g. 1000-1009 (default: the test split's)")] = None,
+    extra: Annotated[str | None, typer.Option(
+        help="more labelled controllers to drive beside them, e.g. agents trained behind the "
+             "shield: 'LSTM-sh0=shield(ppo-lstm:DIR/seed0),…' (label=spec, comma-separated)")
+    ] = None,
+    spread: Annotated[float, typer.Option(
+        help="the mismatched infant: its wrist m, k, c = nominal × exp(N(0, spread²)) per "
+             "trip (faults.wrist_param_spread; 0.2 as the wearable-faults study)",
+        min=0.01, max=0.5)] = 0.2,
+    workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
+    n_boot: Annotated[int, typer.Option(help="bootstrap resamples per paired comparison",
+                                        min=100)] = 10_000,
+) -> None:
+    """Every controller with and without the comfort shield on the same held-out trips
+    (paired differences of wake-ups, lateness, return and jerk; the shield's intervention
+    rate), the fixed levels' trade-off with and without it, and the model-using controllers
+    against an infant whose wrist they did not model (with the robust shield)."""
+    from controllers.registry import split_specs
+    from toolkit.shield_study import ShieldStudyOptions, run_shield_study
+
+    kw: dict = {}
+    if quick:
+        kw = {"settings": (1, 2), "seeds": (1000, 1001), "env": {"route": {"length_m": 1500.0}},
+              "base": (("Actn3", "actn:3"), ("Actn8", "actn:8"),
+                       ("mpc-osqp", "mpc-osqp:level=5")),
+              "model_users": (("mpc-osqp", "mpc-osqp:level=5"),
+                              ("Actn8+shield", "shield(actn:8)"),
+                              ("Actn8+robust", "shield(actn:8):robust=true"))}
+    if settings is not None:
+        kw["settings"] = tuple(int_list(settings, "--settings"))
+    if seeds is not None:
+        kw["seeds"] = tuple(int_list(seeds, "--seeds"))
+    if extra:
+        pairs = []
+        for spec in split_specs(extra):
+            label, eq, body = spec.partition("=")
+            if not eq or not body:
+                fail(f"--extra {spec!r}: give label=spec, e.g. LSTM-sh0=shield(ppo-lstm:DIR)")
+            pairs.append((label.strip(), body.strip()))
+        kw["extra"] = tuple(pairs)
+    try:
+        written = run_shield_study(ShieldStudyOptions(
+            out=out, mismatch_spread=spread, workers=workers, n_boot=n_boot, **kw))
+    except ValueError as err:
+        fail(str(err))
+    typer.echo("\n" + written["effects_md"].read_text())
+    typer.echo(written["mismatch_md"].read_text())
+    typer.echo("\n".join(str(p) for p in written.values()))
