@@ -50,6 +50,9 @@ MODEL_USERS: tuple[tuple[str, str], ...] = (
     ("Actn5+robust", "shield(actn:5):robust=true"),
     ("Actn8+robust", "shield(actn:8):robust=true"),
 )
+#: the rows a pool of agents is compared with
+POOL_AGAINST: tuple[str, ...] = ("mpc-osqp", "mpc-casadi", "mpc-osqp+shield",
+                                 "mpc-casadi+shield")
 #: the metrics compared, with their display names
 EFFECT_METRICS: dict[str, str] = {
     "woke": "wake-up rate",
@@ -71,6 +74,8 @@ class ShieldStudyOptions:
     settings: tuple[int, ...] = ()
     seeds: tuple[int, ...] = ()
     extra: tuple[tuple[str, str], ...] = ()
+    #: name → labels pooled into one row (an agent's training seeds), compared with POOL_AGAINST
+    pools: tuple[tuple[str, tuple[str, ...]], ...] = ()
     mismatch_spread: float = MISMATCH_SPREAD
     base: tuple[tuple[str, str], ...] = BASE_CONTROLLERS
     model_users: tuple[tuple[str, str], ...] = MODEL_USERS
@@ -144,6 +149,62 @@ def mismatch_effects(nominal: pd.DataFrame, mismatched: pd.DataFrame,
     return pd.DataFrame(rows)
 
 
+def pool_seeds(results: pd.DataFrame, pools: dict[str, Sequence[str]]) -> pd.DataFrame:
+    """``results`` plus one row per trip and pool: the mean over the pool's labels (an agent's
+    training seeds) of each effect metric, labelled with the pool's name. A pool's interval
+    then resamples trips (settings × seeds), not training seeds: the seeds' spread is shown
+    per seed beside it (:func:`pooled_effects`)."""
+    keys = ["setting", "seed"]
+    parts = [results]
+    for name, labels in pools.items():
+        g = results[results["controller"].isin(list(labels))]
+        missing = sorted(set(labels) - set(g["controller"]))
+        if missing:
+            raise ValueError(f"pool {name!r}: no trips for {missing}")
+        mean = g.groupby(keys, as_index=False)[list(EFFECT_METRICS)].mean()
+        parts.append(mean.assign(controller=name))
+    return pd.concat(parts, ignore_index=True)
+
+
+def pooled_effects(results: pd.DataFrame, pools: dict[str, Sequence[str]],
+                   against: Sequence[str], *, n_boot: int, seed: int = 0) -> pd.DataFrame:
+    """Each pool against each controller of ``against`` (and the pools against each other):
+    pool − other of every effect metric, paired on the trips, with each pool's per-seed
+    means (``seed_values``)."""
+    pooled = pool_seeds(results, pools)
+    names = list(pools)
+    pairs = [(p, o) for p in names for o in against]
+    pairs += [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    rows = []
+    for a, b in pairs:
+        row: dict[str, object] = {"a": a, "b": b}
+        for metric in EFFECT_METRICS:
+            cmp = paired_comparison(pooled, a, b, metric, n_boot=n_boot, seed=seed)
+            row.update({f"{metric}_a": cmp.mean_a, f"{metric}_b": cmp.mean_b,
+                        f"{metric}_diff": cmp.diff, f"{metric}_lo": cmp.lo,
+                        f"{metric}_hi": cmp.hi, f"{metric}_p": cmp.p, "n_pairs": cmp.n_pairs})
+        if a in pools:
+            per_seed = results[results["controller"].isin(list(pools[a]))]
+            means = per_seed.groupby("controller")["accumulated_reward"].mean()
+            row["seed_returns_a"] = ", ".join(f"{means[c]:.2f}" for c in pools[a])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def pooled_markdown(table: pd.DataFrame) -> str:
+    """The pooled comparisons as Markdown."""
+    lines = ["| a | b | episode return a vs b | Δ return [95 % CI] | Δ wake-up rate | "
+             "Δ late rate, whole route | a's return per training seed |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for _, r in table.iterrows():
+        lines.append(
+            f"| `{r['a']}` | `{r['b']}` | {r['accumulated_reward_a']:.2f} vs "
+            f"{r['accumulated_reward_b']:.2f} | {_cell(r, 'accumulated_reward')} | "
+            f"{_cell(r, 'woke')} | {_cell(r, 'late_rate_route')} | "
+            f"{r.get('seed_returns_a', '') or ''} |")
+    return "\n".join(lines) + "\n"
+
+
 def _cell(row: pd.Series, metric: str, digits: int = 2) -> str:
     f = f"{{:+.{digits}f}}"
     return (f"{f.format(row[f'{metric}_diff'])} [{f.format(row[f'{metric}_lo'])}, "
@@ -188,12 +249,12 @@ def fig_shield_tradeoff(summary: pd.DataFrame, out_stem: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6.4, 4.4))
         for suffix, style, name in (("", "o-", "fixed levels"),
                                     ("+shield", "s-", "fixed levels + shield")):
-            rows = [summary.loc[f"Actn{k}{suffix}"] for k in range(11)
-                    if f"Actn{k}{suffix}" in summary.index]
+            levels = [k for k in range(11) if f"Actn{k}{suffix}" in summary.index]
+            rows = [summary.loc[f"Actn{k}{suffix}"] for k in levels]
             x = [r["late_rate_route_mean"] for r in rows]
             y = [r["wake_rate"] for r in rows]
             ax.plot(x, y, style, label=name, ms=4)
-            for k, (xi, yi) in enumerate(zip(x, y, strict=True)):
+            for k, xi, yi in zip(levels, x, y, strict=True):
                 ax.annotate(str(k), (xi, yi), textcoords="offset points", xytext=(3, 3),
                             fontsize=7)
         others = [c for c in summary.index if not c.startswith("Actn")]
@@ -203,7 +264,7 @@ def fig_shield_tradeoff(summary: pd.DataFrame, out_stem: Path) -> list[Path]:
                     "^" if c.endswith("+shield") else "v", ms=5, alpha=0.8)
             ax.annotate(c, (r["late_rate_route_mean"], r["wake_rate"]), fontsize=6,
                         textcoords="offset points", xytext=(3, -6))
-        ax.set_xlabel("late rate, whole route (ATA/ETA − 1 at the route's end)")
+        ax.set_xlabel("late rate, whole route (mean over the trips)")
         ax.set_ylabel("wake-up rate (share of trips)")
         ax.set_title("The comfort shield moves the frontier: every fixed level with and without")
         ax.legend(loc="upper right", fontsize=8)
@@ -255,4 +316,12 @@ def run_shield_study(opts: ShieldStudyOptions) -> dict[str, Path]:
     atomic_write_text(written["mismatch_csv"], mm.to_csv(index=False))
     atomic_write_text(written["mismatch_md"], mismatch_markdown(mm))
     written["figure"] = out / "fig_shield_tradeoff.png"
+    if opts.pools:
+        pools = {name: labels for name, labels in opts.pools}
+        against = [c for c in POOL_AGAINST if c in set(results["controller"])]
+        pooled = pooled_effects(results, pools, against, n_boot=opts.n_boot)
+        written["pooled_csv"] = out / "pooled_table.csv"
+        written["pooled_md"] = out / "pooled_table.md"
+        atomic_write_text(written["pooled_csv"], pooled.to_csv(index=False))
+        atomic_write_text(written["pooled_md"], pooled_markdown(pooled))
     return written

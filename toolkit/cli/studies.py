@@ -145,6 +145,9 @@ def shield(
         help="more labelled controllers to drive beside them, e.g. agents trained behind the "
              "shield: 'LSTM-sh0=shield(ppo-lstm:DIR/seed0),…' (label=spec, comma-separated)")
     ] = None,
+    pool: Annotated[list[str] | None, typer.Option(
+        help="NAME=LABEL1,LABEL2,…: pool these rows (an agent's training seeds) into one row "
+             "compared paired with both MPCs with and without the shield (repeatable)")] = None,
     spread: Annotated[float, typer.Option(
         help="the mismatched infant: its wrist m, k, c = nominal × exp(N(0, spread²)) per "
              "trip (faults.wrist_param_spread; 0.2 as the wearable-faults study)",
@@ -180,6 +183,14 @@ def shield(
                 fail(f"--extra {spec!r}: give label=spec, e.g. LSTM-sh0=shield(ppo-lstm:DIR)")
             pairs.append((label.strip(), body.strip()))
         kw["extra"] = tuple(pairs)
+    pools = []
+    for text in pool or []:
+        name, eq, body = text.partition("=")
+        labels = tuple(x.strip() for x in body.split(",") if x.strip())
+        if not eq or not name.strip() or len(labels) < 2:
+            fail(f"--pool {text!r}: give NAME=LABEL1,LABEL2,… (at least two labels)")
+        pools.append((name.strip(), labels))
+    kw["pools"] = tuple(pools)
     try:
         written = run_shield_study(ShieldStudyOptions(
             out=out, mismatch_spread=spread, workers=workers, n_boot=n_boot, **kw))
@@ -187,4 +198,6 @@ def shield(
         fail(str(err))
     typer.echo("\n" + written["effects_md"].read_text())
     typer.echo(written["mismatch_md"].read_text())
+    if "pooled_md" in written:
+        typer.echo(written["pooled_md"].read_text())
     typer.echo("\n".join(str(p) for p in written.values()))
