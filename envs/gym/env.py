@@ -116,7 +116,15 @@ class SleepCruiseEnv(gym.Env):
         ShieldConfig`; None: the config's own ``shield``); takes effect at the next reset."""
         if shield is not None and not isinstance(shield, ShieldConfig):
             raise TypeError(f"shield = {shield!r}: must be an envs.config.ShieldConfig or None")
-        self.backend.set_shield(shield)
+        setter = getattr(self.backend, "set_shield", None)
+        if setter is None:  # a backend of its own without a shield: only "none" is possible
+            if shield is not None and shield.enabled:
+                raise ValueError(
+                    f"shield: the simulation backend {type(self.backend).__name__} has no "
+                    "comfort shield (set_shield); drive without shield(...)"
+                )
+            return
+        setter(shield)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         # ours before gymnasium's check (a gymnasium.error.Error); without options' trip_seed

@@ -134,4 +134,7 @@ class SimulationBackend(Protocol):
 
     def snapshot(self) -> object: ...
 
+    # optional: ``set_shield(shield: ShieldConfig | None)`` drives the next trips behind the
+    # comfort shield (the built-in backends have it; the env refuses a shield without it)
+
     def restore(self, snapshot: object) -> None: ...
