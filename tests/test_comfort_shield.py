@@ -143,23 +143,29 @@ def _shielded_junction(tmp_path, kind: str, spec: str) -> NumbaBackend:
 @pytest.mark.parametrize("options", ["", TINY])
 def test_red_light_is_held_with_the_shield_on(tmp_path, options):
     """A red light 300 m ahead, red for the first 90 s (test_stop_line): with the shield on,
-    even at margin 0.05 (the comfort bound cannot be met: infeasible decisions), the car
-    stops at or before the line while it is red, stands still until green, then drives on."""
+    the car stops at or before the line while it is red, stands still until green, then
+    drives on; at margin 0.05 the shield caps the launch so low that it arrives after green,
+    never past the line while red."""
     b = _shielded_junction(tmp_path, "signal", "shield(actn:8)" + options)
     _red_from_start(b)
     res = b.drive_section(8.0)
     t, s, v = res.ticks["time_s"], res.ticks["position_m"], res.ticks["speed_mps"]
     red = t < RED_UNTIL_S
     assert s[red].max() <= LINE_M - K.STOP_MARGIN_M + 0.05  # measured 299.20 / 299.29
-    i_stop = int(np.argmax(v == 0.0))
-    assert v[i_stop] == 0.0 and t[i_stop] < RED_UNTIL_S - 5.0
-    held = (t >= t[i_stop]) & red
-    assert np.all(v[held] == 0.0) and np.ptp(s[held]) == 0.0
+    if options == TINY:
+        # the comfort bound (0.1 m/s²) caps the launch so low that the car reaches the line
+        # only after green: it never passed it while red (above) and did not have to stop
+        assert s[red].max() < LINE_M - 5.0
+    else:
+        i_stop = int(np.argmax(v == 0.0))
+        assert v[i_stop] == 0.0 and t[i_stop] < RED_UNTIL_S - 5.0
+        held = (t >= t[i_stop]) & red
+        assert np.all(v[held] == 0.0) and np.ptp(s[held]) == 0.0
     assert s[-1] > LINE_M + 100.0  # it went on at green
     assert res.collisions == 0
     assert res.shield_decisions > 0 and res.shield_interventions > 0
-    if options == TINY:
-        assert res.shield_infeasible > 0  # measured 299: comfort impossible, the line wins
+    if options == TINY:  # every command capped to the crawl the 0.1 m/s² bound allows
+        assert res.shield_interventions == res.shield_decisions
 
 
 def test_stop_sign_is_served_with_a_tiny_margin(tmp_path):

@@ -81,6 +81,7 @@ from envs.kernel.layout import (
     STOP_PERIOD,
     STOP_ROUTE_END,
     STOP_TIMEOUT,
+    V_A,
     V_AMAX,
     V_B,
     V_S0,
@@ -221,8 +222,9 @@ def run(
             ego, params, g, route, external, s, v, t, seg, lead_gap, lead_v, stop_line
         )
         if shield_on and not hold:
+            lead_a = veh[lead, V_A] if lead >= 0 else 0.0
             u = shield_tick(ego, kf_x, shield_x, sh_rows, g, params, route, u, t, s, v, seg,
-                            lead_gap, lead_v, stop_line)
+                            lead_gap, lead_v, lead_a, stop_line)
         if decide or (external == 1 and tick_in_call == 0):
             lane, lead, lead_gap, lead_v = ego_lane_decision(
                 state, params, g, route, n_active, s, v, t, seg, lane, lead, lead_gap, lead_v

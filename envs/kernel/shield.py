@@ -27,9 +27,11 @@ bound is what the lateral and vertical estimates leave of B (:func:`longitudinal
 **Hard set.** u ∈ [−max_brake, U_hard]. Braking harder never breaks a stop line, a gap or a
 speed bound, so only softening a command needs a check: the shield may soften the seated
 command only as far as the least braking that still stops before a required stop line, slows
-to every lower speed bound ahead by its start and does not close on the lead below the
-standstill gap (:func:`hard_upper_bound`); the seated command itself always counts as hard-
-admissible (it may know reasons the shield does not model). The AEB acts after the shield.
+to every lower speed bound ahead by its start and stops before where the lead would stop,
+braking as hard as it does now or ``lead_decel`` (:func:`hard_upper_bound`), and never into
+acceleration; the seated command itself always counts as hard-admissible (it may know
+reasons the shield does not model). The AEB acts after the shield. The robust variant falls
+back to the nominal model alone where the corner models' bound cannot be met.
 
 **Output.** The projection of the seated command on comfort ∩ hard (least squares in one
 dimension). If the two do not meet, the hard set's point nearest the comfort set; if the
@@ -45,6 +47,7 @@ import math
 
 from numba import njit
 
+from envs.kernel.autopilot import STOP_TAPER_MPS
 from envs.kernel.layout import (
     E_A,
     E_SH_DEC,
@@ -72,6 +75,8 @@ CURVE_ENTRY_M = 5.0
 LONG_BUDGET_FLOOR = 0.3
 #: braking toward a curve is planned at this share of the comfortable deceleration
 PLAN_FRACTION = 0.7
+#: below this speed (m/s) the stop preemption rests: the autopilot's final approach tapers
+PREEMPT_MIN_SPEED_MPS = STOP_TAPER_MPS
 
 
 @njit(cache=True, _nrt=False)
@@ -118,16 +123,18 @@ def least_braking_mps2(v, a, room_m, tau, max_brake):
 
 
 @njit(cache=True, _nrt=False)
-def hard_upper_bound(u_nom, s, v, a, params, route, seg, lead_gap, lead_v, stop_line,
-                     lookahead_m, max_brake, tau):
+def hard_upper_bound(u_nom, s, v, a, params, route, seg, lead_gap, lead_v, lead_a, stop_line,
+                     lookahead_m, max_brake, tau, lead_decel):
     """U_hard (m/s²): the most the shield may raise the seated command ``u_nom`` to.
 
     The least of: the least braking that stops before a required stop line (STOP_MARGIN_M
     before it); for every lower speed bound ahead within ``lookahead_m``, the constant
     deceleration that reaches it by its start (from the speed the lag still adds), and the
-    current segment's bound (no acceleration above it); the deceleration that matches a
-    slower lead before the gap closes to the standstill gap (the gap itself below it: no
-    softening at all). Never below ``u_nom``: the seated command is hard-admissible.
+    current segment's bound (no acceleration above it); the least braking that stops the car
+    before the point where the lead would stop (its standstill gap behind it), the lead
+    braking as hard as it brakes now or ``lead_decel``, whichever is harder. Never above
+    max(``u_nom``, 0): the shield may soften braking, never turn it into acceleration; never
+    below ``u_nom``: the seated command is hard-admissible.
     """
     bound = INF
     if stop_line < INF * 0.5:
@@ -154,16 +161,14 @@ def hard_upper_bound(u_nom, s, v, a, params, route, seg, lead_gap, lead_v, stop_
                 bound = u
         k += 1
     if lead_gap < INF * 0.5:
-        s0 = params[P_GAP]
-        free = lead_gap - s0
-        if free <= 0.0:
-            u = u_nom
-        elif v_p > lead_v:
-            u = -(v_p - lead_v) * (v_p - lead_v) / (2.0 * free)
-        else:
-            u = INF
+        b_lead = -lead_a if -lead_a > lead_decel else lead_decel
+        room = lead_gap - params[P_GAP] + lead_v * lead_v / (2.0 * b_lead)
+        u = least_braking_mps2(v, a, room, tau, max_brake)
         if u < bound:
             bound = u
+    cap = u_nom if u_nom > 0.0 else 0.0
+    if bound > cap:
+        bound = cap
     amax = params[P_AMAX]
     if bound > amax:
         bound = amax
@@ -221,16 +226,15 @@ def longitudinal_budget_mps2(kf_x, g):
 
 
 @njit(cache=True, _nrt=False)
-def comfort_interval(a, kf_x, shield_x, rows, bound):
+def comfort_interval(a, kf_x, shield_x, rows, bound, n_models):
     """[L, H] (m/s²) of held commands u with |α_k(u)| ≤ ``bound`` at every prediction sample
-    of every wrist model, and whether some sample is out of bound whatever u (``False``: the
-    interval is empty by a constant row). Model 0 starts from the Kalman estimate
+    of the first ``n_models`` wrist models, and whether some sample is out of bound whatever
+    u (``False``: the interval is empty by a constant row). Model 0 starts from the Kalman estimate
     ``kf_x[0]``, model j ≥ 1 from ``shield_x[j]``; ``rows[j, k]`` = (coefficients of a,
     x_w, ẋ_w, u)."""
     lo = -INF
     hi = INF
     ok = True
-    n_models = rows.shape[0]
     for j in range(n_models):
         if j == 0:
             xw = kf_x[0, 0]
@@ -259,10 +263,11 @@ def comfort_interval(a, kf_x, shield_x, rows, bound):
 
 
 @njit(cache=True, _nrt=False)
-def worst_wrist_mps2(u, a, kf_x, shield_x, rows):
-    """max over models and samples of |α_k(u)| (m/s²) under the held command ``u``."""
+def worst_wrist_mps2(u, a, kf_x, shield_x, rows, n_models):
+    """max over the first ``n_models`` models and the samples of |α_k(u)| (m/s²) under the
+    held command ``u``."""
     worst = 0.0
-    for j in range(rows.shape[0]):
+    for j in range(n_models):
         if j == 0:
             xw = kf_x[0, 0]
             vw = kf_x[0, 1]
@@ -277,14 +282,14 @@ def worst_wrist_mps2(u, a, kf_x, shield_x, rows):
 
 
 @njit(cache=True, _nrt=False)
-def least_violation_command(lo, hi, a, kf_x, shield_x, rows):
+def least_violation_command(lo, hi, a, kf_x, shield_x, rows, n_models):
     """The command in [lo, hi] whose worst predicted |α| is least (ternary search: the
     worst |α| is convex in u)."""
     for _ in range(TERNARY_ITERATIONS):
         m1 = lo + (hi - lo) / 3.0
         m2 = hi - (hi - lo) / 3.0
-        if worst_wrist_mps2(m1, a, kf_x, shield_x, rows) <= worst_wrist_mps2(
-            m2, a, kf_x, shield_x, rows
+        if worst_wrist_mps2(m1, a, kf_x, shield_x, rows, n_models) <= worst_wrist_mps2(
+            m2, a, kf_x, shield_x, rows, n_models
         ):
             hi = m2
         else:
@@ -296,16 +301,20 @@ def least_violation_command(lo, hi, a, kf_x, shield_x, rows):
 def preempt_upper_bound(s, v, a, stop_line, period_s, tau, comfort_decel, max_brake, u_nom):
     """U_pre (m/s²): the largest command ≤ ``u_nom`` after which, held for ``period_s``, a
     required stop line can still be met braking at ``comfort_decel``; INF without a stop
-    line, −INF when even braking as hard as allowed for the period does not make it (the
-    preemption is then dropped: the hard bound decides)."""
-    if stop_line >= INF * 0.5 or v <= 0.0:
+    line or below PREEMPT_MIN_SPEED_MPS (the final approach is the hard bound's), −max_brake
+    when even braking as hard as allowed for the period does not make it."""
+    if stop_line >= INF * 0.5 or v < PREEMPT_MIN_SPEED_MPS:
         return INF
-    room = stop_line - STOP_MARGIN_M - s
+    # the autopilot's final approach below STOP_TAPER_MPS brakes as v²/x: to start it at no
+    # more than comfort_decel it needs STOP_TAPER_MPS²/comfort_decel, of which braking to
+    # zero would take half
+    room = (stop_line - STOP_MARGIN_M - s
+            - STOP_TAPER_MPS * STOP_TAPER_MPS / (2.0 * comfort_decel))
     if _stops_in(u_nom, v, a, room, period_s, tau, comfort_decel):
         return INF
     lo = -max_brake
     if not _stops_in(lo, v, a, room, period_s, tau, comfort_decel):
-        return -INF
+        return -max_brake
     hi = u_nom
     for _ in range(BISECT_ITERATIONS):
         mid = 0.5 * (lo + hi)
@@ -325,46 +334,69 @@ def _stops_in(u, v, a, room_m, period_s, tau, comfort_decel):
 
 
 @njit(cache=True, _nrt=False)
+def comfort_upper_bound(s, v, a, g, params, route, seg, lead_gap, lead_v, stop_line, u_nom):
+    """The comfort set's upper bounds besides the wrist's: the curves ahead
+    (:func:`curve_upper_bound`) and, with ``g.shield_preempt``, braking early enough for a
+    comfortable stop at a required stop line or where the lead would stop
+    (:func:`preempt_upper_bound`; −max_brake when even braking as hard as allowed is too
+    late)."""
+    tau = g.actuator_lag_s
+    bound = curve_upper_bound(s, v, a, route, seg, g.lookahead_m, g.shield_bound_mps2,
+                              g.shield_comfort_decel_mps2, tau)
+    if g.shield_preempt > 0.5:
+        stop_at = stop_line
+        if lead_gap < INF * 0.5:  # where the lead would stop, braking at lead_decel
+            lead_stop = (s + lead_gap - params[P_GAP] + STOP_MARGIN_M
+                         + lead_v * lead_v / (2.0 * g.shield_lead_decel_mps2))
+            if lead_stop < stop_at:
+                stop_at = lead_stop
+        u_pre = preempt_upper_bound(s, v, a, stop_at, g.shield_period_s, tau,
+                                    g.shield_comfort_decel_mps2, g.max_brake_mps2, u_nom)
+        if u_pre < bound:
+            bound = u_pre
+    return bound
+
+
+@njit(cache=True, _nrt=False)
 def shield_command(ego, kf_x, shield_x, rows, g, params, route, u_nom, s, v, seg, lead_gap,
-                   lead_v, stop_line):
+                   lead_v, lead_a, stop_line):
     """One shield decision: the command (m/s²) that replaces ``u_nom`` (see the module
-    docstring); counts the decision, an intervention and an infeasible decision in ``ego``."""
+    docstring); counts the decision, an intervention and an infeasible decision in ``ego``.
+
+    The comfort set is [L, H] of the wrist bound with H lowered to the other comfort bounds
+    (:func:`comfort_upper_bound`) but never below L: where they ask for more braking than the
+    wrist allows, the shield brakes as hard as the wrist allows."""
     a = ego[E_A]
     tau = g.actuator_lag_s
     max_brake = g.max_brake_mps2
-    bound = longitudinal_budget_mps2(kf_x, g)
-    lo_c, hi_c, ok = comfort_interval(a, kf_x, shield_x, rows, bound)
-    if ok and lo_c <= hi_c:
-        u_curve = curve_upper_bound(s, v, a, route, seg, g.lookahead_m, g.shield_bound_mps2,
-                                    g.shield_comfort_decel_mps2, tau)
-        if u_curve < hi_c:  # the lateral axis's bound, where the longitudinal one allows it
-            hi_c = u_curve if u_curve >= lo_c else lo_c
-    u_hard = hard_upper_bound(u_nom, s, v, a, params, route, seg, lead_gap, lead_v, stop_line,
-                              g.lookahead_m, max_brake, tau)
+    budget = longitudinal_budget_mps2(kf_x, g)
+    u_hard = hard_upper_bound(u_nom, s, v, a, params, route, seg, lead_gap, lead_v, lead_a,
+                              stop_line, g.lookahead_m, max_brake, tau, g.shield_lead_decel_mps2)
+    n_models = rows.shape[0]
+    lo_c, hi_c, ok = comfort_interval(a, kf_x, shield_x, rows, budget, n_models)
+    if n_models > 1 and not (ok and lo_c <= hi_c and lo_c <= u_hard):
+        # the robust set cannot be met within the hard set: bound the nominal model alone
+        n_models = 1
+        lo_c, hi_c, ok = comfort_interval(a, kf_x, shield_x, rows, budget, 1)
+    u_other = comfort_upper_bound(s, v, a, g, params, route, seg, lead_gap, lead_v, stop_line,
+                                  u_nom)
     infeasible = False
     if ok and lo_c <= hi_c:
-        hi_pre = hi_c
-        if g.shield_preempt > 0.5:
-            stop_at = stop_line
-            if lead_gap < INF * 0.5:  # where the lead would stop, braking at lead_decel
-                lead_stop = (s + lead_gap - params[P_GAP] + STOP_MARGIN_M
-                             + lead_v * lead_v / (2.0 * g.shield_lead_decel_mps2))
-                if lead_stop < stop_at:
-                    stop_at = lead_stop
-            u_pre = preempt_upper_bound(s, v, a, stop_at, g.shield_period_s, tau,
-                                        g.shield_comfort_decel_mps2, max_brake, u_nom)
-            if u_pre > -INF * 0.5 and u_pre < hi_pre and u_pre >= lo_c:
-                hi_pre = u_pre
+        if u_other < hi_c:
+            hi_c = u_other if u_other >= lo_c else lo_c
         lo = max(lo_c, -max_brake)
-        hi = min(hi_pre, u_hard)
+        hi = min(hi_c, u_hard)
         if lo <= hi:
             u = min(max(u_nom, lo), hi)
         else:  # comfort and hard do not meet: the hard set's point nearest comfort
             infeasible = True
             u = u_hard if u_hard < lo else -max_brake
-    else:  # no command meets the wrist bound: the least violation the hard set allows
+    else:  # no command meets the wrist bound: the least violation the hard set allows,
+        # braking earlier where the other comfort bounds ask for it
         infeasible = True
-        u = least_violation_command(-max_brake, u_hard, a, kf_x, shield_x, rows)
+        u = least_violation_command(-max_brake, u_hard, a, kf_x, shield_x, rows, n_models)
+        if -max_brake < u_other < u:  # a comfortable stop still within reach
+            u = u_other
     ego[E_SH_DEC] += 1.0
     if abs(u - u_nom) > INTERVENTION_TOL_MPS2:
         ego[E_SH_INT] += 1.0
@@ -375,13 +407,13 @@ def shield_command(ego, kf_x, shield_x, rows, g, params, route, u_nom, s, v, seg
 
 @njit(cache=True, _nrt=False, forceinline=True)
 def shield_tick(ego, kf_x, shield_x, rows, g, params, route, u, t, s, v, seg, lead_gap, lead_v,
-                stop_line):
+                lead_a, stop_line):
     """The shield's part of a tick: a decision every ``g.shield_period_s`` and whenever the
     seated command ``u`` changes, else the last decision's command held."""
     if t >= ego[E_SH_NEXT] - 1e-9 or u != ego[E_SH_UNOM]:
         ego[E_SH_UNOM] = u
         ego[E_SH_U] = shield_command(ego, kf_x, shield_x, rows, g, params, route, u, s, v, seg,
-                                     lead_gap, lead_v, stop_line)
+                                     lead_gap, lead_v, lead_a, stop_line)
         ego[E_SH_NEXT] = t + g.shield_period_s
     return ego[E_SH_U]
 

@@ -36,7 +36,7 @@ def _decide_batch(n, ego, kf_x, shield_x, rows, g, params, route, u, s, v, seg, 
     acc = 0.0
     for _ in range(n):
         acc += shield_command(ego, kf_x, shield_x, rows, g, params, route, u, s, v, seg, gap,
-                              lead_v, stop_line)
+                              lead_v, 0.0, stop_line)
     return acc
 
 
