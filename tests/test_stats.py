@@ -294,6 +294,7 @@ def test_controller_summary_columns_come_from_the_metric_table() -> None:
         "wake_rate_cluster_hi", "wake_rate_cp_lo", "wake_rate_cp_hi", *ci,
         "n_early_end", *(f"early_end_rate{x}" for x in ("", "_lo", "_hi", "_cluster_lo",
                                                          "_cluster_hi", "_cp_lo", "_cp_hi")),
-        "n_good", "n_acceptable", "n_poor", "decision_time_ms_mean", "decision_time_ms_max"]
+        "n_good", "n_acceptable", "n_poor", "decision_time_ms_mean", "decision_time_ms_max",
+        "shield_intervention_rate", "shield_infeasible"]
     with pytest.raises(ValueError, match=r"lacks column\(s\) \['rel_max_movement'\]"):
         controller_summary(make_results().drop(columns=["rel_max_movement"]), n_boot=10)
