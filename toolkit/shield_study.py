@@ -131,22 +131,20 @@ def shield_effects(results: pd.DataFrame, labels: Sequence[str], *, n_boot: int,
 
 def mismatch_effects(nominal: pd.DataFrame, mismatched: pd.DataFrame,
                      labels: Sequence[str], *, n_boot: int, seed: int = 0) -> pd.DataFrame:
-    """Per label in both runs: mismatched − nominal of wake-ups and whole-route lateness,
-    paired on the same trips (the same setting × seed)."""
-    rows = []
-    for label in labels:
-        a = mismatched[mismatched["controller"] == label].assign(controller="mismatched")
-        b = nominal[nominal["controller"] == label].assign(controller="nominal")
-        both = pd.concat([a, b], ignore_index=True)
-        row: dict[str, object] = {"controller": label}
-        for metric in ("woke", "late_rate_route", "accumulated_reward"):
-            cmp = paired_comparison(both, "mismatched", "nominal", metric, n_boot=n_boot,
-                                    seed=seed)
-            row.update({f"{metric}_nominal": cmp.mean_b, f"{metric}_mismatched": cmp.mean_a,
-                        f"{metric}_diff": cmp.diff, f"{metric}_lo": cmp.lo,
-                        f"{metric}_hi": cmp.hi, f"{metric}_p": cmp.p, "n_pairs": cmp.n_pairs})
-        rows.append(row)
-    return pd.DataFrame(rows)
+    """Per label in both runs, in ``labels``' order: mismatched − nominal of wake-ups,
+    whole-route lateness and return, paired on the same trips
+    (:func:`analysis.regret.between_runs`; columns ``METRIC_nominal``/``_mismatched``)."""
+    from analysis.regret import between_runs
+
+    metrics = ("woke", "late_rate_route", "accumulated_reward")
+    keep = list(labels)
+    table = between_runs(nominal[nominal["controller"].isin(keep)],
+                         mismatched[mismatched["controller"].isin(keep)], metrics,
+                         n_boot=n_boot, seed=seed)
+    table = table.rename(columns=lambda c: c.replace("_base", "_nominal")
+                         .replace("_changed", "_mismatched"))
+    order = {name: i for i, name in enumerate(keep)}
+    return table.sort_values("controller", key=lambda c: c.map(order)).reset_index(drop=True)
 
 
 def pool_seeds(results: pd.DataFrame, pools: dict[str, Sequence[str]]) -> pd.DataFrame:

@@ -225,6 +225,15 @@ def longitudinal_budget_mps2(kf_x, g):
     return math.sqrt(rest) if rest > floor * floor else floor
 
 
+@njit(cache=True, _nrt=False, inline="always")
+def _model_state(j, kf_x, shield_x):
+    """Wrist model j's [x_w, ẋ_w]: the Kalman estimate for the nominal model 0, the corner
+    model's own state for j ≥ 1."""
+    if j == 0:
+        return kf_x[0, 0], kf_x[0, 1]
+    return shield_x[j, 0], shield_x[j, 1]
+
+
 @njit(cache=True, _nrt=False)
 def comfort_interval(a, kf_x, shield_x, rows, bound, n_models):
     """[L, H] (m/s²) of held commands u with |α_k(u)| ≤ ``bound`` at every prediction sample
@@ -236,12 +245,7 @@ def comfort_interval(a, kf_x, shield_x, rows, bound, n_models):
     hi = INF
     ok = True
     for j in range(n_models):
-        if j == 0:
-            xw = kf_x[0, 0]
-            vw = kf_x[0, 1]
-        else:
-            xw = shield_x[j, 0]
-            vw = shield_x[j, 1]
+        xw, vw = _model_state(j, kf_x, shield_x)
         for k in range(rows.shape[1]):
             f = rows[j, k, 0] * a + rows[j, k, 1] * xw + rows[j, k, 2] * vw
             gk = rows[j, k, 3]
@@ -268,12 +272,7 @@ def worst_wrist_mps2(u, a, kf_x, shield_x, rows, n_models):
     held command ``u``."""
     worst = 0.0
     for j in range(n_models):
-        if j == 0:
-            xw = kf_x[0, 0]
-            vw = kf_x[0, 1]
-        else:
-            xw = shield_x[j, 0]
-            vw = shield_x[j, 1]
+        xw, vw = _model_state(j, kf_x, shield_x)
         for k in range(rows.shape[1]):
             f = rows[j, k, 0] * a + rows[j, k, 1] * xw + rows[j, k, 2] * vw + rows[j, k, 3] * u
             if abs(f) > worst:
