@@ -136,7 +136,7 @@ def _shielded_junction(tmp_path, kind: str, spec: str) -> NumbaBackend:
     b = _junction_backend(tmp_path, kind)  # tests/test_stop_line.py's junction, reset
     b.set_shield(make(spec).shield())
     b.reset(0)  # the shield takes effect at the reset
-    assert b._g["shield_on"] == 1.0
+    assert b.kernel_globals["shield_on"] == 1.0
     return b
 
 
@@ -326,7 +326,7 @@ def test_robust_shield_predicts_over_nine_wrist_models():
     backend = env.unwrapped.backend
     spec_cfg = make("shield(actn:8):robust=true").shield()
     env.unwrapped.set_shield(spec_cfg)
-    arrays = backend._shield
+    arrays = backend.shield_prediction
     assert arrays.rows.shape[0] == 9 and arrays.bank_a.shape[0] == 9
     cfg = nominal.model_copy(update={"shield": spec_cfg})
     models = shield_wrist_models(cfg)

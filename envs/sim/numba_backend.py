@@ -129,6 +129,16 @@ class NumbaBackend:
             self._shield_globals = shield_globals(shielded)
 
     @property
+    def shield_prediction(self) -> K.ShieldArrays:
+        """The comfort shield's prediction rows and corner models the kernel reads."""
+        return self._shield
+
+    @property
+    def kernel_globals(self) -> np.void:
+        """The kernel's globals record of the current trip (read-only use: benchmarks)."""
+        return self._g
+
+    @property
     def shield_config(self) -> ShieldConfig:
         """The comfort shield in force for the trips driven from the next reset on."""
         return self._shield_config

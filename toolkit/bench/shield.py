@@ -57,8 +57,8 @@ def time_decisions(env: Any, ticks: dict[str, np.ndarray], level: float) -> np.n
     params = b.params_at(level).as_array()
     st = b.state
     ego = st.ego.copy()
-    rows = b._shield.rows  # noqa: SLF001 - the bench times the arrays the kernel reads
-    g = b._g  # noqa: SLF001
+    rows = b.shield_prediction.rows
+    g = b.kernel_globals
     out = []
     for i, (s, v, a, u, gap) in enumerate(_states(ticks)):
         ego[K.E_A] = a
