@@ -292,10 +292,19 @@ class SleepConfig(_Model):
 
 
 class RewardConfig(_Model):
-    """R(ε) with ε = ETA/ATA (paper §III-C, eq. rewards)."""
+    """R(ε) with ε = ETA/ATA (paper §III-C, eq. rewards), and the objective the env's step
+    reward serves (``envs.gym.reward``: ``paper`` the checkpoint reward, the wake-up's price
+    the episode's end; ``whole_route`` minus ``wake_penalty`` for a section with a wake-up,
+    to be driven with ``sleep.on_wake = "continue"``)."""
 
     eps_threshold: float = Field(0.3, ge=0.0, lt=1.0, description="ε_th: R=0 at or below")
     rise_rate: float = Field(2.0, ge=0.01, le=50.0, description="exponential rise rate β")
+    objective: Literal["paper", "whole_route"] = Field(
+        "paper", description="paper: the paper's return (a wake-up ends the episode); "
+        "whole_route: a wake-up costs wake_penalty wherever it happens")
+    wake_penalty: float = Field(
+        1.5, ge=0.0, le=100.0,
+        description="whole_route: the price of one wake-up, in on-time sections of reward")
 
 
 class EtaConfig(_Model):

@@ -217,7 +217,7 @@ def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
     assert opts.results_dir == tmp_path / "a" / "full-generated"
     assert repro_stages.pending_training(opts, ["claims"]) == []  # nothing to train: reused
     for policy in ("lstm", "transformer"):
-        run = opts.results_dir / "protocols" / "generalisation" / policy
+        run = opts.results_dir / "protocols" / "generalisation" / policy / "seed0"
         assert (run / "model" / "model.json").is_file()
     again = repro_options.ReproOptions(out=tmp_path / "b", oracle=False, retrain=True,
                                        map_kind="town07")

@@ -184,7 +184,7 @@ def test_repro_generalisation_agents_stay_single_runs(tmp_path: Path) -> None:
     plan = repro_training.plan_training(jobs)
     assert plan == jobs and len(plan) == 2
     assert {j.run for j in plan} == {opts.results_dir / "protocols" / "generalisation" / p
-                                     for p in ("lstm", "transformer")}
+                                     / "seed0" for p in ("lstm", "transformer")}
 
 
 def _fig3_jobs(opts: repro_options.ReproOptions) -> list[repro_training.TrainJob]:

@@ -21,7 +21,7 @@ from envs import limits as L
 from envs.config import ConfigError, EnvConfig, ShieldConfig, make_env_config
 from envs.gym.features import FeatureCarry, state_vector
 from envs.gym.record import SECTION_FIELDS, STATE_FIELDS, TripRecord
-from envs.gym.reward import eps_ratio, late_rate, reward
+from envs.gym.reward import eps_ratio, late_rate, reward, step_reward
 from envs.infant.sleep import make_sleep_model
 from envs.schema import RECORDED_KERNEL_TICK_FIELDS, TICK_FIELDS
 from envs.sim.backend import SimulationBackend
@@ -328,7 +328,8 @@ class SleepCruiseEnv(gym.Env):
             self._renderer.observe(T, level, i, woke)
             if self.render_mode == "human":
                 self.render()
-        return hist.copy(), r, terminated, truncated, info
+        step_r = step_reward(r, woke, cfg.reward.objective, cfg.reward.wake_penalty)
+        return hist.copy(), step_r, terminated, truncated, info
 
     # ------------------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:

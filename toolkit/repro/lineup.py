@@ -29,16 +29,37 @@ ORACLE_SPEC = "Bound-clairvoyant=oracle"
 AGENT_POLICIES = {"lstm": "LSTM", "transformer": "TF"}
 
 
+#: What joins a controller label and its training seed (:func:`seed_label`).
+SEED_TAG = ".seed"
+
+
+def seed_label(label: str, seed: int) -> str:
+    """The row label of training seed ``seed`` of the agent ``label``: ``label`` itself for
+    seed 0 (the agents' rows as before), ``<label>.seed<k>`` for the others."""
+    return label if seed == 0 else f"{label}{SEED_TAG}{seed}"
+
+
+def seed_of_label(label: str) -> tuple[str, int]:
+    """(agent label, training seed) of a row label (:func:`seed_label`'s inverse); a label
+    without the tag is seed 0 of itself."""
+    base, tag, seed = label.rpartition(SEED_TAG)
+    if tag and base and seed.isdigit():
+        return base, int(seed)
+    return label, 0
+
+
 def controllers(
     extra: Sequence[str] | None = None,
     results: Path | None = None,
     quick: bool = False,
     best_fixed: str | None = None,
+    seeds: int = 1,
 ) -> list[str]:
     """The paper's baselines, the tuned constant baseline ``best_fixed`` (a spec, from
     :func:`best_fixed_spec`) if given, every registered optional family, and the agents
-    trained by :func:`~toolkit.repro.fig3.fig3` in ``results`` (if any), then ``extra``
-    specs not already listed."""
+    trained by :func:`~toolkit.repro.fig3.fig3` in ``results`` (if any; Fig. 3's training
+    seeds ``0 .. seeds - 1`` each its own row, :func:`seed_label`), then ``extra`` specs not
+    already listed."""
     from controllers.registry import available
 
     names = available()
@@ -50,8 +71,10 @@ def controllers(
             specs.append(spec)
     if results is not None:
         for policy, label in AGENT_POLICIES.items():
-            if training.model_json(training.agent_dir(results, policy)).is_file():
-                specs.append(f"{label}=ppo-{policy}:{training.agent_dir(results, policy)}")
+            for seed in range(seeds):
+                run = training.run_dir(results, policy, seed)
+                if training.model_json(run).is_file():
+                    specs.append(f"{seed_label(label, seed)}=ppo-{policy}:{run}")
     for spec in extra or []:
         if spec not in specs:
             specs.append(spec)

@@ -18,6 +18,9 @@ FIG3_POLICIES = ("lstm", "transformer")
 REPRO_MAP_KINDS: tuple[str, ...] = ("carla-town07", "town07")
 #: The map the reproduction drives by default; every printed table names the map it ran on.
 REPRO_MAP = "carla-town07"
+#: Training seeds of every learned controller at the paper's scale: a learned result moves
+#: with its training seed (Fig. 3), so each agent is trained three times (seeds 0, 1, 2).
+AGENT_SEEDS = 3
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,10 @@ class ReproOptions:
     agent_iterations: int | None = None
     #: networks trained per protocol
     agent_policies: tuple[str, ...] = FIG3_POLICIES
+    #: training seeds of every agent in the comparison (Fig. 3's agents and the protocols'
+    #: agents), each its own row (:func:`~toolkit.repro.lineup.seed_label`); None: the
+    #: scale's default (:data:`AGENT_SEEDS`, quick 1)
+    agent_seeds: int | None = None
     #: join the clairvoyant bound (:data:`~toolkit.repro.lineup.ORACLE_SPEC`) to the
     #: comparison, for the regrets
     oracle: bool = True
@@ -55,6 +62,15 @@ class ReproOptions:
 
     def __post_init__(self) -> None:
         check_map(self.map_kind)
+        if self.agent_seeds is not None and self.agent_seeds < 1:
+            raise ValueError(f"agent_seeds = {self.agent_seeds}: allowed >= 1")
+
+    @property
+    def n_agent_seeds(self) -> int:
+        """Training seeds per agent (:attr:`agent_seeds`, else 1 quick, :data:`AGENT_SEEDS`)."""
+        if self.agent_seeds is not None:
+            return self.agent_seeds
+        return 1 if self.quick else AGENT_SEEDS
 
     @property
     def results_dir(self) -> Path:

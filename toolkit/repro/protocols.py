@@ -57,6 +57,8 @@ class ProtocolAgent:
     train_settings: tuple[int, ...]
     test_settings: tuple[int, ...]
     test_seeds: tuple[int, ...]
+    #: the agent's training seed (its row label carries it, :func:`lineup.seed_label`)
+    seed: int = 0
 
     @property
     def spec(self) -> str:
@@ -74,14 +76,18 @@ class ProtocolAgent:
 
 
 def protocol_agents(protocol: str, results: Path, quick: bool = False,
-                    policies: Sequence[str] = options.FIG3_POLICIES) -> list[ProtocolAgent]:
-    """The agents of ``protocol`` (:data:`PROTOCOLS`) and their train/test trips.
+                    policies: Sequence[str] = options.FIG3_POLICIES,
+                    seeds: int = 1) -> list[ProtocolAgent]:
+    """The agents of ``protocol`` (:data:`PROTOCOLS`) and their train/test trips, each
+    network trained with seeds ``0 .. seeds - 1`` (one agent per seed).
 
     ``generalisation``: per network, one model on the pool ``train`` settings × ``train``
     seeds (one pair per episode), tested on the scale's ``test`` trips (settings it never
     saw). ``paper``: per network and :func:`paper_settings` setting (quick: 2), one model on
     a pool of :data:`PAPER_POOL_SIZE` trip seeds (the test seeds excluded), tested on the
-    scale's ``test`` seeds of that setting. Run folders: ``<results>/protocols/<protocol>/``.
+    scale's ``test`` seeds of that setting. Run folders: ``<results>/protocols/<protocol>/``
+    (generalisation: ``<policy>/seed<k>``, one population per network; paper:
+    ``setting<k>/<policy>``, seed 0 only).
     """
     from controllers.ppo.data import trip_pool
     from toolkit.protocol import get_split
@@ -98,8 +104,11 @@ def protocol_agents(protocol: str, results: Path, quick: bool = False,
             label = f"{lineup.AGENT_POLICIES.get(policy, policy.upper())}-{PROTOCOLS[protocol]}"
             overrides = {"setting": None, "settings": tuple(train.settings),
                          "seeds": tuple(train.seeds), "data_regime": "pool"}
-            agents.append(ProtocolAgent(protocol, policy, label, root / policy, overrides,
-                                        tuple(train.settings), test_settings, test_seeds))
+            for seed in range(seeds):
+                agents.append(ProtocolAgent(protocol, policy, lineup.seed_label(label, seed),
+                                            root / policy / f"seed{seed}", overrides,
+                                            tuple(train.settings), test_settings, test_seeds,
+                                            seed))
         return agents
     all_test = tuple(get_split("test").seeds)
     seeds = tuple(int(s) for s in trip_pool(PAPER_POOL_SIZE, 0, exclude=all_test))
@@ -113,18 +122,26 @@ def protocol_agents(protocol: str, results: Path, quick: bool = False,
     return agents
 
 
+def agent_seeds(opts: ReproOptions, protocol: str) -> int:
+    """Training seeds per network of ``protocol``: the run's (:attr:`ReproOptions.n_agent_seeds`)
+    for ``generalisation`` (it joins the main table), 1 for ``paper`` (its own table: 3
+    settings × 2 networks already)."""
+    return opts.n_agent_seeds if protocol == "generalisation" else 1
+
+
 def ensure_protocol_agents(opts: ReproOptions, protocol: str) -> list[ProtocolAgent]:
     """Train (or reuse, or continue) every agent of ``protocol`` through
     :func:`~toolkit.repro.training.train_agent`; the agents."""
     iterations = opts.agent_iterations or opts.fig3_options().resolved()[1]
     fig3_opts = opts.fig3_options()
-    agents = protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies)
+    agents = protocol_agents(protocol, opts.results_dir, opts.quick, opts.agent_policies,
+                             agent_seeds(opts, protocol))
     for a in agents:
         if not training.model_json(a.run).is_file() or json.loads(
                 training.model_json(a.run).read_text()).get("iterations") != iterations:
             print(f"train {a.label} ({iterations} iterations) -> {a.run}", flush=True)
-            training.train_agent(a.policy, a.run, iterations=iterations, seed=0, resume=True,
-                        opts=fig3_opts, **a.overrides)
+            training.train_agent(a.policy, a.run, iterations=iterations, seed=a.seed,
+                                 resume=True, opts=fig3_opts, **a.overrides)
     return agents
 
 

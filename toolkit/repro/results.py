@@ -62,7 +62,8 @@ def _build_results(opts: ReproOptions) -> pd.DataFrame:
     oracle = [lineup.ORACLE_SPEC] if opts.oracle else []
     return run_comparison(
         lineup.controllers(list(opts.extra_controllers) + agents + oracle, opts.results_dir,
-                    opts.quick, best_fixed=lineup.best_fixed_spec(opts)),
+                    opts.quick, best_fixed=lineup.best_fixed_spec(opts),
+                    seeds=opts.n_agent_seeds),
         scaled["settings"],
         scaled["seeds"],
         opts.results_dir,

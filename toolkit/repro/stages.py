@@ -118,13 +118,14 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[training.
             continue
         iterations = opts.agent_iterations or opts.fig3_options().resolved()[1]
         agents = protocols.protocol_agents(protocol, opts.results_dir, opts.quick,
-                                           opts.agent_policies)
+                                           opts.agent_policies,
+                                           protocols.agent_seeds(opts, protocol))
         if protocol == "generalisation":
             training.reuse_shipped_agents(opts, agents, iterations)
         for a in agents:
             if not training.model_json(a.run).is_file() or json.loads(
                     training.model_json(a.run).read_text()).get("iterations") != iterations:
-                jobs.append(training.TrainJob(a.policy, a.run, iterations, 0, True,
+                jobs.append(training.TrainJob(a.policy, a.run, iterations, a.seed, True,
                                      opts.fig3_options(),
                                      tuple(sorted(a.overrides.items()))))
     return jobs

@@ -289,5 +289,7 @@ def reuse_shipped_agents(opts: ReproOptions, agents: Sequence[Any], iterations: 
     if opts.retrain or opts.quick:
         return
     for a in agents:
-        reuse_shipped(SHIPPED_GEN_NAME, a.policy, a.run, agent_config(
-            a.policy, iterations=iterations, seed=0, opts=opts.fig3_options(), **a.overrides))
+        if a.seed == 0:  # the shipped agents are seed 0
+            reuse_shipped(SHIPPED_GEN_NAME, a.policy, a.run, agent_config(
+                a.policy, iterations=iterations, seed=0, opts=opts.fig3_options(),
+                **a.overrides))
