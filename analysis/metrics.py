@@ -40,7 +40,11 @@ import pandas as pd
 
 from analysis.iso2631 import overall_vibration_total_mps2
 from envs.gym.record import TripRecord
-from envs.gym.reward import late_rate  # noqa: F401  (the one definition; re-exported here)
+from envs.gym.reward import (
+    DEFAULT_WAKE_PENALTY,
+    late_rate,  # noqa: F401  (the one definition; re-exported here)
+    objective_return,
+)
 
 ComfortClass = Literal["good", "acceptable", "poor"]
 
@@ -145,6 +149,26 @@ def _late_rate_route(t: Trip) -> float:
     return _NAN if cut_by_wake else late_rate(t.record.end_eta_s, t.record.end_ata_s)
 
 
+def _whole_route_return(t: Trip) -> float:
+    """The whole-route objective's return (envs.gym.reward, λ = DEFAULT_WAKE_PENALTY); NaN
+    when the route was not driven to its end (a wake-up or a cut ended it)."""
+    if len(t.sections) < t.n_route:
+        return _NAN
+    return objective_return(t.sections["reward"], t.sections["woke"], "whole_route",
+                            DEFAULT_WAKE_PENALTY)
+
+
+def whole_route_return(results: pd.DataFrame,
+                       wake_penalty: float = DEFAULT_WAKE_PENALTY) -> pd.Series:
+    """The whole-route objective's return of each trip of a results table, for any λ
+    (``wake_penalty``): Σ of every section's reward − λ × waking sections
+    (``accumulated_reward_route − λ · wake_count``; envs.gym.reward.objective_return), NaN
+    where the whole route's late rate is NaN (the route not driven to its end)."""
+    value = (results["accumulated_reward_route"].astype(float)
+             - float(wake_penalty) * results["wake_count"].astype(float))
+    return value.where(results["late_rate_route"].notna())
+
+
 def _rms_jerk(t: Trip) -> float:
     ax, ay = t.tick("accel_long_mps2"), t.tick("accel_lat_mps2")
     return _NAN if ax is None or ay is None else rms_jerk_mps3(ax, ay, t.dt_s)
@@ -245,6 +269,9 @@ METRICS: tuple[Metric, ...] = (
     Metric("accumulated_reward_route",
            lambda t: float(np.sum(np.asarray(t.sections["reward"], dtype=float))), "1",
            "higher", doc="every driven section's reward"),
+    Metric("whole_route_return", _whole_route_return, "1", "higher", "ci",
+           doc="whole-route objective's return: every section's reward − 1.5 per waking "
+               "section (envs.gym.reward; NaN unless the whole route was driven)"),
     Metric("n_sections", lambda t: len(t.sections), "count", None, doc="sections driven"),
     Metric("completed", lambda t: bool(len(t.sections) >= t.n_route and not t.woke), "bool",
            "higher", doc="every route section driven without a wake-up"),

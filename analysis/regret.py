@@ -31,11 +31,14 @@ def regret_table(
     level: float = DEFAULT_LEVEL,
     n_boot: int = DEFAULT_N_BOOT,
     seed: int = 0,
+    reward_metric: str = "accumulated_reward",
 ) -> pd.DataFrame:
     """One row per controller (not the oracle): each regret, its interval and p-value.
 
     results: the runner's per-trip table (columns controller, setting, seed and the metrics);
-    oracle: the oracle's controller label in it; controllers: the rows (default: all others).
+    oracle: the oracle's controller label in it; controllers: the rows (default: all others);
+    reward_metric: the return the reward regret is of (the objective's: the paper's
+    ``accumulated_reward`` or ``whole_route_return``, against the bound of that objective).
     """
     if oracle not in set(results["controller"]):
         raise ValueError(
@@ -47,6 +50,7 @@ def regret_table(
     for name in names:
         row: dict[str, object] = {"controller": name}
         for metric, (label, sign) in REGRET_METRICS.items():
+            metric = reward_metric if label == "reward_regret" else metric
             cmp = paired_comparison(results, name, oracle, metric,
                                     level=level, n_boot=n_boot, seed=seed)
             lo, hi = sorted((sign * cmp.lo, sign * cmp.hi))

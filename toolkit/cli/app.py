@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from toolkit.cli import drive, evaluate, listing, repro, results, soak, studies, train
+from toolkit.cli import drive, evaluate, listing, report, repro, results, soak, studies, train
 from toolkit.cli.bench import bench_app
 from toolkit.cli.errors import STATE, ErrorBoundary, closed_output, output_closed
 from toolkit.cli.maps import maps_app
@@ -57,6 +57,7 @@ COMMANDS: dict[str, tuple[Callable[..., Any], dict[str, Any]]] = {
     "compare": (results.compare_cmd, {}),
     "splits": (listing.splits_cmd, {}),
     "figures": (results.figures, {}),
+    "report": (report.report, {}),
     "repro": (repro.repro, {}),
     "train": (train.train_stub, {"cls": train.TrainCommand}),
     "soak": (soak.soak_cmd, {}),

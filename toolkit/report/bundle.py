@@ -1,0 +1,194 @@
+"""Results bundles: a run's per-trip table and manifest, compact enough to ship in the repo.
+
+A bundle is a folder (``results/bundles/<name>/``) with
+
+* ``trips.csv.gz`` — the per-trip table of every controller of the run (the runner's
+  ``results.parquet`` rows, one per controller × trip; no per-tick records), the run folders'
+  absolute paths in the ``spec`` column replaced by ``<run>`` so the file does not depend on
+  where the run was made; gzip with a zero timestamp, so the same table gives the same bytes;
+* ``manifest.json`` — :data:`BUNDLE_FORMAT`, the bundle's name and title, the map, the
+  command that made the run, its timing (``timing.json``), the tuned constant baseline's
+  train-split table, and per run folder the runner's manifest (controllers, settings, seeds,
+  env config, config id, package versions).
+
+:func:`export_bundle` writes one from run folders (atomically: a half-written bundle is never
+left behind); :func:`load_bundle` reads one back and refuses a malformed one with a message
+naming the file and what is wrong. :data:`BUNDLE_BUDGET_BYTES` is the size budget of all
+bundles together (checked by a test).
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from envs.io import atomic_write_bytes, atomic_write_text
+
+#: Version of the bundle layout (bumped when a file or field changes meaning).
+BUNDLE_FORMAT = 1
+TRIPS_FILE = "trips.csv.gz"
+MANIFEST_FILE = "manifest.json"
+#: Where the shipped bundles live, relative to the repository root.
+SHIPPED_ROOT = Path("results") / "bundles"
+#: All shipped bundles together stay under this many bytes (5 MB).
+BUNDLE_BUDGET_BYTES = 5_000_000
+#: Columns a bundle's trip table must have.
+REQUIRED_COLUMNS = ("controller", "setting", "seed", "late_rate", "woke", "accumulated_reward")
+#: What replaces a run folder's absolute path in the ``spec`` column.
+RUN_PLACEHOLDER = "<run>"
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be read: the message names the file and what is wrong."""
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """One loaded bundle: its folder, per-trip table and manifest."""
+
+    path: Path
+    trips: pd.DataFrame
+    manifest: dict[str, Any]
+
+    @property
+    def name(self) -> str:
+        """The bundle's name (its manifest's ``name``)."""
+        return str(self.manifest["name"])
+
+    @property
+    def title(self) -> str:
+        """A one-line description for headings."""
+        return str(self.manifest.get("title") or self.name)
+
+    @property
+    def map_label(self) -> str:
+        """The map the run drove, as the tables name it."""
+        return str(self.manifest.get("map_label") or self.manifest.get("map_kind", "?"))
+
+
+def _gzip_csv(df: pd.DataFrame) -> bytes:
+    buf = io.BytesIO()
+    with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0, compresslevel=9) as gz:
+        gz.write(df.to_csv(index=False).encode())
+    return buf.getvalue()
+
+
+def _relative_specs(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
+    if "spec" not in df.columns:
+        return df
+    spec = df["spec"].astype(str)
+    for root in sorted({str(Path(r).resolve()) for r in roots}, key=len, reverse=True):
+        spec = spec.str.replace(root, RUN_PLACEHOLDER, regex=False)
+    return df.assign(spec=spec)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def run_table(folder: Path) -> pd.DataFrame:
+    """The per-trip table of one runner output folder (``results.parquet``); BundleError
+    naming the folder if it has none."""
+    path = Path(folder) / "results.parquet"
+    if not path.is_file():
+        raise BundleError(f"{folder}: no results.parquet (run the comparison first)")
+    return pd.read_parquet(path)
+
+
+def export_bundle(
+    out: Path,
+    runs: Mapping[str, Path],
+    *,
+    name: str,
+    title: str,
+    map_kind: str,
+    map_label: str,
+    command: str,
+    results_dir: Path | None = None,
+    drop_controllers: Sequence[str] = (),
+) -> Path:
+    """Write the bundle ``out`` from the runner output folders ``runs`` (role → folder, e.g.
+    ``{"main": …, "bound-whole_route": …}``; their tables are concatenated, a controller label
+    appearing in two runs is refused). ``results_dir``: the reproduction's results folder, for
+    its ``timing.json`` and ``tune_fixed.csv`` (optional); ``drop_controllers``: labels left
+    out. Replaces ``out`` whole, atomically (written beside it, then renamed)."""
+    frames = []
+    run_manifests: dict[str, Any] = {}
+    for role, folder in runs.items():
+        df = run_table(folder)
+        frames.append(df.assign(run=role))
+        run_manifests[role] = _read_json(Path(folder) / "manifest.json") or {}
+    trips = pd.concat(frames, ignore_index=True)
+    trips = trips[~trips["controller"].isin(list(drop_controllers))]
+    per_run = trips.groupby("controller")["run"].nunique()
+    if (per_run > 1).any():
+        raise BundleError(f"controller(s) {sorted(per_run[per_run > 1].index)} appear in more "
+                          "than one run: label them apart")
+    roots = [Path(f) for f in runs.values()] + ([Path(results_dir)] if results_dir else [])
+    trips = _relative_specs(trips, roots).reset_index(drop=True)
+    manifest: dict[str, Any] = {
+        "bundle_format": BUNDLE_FORMAT, "name": name, "title": title, "map_kind": map_kind,
+        "map_label": map_label, "command": command, "trips": len(trips),
+        "controllers": list(dict.fromkeys(trips["controller"])), "runs": run_manifests,
+    }
+    if results_dir is not None:
+        timing = _read_json(Path(results_dir) / "timing.json")
+        if timing is not None:
+            manifest["timing"] = timing
+        tune = Path(results_dir) / "tune_fixed.csv"
+        if tune.is_file():
+            manifest["tune_fixed"] = pd.read_csv(tune).to_dict(orient="records")
+    out = Path(out)
+    staging = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    atomic_write_bytes(staging / TRIPS_FILE, _gzip_csv(trips))
+    atomic_write_text(staging / MANIFEST_FILE, json.dumps(manifest, indent=1, sort_keys=True,
+                                                          default=str) + "\n")
+    if out.exists():
+        shutil.rmtree(out)
+    staging.rename(out)
+    return out
+
+
+def load_bundle(path: Path | str) -> Bundle:
+    """The bundle in folder ``path``; BundleError naming the file and the fault when a file
+    is missing or unreadable, the format is another, or a required column is missing."""
+    folder = Path(path)
+    if not folder.is_dir():
+        raise BundleError(f"bundle {folder}: no such folder (a bundle is a folder with "
+                          f"{TRIPS_FILE} and {MANIFEST_FILE}; shipped ones: {SHIPPED_ROOT}/)")
+    manifest = _read_json(folder / MANIFEST_FILE)
+    if manifest is None:
+        raise BundleError(f"bundle {folder}: {MANIFEST_FILE} missing or not a JSON object")
+    fmt = manifest.get("bundle_format")
+    if fmt != BUNDLE_FORMAT:
+        raise BundleError(f"bundle {folder}: bundle_format = {fmt!r}; this version reads "
+                          f"{BUNDLE_FORMAT}")
+    if not isinstance(manifest.get("name"), str) or not manifest["name"]:
+        raise BundleError(f"bundle {folder}: {MANIFEST_FILE} has no name")
+    try:
+        trips = pd.read_csv(folder / TRIPS_FILE, compression="gzip")
+    except (OSError, ValueError, EOFError) as err:
+        raise BundleError(f"bundle {folder}: {TRIPS_FILE} unreadable ({err})") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in trips.columns]
+    if missing:
+        raise BundleError(f"bundle {folder}: {TRIPS_FILE} lacks column(s) {missing}")
+    return Bundle(folder, trips, manifest)
+
+
+def bundles_size_bytes(root: Path | str = SHIPPED_ROOT) -> int:
+    """Bytes of every file under ``root`` (the shipped bundles)."""
+    return sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())

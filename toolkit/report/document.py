@@ -1,0 +1,266 @@
+"""``sleepcruise report``: every results table of some bundles as Markdown, every figure,
+one self-contained HTML page, and the README's results blocks.
+
+:func:`sections` is the single source: each bundle gives an ordered list of
+:class:`Section` (a key ``<bundle>/<table>``, a heading, a caption and a Markdown table);
+:func:`write_report` writes them (``<out>/<bundle>/<table>.md``, ``report.md``, figures,
+``report.html``); :func:`readme_blocks` / :func:`update_readme` / :func:`readme_drift` put
+the same Markdown between ``<!-- report:KEY -->`` and ``<!-- /report -->`` markers in the
+README, so a README number cannot drift from its data (tests/test_report.py).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from envs.io import atomic_write_text
+from toolkit.report import tables
+from toolkit.report.bundle import Bundle
+
+
+@dataclass(frozen=True)
+class Section:
+    """One table of the report: ``key`` (``<bundle>/<table>``), heading, caption, Markdown."""
+
+    key: str
+    heading: str
+    caption: str
+    table: str
+
+
+def _timing_table(bundle: Bundle) -> pd.DataFrame:
+    timing = bundle.manifest.get("timing") or {}
+    parts = timing.get("parts_wall_s") or {}
+    rows = [{"part": "total", "wall time (min)": tables.nan_to_dash(
+        float(timing.get("total_wall_s", float("nan"))) / 60)}]
+    rows += [{"part": part, "wall time (min)": tables.nan_to_dash(sec / 60)}
+             for part, sec in sorted(parts.items(), key=lambda kv: -kv[1]) if sec >= 3.0]
+    per = timing.get("trip_seconds_per_controller") or {}
+    rows += [{"part": f"trips of `{c}` (CPU, summed)", "wall time (min)":
+              tables.nan_to_dash(sec / 60)}
+             for c, sec in sorted(per.items(), key=lambda kv: -kv[1])[:8]]
+    return pd.DataFrame(rows)
+
+
+def _claims(bundle: Bundle) -> pd.DataFrame:
+    """The paper's claims (:func:`analysis.claims.evaluate_claims`) one row per component:
+    the claim and its verdict, the agents' role where it tests agents, the paired
+    difference with its interval and the Holm-adjusted p (at the floor: "≤ floor")."""
+    from analysis.claims import evaluate_claims
+
+    table = evaluate_claims(bundle.trips)
+    n_tests = int(table["p"].notna().sum() + table["p_equiv"].notna().sum())
+    n_boot = int(table.attrs.get("n_boot", tables.DEFAULT_N_BOOT))
+    rows = []
+    for r in table.itertuples():
+        if pd.isna(r.metric):
+            continue
+        p = format_p_cell(r.p_holm, n_boot, n_tests)
+        if r.expect == "≈":
+            p += f"; equivalence {format_p_cell(r.p_equiv_holm, n_boot, n_tests)}"
+        rows.append({
+            "claim": r.claim, "tests": getattr(r, "role", None) or "baselines",
+            "verdict": r.verdict, "component": f"{r.metric}: `{r.a}` {r.expect} `{r.b}`",
+            "difference [95 % CI]": tables.ci_text(r.diff, r.lo, r.hi, 3),
+            "Holm p": p, "outcome": r.outcome,
+        })
+    return pd.DataFrame(rows)
+
+
+def format_p_cell(p: float, n_boot: int, n_tests: int) -> str:
+    """A Holm-adjusted p for a table cell (:func:`toolkit.report.tables.format_p`)."""
+    return tables.format_p(p, n_boot, n_tests)
+
+
+#: (table name, heading, caption maker, table maker), in the report's order.
+_TABLES: tuple[tuple[str, str, Callable[[Bundle], str], Callable[[Bundle], pd.DataFrame]], ...]
+_TABLES = (
+    ("main", "Every controller, the paper's objective",
+     lambda b: f"{b.trips.groupby(['setting', 'seed']).ngroups} trips of the `test` split on "
+               f"{b.map_label}; agents pooled over their training seeds (intervals: setting × "
+               "trip seed × training seed cluster bootstrap; others setting × trip seed); "
+               "regret against the bound of the paper's return",
+     lambda b: tables.main_table(b.trips, "paper")),
+    ("main-whole_route", "Every controller, the whole-route objective",
+     lambda b: "the same trips scored by the whole-route objective (every wake-up costs "
+               f"λ = {tables.DEFAULT_WAKE_PENALTY:g} wherever it happens); regret against "
+               "the bound of that objective",
+     lambda b: tables.main_table(b.trips, "whole_route")),
+    ("seeds", "Each training seed of each agent",
+     lambda b: "the per-seed values behind the pooled rows", lambda b: tables.per_seed_table(
+         b.trips)),
+    ("claims", "The paper's claims",
+     lambda b: "paired tests on shared trips, decided at Holm-adjusted α = 0.05",
+     _claims),
+    ("verdicts", "RL against the MPCs and the best fixed level, under both objectives",
+     lambda b: "paired difference of the objective's return on the same trips; Holm over "
+               "each objective's pairs",
+     lambda b: tables.verdict_table(b.trips)),
+    ("bounds", "The clairvoyant bound under each objective",
+     lambda b: "each bound searched for its own objective; the paper's return lets a "
+               "wake-up in the last section cost nothing",
+     lambda b: tables.bounds_table(b.trips)),
+    ("penalty", "The whole-route objective's price of a wake-up",
+     lambda b: "mean whole-route return per controller at each λ", lambda b: tables.
+     penalty_table(b.trips)),
+    ("timing", "Where the run's wall time went", lambda b: str(b.manifest.get("command", "")),
+     _timing_table),
+)
+
+#: The table names of a bundle's report, in order.
+TABLE_NAMES: tuple[str, ...] = tuple(t[0] for t in _TABLES)
+
+
+def sections(bundle: Bundle, names: Sequence[str] = TABLE_NAMES) -> list[Section]:
+    """The report's tables for ``bundle`` (``names``: which, default all), empty ones left
+    out (e.g. no per-seed table without agents trained over seeds)."""
+    out = []
+    for name, heading, caption, make in _TABLES:
+        if name not in names:
+            continue
+        df = make(bundle)
+        if len(df):
+            out.append(Section(f"{bundle.name}/{name}", f"{heading} — {bundle.title}",
+                               caption(bundle), tables.markdown(df)))
+    return out
+
+
+def figures(bundle: Bundle, out: Path) -> list[Path]:
+    """The bundle's figures into ``out`` (PNG and PDF): regret against the bound under each
+    objective present, late rate and wake-up rate per controller (Figs. 5, 6), movement vs
+    late rate (Fig. 4)."""
+    from analysis import figures as fig
+    from analysis.labels import pool_training_seeds
+    from analysis.stats import controller_summary
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    for objective in tables.OBJECTIVES:
+        regret = tables.regret_frame(bundle.trips, objective)
+        if regret is not None:
+            paths += fig.fig_regret(regret, out / f"fig_regret_{objective}")
+    pooled = pool_training_seeds(bundle.trips)
+    pooled = pooled[~pooled["controller"].isin(list(tables.BOUND_LABELS.values())[1:])]
+    summary = controller_summary(pooled)
+    paths += fig.fig_late_rate(summary, out / "fig5_late_rate")
+    paths += fig.fig_wakeup_rate(summary, out / "fig6_wakeup_rate")
+    paths += fig.fig_cloud(pooled, out / "fig4_cloud")
+    return paths
+
+
+def _md_table_to_html(table: str) -> str:
+    lines = [ln for ln in table.splitlines() if ln.strip()]
+
+    def cells(line: str) -> list[str]:
+        parts = re.split(r"(?<!\\)\|", line.strip())[1:-1]
+        return [html.escape(p.strip().replace("\\|", "|")) for p in parts]
+
+    def code(text: str) -> str:
+        return re.sub(r"`([^`]*)`", r"<code>\1</code>", text)
+
+    head = "".join(f"<th>{code(c)}</th>" for c in cells(lines[0]))
+    body = "".join("<tr>" + "".join(f"<td>{code(c)}</td>" for c in cells(ln)) + "</tr>"
+                   for ln in lines[2:])
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+_CSS = ("body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+        "table{border-collapse:collapse;margin:.5em 0 1.5em;font-size:13px}"
+        "th,td{border:1px solid #ccc;padding:3px 6px;text-align:left}th{background:#f3f3f3}"
+        "img{max-width:100%;border:1px solid #eee}figure{margin:1em 0}"
+        "p.caption{color:#555;font-size:13px}")
+
+
+def html_page(secs: Sequence[Section], figures_png: Sequence[Path], title: str) -> str:
+    """One self-contained HTML page (no network): the tables, then the figures inlined as
+    base64 PNG."""
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
+             f"</title><style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"]
+    for s in secs:
+        parts.append(f"<h2 id='{html.escape(s.key)}'>{html.escape(s.heading)}</h2>"
+                     f"<p class='caption'>{html.escape(s.caption)}</p>"
+                     f"{_md_table_to_html(s.table)}")
+    for png in figures_png:
+        data = base64.b64encode(Path(png).read_bytes()).decode()
+        parts.append(f"<figure><img alt='{html.escape(png.stem)}' "
+                     f"src='data:image/png;base64,{data}'><figcaption>{html.escape(png.stem)}"
+                     "</figcaption></figure>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def report_markdown(secs: Sequence[Section]) -> str:
+    """All sections as one Markdown document."""
+    return "\n\n".join(f"## {s.heading}\n\n*{s.caption}*\n\n{s.table}" for s in secs) + "\n"
+
+
+def write_report(bundles: Sequence[Bundle], out: Path, *, with_figures: bool = True
+                 ) -> list[Path]:
+    """Write every table (``<out>/<bundle>/<table>.md``), ``<out>/report.md``, the figures
+    (``<out>/<bundle>/figures/``) and ``<out>/report.html``; the files written."""
+    out = Path(out)
+    written: list[Path] = []
+    all_secs: list[Section] = []
+    pngs: list[Path] = []
+    for b in bundles:
+        secs = sections(b)
+        all_secs += secs
+        for s in secs:
+            path = out / f"{s.key}.md"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, f"{s.table}\n")
+            written.append(path)
+        if with_figures:
+            made = figures(b, out / b.name / "figures")
+            written += made
+            pngs += [p for p in made if p.suffix == ".png"]
+    atomic_write_text(out / "report.md", report_markdown(all_secs))
+    atomic_write_text(out / "report.html", html_page(all_secs, pngs, "sleepcruise results"))
+    return [*written, out / "report.md", out / "report.html"]
+
+
+_BLOCK = re.compile(r"(<!-- report:(?P<key>[\w./-]+) -->\n)(?P<body>.*?)(\n<!-- /report -->)",
+                    re.S)
+
+
+def readme_blocks(bundles: Sequence[Bundle]) -> dict[str, str]:
+    """Key → the Markdown table :func:`sections` makes, for every table of ``bundles``."""
+    return {s.key: s.table for b in bundles for s in sections(b)}
+
+
+def _keys_in(text: str) -> list[str]:
+    return [m.group("key") for m in _BLOCK.finditer(text)]
+
+
+def update_readme(path: Path, bundles: Sequence[Bundle],
+                  blocks: dict[str, str] | None = None) -> list[str]:
+    """Rewrite every ``<!-- report:KEY -->`` block of the file ``path`` with the table
+    ``KEY`` (ValueError naming a key no bundle makes); the keys rewritten."""
+    text = Path(path).read_text()
+    blocks = readme_blocks(bundles) if blocks is None else blocks
+    unknown = [k for k in _keys_in(text) if k not in blocks]
+    if unknown:
+        raise ValueError(f"{path}: report block(s) {unknown} name no table of the bundles "
+                         f"(tables: {sorted(blocks)})")
+    new = _BLOCK.sub(lambda m: m.group(1) + blocks[m.group("key")] + m.group(4), text)
+    atomic_write_text(path, new)
+    return _keys_in(new)
+
+
+def readme_drift(path: Path, bundles: Sequence[Bundle],
+                 blocks: dict[str, str] | None = None) -> dict[str, tuple[str, str]]:
+    """Key → (README's block, the report's table) for every block of ``path`` that differs
+    from what :func:`readme_blocks` makes (empty: the README matches its data); ``blocks``:
+    :func:`readme_blocks` of ``bundles`` if already made."""
+    text = Path(path).read_text()
+    blocks = readme_blocks(bundles) if blocks is None else blocks
+    return {m.group("key"): (m.group("body"), blocks.get(m.group("key"), "<no such table>"))
+            for m in _BLOCK.finditer(text)
+            if blocks.get(m.group("key")) != m.group("body")}
