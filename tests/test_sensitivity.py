@@ -52,13 +52,13 @@ def test_sensitivity_table_and_figure(tmp_path: Path) -> None:
     assert (tmp_path / "fig_sensitivity.pdf").is_file()
     assert (tmp_path / "ramps-below-wake" / "claims.csv").is_file()
     assert "| claim | default | ramps-below-wake |" in (tmp_path / "sensitivity.md").read_text()
-    # the CLI resumes from disk and prints the table
+    # the CLI resumes from disk (on the map the study ran on) and prints the table
     r = CliRunner().invoke(app, ["sensitivity", "--out", str(tmp_path), "--variants",
                                  "default", "--settings",
                                  ",".join(map(str, test.settings[:2])),
                                  "--seeds", ",".join(map(str, test.seeds[:2])),
                                  "--workers", "1", "--n-boot", "200", "--config",
-                                 str(_tiny_config(tmp_path))])
+                                 str(_tiny_config(tmp_path)), "--map", "town07"])
     assert r.exit_code == 0, r.output
     assert "| claim | default |" in r.output
 

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from envs.config import ConfigError
 from envs.map_kinds import map_kind
 from envs.maps.lanemap import LaneMap, LanePath, Turn, strongly_connected_core
 from envs.maps.mapfile import load_map, load_route
@@ -429,21 +430,40 @@ def _trip_map(config: EnvConfig) -> RoadMap:
     return build(int(config.map.map_seed)) if kind.seeded else build()
 
 
+def _route_file(config: EnvConfig, road_map: RoadMap) -> Route:
+    """The route of ``config.route.path``, refused (ConfigError naming both maps) when it was
+    planned on another map than the trip's: its ``map_name`` (which every route the planner
+    plans, and so every saved route file, records) is not the trip map's name. A route file
+    without a ``map_name`` (written by hand) names no map and is taken as it is."""
+    route = load_route(config.route.path)
+    if route.map_name and route.map_name != road_map.name:
+        where = (f"map.path = {config.map.path!r}" if config.map.kind == "file"
+                 else f"map.map_seed = {config.map.map_seed}" if map_kind(config.map.kind).seeded
+                 else "")
+        raise ConfigError(
+            f"route.path = {str(config.route.path)!r}: the route was planned on map "
+            f"{route.map_name!r}, but this trip's map is {road_map.name!r} (map.kind = "
+            f"{config.map.kind!r}{', ' + where if where else ''}); drive it on the map it was "
+            "planned on, or plan a route on this map")
+    return route
+
+
 def build_route(config: EnvConfig, trip_seed: int) -> tuple[RoadMap, Route]:
     """The map and route a trip runs on.
 
     Map: :func:`_trip_map` (built by the ``map.kind``'s builder, or read from ``map.path``).
     Route: loaded from ``config.route.path`` if given (the file wins over length and
-    spacing), else planned from ``config.route.route_seed`` (a fixed route, the same in every
-    setting) or, when that is None, from (``config.traffic.setting_index``, ``trip_seed``) on
-    its own random stream: the same seed in two settings gives two routes. Without a setting
-    the stream is the one used before settings were mixed in (``[trip_seed,
-    ROUTE_STREAM_KEY]``). Planned on a :class:`envs.maps.lanemap.LaneMap` by
-    :func:`plan_nav_route`, on a :class:`envs.maps.roadmap.RoadMap` by :func:`plan_route`.
+    spacing; a route planned on another map is refused, :func:`_route_file`), else planned
+    from ``config.route.route_seed`` (a fixed route, the same in every setting) or, when that
+    is None, from (``config.traffic.setting_index``, ``trip_seed``) on its own random stream:
+    the same seed in two settings gives two routes. Without a setting the stream is the one
+    used before settings were mixed in (``[trip_seed, ROUTE_STREAM_KEY]``). Planned on a
+    :class:`envs.maps.lanemap.LaneMap` by :func:`plan_nav_route`, on a
+    :class:`envs.maps.roadmap.RoadMap` by :func:`plan_route`.
     """
     road_map = _trip_map(config)
     if config.route.path:
-        return road_map, load_route(config.route.path)
+        return road_map, _route_file(config, road_map)
     if config.route.route_seed is not None:
         words = [int(config.route.route_seed), ROUTE_STREAM_KEY]
     else:

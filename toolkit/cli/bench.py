@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.errors import fail
-from toolkit.cli.options import int_list
+from toolkit.cli.options import DEFAULT_MAP, MapOnlyOpt, int_list, map_line, map_overrides
 
 bench_app = typer.Typer(
     help="Benchmarks; each prints its figures (or one JSON object).", no_args_is_help=True
@@ -66,10 +66,18 @@ def bench_train_cmd(
         "the population trainer (K members in one process) instead, reporting the paper "
         "schedule's CPU seconds per member against the env floor measured in the same run")
     ] = None,
+    map_kind: MapOnlyOpt = DEFAULT_MAP,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """PPO training speed per policy, extrapolated to the paper's 2000 × 20 schedule."""
+    """PPO training speed per policy, extrapolated to the paper's 2000 × 20 schedule.
+
+    --population times the population trainer on its own members' env (the library's
+    default map; toolkit.bench.train.bench_population takes no map yet), so it refuses
+    --map."""
     names = tuple(p for p in policies.split(",") if p)
+    if population is not None and map_kind is not None:
+        fail(f"--map = {map_kind!r} with --population: the population bench drives its "
+             "members' default env and takes no map yet; leave out --map")
     if population is not None:
         from toolkit.bench.train import bench_population, parse_populations, population_table
 
@@ -85,13 +93,20 @@ def bench_train_cmd(
             return
         for line in population_table(res):
             typer.echo(line)
+        from envs.config import make_env_config
+
+        typer.echo(f"{map_line(make_env_config(None))}: the members' default env")
         return
+    from envs.config import make_env_config
     from toolkit.bench.train import bench_train
 
-    res = bench_train(policies=names, iterations=50 if iterations is None else iterations)
+    env = make_env_config(map_overrides(map_kind))
+    res = bench_train(policies=names, iterations=50 if iterations is None else iterations,
+                      env_config=env)
     if json_out:
-        typer.echo(json.dumps(res))
+        typer.echo(json.dumps({**res, "map": map_overrides(map_kind)["map"]}))
         return
+    typer.echo(map_line(env))
     for name, r in res.get("policies", res).items():
         if isinstance(r, dict) and "iterations_per_second" in r:
             typer.echo(f"{name:<12} {r['iterations_per_second']:6.2f} it/s   paper schedule "

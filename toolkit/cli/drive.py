@@ -9,7 +9,7 @@ import typer
 
 from envs.config import ConfigError
 from toolkit.cli.errors import fail, one_line
-from toolkit.cli.options import ConfigOpt, env_config
+from toolkit.cli.options import DEFAULT_MAP, ConfigOpt, MapOpt, env_config, map_line, map_record
 
 
 def drive(
@@ -21,6 +21,7 @@ def drive(
         int | None, typer.Option(help="traffic condition setting index", min=0)
     ] = None,
     config: ConfigOpt = None,
+    map_kind: MapOpt = DEFAULT_MAP,
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
 ) -> None:
     """Drive one trip at a fixed level and print its summary."""
@@ -35,7 +36,7 @@ def drive(
 
     if not 0.0 <= level <= 10.0:
         fail(f"--level = {level}: allowed 0..10")
-    cfg = env_config(config)
+    cfg = env_config(config, map_kind)
     if setting is not None:
         from envs.config import make_env_config
 
@@ -50,6 +51,7 @@ def drive(
     late = late_rate(float(sec.eta_s.iloc[-1]), float(sec.ata_s.iloc[-1]))
     summary = {
         "trip_seed": seed,
+        "map": map_record(cfg),
         "level": level,
         "setting": setting,
         "sections_driven": len(sec),
@@ -72,6 +74,7 @@ def drive(
     if json_out:
         typer.echo(json.dumps(summary))
         return
+    typer.echo(map_line(cfg))
     typer.echo(
         f"trip seed {seed}, level {level:g}: drove {summary['sections_driven']}/"
         f"{summary['sections_route']} sections"

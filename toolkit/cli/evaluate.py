@@ -8,7 +8,16 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.errors import fail
-from toolkit.cli.options import ConfigOpt, env_config, int_list
+from toolkit.cli.options import (
+    DEFAULT_MAP,
+    ConfigOpt,
+    MapOpt,
+    env_config,
+    int_list,
+    map_line,
+    sets_map,
+    with_map,
+)
 
 #: Experiment keys → the evaluate flags that give them (for error messages).
 _FLAG_KEYS = {"controllers": "--controllers", "settings": "--settings", "seeds": "--seeds",
@@ -44,6 +53,15 @@ def _names(experiment: Path | None, config: Path | None, out: Path | None,
             "ray": "--ray" if ray is not None else f"{src} runner.ray"}
 
 
+def _experiment_sets_map(path: Path) -> bool:
+    """Whether the experiment file (or manifest) at ``path`` sets its env config's map (a
+    manifest always does: it holds the whole env config)."""
+    from envs.config import load_config_file
+
+    data = load_config_file(path)  # read already by load_experiment: a dict
+    return sets_map(data.get("env_config"))
+
+
 def evaluate(
     controllers: Annotated[
         str | None, typer.Option(help="controller specs, comma-separated (see `sleepcruise "
@@ -65,11 +83,12 @@ def evaluate(
         typer.Option("--experiment", help="experiment file (TOML/JSON: controllers, settings, "
                      "seeds, env_config and a runner table; see experiments/example.toml) or "
                      "a run's manifest.json to rerun it; --out/--workers/--ray override its "
-                     "runner"),
+                     "runner, --map its env_config's map"),
     ] = None,
     out: Annotated[Path | None, typer.Option(
         help="results folder (re-running resumes); default results/evaluate")] = None,
     config: ConfigOpt = None,
+    map_kind: MapOpt = DEFAULT_MAP,
     workers: Annotated[int | None, typer.Option(help="parallel processes; default 2",
                                                 min=1)] = None,
     ray: Annotated[
@@ -98,11 +117,13 @@ def evaluate(
                                 ("--plugin", plugin)) if v]
         if given:
             fail(f"--experiment holds the experiment: leave out {', '.join(given)} (only "
-                 "--out, --workers and --ray may override it)")
+                 "--out, --workers, --ray and --map may override it)")
         exp = load_experiment(experiment)
         drift = manifest_drift(experiment, exp)
         if drift:
             typer.secho(f"warning: {drift}", fg=typer.colors.YELLOW, err=True)
+        exp = exp.model_copy(update={"env_config": with_map(
+            exp.env_config, map_kind, _experiment_sets_map(experiment))})
     else:
         from controllers.registry import split_specs
 
@@ -121,7 +142,7 @@ def evaluate(
             settings = settings or "0-4"
             sets = [None] if settings == "none" else int_list(settings, "--settings")
             seed_list = int_list(seeds or "0-9", "--seeds")
-        env = env_config(config)
+        env = env_config(config, map_kind)
         specs = split_specs(controllers or "actn:2,actn:8,rand")
         exp = make_experiment(
             {"controllers": specs, "settings": sets, "seeds": seed_list,
@@ -136,6 +157,7 @@ def evaluate(
         _check_ray()
     check_runnable(exp, str(experiment) if experiment else "", _FLAG_KEYS)
     r = exp.runner
+    typer.echo(map_line(exp.env_config))
     df = run_comparison(
         list(exp.controllers),
         list(exp.settings),
@@ -149,6 +171,7 @@ def evaluate(
         names=_names(experiment, config, out, ray),
     )
     print_claims(df)
+    typer.echo(map_line(exp.env_config))
     o = r.out
     typer.echo(f"\nresults: {o}/results.parquet, {o}/results.csv, {o}/summary.csv, "
                f"{o}/manifest.json (rerun: --experiment {o}/manifest.json)")

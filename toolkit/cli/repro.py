@@ -8,7 +8,8 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.errors import fail
-from toolkit.repro.options import REPRO_MAP, maps_help, results_folders_help
+from toolkit.cli.options import DEFAULT_MAP, ReproMapOpt
+from toolkit.repro.options import results_folders_help
 
 #: What `repro --quick` shortens (tests/test_cli.py checks it against toolkit.repro.stages'
 #: quick_description(), which reads the scale itself; kept literal so `--help` stays fast).
@@ -36,7 +37,7 @@ def repro(
     out: Annotated[Path, typer.Option(help="results and figures folder (a quick/ or full/ "
                                       f"subfolder is used; {results_folders_help()})")
                    ] = Path("results/paper"),
-    map_kind: Annotated[str, typer.Option("--map", help=f"the map: {maps_help()}")] = REPRO_MAP,
+    map_kind: ReproMapOpt = DEFAULT_MAP,
     workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
     protocol: Annotated[str, typer.Option(
         help="agent protocol(s): generalisation (one model across the train settings, tested "
@@ -57,6 +58,7 @@ def repro(
     from toolkit.repro.protocols import PROTOCOLS
     from toolkit.repro.stages import check_request, run
 
+    map_kind = map_kind or DEFAULT_MAP
     try:
         check_map(map_kind)
     except ValueError as err:

@@ -10,8 +10,16 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.errors import fail
-from toolkit.cli.options import env_config, int_list
-from toolkit.repro.options import maps_help
+from toolkit.cli.options import (
+    DEFAULT_MAP,
+    MapOnlyOpt,
+    MapOpt,
+    ReproMapOpt,
+    env_config,
+    int_list,
+    map_line,
+    map_overrides,
+)
 
 
 def sensitivity(
@@ -30,12 +38,14 @@ def sensitivity(
     config: Annotated[Path | None, typer.Option(
         "--config", help="base env config file (JSON or TOML), varied by each variant; "
         "replaces --quick's short routes")] = None,
+    map_kind: MapOpt = DEFAULT_MAP,
     workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
     n_boot: Annotated[int, typer.Option(help="bootstrap resamples per claim test",
                                         min=100)] = 2000,
 ) -> None:
     """Rerun the baseline claims (Actn8 wakes most, Actn2 latest, Rand between) with each
     invented part varied in turn; print claim × variant verdicts, write CSV, Markdown, figure."""
+    from envs.config import make_env_config
     from toolkit.sensitivity import SensitivityOptions, default_trips, run_sensitivity
 
     sets, seed_list, env = default_trips(quick)
@@ -44,7 +54,9 @@ def sensitivity(
     if seeds is not None:
         seed_list = tuple(int_list(seeds, "--seeds"))
     if config is not None:
-        env = env_config(config).model_dump(mode="json")
+        env = env_config(config, map_kind).model_dump(mode="json")
+    else:
+        env = {**(env or {}), **map_overrides(map_kind)}
     names = None if variants is None else tuple(v.strip() for v in variants.split(",")
                                                 if v.strip())
     try:
@@ -54,6 +66,7 @@ def sensitivity(
     except ValueError as err:
         fail(str(err))
     typer.echo("\n" + (out / "sensitivity.md").read_text())
+    typer.echo(map_line(make_env_config(env)))
     typer.echo(f"table: {out}/sensitivity.csv, {out}/sensitivity.md; "
                f"figure: {out}/fig_sensitivity.png/.pdf")
 
@@ -84,9 +97,7 @@ def diagnose(
              "1/sqrt(128)")] = "separate-extractors,output-scaled",
     early_iterations: Annotated[int, typer.Option(
         help="PPO iterations of the early runs", min=1)] = 500,
-    map_kind: Annotated[str, typer.Option(
-        "--map", help="the map of training and evaluation (town07, the default, as the "
-        f"Fig. 3 agents of docs/results.md): {maps_help()}")] = "town07",
+    map_kind: ReproMapOpt = DEFAULT_MAP,
     trip_settings: Annotated[int, typer.Option(
         help="held-out test settings each agent drives", min=1, max=10)] = 10,
     trip_seeds: Annotated[int, typer.Option(
@@ -98,6 +109,7 @@ def diagnose(
     """Why does an agent collapse to one level? Train a network on Fig. 3's set-up for several
     seeds under a small grid (initial σ, learning rate, entropy bonus) and a longer schedule,
     drive every agent on held-out trips, and report its level, rates and raw policy mean."""
+    from envs.config import make_env_config
     from toolkit.diagnosis import GRID_VARIANTS, DiagnosisOptions, run_diagnosis, summary
 
     names = GRID_VARIANTS if variants is None else tuple(
@@ -110,7 +122,7 @@ def diagnose(
                                 seeds=seeds, iterations=iterations,
                                 long_iterations=long_iterations, variants=names,
                                 early_variants=early, early_iterations=early_iterations,
-                                map_kind=map_kind,
+                                map_kind=map_kind or DEFAULT_MAP,
                                 workers=workers, trip_settings=trip_settings,
                                 trip_seeds=trip_seeds)
         paths = run_diagnosis(opts, tuple(s.strip() for s in stages.split(",") if s.strip()))
@@ -127,6 +139,7 @@ def diagnose(
         for net, v in json.loads(scale.read_text()).items():
             typer.echo(f"untrained {net}: features |f|_1 {v['l1']:.1f}, |f|_2 {v['l2']:.2f} "
                        f"(mean over {v['decisions']} decisions of one held-out trip)")
+    typer.echo(map_line(make_env_config(opts.env)))
     typer.echo("\n".join(map(str, paths)))
 
 
@@ -152,6 +165,7 @@ def shield(
         help="the mismatched infant: its wrist m, k, c = nominal × exp(N(0, spread²)) per "
              "trip (faults.wrist_param_spread; 0.2 as the wearable-faults study)",
         min=0.01, max=0.5)] = 0.2,
+    map_kind: MapOnlyOpt = DEFAULT_MAP,
     workers: Annotated[int, typer.Option(help="parallel processes", min=1)] = 2,
     n_boot: Annotated[int, typer.Option(help="bootstrap resamples per paired comparison",
                                         min=100)] = 10_000,
@@ -161,6 +175,7 @@ def shield(
     rate), the fixed levels' trade-off with and without it, and the model-using controllers
     against an infant whose wrist they did not model (with the robust shield)."""
     from controllers.registry import split_specs
+    from envs.config import make_env_config
     from toolkit.shield_study import ShieldStudyOptions, run_shield_study
 
     kw: dict = {}
@@ -191,12 +206,14 @@ def shield(
             fail(f"--pool {text!r}: give NAME=LABEL1,LABEL2,… (at least two labels)")
         pools.append((name.strip(), labels))
     kw["pools"] = tuple(pools)
+    kw["env"] = {**kw.get("env", ShieldStudyOptions().env), **map_overrides(map_kind)}
     try:
         written = run_shield_study(ShieldStudyOptions(
             out=out, mismatch_spread=spread, workers=workers, n_boot=n_boot, **kw))
     except ValueError as err:
         fail(str(err))
-    typer.echo("\n" + written["effects_md"].read_text())
+    typer.echo("\n" + map_line(make_env_config(kw["env"])))
+    typer.echo(written["effects_md"].read_text())
     typer.echo(written["mismatch_md"].read_text())
     if "pooled_md" in written:
         typer.echo(written["pooled_md"].read_text())

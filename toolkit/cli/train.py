@@ -2,8 +2,8 @@
 together in one process (``--each-seed`` / ``--each-setting``,
 :func:`controllers.ppo.population.train_population`); its hyper-parameter flags are
 TrainConfig's fields (:mod:`toolkit.cli.train_flags`), the rest (``--out``,
-``--train-config``, ``--each-seed``, ``--each-setting``, ``--resume``, ``--config``) are
-stated here."""
+``--train-config``, ``--each-seed``, ``--each-setting``, ``--resume``, ``--config``,
+``--map``, ``--objective``, ``--wake-penalty``) are stated here."""
 
 from __future__ import annotations
 
@@ -14,8 +14,17 @@ from typing import Annotated, Any
 import typer
 
 from envs.config import ConfigError, load_config_file
-from toolkit.cli.errors import fail
-from toolkit.cli.options import ConfigOpt, env_config, int_list
+from toolkit.cli.errors import fail, one_line
+from toolkit.cli.options import (
+    DEFAULT_MAP,
+    ConfigOpt,
+    MapOpt,
+    env_config,
+    int_list,
+    map_line,
+    sets_map,
+    with_map,
+)
 from toolkit.cli.train_flags import LazyFlagsCommand, flag_fields, flag_parameter
 
 
@@ -58,6 +67,56 @@ def _train_base(train_config: Path | None, policy: str | None) -> dict[str, Any]
     else:
         cfg = TrainConfig.from_file(train_config)
     return {k: getattr(cfg, k) for k in (*raw, "policy") if k in TrainConfig.model_fields}
+
+
+#: What ``--objective`` sets besides ``reward.objective``: the wake-up's ``sleep.on_wake``
+#: (the paper's return ends the episode at a wake-up; the whole-route objective prices each
+#: wake-up and drives on).
+OBJECTIVE_ON_WAKE = {"paper": "terminate", "whole_route": "continue"}
+
+
+def _training_env(config: Path | None, train_config: Path | None, base: Any,
+                  map_flag: str | None) -> Any:
+    """The training env config: ``--config FILE``'s (else the ``--train-config`` file's
+    ``env_config``, else EnvConfig's defaults) on the map of ``--map`` (the flag, else the
+    file's map if it sets one, else the reproduction's)."""
+    from envs.config import make_env_config
+
+    if config is not None:
+        return env_config(config, map_flag)
+    keeps = False
+    if train_config is not None:
+        raw = load_config_file(train_config)  # read (and checked) by _train_base already
+        keeps = sets_map(raw.get("env_config"))
+    return with_map(make_env_config(base), map_flag, keeps)
+
+
+def _objective_env(env: Any, objective: str | None, wake_penalty: float | None) -> Any:
+    """``env`` with ``--objective`` (``reward.objective`` and its ``sleep.on_wake``,
+    :data:`OBJECTIVE_ON_WAKE`) and ``--wake-penalty`` (``reward.wake_penalty``, priced by the
+    whole-route objective only) applied; a bad value exits 2 naming the flag."""
+    from envs.config import make_env_config
+
+    if objective is None and wake_penalty is None:
+        return env
+    data = env.model_dump(mode="json")
+    if objective is not None:
+        if objective not in OBJECTIVE_ON_WAKE:
+            fail(f"--objective = {objective!r}: allowed {', '.join(OBJECTIVE_ON_WAKE)}")
+        data["reward"]["objective"] = objective
+        data["sleep"]["on_wake"] = OBJECTIVE_ON_WAKE[objective]
+    if wake_penalty is not None:
+        if data["reward"]["objective"] != "whole_route":
+            fail(f"--wake-penalty = {wake_penalty:g}: only the whole_route objective prices a "
+                 f"wake-up (this run's is {data['reward']['objective']!r}); add --objective "
+                 "whole_route")
+        data["reward"]["wake_penalty"] = wake_penalty
+    try:
+        return make_env_config(data)
+    except ConfigError as err:
+        flag = "--wake-penalty" if wake_penalty is not None else "--objective"
+        value = wake_penalty if wake_penalty is not None else objective
+        fail(f"{flag} = {value!r}: {one_line(str(err))}")
 
 
 #: The population flags: option name → the TrainConfig field each member gets one value of.
@@ -186,6 +245,18 @@ def train_cmd(
                                          "population: the same members and flags)")
                       ] = False,
     config: ConfigOpt = None,
+    map_kind: MapOpt = DEFAULT_MAP,
+    objective: Annotated[str | None, typer.Option(
+        "--objective", metavar="OBJECTIVE",
+        help="what the agent is trained for (the training env's reward.objective): paper, the "
+        "paper's return (a wake-up ends the episode: sleep.on_wake = terminate) or "
+        "whole_route (every wake-up costs --wake-penalty and the trip drives on to the "
+        "route's end: sleep.on_wake = continue); default: the --config / --train-config "
+        "file's, else paper")] = None,
+    wake_penalty: Annotated[float | None, typer.Option(
+        "--wake-penalty", metavar="FLOAT",
+        help="whole_route objective: the price of one wake-up, in on-time sections of reward "
+        "(reward.wake_penalty, 0..100; default: the file's, else 1.5)")] = None,
     **flags: Any,
 ) -> None:
     """Train a PPO aggressiveness policy (paper §IV–V); the registry loads it as ppo-POLICY:OUT.
@@ -207,8 +278,8 @@ def train_cmd(
         fields.update(setting=setting, settings=None)
     if settings is not None:
         fields.update(settings=int_list(settings, "--settings"), setting=None)
-    if config is not None:
-        fields["env_config"] = env_config(config)
+    env = _training_env(config, train_config, fields.get("env_config"), map_kind)
+    fields["env_config"] = _objective_env(env, objective, wake_penalty)
     if "policy" not in fields:
         fail("--policy is required (lstm | transformer | mlp), or a --train-config file "
              "with a 'policy' key")
@@ -218,6 +289,7 @@ def train_cmd(
         fail(str(err).replace("invalid training configuration:",
                               "invalid training configuration (flags / --train-config):"))
     _check_device(train_config_obj.device)
+    typer.echo(map_line(train_config_obj.env_config))
     if axes:
         _train_population(_population_members(train_config_obj, axes, texts), out, resume,
                           texts)
@@ -244,13 +316,14 @@ def train_cmd(
 def full_train_command() -> Any:
     """:func:`train_cmd` with its whole signature: ``--out``, ``--policy``,
     ``--train-config``, the other TrainConfig flags, ``--each-seed``, ``--each-setting``,
-    ``--resume``, ``--config``."""
+    ``--resume``, ``--config``, ``--map``, ``--objective``, ``--wake-penalty``."""
     own = {n: p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
            for n, p in inspect.signature(train_cmd).parameters.items()}
     fields = flag_fields()
     ordered = [own["out"], *(flag_parameter(n) for n in fields[:1]), own["train_config"],
                *(flag_parameter(n) for n in fields[1:]), own["each_seed"], own["each_setting"],
-               own["resume"], own["config"]]
+               own["resume"], own["config"], own["map_kind"], own["objective"],
+               own["wake_penalty"]]
     train_cmd.__signature__ = inspect.Signature(ordered)  # type: ignore[attr-defined]
     return train_cmd
 
