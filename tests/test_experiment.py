@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from envs.config import EnvConfig
 from toolkit import cli
+from toolkit.cli.options import DEFAULT_MAP, with_map
 from toolkit.experiment import (
     MAX_LIST_ENTRIES,
     ExperimentError,
@@ -92,7 +93,10 @@ def test_round_trip_through_the_manifest(tmp_path: Path) -> None:
     data = json.loads(manifest.read_text())
     first, again = load_experiment(exp_file), load_experiment(manifest)
     assert again.controllers == first.controllers and again.settings == first.settings
-    assert again.seeds == first.seeds and again.env_config == first.env_config
+    # the file sets no map: the CLI drives its default map (toolkit.cli.options.with_map)
+    assert again.env_config.map.kind == DEFAULT_MAP != first.env_config.map.kind
+    assert again.seeds == first.seeds and again.env_config == with_map(
+        first.env_config, None, keeps_map=False)
     assert config_id(again.env_config.model_dump_json()) == data["config_id"]
 
     r2 = runner.invoke(cli.app, ["evaluate", "--experiment", str(manifest), "--out",

@@ -206,7 +206,7 @@ def shield(
             fail(f"--pool {text!r}: give NAME=LABEL1,LABEL2,… (at least two labels)")
         pools.append((name.strip(), labels))
     kw["pools"] = tuple(pools)
-    kw["env"] = {**kw.get("env", ShieldStudyOptions().env), **map_overrides(map_kind)}
+    kw["env"] = {**kw.get("env", {}), **map_overrides(map_kind)}  # the study's env: {}
     try:
         written = run_shield_study(ShieldStudyOptions(
             out=out, mismatch_spread=spread, workers=workers, n_boot=n_boot, **kw))
