@@ -91,11 +91,12 @@ def bench_train_cmd(
         if json_out:
             typer.echo(json.dumps(res))
             return
-        for line in population_table(res):
-            typer.echo(line)
         from envs.config import make_env_config
 
-        typer.echo(f"{map_line(make_env_config(None))}: the members' default env")
+        for line in population_table(res):
+            typer.echo(line)
+        typer.echo(f"{map_line(make_env_config(None))}: the members' default env",
+                   err=True)  # stderr: the table ends with its schedule line
         return
     from envs.config import make_env_config
     from toolkit.bench.train import bench_train
