@@ -48,6 +48,13 @@ import pandas as pd
 from scipy.stats import beta, binomtest
 
 from analysis import metrics
+from analysis.labels import (
+    TRAINING_SEED,
+    pool_training_seeds,
+    seed_label,
+    seed_of_label,
+    training_seeds,
+)
 from analysis.metrics import class_column
 
 #: Cap on the number of resampled values held in memory at once by the bootstrap.
@@ -62,6 +69,8 @@ TRIP_KEYS = ("setting", "seed")
 
 #: ``ci_method`` of :func:`controller_summary` with and without the trip keys.
 CLUSTER_METHOD = "two-way cluster bootstrap (setting x seed)"
+#: ``ci_method`` of a controller pooled over its training seeds.
+THREE_WAY_METHOD = "three-way cluster bootstrap (setting x seed x training seed)"
 IID_METHOD = "percentile bootstrap (trips i.i.d.)"
 
 CLASSES = ("good", "acceptable", "poor")
@@ -167,51 +176,88 @@ def _draw_counts(n_levels: int, size: int, rng: np.random.Generator) -> np.ndarr
     return np.bincount(flat, minlength=size * n_levels).reshape(size, n_levels).astype(float)
 
 
+def _contract(cells: np.ndarray, weights: Sequence[np.ndarray]) -> np.ndarray:
+    """``Σ_{i,j,…} w0[b,i] w1[b,j] … cells[i,j,…]`` for every replicate b (one weight matrix
+    (b, L_k) per axis of ``cells``)."""
+    t = np.tensordot(weights[0], cells, axes=(1, 0))  # (b, L1, L2, ...)
+    for w in weights[1:]:
+        t = np.einsum("bj...,bj->b...", t, w)
+    return t
+
+
+def crossed_bootstrap_means(
+    x: Sequence[float] | np.ndarray | pd.Series,
+    factors: Sequence[Sequence[object] | np.ndarray | pd.Series | None],
+    n_boot: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """``n_boot`` cluster bootstrap replicates of the mean over any number of crossed factors.
+
+    The multi-way generalisation of the pigeonhole bootstrap (Owen 2007, §4; McCullagh
+    2000): x holds one value per row; ``factors`` one key per row for each crossed factor
+    (``None``: every row its own level). NaN values are dropped. Each replicate draws the
+    L_k levels of every factor k independently with replacement (counts w_k) and returns
+    ``Σ Π_k w_k[i_k] S[i] / Σ Π_k w_k[i_k] N[i]`` over the cells i = (i_0, i_1, …), S and N
+    the cells' sums and counts — the mean over the cells of every resampled combination,
+    each counted with the product of its levels' multiplicities. The factors are drawn in
+    the order given, each chunk of replicates in turn. Vectorised over replicates
+    (``tensordot``/``einsum``) in memory-bounded chunks; a replicate whose resampled cells
+    hold no row is NaN.
+    """
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+    if len(factors) < 1:
+        raise ValueError("crossed_bootstrap_means needs at least one factor")
+    vals = np.asarray(x, dtype=float).ravel()
+    codes = [_codes(f, vals.size) for f in factors]
+    keep = ~np.isnan(vals)
+    vals = vals[keep]
+    if vals.size == 0:
+        return np.full(n_boot, math.nan)
+    codes = [pd.factorize(c[keep], sort=True)[0] for c in codes]
+    shape = tuple(int(c.max()) + 1 for c in codes)
+    flat = np.ravel_multi_index(codes, shape)
+    n_cells = int(np.prod(shape))
+    sums = np.bincount(flat, weights=vals, minlength=n_cells).reshape(shape)
+    counts = np.bincount(flat, minlength=n_cells).astype(float).reshape(shape)
+    out = np.empty(n_boot)
+    per_rep = max(max(shape), int(np.prod(shape[1:])) if len(shape) > 1 else 1)
+    per_chunk = max(1, _BOOT_CHUNK_VALUES // per_rep)
+    for start in range(0, n_boot, per_chunk):
+        stop = min(n_boot, start + per_chunk)
+        w = [_draw_counts(n, stop - start, rng) for n in shape]
+        num = _contract(sums, w)
+        den = _contract(counts, w)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[start:stop] = np.where(den > 0, num / np.where(den > 0, den, 1.0), math.nan)
+    return out
+
+
 def cluster_bootstrap_means(
     x: Sequence[float] | np.ndarray | pd.Series,
     settings: Sequence[object] | np.ndarray | pd.Series | None,
     seeds: Sequence[object] | np.ndarray | pd.Series | None,
     n_boot: int,
     rng: np.random.Generator,
+    training_seeds: Sequence[object] | np.ndarray | pd.Series | None = None,
 ) -> np.ndarray:
-    """``n_boot`` two-way cluster ("pigeonhole", Owen 2007) bootstrap replicates of the mean.
+    """``n_boot`` two-way cluster ("pigeonhole", Owen 2007) bootstrap replicates of the mean,
+    or three-way with ``training_seeds``.
 
     x: one value per trip; settings, seeds: the trip's two crossed cluster keys (``None``:
     every row its own cluster along that way, so ``seeds=None`` with one setting is the
     i.i.d. bootstrap). NaN values are dropped. Each replicate draws the R settings and the
     C seeds independently with replacement (counts w_r, v_c) and returns
     ``Σ w_r v_c S_rc / Σ w_r v_c N_rc``, S and N the cells' sums and counts — the mean over
-    the cells of all resampled pairs. Vectorised over replicates (``einsum``), in
-    memory-bounded chunks. A replicate whose resampled pairs hold no trip (a very sparse
-    table) is NaN.
+    the cells of all resampled pairs (:func:`crossed_bootstrap_means`). ``training_seeds``
+    (one key per row, a learned controller's training seed): a third crossed factor,
+    resampled independently of the other two — the replicate is then the mean over the
+    resampled (setting, seed, training seed) cells. A replicate whose resampled cells hold
+    no trip (a very sparse table) is NaN.
     """
-    if n_boot < 1:
-        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
-    vals = np.asarray(x, dtype=float).ravel()
-    r = _codes(settings, vals.size)
-    c = _codes(seeds, vals.size)
-    keep = ~np.isnan(vals)
-    vals, r, c = vals[keep], r[keep], c[keep]
-    if vals.size == 0:
-        return np.full(n_boot, math.nan)
-    r = pd.factorize(r, sort=True)[0]
-    c = pd.factorize(c, sort=True)[0]
-    n_r, n_c = int(r.max()) + 1, int(c.max()) + 1
-    sums = np.zeros((n_r, n_c))
-    counts = np.zeros((n_r, n_c))
-    np.add.at(sums, (r, c), vals)
-    np.add.at(counts, (r, c), 1.0)
-    out = np.empty(n_boot)
-    per_chunk = max(1, _BOOT_CHUNK_VALUES // max(n_r, n_c, n_r * n_c // 8 + 1))
-    for start in range(0, n_boot, per_chunk):
-        stop = min(n_boot, start + per_chunk)
-        w = _draw_counts(n_r, stop - start, rng)
-        v = _draw_counts(n_c, stop - start, rng)
-        num = np.einsum("br,rc,bc->b", w, sums, v)
-        den = np.einsum("br,rc,bc->b", w, counts, v)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[start:stop] = np.where(den > 0, num / np.where(den > 0, den, 1.0), math.nan)
-    return out
+    factors = [settings, seeds] if training_seeds is None else [settings, seeds,
+                                                                 training_seeds]
+    return crossed_bootstrap_means(x, factors, n_boot, rng)
 
 
 def _percentile_ci(boot: np.ndarray, level: float) -> tuple[float, float]:
@@ -230,8 +276,11 @@ def cluster_bootstrap_mean_ci(
     level: float = DEFAULT_LEVEL,
     n_boot: int = DEFAULT_N_BOOT,
     seed: int = 0,
+    *,
+    training_seeds: Sequence[object] | np.ndarray | pd.Series | None = None,
 ) -> tuple[float, float, float]:
-    """Mean of ``x`` with a two-way cluster bootstrap percentile interval (setting × seed).
+    """Mean of ``x`` with a two-way cluster bootstrap percentile interval (setting × seed),
+    three-way (× training seed) with ``training_seeds``.
 
     See :func:`cluster_bootstrap_means`. Returns ``(mean, lo, hi)``; ``(nan, nan, nan)``
     without values, ``(x0, nan, nan)`` for a single value. Resampling uses
@@ -245,7 +294,8 @@ def cluster_bootstrap_mean_ci(
     mean = float(ok.mean())
     if ok.size == 1:
         return mean, math.nan, math.nan
-    boot = cluster_bootstrap_means(vals, settings, seeds, n_boot, np.random.default_rng(seed))
+    boot = cluster_bootstrap_means(vals, settings, seeds, n_boot, np.random.default_rng(seed),
+                                   training_seeds=training_seeds)
     lo, hi = _percentile_ci(boot, level)
     return mean, lo, hi
 
@@ -281,6 +331,72 @@ def bootstrap_one_sided_p(boot: np.ndarray, bound: float, alternative: str) -> f
     else:
         raise ValueError(f"alternative must be 'greater' or 'less', got {alternative!r}")
     return float((int(k) + 1) / (b.size + 1))
+
+
+def bootstrap_p_floor(boot: np.ndarray, sides: int = 2) -> float:
+    """The smallest p-value a bootstrap test on the replicates ``boot`` can give: ``sides /
+    (B + 1)`` over the B non-NaN replicates (:func:`bootstrap_p_value` with every replicate
+    on one side of the null: ``sides = 2``; :func:`bootstrap_one_sided_p`: ``sides = 1``).
+    A p at this floor is only an upper bound on the p the data would give with more
+    resamples. NaN without replicates."""
+    if sides not in (1, 2):
+        raise ValueError(f"sides must be 1 or 2, got {sides!r}")
+    b = np.asarray(boot, dtype=float)
+    n = int(np.count_nonzero(~np.isnan(b)))
+    return math.nan if n == 0 else float(min(1.0, sides / (n + 1)))
+
+
+def at_floor(p: float, floor: float) -> bool:
+    """Whether ``p`` is at (or below) the resampling floor ``floor`` (False for NaN)."""
+    return not (math.isnan(p) or math.isnan(floor)) and p <= floor * (1 + 1e-9)
+
+
+#: Replicates beyond the null that a p-value at the strictest Holm threshold α/m rests on
+#: when the resamples come from :func:`required_n_boot` (invented; the Monte Carlo relative
+#: error of such a p is then about 1/√10 ≈ 30 %).
+P_FLOOR_HEADROOM = 10
+
+
+def required_n_boot(n_tests: int, alpha: float, sides: int = 2,
+                    headroom: int = P_FLOOR_HEADROOM) -> int:
+    """The fewest bootstrap resamples B for which a family of ``n_tests`` Holm-corrected
+    tests at family-wise level ``alpha`` is not limited by the resampling floor.
+
+    Holm's strictest threshold is α/m (m = ``n_tests``); a ``sides``-sided bootstrap p is at
+    least ``sides/(B + 1)`` (:func:`bootstrap_p_floor`). B is the smallest integer with
+    ``sides/(B + 1) ≤ α/(headroom · m)``: the floor lies a factor ``headroom`` below α/m, so
+    the smallest p-values are decided by the data, not by B.
+    """
+    if isinstance(n_tests, bool) or not isinstance(n_tests, (int, np.integer)) or n_tests < 1:
+        raise ValueError(f"n_tests must be an integer >= 1, got {n_tests!r}")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
+    if sides not in (1, 2):
+        raise ValueError(f"sides must be 1 or 2, got {sides!r}")
+    if isinstance(headroom, bool) or not isinstance(headroom, (int, np.integer)) or headroom < 1:
+        raise ValueError(f"headroom must be an integer >= 1, got {headroom!r}")
+    return max(1, math.ceil(sides * headroom * int(n_tests) / alpha - 1e-9) - 1)
+
+
+def _ceil_sig(x: float, digits: int) -> float:
+    """``x`` > 0 rounded *up* to ``digits`` significant digits (a bound stays a bound)."""
+    e = math.floor(math.log10(x)) - digits + 1
+    return math.ceil(x / 10.0**e - 1e-9) * 10.0**e
+
+
+def format_p(p: float, floor: float = math.nan, *, bound: bool = False, digits: int = 3
+             ) -> str:
+    """A p-value as text: ``"0.0123"`` when measured; ``"≤ 0.0002"`` when ``p`` is at the
+    resampling ``floor`` (:func:`at_floor`: then it shows the floor, the data say only that
+    p is at most that) or ``bound`` is set (a Holm-adjusted p computed from a p at its floor,
+    :func:`holm_bounds`); a bound is rounded up. ``"n/a"`` for NaN."""
+    if math.isnan(p):
+        return "n/a"
+    if at_floor(p, floor):
+        return f"≤ {_ceil_sig(floor, digits):.{digits}g}"
+    if bound and p > 0:
+        return f"≤ {_ceil_sig(p, digits):.{digits}g}"
+    return f"{p:.{digits}g}"
 
 
 def mcnemar_exact(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray
@@ -320,6 +436,33 @@ def holm(pvalues: Sequence[float] | np.ndarray) -> np.ndarray:
     return out
 
 
+def holm_bounds(pvalues: Sequence[float] | np.ndarray,
+                censored: Sequence[bool] | np.ndarray) -> np.ndarray:
+    """Which of :func:`holm`'s adjusted p-values are only upper bounds.
+
+    ``censored[i]``: ``pvalues[i]`` is at its resampling floor (:func:`at_floor`), so the
+    true p is at most that value. An adjusted p_(i) = max_{j ≤ i} min(1, (m − j + 1) p_(j))
+    is then a bound exactly when no uncensored term reaches the maximum (a censored term
+    can only be smaller than written; an uncensored one at the maximum pins it). NaN p's
+    are False.
+    """
+    p = np.asarray(pvalues, dtype=float)
+    cen = np.asarray(censored, dtype=bool)
+    if cen.shape != p.shape:
+        raise ValueError(f"censored has shape {cen.shape}, pvalues {p.shape}")
+    out = np.zeros(p.shape, dtype=bool)
+    ok = np.flatnonzero(~np.isnan(p))
+    m = ok.size
+    if m == 0:
+        return out
+    order = ok[np.argsort(p[ok], kind="stable")]
+    scaled = np.minimum(1.0, (m - np.arange(m)) * p[order])
+    running = np.maximum.accumulate(scaled)
+    measured = np.maximum.accumulate(np.where(cen[order], -np.inf, scaled))
+    out[order] = measured < running
+    return out
+
+
 def _natural_key(name: str) -> list[tuple[int, int | str]]:
     """Sort key that orders embedded integers numerically ("fixed2" < "fixed10")."""
     return [(0, int(t)) if t.isdigit() else (1, t.lower()) for t in re.split(r"(\d+)", name) if t]
@@ -336,12 +479,27 @@ def _require(results: pd.DataFrame, cols: Sequence[str]) -> None:
         raise ValueError(f"results table lacks column(s) {missing}")
 
 
-def _cluster_keys(g: pd.DataFrame, keys: Sequence[str]) -> tuple[object, object, str]:
-    """The two crossed cluster keys of ``g`` (``None``, ``None`` and the i.i.d. method when
-    the table lacks them)."""
+def _cluster_keys(g: pd.DataFrame, keys: Sequence[str]
+                  ) -> tuple[object, object, object, str]:
+    """The crossed cluster keys of ``g``: (setting, seed, training seed or ``None``, method).
+
+    The training seed is a third factor when ``g`` has a ``training_seed`` column with more
+    than one value (:func:`analysis.labels.pool_training_seeds`); without the trip keys,
+    ``None``, zeros and the i.i.d. method.
+    """
     if len(keys) == 2 and all(k in g.columns for k in keys):
-        return g[keys[0]].to_numpy(), g[keys[1]].to_numpy(), CLUSTER_METHOD
-    return None, np.zeros(len(g)), IID_METHOD
+        if training_seeds(g) > 1:
+            return (g[keys[0]].to_numpy(), g[keys[1]].to_numpy(),
+                    g[TRAINING_SEED].to_numpy(), THREE_WAY_METHOD)
+        return g[keys[0]].to_numpy(), g[keys[1]].to_numpy(), None, CLUSTER_METHOD
+    return None, np.zeros(len(g)), None, IID_METHOD
+
+
+def _sorted_rows(g: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
+    """``g`` in a canonical order (trip keys, then training seed), so that every sum, and
+    with it every bootstrap replicate, is independent of the table's row order."""
+    cols = [k for k in (*keys, TRAINING_SEED) if k in g.columns]
+    return g.sort_values(cols, kind="stable") if cols else g
 
 
 def summary_layout() -> tuple[tuple[metrics.Metric, ...], tuple[metrics.Metric, ...]]:
@@ -371,8 +529,16 @@ def controller_summary(
     as independent) and optionally ``class`` and the other summarised metrics (missing
     ones give NaN).
 
-    Columns: ``controller``, ``n_trips``, ``ci_method`` (how the ``_lo/_hi`` intervals of
-    the means were made: :data:`CLUSTER_METHOD` or :data:`IID_METHOD`); then each
+    A controller whose rows carry a ``training_seed`` column with more than one value (an
+    agent pooled over its training seeds, :func:`analysis.labels.pool_training_seeds`) is
+    summarised over all its rows, and its intervals come from the three-factor bootstrap
+    (setting × trip seed × training seed, :data:`THREE_WAY_METHOD`): its result varies with
+    the training seed as well as with the trips. Per-seed values: :func:`per_seed_summary`.
+
+    Columns: ``controller``, ``n_trips`` (rows: trips × training seeds for a pooled agent),
+    ``n_training_seeds`` (1 unless pooled), ``ci_method`` (how the ``_lo/_hi`` intervals of
+    the means were made: :data:`CLUSTER_METHOD`, :data:`THREE_WAY_METHOD` or
+    :data:`IID_METHOD`); then each
     summarised metric of the table in :func:`summary_layout`'s order, as its ``summary``
     says (:class:`analysis.metrics.Metric`) — today ``late_rate_mean/_lo/_hi``; ``n_woke``,
     ``wake_rate``, ``wake_rate_lo/_hi`` (the union of the cluster-bootstrap interval
@@ -390,12 +556,15 @@ def controller_summary(
     before, after = summary_layout()
     rows = []
     for name in sorted_controllers(results["controller"]):
-        g = results[results["controller"].astype(str) == name]
-        ks, kd, method = _cluster_keys(g, keys)
-        row: dict[str, object] = {"controller": name, "n_trips": len(g), "ci_method": method}
+        g = _sorted_rows(results[results["controller"].astype(str) == name], keys)
+        ks, kd, kt, method = _cluster_keys(g, keys)
+        row: dict[str, object] = {"controller": name, "n_trips": len(g),
+                                  "n_training_seeds": training_seeds(g), "ci_method": method}
 
-        def ci(values: object, ks: object = ks, kd: object = kd) -> tuple[float, float, float]:
-            return cluster_bootstrap_mean_ci(values, ks, kd, level, n_boot, seed)
+        def ci(values: object, ks: object = ks, kd: object = kd, kt: object = kt
+               ) -> tuple[float, float, float]:
+            return cluster_bootstrap_mean_ci(values, ks, kd, level, n_boot, seed,
+                                             training_seeds=kt)
 
         for m in before:
             if m.summary == "rate":
@@ -411,6 +580,33 @@ def controller_summary(
             row[m.name] = float(getattr(np, m.summary)(vals)) if vals.size else math.nan
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def per_seed_summary(
+    results: pd.DataFrame,
+    level: float = DEFAULT_LEVEL,
+    n_boot: int = DEFAULT_N_BOOT,
+    seed: int = 0,
+    keys: Sequence[str] = TRIP_KEYS,
+) -> pd.DataFrame:
+    """:func:`controller_summary` with every training seed of a pooled agent its own row.
+
+    ``results`` may be pooled (a ``training_seed`` column,
+    :func:`analysis.labels.pool_training_seeds`) or not (seed rows labelled
+    ``<label>.seed<k>``). Each row is one (agent, training seed): its intervals are the
+    two-way (setting × seed) ones of that seed's trips. Columns: ``controller`` (the seed's
+    row label, :func:`analysis.labels.seed_label`), ``agent`` (the pooled label),
+    ``training_seed``, then :func:`controller_summary`'s columns after ``controller``.
+    """
+    pooled = pool_training_seeds(results)
+    split = pooled.assign(controller=[seed_label(str(c), int(t)) for c, t in
+                                      zip(pooled["controller"], pooled[TRAINING_SEED],
+                                          strict=True)]).drop(columns=TRAINING_SEED)
+    s = controller_summary(split, level=level, n_boot=n_boot, seed=seed, keys=keys)
+    parsed = [seed_of_label(str(c)) for c in s["controller"]]
+    s.insert(1, "agent", [a for a, _ in parsed])
+    s.insert(2, TRAINING_SEED, [int(t) for _, t in parsed])
+    return s
 
 
 def _union_bound(pick: Callable[..., float], a: float, b: float) -> float:
@@ -444,10 +640,15 @@ def _rate_columns(m: metrics.Metric, g: pd.DataFrame, ci: object, level: float
 class PairedComparison:
     """``mean(metric | a) − mean(metric | b)`` over the trips both controllers drove.
 
-    ``lo``/``hi``: two-way cluster bootstrap percentile interval of the mean per-trip
-    difference at ``level``; ``p``: the test's two-sided p-value (``p_bootstrap`` from
-    :func:`bootstrap_p_value`; for 0/1 metrics also ``p_mcnemar``, and ``p`` is the larger
-    of the two, valid under either model); ``boot``: the replicates (not in :meth:`row`).
+    ``lo``/``hi``: cluster bootstrap percentile interval of the mean per-trip difference at
+    ``level`` (two-way, setting × seed; with a side pooled over training seeds, that side's
+    training seeds are a further crossed factor); ``p``: the test's two-sided p-value
+    (``p_bootstrap`` from :func:`bootstrap_p_value`; for 0/1 metrics of two unpooled
+    controllers also ``p_mcnemar``, and ``p`` is the larger of the two, valid under either
+    model); ``p_floor``: the smallest ``p_bootstrap`` the resamples allow
+    (:func:`bootstrap_p_floor`; a ``p`` there is only an upper bound, :attr:`p_at_floor`);
+    ``training_seeds_a``/``_b``: training seeds pooled on each side (1: not pooled);
+    ``boot``: the replicates (not in :meth:`row`).
     """
 
     metric: str
@@ -465,6 +666,14 @@ class PairedComparison:
     level: float
     method: str
     boot: np.ndarray
+    p_floor: float = math.nan
+    training_seeds_a: int = 1
+    training_seeds_b: int = 1
+
+    @property
+    def p_at_floor(self) -> bool:
+        """Whether ``p`` is at the resampling floor (then it is only an upper bound)."""
+        return at_floor(self.p, self.p_floor)
 
     def row(self) -> dict[str, object]:
         """The comparison as a flat dict (without the replicates)."""
@@ -477,22 +686,46 @@ def _is_rate(name: str) -> bool:
     return any(m.name == name and m.summary == "rate" for m in metrics.METRICS)
 
 
+def _side(results: pd.DataFrame, name: str, metric: str, keys: Sequence[str]
+          ) -> tuple[pd.DataFrame, bool]:
+    """One controller's rows for a pairing: ``keys``, its training seed (column
+    ``training_seed_<name>``, only when pooled over more than one) and ``metric`` (column
+    ``name``); and whether it is pooled."""
+    g = results[results["controller"].astype(str) == name]
+    if g.empty:
+        raise ValueError(f"no trips for controller {name!r}")
+    pooled = training_seeds(g) > 1
+    idx = [*keys, TRAINING_SEED] if pooled else list(keys)
+    if g.duplicated(idx).any():
+        raise ValueError(f"controller {name!r} has repeated trip keys {idx}")
+    part = g[idx].copy()
+    if pooled:
+        part = part.rename(columns={TRAINING_SEED: f"{TRAINING_SEED}_{name}"})
+    part[name] = g[metric].astype(float).to_numpy()
+    return part, pooled
+
+
 def _paired_values(results: pd.DataFrame, a: str, b: str, metric: str,
-                   keys: Sequence[str]) -> pd.DataFrame:
-    """Per-trip ``metric`` of ``a`` and ``b`` joined on ``keys`` (NaN pairs dropped)."""
+                   keys: Sequence[str]) -> tuple[pd.DataFrame, bool, bool]:
+    """Per-trip ``metric`` of ``a`` and ``b`` joined on ``keys`` (NaN pairs dropped), in a
+    canonical order; and whether each side is pooled over training seeds.
+
+    A pooled side keeps one row per (trip, training seed), so the join holds every
+    combination of the two sides' training seeds on each trip (one side pooled: each of its
+    seeds paired with the other side's one value of that trip).
+    """
+    if not keys:
+        raise ValueError("a paired comparison needs trip keys to pair on, got keys=()")
     _require(results, ("controller", metric, *keys))
     if a == b:
         raise ValueError("a paired comparison needs two different controllers")
-    parts = []
-    for name in (a, b):
-        g = results[results["controller"].astype(str) == name]
-        if g.empty:
-            raise ValueError(f"no trips for controller {name!r}")
-        if g.duplicated(list(keys)).any():
-            raise ValueError(f"controller {name!r} has repeated trip keys {list(keys)}")
-        parts.append(g.set_index(list(keys))[metric].astype(float).rename(name))
-    joined = pd.concat(parts, axis=1, join="inner").dropna()
-    return joined.reset_index()
+    (pa, pooled_a), (pb, pooled_b) = (_side(results, n, metric, keys) for n in (a, b))
+    joined = pa.merge(pb, on=list(keys), how="inner")
+    joined = joined.dropna(subset=[a, b])
+    order = [c for c in joined.columns if c not in (a, b)]
+    if order:
+        joined = joined.sort_values(order, kind="stable")
+    return joined.reset_index(drop=True), pooled_a, pooled_b
 
 
 def paired_comparison(
@@ -510,35 +743,59 @@ def paired_comparison(
 
     Trips are matched on ``keys`` (both controllers' trips, NaN pairs dropped). The
     interval and bootstrap p-value come from the two-way cluster bootstrap of the per-trip
-    differences (:func:`cluster_bootstrap_means`, clusters ``keys[0]`` × ``keys[1]``;
+    differences (:func:`crossed_bootstrap_means`, clusters ``keys[0]`` × ``keys[1]``;
     seeded by ``seed``). Boolean metrics (``woke``) are 0/1: the difference of rates, with
     McNemar's exact test added (:func:`mcnemar_exact`).
+
+    A side pooled over its training seeds (a ``training_seed`` column with more than one
+    value among its rows, :func:`analysis.labels.pool_training_seeds`): each of its
+    (trip, training seed) values is paired with the other side's value on that trip (both
+    pooled: every combination of the two sides' training seeds), and the bootstrap resamples
+    that side's training seeds as a further crossed factor (setting × seed × training seed,
+    :data:`THREE_WAY_METHOD`), so the interval carries the training-seed variance. McNemar's
+    test is then left out (NaN): the pairs of one trip are not independent. ``n_pairs``
+    counts shared trips.
     """
     _check_level(level)
-    j = _paired_values(results, a, b, metric, keys)
+    j, pooled_a, pooled_b = _paired_values(results, a, b, metric, keys)
     xa, xb = j[a].to_numpy(), j[b].to_numpy()
     d = xa - xb
-    n = int(d.size)
+    n = int(len(j[list(keys)].drop_duplicates()))
     binary = _is_rate(metric) or results[metric].dtype == bool
-    if n >= 2:
-        k0 = j[keys[0]].to_numpy() if len(keys) > 0 else None
-        k1 = j[keys[1]].to_numpy() if len(keys) > 1 else np.zeros(n)
-        boot = cluster_bootstrap_means(d, k0, k1, n_boot, np.random.default_rng(seed))
+    pooled = pooled_a or pooled_b
+    if d.size >= 2:
+        factors: list[object] = [j[keys[0]].to_numpy(),
+                                 j[keys[1]].to_numpy() if len(keys) > 1 else np.zeros(d.size)]
+        factors += [j[f"{TRAINING_SEED}_{name}"].to_numpy()
+                    for name, on in ((a, pooled_a), (b, pooled_b)) if on]
+        boot = crossed_bootstrap_means(d, factors, n_boot, np.random.default_rng(seed))
         lo, hi = _percentile_ci(boot, level)
         p_boot = bootstrap_p_value(boot)
     else:
         boot, lo, hi, p_boot = np.array([]), math.nan, math.nan, math.nan
-    p_mc = mcnemar_exact(xa > 0.5, xb > 0.5)[2] if binary else math.nan
+    use_mcnemar = binary and not pooled
+    p_mc = mcnemar_exact(xa > 0.5, xb > 0.5)[2] if use_mcnemar else math.nan
     p = math.nan if math.isnan(p_boot) and math.isnan(p_mc) else float(np.nanmax([p_boot, p_mc]))
-    method = "paired two-way cluster bootstrap of per-trip differences"
-    if binary:
-        method += "; McNemar exact test (p = max of both)"
+    if pooled:
+        who = " and ".join(name for name, on in ((a, pooled_a), (b, pooled_b)) if on)
+        method = ("paired cluster bootstrap of per-trip differences (setting x seed x "
+                  f"training seed of {who})")
+        if binary:
+            method += "; no McNemar test (pooled training seeds: pairs not independent)"
+    else:
+        method = "paired two-way cluster bootstrap of per-trip differences"
+        if binary:
+            method += "; McNemar exact test (p = max of both)"
+    n_ts = {name: int(j[f"{TRAINING_SEED}_{name}"].nunique()) if on and len(j) else 1
+            for name, on in ((a, pooled_a), (b, pooled_b))}
     return PairedComparison(
         metric=metric, a=a, b=b, n_pairs=n,
-        mean_a=float(xa.mean()) if n else math.nan,
-        mean_b=float(xb.mean()) if n else math.nan,
-        diff=float(d.mean()) if n else math.nan, lo=lo, hi=hi, p=p, p_bootstrap=p_boot,
+        mean_a=float(xa.mean()) if d.size else math.nan,
+        mean_b=float(xb.mean()) if d.size else math.nan,
+        diff=float(d.mean()) if d.size else math.nan, lo=lo, hi=hi, p=p, p_bootstrap=p_boot,
         p_mcnemar=p_mc, level=level, method=method, boot=boot,
+        p_floor=bootstrap_p_floor(boot) if boot.size else math.nan,
+        training_seeds_a=n_ts[a], training_seeds_b=n_ts[b],
     )
 
 
@@ -556,9 +813,10 @@ def compare(
     """Difference ``mean(metric | a) − mean(metric | b)`` with a bootstrap interval.
 
     Paired when both controllers have exactly the same set of trip ``keys`` (each key
-    once per controller): :func:`paired_comparison` (two-way cluster bootstrap of the
-    per-trip differences). Otherwise unpaired: each group is resampled independently
-    (i.i.d.) and the difference of the resampled means taken.
+    once per controller and training seed): :func:`paired_comparison` (cluster bootstrap of
+    the per-trip differences, with a pooled side's training seeds as a further factor).
+    Otherwise unpaired: each group is resampled independently (i.i.d.) and the difference
+    of the resampled means taken.
     Boolean metrics (``woke``) compare as proportions.
 
     Returns ``metric, a, b, paired, n_a, n_b, mean_a, mean_b, diff, lo, hi, level,
@@ -575,10 +833,14 @@ def compare(
             raise ValueError(f"no trips for controller {name!r}")
 
     paired = False
-    if all(k in results.columns for k in keys):
-        ka = pd.MultiIndex.from_frame(ga[list(keys)])
-        kb = pd.MultiIndex.from_frame(gb[list(keys)])
-        paired = ka.is_unique and kb.is_unique and set(ka) == set(kb)
+    if keys and all(k in results.columns for k in keys):
+        def trips(g: pd.DataFrame) -> tuple[bool, set[object]]:
+            own = [*keys, TRAINING_SEED] if training_seeds(g) > 1 else list(keys)
+            return (not g.duplicated(own).any(),
+                    set(pd.MultiIndex.from_frame(g[list(keys)]).unique()))
+
+        (ua, ta), (ub, tb) = trips(ga), trips(gb)
+        paired = ua and ub and ta == tb
 
     if paired:
         pc = paired_comparison(results, a, b, metric, keys=keys, level=level, n_boot=n_boot,

@@ -25,6 +25,7 @@ from analysis.stats import (
     mcnemar_exact,
     paired_comparison,
     sorted_controllers,
+    summary_layout,
 )
 
 
@@ -286,15 +287,30 @@ def test_paired_comparison_clustered() -> None:
 def test_controller_summary_columns_come_from_the_metric_table() -> None:
     """The summary's columns, in order, as the metric table lays them out."""
     s = controller_summary(make_results(), n_boot=100)
-    ci = [f"{m}_{x}" for m in ("late_rate_route", "rel_max_movement", "accumulated_reward",
-                               "rms_jerk_mps3", "iso_awv_mps2") for x in ("mean", "lo", "hi")]
-    assert list(s.columns) == [
-        "controller", "n_trips", "ci_method", "late_rate_mean", "late_rate_lo", "late_rate_hi",
-        "n_woke", "wake_rate", "wake_rate_lo", "wake_rate_hi", "wake_rate_cluster_lo",
-        "wake_rate_cluster_hi", "wake_rate_cp_lo", "wake_rate_cp_hi", *ci,
-        "n_early_end", *(f"early_end_rate{x}" for x in ("", "_lo", "_hi", "_cluster_lo",
-                                                         "_cluster_hi", "_cp_lo", "_cp_hi")),
-        "n_good", "n_acceptable", "n_poor", "decision_time_ms_mean", "decision_time_ms_max",
-        "shield_intervention_rate", "shield_infeasible"]
+    head = ["controller", "n_trips", "n_training_seeds", "ci_method", "late_rate_mean",
+            "late_rate_lo", "late_rate_hi", "n_woke", "wake_rate", "wake_rate_lo",
+            "wake_rate_hi", "wake_rate_cluster_lo", "wake_rate_cluster_hi", "wake_rate_cp_lo",
+            "wake_rate_cp_hi"]
+    tail = ["n_good", "n_acceptable", "n_poor", "decision_time_ms_mean",
+            "decision_time_ms_max", "shield_intervention_rate", "shield_infeasible"]
+    cols = list(s.columns)
+    assert cols[:len(head)] == head and cols[-len(tail):] == tail
+    # between them: each further "ci" metric's mean/lo/hi and each "rate" metric's columns,
+    # in the metric table's order (summary_layout)
+    before, _ = summary_layout()
+    middle = []
+    for m in before[2:]:
+        if m.summary == "rate":
+            r = m.rate_name or f"{m.name}_rate"
+            middle += [f"n_{m.name}", *(f"{r}{x}" for x in ("", "_lo", "_hi", "_cluster_lo",
+                                                            "_cluster_hi", "_cp_lo", "_cp_hi"))]
+        else:
+            middle += [f"{m.name}_{x}" for x in ("mean", "lo", "hi")]
+    assert cols[len(head):-len(tail)] == middle
+    for name in ("late_rate_route", "rel_max_movement", "accumulated_reward", "rms_jerk_mps3",
+                 "iso_awv_mps2"):
+        assert f"{name}_mean" in middle
+    assert "early_end_rate_cp_hi" in middle
+    assert (s["n_training_seeds"] == 1).all()
     with pytest.raises(ValueError, match=r"lacks column\(s\) \['rel_max_movement'\]"):
         controller_summary(make_results().drop(columns=["rel_max_movement"]), n_boot=10)

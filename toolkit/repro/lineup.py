@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+from analysis import labels
 from envs.io import atomic_write_text
 from toolkit.repro import options, training
 from toolkit.repro.options import ReproOptions
@@ -29,23 +30,11 @@ ORACLE_SPEC = "Bound-clairvoyant=oracle"
 AGENT_POLICIES = {"lstm": "LSTM", "transformer": "TF"}
 
 
-#: What joins a controller label and its training seed (:func:`seed_label`).
-SEED_TAG = ".seed"
-
-
-def seed_label(label: str, seed: int) -> str:
-    """The row label of training seed ``seed`` of the agent ``label``: ``label`` itself for
-    seed 0 (the agents' rows as before), ``<label>.seed<k>`` for the others."""
-    return label if seed == 0 else f"{label}{SEED_TAG}{seed}"
-
-
-def seed_of_label(label: str) -> tuple[str, int]:
-    """(agent label, training seed) of a row label (:func:`seed_label`'s inverse); a label
-    without the tag is seed 0 of itself."""
-    base, tag, seed = label.rpartition(SEED_TAG)
-    if tag and base and seed.isdigit():
-        return base, int(seed)
-    return label, 0
+#: Training-seed labels live in :mod:`analysis.labels` (re-exported here under the same
+#: names): ``SEED_TAG``, :func:`seed_label`, :func:`seed_of_label`.
+SEED_TAG = labels.SEED_TAG
+seed_label = labels.seed_label
+seed_of_label = labels.seed_of_label
 
 
 def controllers(
