@@ -23,6 +23,22 @@ OPTIONAL = {"mpc-osqp": ("mpc-osqp:level=5", True), "mpc-casadi": ("mpc-casadi:l
 #: The clairvoyant bound (controllers/oracle.py): every controller's regret is measured
 #: against it; it sees the trip's future and is labelled so.
 ORACLE_SPEC = "Bound-clairvoyant=oracle"
+#: The bound under each objective (label → spec): the paper's return (:data:`ORACLE_SPEC`),
+#: the whole-route objective (envs.gym.reward) and the least late sequence that never wakes
+#: the infant. The paper-scale run joins all three (the regrets under both objectives and
+#: the bound's own lateness), the quick run the first only.
+BOUND_SPECS: dict[str, str] = {
+    "Bound-clairvoyant": "oracle",
+    "Bound-whole_route": "oracle:objective=whole_route",
+    "Bound-late": "oracle:objective=late",
+}
+
+
+def bound_specs(quick: bool) -> list[str]:
+    """The labelled specs of the bounds a run joins (:data:`BOUND_SPECS`; quick: the
+    paper's return's only)."""
+    items = list(BOUND_SPECS.items())[: 1 if quick else None]
+    return [f"{label}={spec}" for label, spec in items]
 
 
 #: The trained agents that join the comparison (Fig. 3's seed-0 runs), when on disk,

@@ -59,7 +59,7 @@ def _build_results(opts: ReproOptions) -> pd.DataFrame:
     scaled = options.scale(opts.quick, opts.map_kind)
     agents = ([a.spec for a in protocols.ensure_protocol_agents(opts, "generalisation")]
               if "generalisation" in opts.protocols else [])
-    oracle = [lineup.ORACLE_SPEC] if opts.oracle else []
+    oracle = lineup.bound_specs(opts.quick) if opts.oracle else []
     return run_comparison(
         lineup.controllers(list(opts.extra_controllers) + agents + oracle, opts.results_dir,
                     opts.quick, best_fixed=lineup.best_fixed_spec(opts),

@@ -185,4 +185,31 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
         frames = list(built.values())
         paths.append(tables.write_timing(opts, names, time.perf_counter() - t_run, dict(clock),
                                          frames[0] if frames else None))
+        if frames:
+            paths.append(write_bundle(opts))
     return paths
+
+
+def bundle_name(opts: ReproOptions) -> str:
+    """The run's bundle name: ``<map>`` with a ``quick-`` prefix at the quick scale
+    (``carla-town07``, ``quick-town07``, …)."""
+    return ("quick-" if opts.quick else "") + opts.map_kind
+
+
+def write_bundle(opts: ReproOptions) -> Path:
+    """The run's results bundle (:func:`toolkit.report.bundle.export_bundle`) in
+    ``<results_dir>/bundle``: the main comparison's per-trip table, its manifest, the timing
+    and the constant baseline's tuning; ``sleepcruise report`` reads it. Printed."""
+    import sys
+
+    from toolkit.report.bundle import export_bundle
+
+    scale_name = "quick run" if opts.quick else "paper scale"
+    out = export_bundle(
+        opts.results_dir / "bundle", {"main": opts.results_dir}, name=bundle_name(opts),
+        title=f"{options.map_name(opts.map_kind)}, {scale_name}", map_kind=opts.map_kind,
+        map_label=options.map_name(opts.map_kind),
+        command=" ".join(["sleepcruise", *sys.argv[1:]]) if sys.argv[1:] else "sleepcruise repro",
+        results_dir=opts.results_dir)
+    print(f"results bundle: {out} (sleepcruise report {out})")
+    return out
