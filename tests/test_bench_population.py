@@ -35,7 +35,8 @@ def result() -> dict:
 
 
 def test_layout_per_policy_and_population(result: dict) -> None:
-    assert set(result) == {"mlp", "_machine"}
+    assert set(result) == {"mlp", "map", "_machine"}
+    assert result["map"]["kind"] == "town07"  # the engine's default env: the generated map
     assert set(result["mlp"]) == {"1", "2"}
     for k, r in result["mlp"].items():
         assert set(FIGURES) <= set(r), sorted(set(FIGURES) - set(r))
@@ -132,7 +133,8 @@ def test_cli_population_json_and_table() -> None:
                "--iterations", "3", "--json")
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
-    assert set(res) == {"mlp", "_machine"} and set(res["mlp"]) == {"1", "2"}
+    assert set(res) == {"mlp", "map", "_machine"} and set(res["mlp"]) == {"1", "2"}
+    assert res["map"]["kind"] == "carla-town07"  # --map's default
     for k, fig in res["mlp"].items():
         assert fig["members"] == int(k) and fig["iterations"] == 3 and fig["warmup"] == 2
         assert fig["seconds_per_member_for_paper_schedule"] > 0

@@ -29,13 +29,9 @@ def _engines_without_a_map() -> dict[str, Any]:
     """Commands that drive trips through an engine (outside toolkit/cli) that takes no map
     or env config yet, so they cannot offer --map: each engine is checked below, so that the
     command must gain the flag once its engine gains the parameter."""
-    from toolkit.bench.mpc import bench_mpc_env
     from toolkit.bench.oracle import bench_oracle
-    from toolkit.bench.sim import bench_sim
-    from toolkit.soak import soak
 
-    return {"soak": soak, "bench sim": bench_sim, "bench mpc": bench_mpc_env,
-            "bench oracle": bench_oracle}
+    return {"bench oracle": bench_oracle}
 
 
 def _commands(cmd: Any = None, path: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -78,7 +74,7 @@ def test_every_trip_driving_command_takes_map_with_one_default() -> None:
             f"`sleepcruise {name}` the --map of toolkit.cli.options")
     driving = {n: c for n, c in commands.items() if n not in DRIVES_NO_TRIPS | set(engines)}
     assert {"drive", "evaluate", "train", "repro", "sensitivity", "diagnose", "shield",
-            "bench train"} <= set(driving)
+            "bench train", "bench sim", "bench mpc", "soak"} <= set(driving)
     defaults = {}
     for name, cmd in driving.items():
         param = _map_param(cmd)
@@ -181,7 +177,8 @@ def test_experiment_file_keeps_its_map_unless_the_flag_is_given(
     assert [c.map.kind for c in seen] == ["town07", "carla-town07", "carla-town07"]
 
 
-@pytest.mark.parametrize("command", ["drive", "evaluate", "train", "repro", "bench train"])
+@pytest.mark.parametrize("command", ["drive", "evaluate", "train", "repro", "bench train",
+                                     "bench sim", "bench mpc", "soak"])
 def test_bad_map_is_one_line_naming_the_allowed_maps(command: str) -> None:
     extra = ["--out", "x"] if command in ("train", "repro") else []
     err = one_line_error(invoke(*command.split(), "--map", "town7", *extra),

@@ -16,6 +16,11 @@ checkpoints every 50–400 m, except one trip in twenty (:data:`LONG_SHARE`) wit
 of 1.2–10 km and checkpoints every 400 m up to the route's length (sections of several km);
 one trip in five with random wearable faults (envs.faults).
 
+The drawn overrides apply to an env config (``soak(..., env_config=...)``; ``sleepcruise
+soak --map MAP`` gives its map, default CARLA Town07; the library call's default, None, is
+EnvConfig's defaults, the generated map): a drawn field replaces the config's, the others
+(the map) stay; the counts record the map (``map``).
+
 Every draw comes from ``numpy.random.default_rng([seed, trip])``, the long-route draw from
 ``numpy.random.default_rng([seed, trip, LONG_STREAM])`` (so that adding it changed no other
 trip): the same (seed, trip) gives the same configuration and trip.
@@ -168,6 +173,7 @@ class SoakCounts:
     nan_trips: int = 0
     crashes: int = 0
     wall_s: float = 0.0
+    map: dict[str, Any] = field(default_factory=dict)  # the map driven (kind, label, …)
     failures: list[dict[str, Any]] = field(default_factory=list)  # first few, to reproduce
 
     def ok(self) -> bool:
@@ -245,9 +251,39 @@ def _drive(cfg: EnvConfig, trip_seed: int, rng: np.random.Generator) -> dict[str
     return out
 
 
-def soak(trips: int, seed: int, max_failures: int = 20) -> SoakCounts:
-    """Run ``trips`` random trips from ``seed``; the counts (:class:`SoakCounts`)."""
-    counts = SoakCounts()
+def _merged(base: dict[str, Any], drawn: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``drawn`` laid over it, section by section (a drawn field wins)."""
+    out = dict(base)
+    for key, value in drawn.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def trip_overrides(overrides: dict[str, Any],
+                   env_config: EnvConfig | dict[str, Any] | None = None) -> dict[str, Any]:
+    """The env config data a soak trip drives: the drawn ``overrides`` laid over
+    ``env_config`` (an EnvConfig or a dict of overrides such as ``{"map": {"kind":
+    "carla-town07"}}``; None: the overrides alone, on EnvConfig's defaults)."""
+    if env_config is None:
+        return overrides
+    base = (env_config.model_dump(mode="json") if isinstance(env_config, EnvConfig)
+            else dict(env_config))
+    return _merged(base, overrides)
+
+
+def soak(trips: int, seed: int, max_failures: int = 20,
+         env_config: EnvConfig | dict[str, Any] | None = None) -> SoakCounts:
+    """Run ``trips`` random trips from ``seed``; the counts (:class:`SoakCounts`).
+
+    ``env_config``: the env config the drawn overrides apply to (:func:`trip_overrides`; its
+    map is the soak's map, recorded in ``map``); None: EnvConfig's defaults (the generated
+    map). A bad ``env_config`` raises :class:`envs.config.ConfigError` before any trip."""
+    from toolkit.bench.machine import map_of
+
+    counts = SoakCounts(map=map_of(make_env_config(env_config)))
     t0 = time.perf_counter()
     for i in range(trips):
         rng = np.random.default_rng([int(seed), i])
@@ -255,7 +291,7 @@ def soak(trips: int, seed: int, max_failures: int = 20) -> SoakCounts:
         trip_seed = int(rng.integers(0, 2**31 - 1))
         counts.trips += 1
         try:
-            cfg = make_env_config(overrides)
+            cfg = make_env_config(trip_overrides(overrides, env_config))
         except ConfigError as err:
             counts.refused += 1
             if counts.refused <= 3:
@@ -307,6 +343,7 @@ __all__ = [
     "soak",
     "soak_warning",
     "still_moving",
+    "trip_overrides",
 ]
 
 

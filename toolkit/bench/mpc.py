@@ -14,14 +14,15 @@ from typing import Any
 import numpy as np
 
 from controllers.base import Controller
-from toolkit.bench.machine import machine
+from toolkit.bench.machine import machine, map_of
 
 
 def _closed_loop(factory: Callable[[], Controller], seeds: tuple[int, ...], n_sections: int,
-                 progress: bool, desc: str) -> dict[str, Any]:
-    """Drive the first ``n_sections`` of each seed's default trip with a fresh
-    ``factory()`` controller; returns the simulated and wall seconds inside the simulator, the
-    end-to-end decision times and, per trip, the seated low-level controller (or None)."""
+                 progress: bool, desc: str, env_config: Any = None) -> dict[str, Any]:
+    """Drive the first ``n_sections`` of each seed's default trip (of ``env_config``: an
+    EnvConfig or a dict of overrides, None: EnvConfig's defaults) with a fresh ``factory()``
+    controller; returns the simulated and wall seconds inside the simulator, the end-to-end
+    decision times and, per trip, the seated low-level controller (or None)."""
     from tqdm import tqdm
 
     from controllers.episode import run_episode
@@ -31,7 +32,7 @@ def _closed_loop(factory: Callable[[], Controller], seeds: tuple[int, ...], n_se
     decisions: list[float] = []
     low_levels: list[Any] = []
     for seed in tqdm(seeds, desc=desc, disable=not progress):
-        env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0})
+        env = SleepCruiseEnv(env_config, sleep__threshold_mps2=50.0)
         backend = env.backend
         drive = backend.drive_section
 
@@ -65,8 +66,13 @@ def bench_mpc_env(
     level: float = 5.0,
     horizon_s: float = 5.0,
     progress: bool = False,
+    env_config: Any = None,
 ) -> dict[str, Any]:
     """Closed-loop MPCs on default trips of the env (5 s horizon, 0.1 s steps).
+
+    ``env_config``: the env config of the trips (an :class:`envs.config.EnvConfig` or a dict
+    of overrides, e.g. ``{"map": {"kind": "carla-town07"}}``; None: EnvConfig's defaults, the
+    generated map), the infant's wake-up disabled on top of it; ``map`` names the map driven.
 
     Each solver (a fresh controller per trip) drives the first ``n_sections`` sections of
     each seed's default trip at ``level``; the built-in autopilot drives the same sections
@@ -80,32 +86,38 @@ def bench_mpc_env(
       ``fallbacks_per_1000_decisions`` by category.
 
     ``shield``: the comfort shield behind the autopilot at ``level`` on the same trips, its
-    throughput beside the autopilot's and its decision time (:mod:`toolkit.bench.shield`).
+    throughput beside the autopilot's and its decision time (:mod:`toolkit.bench.shield`;
+    the trip whose states it samples for the decision time is one of EnvConfig's defaults,
+    the generated map, whatever ``env_config`` says: that module builds its env itself).
 
     A solver that raises is reported with ``error`` instead.
     """
     from controllers.baselines import FixedLevel
     from controllers.registry import make
+    from envs.config import make_env_config
 
-    out: dict[str, Any] = {"benchmark": "mpc", "horizon_s": horizon_s, "period_s": 0.1,
+    cfg = make_env_config(env_config)
+    closed_loop = partial(_closed_loop, env_config=cfg)
+    out: dict[str, Any] = {"benchmark": "mpc", "map": map_of(cfg), "horizon_s": horizon_s,
+                           "period_s": 0.1,
                            "level": level, "sections_per_trip": n_sections,
                            "seeds": list(seeds), **machine()}
     # compile / load the kernel and the solvers' code once, outside the timings
     autopilot = partial(FixedLevel, level)
-    _closed_loop(autopilot, (10_000,), 1, False, "warm-up")
-    ref = _closed_loop(autopilot, seeds, n_sections, progress, "autopilot")
+    closed_loop(autopilot, (10_000,), 1, False, "warm-up")
+    ref = closed_loop(autopilot, seeds, n_sections, progress, "autopilot")
     out["autopilot"] = {
         "sim_seconds_per_wall_second": ref["sim_s"] / max(ref["wall_s"], 1e-12),
         "simulated_s": ref["sim_s"],
     }
     from toolkit.bench.shield import bench_shield
 
-    out["shield"] = bench_shield(level, seeds, n_sections, out["autopilot"], _closed_loop,
+    out["shield"] = bench_shield(level, seeds, n_sections, out["autopilot"], closed_loop,
                                  progress)
     for name in solvers:
         try:
             spec = f"{name}:level={level},horizon={horizon_s}"
-            run = _closed_loop(partial(make, spec), seeds, n_sections, progress, name)
+            run = closed_loop(partial(make, spec), seeds, n_sections, progress, name)
         except Exception as err:  # a broken solver must not hide the others' figures
             out[name] = {"error": f"{type(err).__name__}: {err}"[:300]}
             continue

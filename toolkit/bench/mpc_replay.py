@@ -78,10 +78,11 @@ def record_contexts(
     n_sections: int = 2,
     level: float = 5.0,
     horizon_s: float = 5.0,
-    env_config: dict[str, Any] | None = None,
+    env_config: Any = None,
 ) -> list[LongitudinalContext]:
     """The contexts ``mpc-osqp`` saw driving the first ``n_sections`` of each seed's trip
-    (default config, the infant's wake-up disabled so every trip runs its sections)."""
+    (of ``env_config``, an EnvConfig or a dict of overrides, None: the default config; the
+    infant's wake-up disabled on top of it, so every trip runs its sections)."""
     contexts: list[LongitudinalContext] = []
     for seed in seeds:
         ctrl = make(f"mpc-osqp:level={level},horizon={horizon_s}")
@@ -94,7 +95,7 @@ def record_contexts(
             return command(ctx)
 
         mpc.command = recording  # type: ignore[method-assign]
-        env = SleepCruiseEnv(env_config, sleep={"threshold_mps2": 50.0})
+        env = SleepCruiseEnv(env_config, sleep__threshold_mps2=50.0)
         run_episode(ctrl, env, seed=seed, max_sections=n_sections)
     return contexts
 
@@ -179,15 +180,22 @@ def bench_mpc_replay(
     level: float = 5.0,
     horizon_s: float = 5.0,
     n_compare: int | None = None,
+    env_config: Any = None,
 ) -> dict[str, Any]:
     """Replay timings of ``mpc-osqp`` and ``mpc-casadi`` and their first-move agreement.
 
-    Returns ``osqp`` and ``casadi`` (build s, cold solve, median/p95/max solve ms, command
-    times, iterations, fallbacks), ``first_move`` (median/p95/max |Δu₀| in m/s² over the first
-    ``n_compare`` problems, all by default, and over the straight-road ones among them) and
-    ``config``.
+    ``env_config``: the env config of the recorded trips (an :class:`envs.config.EnvConfig` or
+    a dict of overrides such as ``{"map": {"kind": "carla-town07"}}``; None: EnvConfig's
+    defaults, the generated map). Returns ``osqp`` and ``casadi`` (build s, cold solve,
+    median/p95/max solve ms, command times, iterations, fallbacks), ``first_move``
+    (median/p95/max |Δu₀| in m/s² over the first ``n_compare`` problems, all by default, and
+    over the straight-road ones among them) and ``config`` (its ``map``: the map recorded on).
     """
-    contexts = record_contexts(seeds, n_sections, level, horizon_s)
+    from envs.config import make_env_config
+    from toolkit.bench.machine import map_of
+
+    cfg = make_env_config(env_config)
+    contexts = record_contexts(seeds, n_sections, level, horizon_s, cfg)
     opts = {"horizon_s": horizon_s, "level": level}
     result: dict[str, Any] = {}
     for name, cls in (("osqp", OsqpMPC), ("casadi", CasadiMPC)):
@@ -202,6 +210,7 @@ def bench_mpc_replay(
     }
     result["config"] = {
         "source": "contexts recorded on default env trips (mpc-osqp seated)",
+        "map": map_of(cfg),
         "seeds": list(seeds),
         "sections_per_trip": n_sections,
         "horizon_s": horizon_s,

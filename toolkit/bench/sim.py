@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from controllers.base import Controller
-from toolkit.bench.machine import machine
+from toolkit.bench.machine import machine, map_of
 
 
 class _UniformLevels(Controller):
@@ -27,13 +27,17 @@ class _UniformLevels(Controller):
 
 def bench_sim(
     n_trips: int = 6, seed: int = 0, progress: bool = False, backend: str = "numba",
-    setting: int | None = None,
+    setting: int | None = None, env_config: Any = None,
 ) -> dict[str, Any]:
     """Simulation speed on the default config: one env, one core, 100 Hz physics.
 
     ``backend``: ``sim.backend`` ("numba" or "sumo"); with "sumo" the built-in backend runs
     the same trips in the same call as the reference (``reference``). ``setting``: the trips'
-    traffic setting (None: the default config's).
+    traffic setting (None: the default config's). ``env_config``: the env config the trips
+    drive (an :class:`envs.config.EnvConfig` or a dict of overrides, e.g. ``{"map": {"kind":
+    "carla-town07"}}``; None: EnvConfig's defaults, the generated map); ``backend``,
+    ``setting`` and the disabled wake-up are set on top of it. The result's ``map`` names the
+    map driven (:func:`toolkit.bench.machine.map_of`).
 
     Drives ``n_trips`` full default routes at random levels (the infant's wake-up is disabled
     so every trip runs all its sections; wake-ups do not change the cost of a section).
@@ -48,8 +52,8 @@ def bench_sim(
     from controllers.episode import run_episode
     from envs.gym.env import SleepCruiseEnv
 
-    env = SleepCruiseEnv(sleep={"threshold_mps2": 50.0}, sim={"backend": backend},
-                         traffic={"setting_index": setting})
+    env = SleepCruiseEnv(env_config, sleep__threshold_mps2=50.0, sim__backend=backend,
+                         traffic__setting_index=setting)
     levels = _UniformLevels(seed)
     reset = env.backend.reset
     reset_wall_s: list[float] = []
@@ -97,11 +101,12 @@ def bench_sim(
     if backend_name == "sumo":
         extra["reference"] = {
             k: v
-            for k, v in bench_sim(n_trips, seed, progress, "numba", setting).items()
+            for k, v in bench_sim(n_trips, seed, progress, "numba", setting, env_config).items()
             if k in ("backend", "sim_seconds_per_wall_second", "vehicles_mean", "simulated_s")
         }
     return {
         "benchmark": "sim",
+        "map": map_of(env.config),
         "setting": setting,
         **extra,
         "vehicles_mean": float(np.mean(vehicles)) if vehicles else 0.0,

@@ -44,6 +44,7 @@ from controllers.ppo.model import make_model
 from controllers.ppo.training_env import make_vec_env
 from envs.config import EnvConfig
 from envs.gym.env import SleepCruiseEnv
+from toolkit.bench.machine import map_of
 
 PAPER_ITERATIONS = 2000
 PAPER_N_STEPS = 20
@@ -270,13 +271,15 @@ def _timed(record: list[float], fn: Callable[..., Any],
 
 
 def _population_run(policy: str, k: int, iterations: int, warmup: int, seed: int,
-                    num_threads: int, data_regime: str, pool_size: int) -> dict[str, Any]:
-    """One population of ``k`` members of ``policy`` trained for ``iterations``; its figures."""
+                    num_threads: int, data_regime: str, pool_size: int,
+                    env_config: EnvConfig | None = None) -> dict[str, Any]:
+    """One population of ``k`` members of ``policy`` trained for ``iterations`` on
+    ``env_config`` (None: the members' default env); its figures."""
     from controllers.ppo.population import MemberSpec, PopulationTrainer
 
     configs = [make_train_config(policy, iterations=iterations, seed=s, checkpoint_every=10**6,
                                  data_regime=data_regime, pool_size=pool_size,
-                                 num_threads=num_threads)
+                                 num_threads=num_threads, env_config=env_config)
                for s in range(seed, seed + k)]
     warmed = _warm_route_cache(configs)
     members = [MemberSpec(f"seed{c.seed}", c) for c in configs]
@@ -348,7 +351,8 @@ def _population_run(policy: str, k: int, iterations: int, warmup: int, seed: int
 def bench_population(policies: Sequence[str] = POLICIES, populations: Sequence[int] = (4,),
                      iterations: int = 20, warmup: int = 3, seed: int = 0,
                      num_threads: int = 1, data_regime: str = "pool",
-                     pool_size: int = 100) -> dict[str, Any]:
+                     pool_size: int = 100,
+                     env_config: EnvConfig | dict | None = None) -> dict[str, Any]:
     """Time the population trainer: K members of one network trained in one process.
 
     For each policy and each K, K members (seeds ``seed`` … ``seed + K - 1``, the paper's
@@ -365,6 +369,8 @@ def bench_population(policies: Sequence[str] = POLICIES, populations: Sequence[i
         seed: the first member's seed.
         num_threads: torch threads (issue 21's target is for one core: 1).
         data_regime, pool_size: the members' training data (the paper: a pool of 100 trips).
+        env_config: the members' env (an EnvConfig or a dict of overrides, e.g. ``{"map":
+            {"kind": "carla-town07"}}``; None: the default env, the generated map).
 
     Returns:
         ``{policy: {str(K): {"seconds_per_member_for_paper_schedule" (2000 × mean CPU
@@ -375,8 +381,9 @@ def bench_population(policies: Sequence[str] = POLICIES, populations: Sequence[i
         "log_s_per_iteration", "env_s_per_iteration" (the env steps' sum, wall seconds),
         "env_floor_cpu_s_for_paper_schedule" and "ratio_to_env_floor_cpu" (the floor in the
         iterations' clock, CPU seconds: less sensitive to a loaded machine), "members",
-        "iterations", …}}, …, "_machine": {...}}``; the per-iteration figures are for the
-        whole population (all K members).
+        "iterations", …}}, …, "map": {...}, "_machine": {...}}``; ``map`` names the map the
+        members drove (:func:`toolkit.bench.machine.map_of`); the per-iteration figures are
+        for the whole population (all K members).
     """
     bad = [p for p in policies if p not in POLICIES]
     if bad or not policies:
@@ -388,12 +395,14 @@ def bench_population(policies: Sequence[str] = POLICIES, populations: Sequence[i
     if warmup < 0 or iterations <= warmup:
         raise ValueError(f"iterations = {iterations}, warmup = {warmup}: allowed warmup >= 0 "
                          "and iterations > warmup (at least one timed iteration)")
+    cfg = _resolve(env_config)
     torch.set_num_threads(num_threads)
     result: dict[str, Any] = {}
     for policy in policies:
         result[policy] = {str(k): _population_run(policy, k, iterations, warmup, seed,
-                                                  num_threads, data_regime, pool_size)
+                                                  num_threads, data_regime, pool_size, cfg)
                           for k in sizes}
+    result["map"] = map_of(cfg)
     result["_machine"] = {
         "cpu_count": os.cpu_count(),
         "load_average": list(os.getloadavg()),
@@ -415,7 +424,7 @@ def population_table(res: dict[str, Any]) -> list[str]:
              f"{'target':>7}  {'ratio(cpu floor)':>16}  {'rollout':>8} {'update':>8} "
              f"{'env':>8}  (s per iteration)"]
     for policy, by_k in res.items():
-        if policy.startswith("_"):
+        if policy.startswith("_") or policy == "map":
             continue
         for k, r in by_k.items():
             mark = "yes" if r["meets_target"] else "no"

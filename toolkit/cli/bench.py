@@ -27,17 +27,22 @@ def bench_sim_cmd(
     setting: Annotated[int | None, typer.Option(
         help="traffic setting of the trips (its road class, traffic, …); default: the "
         "default config's (a smooth road)", min=0)] = None,
+    map_kind: MapOnlyOpt = DEFAULT_MAP,
 ) -> None:
-    """Simulation speed: simulated seconds per wall second, env step and reset times."""
+    """Simulation speed: simulated seconds per wall second, env step and reset times, on
+    default trips of --map (the --json object names it: map)."""
+    from envs.config import make_env_config
     from toolkit.bench.sim import bench_sim
 
     if backend not in ("numba", "sumo"):
-        raise typer.BadParameter(f"--backend {backend!r}: allowed numba, sumo")
+        fail(f"--backend = {backend!r}: allowed numba, sumo")
+    env = make_env_config(map_overrides(map_kind))
     res = bench_sim(n_trips=trips, seed=seed, progress=not json_out, backend=backend,
-                    setting=setting)
+                    setting=setting, env_config=env)
     if json_out:
         typer.echo(json.dumps(res))
         return
+    typer.echo(map_line(env))
     typer.echo(
         f"simulated seconds per wall second: {res['sim_seconds_per_wall_second']:,.0f} "
         f"({res['backend']}, {res['vehicles_mean']:.1f} vehicles around the ego)"
@@ -69,15 +74,14 @@ def bench_train_cmd(
     map_kind: MapOnlyOpt = DEFAULT_MAP,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """PPO training speed per policy, extrapolated to the paper's 2000 × 20 schedule.
+    """PPO training speed per policy, extrapolated to the paper's 2000 × 20 schedule, on
+    trips of --map (--population: the members' env is on --map too). The map is printed
+    (stderr with --population, so that its table ends with the schedule line) and the --json
+    object names it (map)."""
+    from envs.config import make_env_config
 
-    --population times the population trainer on its own members' env (the library's
-    default map; toolkit.bench.train.bench_population takes no map yet), so it refuses
-    --map."""
     names = tuple(p for p in policies.split(",") if p)
-    if population is not None and map_kind is not None:
-        fail(f"--map = {map_kind!r} with --population: the population bench drives its "
-             "members' default env and takes no map yet; leave out --map")
+    env = make_env_config(map_overrides(map_kind))
     if population is not None:
         from toolkit.bench.train import bench_population, parse_populations, population_table
 
@@ -87,21 +91,17 @@ def bench_train_cmd(
             fail(str(err))
         n = 20 if iterations is None else iterations
         res = bench_population(policies=names, populations=sizes, iterations=n,
-                               warmup=min(3, n - 1))
+                               warmup=min(3, n - 1), env_config=env)
         if json_out:
             typer.echo(json.dumps(res))
             return
-        from envs.config import make_env_config
-
         for line in population_table(res):
             typer.echo(line)
-        typer.echo(f"{map_line(make_env_config(None))}: the members' default env",
+        typer.echo(f"{map_line(env)}: the members' env",
                    err=True)  # stderr: the table ends with its schedule line
         return
-    from envs.config import make_env_config
     from toolkit.bench.train import bench_train
 
-    env = make_env_config(map_overrides(map_kind))
     res = bench_train(policies=names, iterations=50 if iterations is None else iterations,
                       env_config=env)
     if json_out:
@@ -194,13 +194,17 @@ def bench_mpc_cmd(
     solvers: Annotated[str, typer.Option(help="MPCs, comma-separated")] = "mpc-osqp,mpc-casadi",
     replay: Annotated[bool, typer.Option(
         "--replay/--no-replay",
-        help="also replay contexts recorded on a default trip through both MPCs: cold and "
-             "warm solve times and the OSQP-vs-CasADi first-move check")
+        help="also replay contexts recorded on a default trip of --map through both MPCs: "
+             "cold and warm solve times and the OSQP-vs-CasADi first-move check")
     ] = True,
+    map_kind: MapOnlyOpt = DEFAULT_MAP,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """MPCs in closed loop on default trips: sim-s per wall-s (autopilot as reference),
-    decision and solve times (median, p95, max), fallbacks per 1000 decisions by category."""
+    """MPCs in closed loop on default trips of --map: sim-s per wall-s (autopilot as
+    reference), decision and solve times (median, p95, max), fallbacks per 1000 decisions by
+    category; --replay records its contexts on the same map. The --json object names the map
+    (map; replay.config.map)."""
+    from envs.config import make_env_config
     from toolkit.bench.mpc import bench_mpc_env
 
     if not 0.0 <= level <= 10.0:
@@ -209,16 +213,18 @@ def bench_mpc_cmd(
     unknown = sorted(set(names) - {"mpc-osqp", "mpc-casadi"})
     if unknown or not names:
         fail(f"--solvers = {solvers!r}: allowed a comma-separated list of mpc-osqp, mpc-casadi")
-    res = bench_mpc_env(solvers=names, n_sections=sections,
-                        seeds=tuple(int_list(seeds, "--seeds")), level=level,
-                        progress=not json_out)
+    seed_list = tuple(int_list(seeds, "--seeds"))
+    env = make_env_config(map_overrides(map_kind))
+    res = bench_mpc_env(solvers=names, n_sections=sections, seeds=seed_list, level=level,
+                        progress=not json_out, env_config=env)
     if replay:
         from toolkit.bench.mpc_replay import bench_mpc_replay
 
-        res["replay"] = bench_mpc_replay(level=level)
+        res["replay"] = bench_mpc_replay(level=level, env_config=env)
     if json_out:
         typer.echo(json.dumps(res, default=float))
         return
+    typer.echo(map_line(env))
     typer.echo(f"{'autopilot':<11} {res['autopilot']['sim_seconds_per_wall_second']:8.0f} "
                "sim-s/wall-s (reference)")
     for name in names:
