@@ -189,10 +189,12 @@ def test_repro_training_bench_builds_the_reproductions_jobs(tmp_path) -> None:
     from toolkit.repro.training import PopulationJob, plan_training
 
     jobs = training_jobs(tmp_path, iterations=7)
-    assert len(jobs) == 8 and {j.iterations for j in jobs} == {7}
-    kinds = sorted((j.policy, j.run.parent.name) for j in jobs)
-    assert kinds.count(("lstm", "lstm")) == 3 and kinds.count(("transformer", "transformer")) == 3
+    # Fig. 3's three seeds and the generalisation agents' three seeds, of both networks
+    assert len(jobs) == 12 and {j.iterations for j in jobs} == {7}
+    kinds = sorted((j.policy, j.run.parent.parent.name) for j in jobs)
+    assert kinds.count(("lstm", "fig3_runs")) == 3 and kinds.count(("lstm", "generalisation")) == 3
+    assert kinds.count(("transformer", "fig3_runs")) == 3
     plan = plan_training(jobs)
     populations = [u for u in plan if isinstance(u, PopulationJob)]
-    assert sorted(len(u.jobs) for u in populations) == [3, 3]
-    assert len(plan) == 4  # and the two generalisation agents as single runs
+    assert sorted(len(u.jobs) for u in populations) == [3, 3, 3, 3]
+    assert len(plan) == 4  # one population per network and protocol

@@ -151,7 +151,7 @@ def test_report_tables_pool_training_seeds_and_score_both_objectives() -> None:
     assert list(seeds["training seed"]) == ["0", "1", "2"]
     bounds = tables.bounds_table(trips)
     assert list(bounds["objective"]) == ["paper", "whole_route", "late"]
-    verdicts = tables.verdict_table(trips, n_boot=500)
+    verdicts = tables.verdict_table(trips, n_boot=300)
     assert set(verdicts["objective"]) == {"paper", "whole_route"}
     assert set(verdicts["verdict"]) <= {"holds", "refuted", "undecided"}
     penalty = tables.penalty_table(trips)
@@ -163,17 +163,13 @@ def test_bound_labels_are_the_lineups() -> None:
     assert lineup.BOUND_SPECS["Bound-whole_route"].endswith("objective=whole_route")
 
 
-def test_p_value_at_the_resampling_floor_prints_as_a_bound() -> None:
-    assert tables.format_p(2 / 10_001 * 12, 10_000, 12) == "≤ 0.0024"
-    assert tables.format_p(0.03, 10_000, 12) == "0.03"
-
-
 def test_report_command_writes_tables_and_a_self_contained_page(tmp_path: Path) -> None:
     run = _run_folder(tmp_path / "run", _trips(np.random.default_rng(3), 3, 3))
     bundle = export_bundle(tmp_path / "bundle", {"main": run}, name="t", title="T",
                            map_kind="town07", map_label="generated", command="c")
     out = tmp_path / "report"
-    result = CliRunner().invoke(app, ["report", str(bundle), "--out", str(out)])
+    result = CliRunner().invoke(app, ["report", str(bundle), "--out", str(out),
+                                      "--n-boot", "300"])
     assert result.exit_code == 0, result.output
     assert (out / "t" / "main.md").read_text().startswith("| controller |")
     page = (out / "report.html").read_text()
@@ -190,13 +186,14 @@ def test_readme_blocks_round_trip(tmp_path: Path) -> None:
                                        command="c"))
     readme = tmp_path / "README.md"
     readme.write_text("x\n<!-- report:t/bounds -->\nstale\n<!-- /report -->\ny\n")
-    assert set(document.readme_drift(readme, [bundle])) == {"t/bounds"}
-    assert document.update_readme(readme, [bundle]) == ["t/bounds"]
-    assert document.readme_drift(readme, [bundle]) == {}
+    blocks = document.readme_blocks([bundle], n_boot=300)
+    assert set(document.readme_drift(readme, [bundle], blocks)) == {"t/bounds"}
+    assert document.update_readme(readme, [bundle], blocks) == ["t/bounds"]
+    assert document.readme_drift(readme, [bundle], blocks) == {}
     assert readme.read_text().startswith("x\n<!-- report:t/bounds -->\n| bound |")
     readme.write_text("<!-- report:t/nothing -->\n\n<!-- /report -->\n")
     with pytest.raises(ValueError, match="name no table"):
-        document.update_readme(readme, [bundle])
+        document.update_readme(readme, [bundle], blocks)
 
 
 def _shipped() -> list[Path]:

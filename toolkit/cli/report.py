@@ -24,11 +24,16 @@ def report(
     readme: Annotated[list[Path] | None, typer.Option(
         help="also rewrite this file's <!-- report:KEY --> … <!-- /report --> blocks with "
         "the tables KEY (e.g. README.md; repeat the flag for more files)")] = None,
+    n_boot: Annotated[int, typer.Option(
+        "--n-boot", min=100, help="bootstrap resamples of the intervals (the README's "
+        "tables: the default; fewer for a quick look; the claims and verdicts raise it to "
+        "what their Holm correction needs)")] = 10_000,
     check: Annotated[bool, typer.Option(
         "--check", help="with --readme: rewrite nothing; exit 1 naming every block that "
         "differs from its table")] = False,
 ) -> None:
     """Every results table of BUNDLES as Markdown, every figure, and one HTML page."""
+    from analysis.stats import DEFAULT_N_BOOT
     from toolkit.report.bundle import load_bundle
     from toolkit.report.document import readme_blocks, readme_drift, update_readme, write_report
 
@@ -40,6 +45,9 @@ def report(
     if dup:
         fail(f"bundle name(s) {dup} given more than once")
     docs = list(readme or [])
+    if docs and n_boot != DEFAULT_N_BOOT:
+        fail(f"--n-boot = {n_boot}: the README's tables use {DEFAULT_N_BOOT}; leave it out "
+             "with --readme")
     blocks = readme_blocks(loaded) if docs else {}
     if check:
         drifted = False
@@ -52,7 +60,7 @@ def report(
             raise typer.Exit(1)
         typer.echo(f"{', '.join(map(str, docs))}: every report block matches its table")
         return
-    paths = write_report(loaded, out, with_figures=figures)
+    paths = write_report(loaded, out, with_figures=figures, n_boot=n_boot)
     typer.echo(f"wrote {len(paths)} file(s) in {out}; open {out / 'report.html'}")
     for doc in docs:
         keys = update_readme(doc, loaded, blocks)

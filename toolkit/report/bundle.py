@@ -118,16 +118,27 @@ def export_bundle(
     command: str,
     results_dir: Path | None = None,
     drop_controllers: Sequence[str] = (),
+    select: Mapping[str, Mapping[str, str]] | None = None,
 ) -> Path:
     """Write the bundle ``out`` from the runner output folders ``runs`` (role → folder, e.g.
     ``{"main": …, "bound-whole_route": …}``; their tables are concatenated, a controller label
     appearing in two runs is refused). ``results_dir``: the reproduction's results folder, for
     its ``timing.json`` and ``tune_fixed.csv`` (optional); ``drop_controllers``: labels left
-    out. Replaces ``out`` whole, atomically (written beside it, then renamed)."""
+    out; ``select``: per run role, the controllers taken from that run and their labels in
+    the bundle (old → new; the others of that run are left out), for a run made by another
+    command under other labels (recorded in the manifest). Replaces ``out`` whole,
+    atomically (written beside it, then renamed)."""
     frames = []
     run_manifests: dict[str, Any] = {}
+    select = dict(select or {})
     for role, folder in runs.items():
         df = run_table(folder)
+        if role in select:
+            missing = sorted(set(select[role]) - set(df["controller"]))
+            if missing:
+                raise BundleError(f"{folder}: no controller(s) {missing} to select")
+            df = df[df["controller"].isin(list(select[role]))]
+            df = df.assign(controller=df["controller"].map(dict(select[role])))
         frames.append(df.assign(run=role))
         run_manifests[role] = _read_json(Path(folder) / "manifest.json") or {}
     trips = pd.concat(frames, ignore_index=True)
@@ -142,6 +153,7 @@ def export_bundle(
         "bundle_format": BUNDLE_FORMAT, "name": name, "title": title, "map_kind": map_kind,
         "map_label": map_label, "command": command, "trips": len(trips),
         "controllers": list(dict.fromkeys(trips["controller"])), "runs": run_manifests,
+        "selected": {role: dict(m) for role, m in select.items()},
     }
     if results_dir is not None:
         timing = _read_json(Path(results_dir) / "timing.json")

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from analysis.stats import DEFAULT_N_BOOT
 from envs.io import atomic_write_text
 from toolkit.report import tables
 from toolkit.report.bundle import Bundle
@@ -35,7 +36,7 @@ class Section:
     table: str
 
 
-def _timing_table(bundle: Bundle) -> pd.DataFrame:
+def _timing_table(bundle: Bundle, n_boot: int = 0) -> pd.DataFrame:
     timing = bundle.manifest.get("timing") or {}
     parts = timing.get("parts_wall_s") or {}
     rows = [{"part": "total", "wall time (min)": tables.nan_to_dash(
@@ -49,52 +50,48 @@ def _timing_table(bundle: Bundle) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _claims(bundle: Bundle) -> pd.DataFrame:
+def _claims(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
     """The paper's claims (:func:`analysis.claims.evaluate_claims`) one row per component:
-    the claim and its verdict, the agents' role where it tests agents, the paired
-    difference with its interval and the Holm-adjusted p (at the floor: "≤ floor")."""
+    the claim and its verdict, which agents (the labels pooled) or baselines it tests, the
+    paired difference with its interval and the Holm-adjusted p (a bound where a p at the
+    resampling floor makes it one: "≤ …", :func:`analysis.stats.format_p`)."""
     from analysis.claims import evaluate_claims
+    from analysis.stats import format_p
 
-    table = evaluate_claims(bundle.trips)
-    n_tests = int(table["p"].notna().sum() + table["p_equiv"].notna().sum())
-    n_boot = int(table.attrs.get("n_boot", tables.DEFAULT_N_BOOT))
+    table = evaluate_claims(bundle.trips, n_boot=n_boot)  # raised to what Holm needs
     rows = []
     for r in table.itertuples():
         if pd.isna(r.metric):
             continue
-        p = format_p_cell(r.p_holm, n_boot, n_tests)
+        p = format_p(r.p_holm, bound=bool(r.p_holm_bound))
         if r.expect == "≈":
-            p += f"; equivalence {format_p_cell(r.p_equiv_holm, n_boot, n_tests)}"
+            p += f"; equivalence {format_p(r.p_equiv_holm, bound=bool(r.p_equiv_holm_bound))}"
         rows.append({
-            "claim": r.claim, "tests": getattr(r, "role", None) or "baselines",
-            "verdict": r.verdict, "component": f"{r.metric}: `{r.a}` {r.expect} `{r.b}`",
+            "claim": r.claim, "tests": r.group, "verdict": r.verdict,
+            "component": f"{r.metric}: `{r.a}` {r.expect} `{r.b}`",
             "difference [95 % CI]": tables.ci_text(r.diff, r.lo, r.hi, 3),
             "Holm p": p, "outcome": r.outcome,
         })
     return pd.DataFrame(rows)
 
 
-def format_p_cell(p: float, n_boot: int, n_tests: int) -> str:
-    """A Holm-adjusted p for a table cell (:func:`toolkit.report.tables.format_p`)."""
-    return tables.format_p(p, n_boot, n_tests)
-
-
 #: (table name, heading, caption maker, table maker), in the report's order.
-_TABLES: tuple[tuple[str, str, Callable[[Bundle], str], Callable[[Bundle], pd.DataFrame]], ...]
+_TABLES: tuple[tuple[str, str, Callable[[Bundle], str],
+                    Callable[[Bundle, int], pd.DataFrame]], ...]
 _TABLES = (
     ("main", "Every controller, the paper's objective",
      lambda b: f"{b.trips.groupby(['setting', 'seed']).ngroups} trips of the `test` split on "
                f"{b.map_label}; agents pooled over their training seeds (intervals: setting × "
                "trip seed × training seed cluster bootstrap; others setting × trip seed); "
                "regret against the bound of the paper's return",
-     lambda b: tables.main_table(b.trips, "paper")),
+     lambda b, n: tables.main_table(b.trips, "paper", n_boot=n)),
     ("main-whole_route", "Every controller, the whole-route objective",
      lambda b: "the same trips scored by the whole-route objective (every wake-up costs "
                f"λ = {tables.DEFAULT_WAKE_PENALTY:g} wherever it happens); regret against "
                "the bound of that objective",
-     lambda b: tables.main_table(b.trips, "whole_route")),
+     lambda b, n: tables.main_table(b.trips, "whole_route", n_boot=n)),
     ("seeds", "Each training seed of each agent",
-     lambda b: "the per-seed values behind the pooled rows", lambda b: tables.per_seed_table(
+     lambda b: "the per-seed values behind the pooled rows", lambda b, n: tables.per_seed_table(
          b.trips)),
     ("claims", "The paper's claims",
      lambda b: "paired tests on shared trips, decided at Holm-adjusted α = 0.05",
@@ -102,13 +99,13 @@ _TABLES = (
     ("verdicts", "RL against the MPCs and the best fixed level, under both objectives",
      lambda b: "paired difference of the objective's return on the same trips; Holm over "
                "each objective's pairs",
-     lambda b: tables.verdict_table(b.trips)),
+     lambda b, n: tables.verdict_table(b.trips, n_boot=n)),
     ("bounds", "The clairvoyant bound under each objective",
      lambda b: "each bound searched for its own objective; the paper's return lets a "
                "wake-up in the last section cost nothing",
-     lambda b: tables.bounds_table(b.trips)),
+     lambda b, n: tables.bounds_table(b.trips)),
     ("penalty", "The whole-route objective's price of a wake-up",
-     lambda b: "mean whole-route return per controller at each λ", lambda b: tables.
+     lambda b: "mean whole-route return per controller at each λ", lambda b, n: tables.
      penalty_table(b.trips)),
     ("timing", "Where the run's wall time went", lambda b: str(b.manifest.get("command", "")),
      _timing_table),
@@ -118,21 +115,23 @@ _TABLES = (
 TABLE_NAMES: tuple[str, ...] = tuple(t[0] for t in _TABLES)
 
 
-def sections(bundle: Bundle, names: Sequence[str] = TABLE_NAMES) -> list[Section]:
-    """The report's tables for ``bundle`` (``names``: which, default all), empty ones left
-    out (e.g. no per-seed table without agents trained over seeds)."""
+def sections(bundle: Bundle, names: Sequence[str] = TABLE_NAMES,
+             n_boot: int = DEFAULT_N_BOOT) -> list[Section]:
+    """The report's tables for ``bundle`` (``names``: which, default all; ``n_boot``: the
+    bootstrap resamples, the README's tables use the default), empty ones left out (e.g. no
+    per-seed table without agents trained over seeds)."""
     out = []
     for name, heading, caption, make in _TABLES:
         if name not in names:
             continue
-        df = make(bundle)
+        df = make(bundle, n_boot)
         if len(df):
             out.append(Section(f"{bundle.name}/{name}", f"{heading} — {bundle.title}",
                                caption(bundle), tables.markdown(df)))
     return out
 
 
-def figures(bundle: Bundle, out: Path) -> list[Path]:
+def figures(bundle: Bundle, out: Path, n_boot: int = DEFAULT_N_BOOT) -> list[Path]:
     """The bundle's figures into ``out`` (PNG and PDF): regret against the bound under each
     objective present, late rate and wake-up rate per controller (Figs. 5, 6), movement vs
     late rate (Fig. 4)."""
@@ -143,12 +142,12 @@ def figures(bundle: Bundle, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
     for objective in tables.OBJECTIVES:
-        regret = tables.regret_frame(bundle.trips, objective)
+        regret = tables.regret_frame(bundle.trips, objective, n_boot=n_boot)
         if regret is not None:
             paths += fig.fig_regret(regret, out / f"fig_regret_{objective}")
     pooled = pool_training_seeds(bundle.trips)
     pooled = pooled[~pooled["controller"].isin(list(tables.BOUND_LABELS.values())[1:])]
-    summary = controller_summary(pooled)
+    summary = controller_summary(pooled, n_boot=n_boot)
     paths += fig.fig_late_rate(summary, out / "fig5_late_rate")
     paths += fig.fig_wakeup_rate(summary, out / "fig6_wakeup_rate")
     paths += fig.fig_cloud(pooled, out / "fig4_cloud")
@@ -201,8 +200,8 @@ def report_markdown(secs: Sequence[Section]) -> str:
     return "\n\n".join(f"## {s.heading}\n\n*{s.caption}*\n\n{s.table}" for s in secs) + "\n"
 
 
-def write_report(bundles: Sequence[Bundle], out: Path, *, with_figures: bool = True
-                 ) -> list[Path]:
+def write_report(bundles: Sequence[Bundle], out: Path, *, with_figures: bool = True,
+                 n_boot: int = DEFAULT_N_BOOT) -> list[Path]:
     """Write every table (``<out>/<bundle>/<table>.md``), ``<out>/report.md``, the figures
     (``<out>/<bundle>/figures/``) and ``<out>/report.html``; the files written."""
     out = Path(out)
@@ -210,7 +209,7 @@ def write_report(bundles: Sequence[Bundle], out: Path, *, with_figures: bool = T
     all_secs: list[Section] = []
     pngs: list[Path] = []
     for b in bundles:
-        secs = sections(b)
+        secs = sections(b, n_boot=n_boot)
         all_secs += secs
         for s in secs:
             path = out / f"{s.key}.md"
@@ -218,7 +217,7 @@ def write_report(bundles: Sequence[Bundle], out: Path, *, with_figures: bool = T
             atomic_write_text(path, f"{s.table}\n")
             written.append(path)
         if with_figures:
-            made = figures(b, out / b.name / "figures")
+            made = figures(b, out / b.name / "figures", n_boot)
             written += made
             pngs += [p for p in made if p.suffix == ".png"]
     atomic_write_text(out / "report.md", report_markdown(all_secs))
@@ -230,9 +229,9 @@ _BLOCK = re.compile(r"(<!-- report:(?P<key>[\w./-]+) -->\n)(?P<body>.*?)(\n<!-- 
                     re.S)
 
 
-def readme_blocks(bundles: Sequence[Bundle]) -> dict[str, str]:
+def readme_blocks(bundles: Sequence[Bundle], n_boot: int = DEFAULT_N_BOOT) -> dict[str, str]:
     """Key → the Markdown table :func:`sections` makes, for every table of ``bundles``."""
-    return {s.key: s.table for b in bundles for s in sections(b)}
+    return {s.key: s.table for b in bundles for s in sections(b, n_boot=n_boot)}
 
 
 def _keys_in(text: str) -> list[str]:

@@ -25,7 +25,17 @@ import pandas as pd
 from analysis.labels import pool_training_seeds
 from analysis.metrics import whole_route_return
 from analysis.regret import regret_table
-from analysis.stats import DEFAULT_N_BOOT, controller_summary, holm, paired_comparison
+from analysis.stats import (
+    DEFAULT_N_BOOT,
+    at_floor,
+    bootstrap_p_floor,
+    controller_summary,
+    format_p,
+    holm,
+    holm_bounds,
+    paired_comparison,
+    required_n_boot,
+)
 from envs.gym.reward import DEFAULT_WAKE_PENALTY
 
 #: objective → (its return column in a trip table, its name in the tables)
@@ -208,37 +218,34 @@ def verdict_table(trips: pd.DataFrame, objectives: Sequence[str] = ("paper", "wh
                   n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
     """Per objective and pair (:func:`verdict_pairs`): the paired difference of the
     objective's return (a − b, 95 % interval; a pooled agent's training seeds resampled),
-    Holm over the objective's pairs, and the verdict "a scores higher": holds (Holm p ≤ α,
-    a > b), refuted (Holm p ≤ α, a < b) or undecided."""
+    Holm over the objective's pairs (at least :func:`analysis.stats.required_n_boot`
+    resamples; a Holm p resting on a p at the resampling floor printed "≤ …"), and the
+    verdict "a scores higher": holds (Holm p ≤ α, a > b), refuted (Holm p ≤ α, a < b) or
+    undecided."""
     pooled = pool_training_seeds(with_objectives(trips))
     rows = []
     for objective in objectives:
         col = OBJECTIVES[objective][0]
-        cmps = [(p, paired_comparison(pooled, p.a, p.b, col, n_boot=n_boot))
-                for p in verdict_pairs(trips)]
-        adjusted = holm([c.p for _, c in cmps]) if cmps else []
-        for (p, c), p_holm in zip(cmps, adjusted, strict=True):
+        pairs = verdict_pairs(trips)
+        # enough resamples that the floor is no limit at Holm's strictest threshold
+        b = max(n_boot, required_n_boot(len(pairs), ALPHA)) if pairs else n_boot
+        cmps = [(p, paired_comparison(pooled, p.a, p.b, col, n_boot=b)) for p in pairs]
+        raw = np.array([c.p for _, c in cmps], dtype=float)
+        floors = np.array([bootstrap_p_floor(c.boot) for _, c in cmps], dtype=float)
+        adjusted = holm(raw) if cmps else np.array([])
+        bounds = (holm_bounds(raw, [at_floor(x, f) for x, f in zip(raw, floors, strict=True)])
+                  if cmps else np.array([], dtype=bool))
+        for (p, c), p_holm, bound in zip(cmps, adjusted, bounds, strict=True):
             decided = p_holm <= ALPHA
             verdict = ("holds" if decided and c.diff > 0 else
                        "refuted" if decided and c.diff < 0 else "undecided")
             rows.append({
                 "objective": objective, "claim": f"{_code(p.a)} scores higher than {_code(p.b)}",
                 "difference a − b [95 % CI]": _ci(c.diff, c.lo, c.hi),
-                "Holm p": format_p(p_holm, n_boot, len(cmps)),
+                "Holm p": format_p(p_holm, bound=bool(bound)),
                 "verdict": verdict,
             })
     return pd.DataFrame(rows)
-
-
-def format_p(p: float, n_boot: int, n_tests: int = 1) -> str:
-    """A (Holm-adjusted) bootstrap p-value; at the resampling floor (2 / (B + 1) × the
-    Holm factor) printed as "≤ floor", since it is no measurement below it."""
-    if not np.isfinite(p):
-        return "—"
-    floor = min(1.0, 2.0 / (n_boot + 1) * n_tests)
-    if p <= floor * (1 + 1e-9):
-        return f"≤ {floor:.2g}"
-    return f"{p:.2g}"
 
 
 def penalty_table(trips: pd.DataFrame, penalties: Sequence[float] = PENALTIES) -> pd.DataFrame:
