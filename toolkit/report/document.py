@@ -38,6 +38,8 @@ class Section:
 
 def _timing_table(bundle: Bundle, n_boot: int = 0) -> pd.DataFrame:
     timing = bundle.manifest.get("timing") or {}
+    if not timing:
+        return pd.DataFrame()
     parts = timing.get("parts_wall_s") or {}
     rows = [{"part": "total", "wall time (min)": tables.nan_to_dash(
         float(timing.get("total_wall_s", float("nan"))) / 60)}]
