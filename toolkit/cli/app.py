@@ -13,6 +13,7 @@ from toolkit.cli import drive, evaluate, listing, report, repro, results, soak, 
 from toolkit.cli.bench import bench_app
 from toolkit.cli.errors import STATE, ErrorBoundary, closed_output, output_closed
 from toolkit.cli.maps import maps_app
+from toolkit.cli.tune import tune_cmd
 
 app = typer.Typer(
     cls=ErrorBoundary,
@@ -60,6 +61,7 @@ COMMANDS: dict[str, tuple[Callable[..., Any], dict[str, Any]]] = {
     "report": (report.report, {}),
     "repro": (repro.repro, {}),
     "train": (train.train_stub, {"cls": train.TrainCommand}),
+    "tune": (tune_cmd, {}),
     "soak": (soak.soak_cmd, {}),
     "controllers": (listing.list_controllers, {}),
     "show": (results.show_cmd, {}),
