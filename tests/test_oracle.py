@@ -11,7 +11,7 @@ from controllers.episode import run_episode
 from controllers.oracle import ClairvoyantOracle, OracleOptions, clairvoyant_bound
 from controllers.registry import make
 from envs.gym.env import SleepCruiseEnv
-from envs.gym.reward import late_rate
+from envs.gym.reward import DEFAULT_WAKE_PENALTY, late_rate, objective_return
 
 #: a 3-section trip (900 m, checkpoints every 300 m)
 THREE = {"route": {"length_m": 900.0}}
@@ -104,3 +104,73 @@ def test_bad_options_are_one_clear_line() -> None:
         make("oracle:width=3")
     with pytest.raises(ValueError, match="objective"):
         make("oracle:objective=fast")
+
+
+# ---- the whole-route objective -------------------------------------------------------------
+
+WHOLE = {"route": {"length_m": 1800.0}, "sleep": {"on_wake": "continue"}}
+
+
+def _whole_route(sections, wake_penalty: float) -> float:
+    return objective_return(sections["reward"], sections["woke"], "whole_route", wake_penalty)
+
+
+@pytest.mark.parametrize(("seed", "wake_penalty"), [(1, 0.1), (4, DEFAULT_WAKE_PENALTY)])
+def test_whole_route_bound_dominates_every_fixed_level(seed: int, wake_penalty: float) -> None:
+    oracle = make(f"oracle:objective=whole_route,wake_penalty={wake_penalty}")
+    ep = run_episode(oracle, SleepCruiseEnv(config=WHOLE), seed=seed)
+    bound = oracle.bound
+    assert bound.objective == "whole_route"
+    assert len(bound.levels) == len(ep.record.sections) == 6  # the whole route, wakes or not
+    # the replay earns the bound's whole-route return exactly, as the evaluation scores it
+    assert _whole_route(ep.record.sections, wake_penalty) == bound.objective_return
+    woken = []
+    for k in range(11):
+        other = run_episode(make(f"actn:{k}"), SleepCruiseEnv(config=WHOLE), seed=seed)
+        fixed = _whole_route(other.record.sections, wake_penalty)
+        assert fixed <= bound.objective_return + 1e-12, (k, fixed, bound.objective_return)
+        woken.append(bool(other.record.sections["woke"].any()))
+    # not a vacuous check: the fast levels wake the infant, so a wake-up is weighed
+    assert any(woken) and not all(woken)
+
+
+def test_whole_route_and_paper_bounds_differ_where_a_wake_up_pays_under_the_paper() -> None:
+    """Under the paper's return a wake-up in the last section costs nothing; under the
+    whole route it costs λ: the two bounds rank the same trip differently."""
+    env = SleepCruiseEnv(config=WHOLE)
+    env.reset(seed=1)
+    paper = clairvoyant_bound(env, OracleOptions(objective="paper", beam=4, levels=6))
+    env.reset(seed=1)
+    whole = clairvoyant_bound(env, OracleOptions(objective="whole_route", beam=4, levels=6,
+                                                 wake_penalty=5.0))
+    assert paper.objective == "reward" and paper.objective_return == paper.episode_return
+    assert whole.wake_sections == 0 < paper.wake_sections
+    assert whole.objective_return == pytest.approx(whole.episode_return, abs=1e-12)
+
+
+def test_whole_route_refuses_an_env_that_ends_at_a_wake_up() -> None:
+    env = SleepCruiseEnv(config={"route": {"length_m": 900.0}})  # on_wake terminate
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"on_wake = 'terminate'.*'continue'"):
+        clairvoyant_bound(env, OracleOptions(objective="whole_route"))
+    with pytest.raises(ValueError, match="on_wake"):
+        run_episode(make("oracle:objective=whole_route"),
+                    SleepCruiseEnv(config={"route": {"length_m": 900.0}}), seed=0)
+
+
+def test_options_of_the_objectives() -> None:
+    assert make("oracle:objective=paper").options.objective == "reward"
+    opts = make("oracle:objective=whole_route,wake_penalty=0.25").options
+    assert (opts.objective, opts.wake_penalty) == ("whole_route", 0.25)
+    assert make("oracle:wake_penalty=2").options.wake_penalty == 2.0
+    assert OracleOptions().wake_penalty == DEFAULT_WAKE_PENALTY
+    with pytest.raises(ValueError, match=r"wake_penalty = 'cheap': must be a number >= 0"):
+        make("oracle:wake_penalty=cheap")
+    with pytest.raises(ValueError, match=r"wake_penalty = -1\.0: .*greater than or equal to 0"):
+        make("oracle:wake_penalty=-1")
+    with pytest.raises(ValueError, match=r"wake_penalty = nan: .*finite"):
+        make("oracle:wake_penalty=nan")
+    with pytest.raises(ValueError, match=r"objective = 'fast'.*whole_route; paper is an alias"):
+        make("oracle:objective=fast")
+    with pytest.raises(ValueError, match=r"beam = '2\.5': must be an integer"):
+        make("oracle:beam=2.5")

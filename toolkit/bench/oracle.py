@@ -3,7 +3,13 @@
 For each default trip (setting, seed) the bound is searched at the given beam width and level
 grid, then with the beam doubled and with the level grid refined (twice as many steps); the
 bound's relative change under each refinement shows whether the defaults are converged
-(the target: < 1 %).
+(the target: < 1 %). Each trip's row also counts the sections the search simulated (env
+steps, its work) and the wall seconds per simulated section.
+
+``objective`` is one of :data:`controllers.oracle.OBJECTIVES` (``paper`` an alias of
+``reward``); the bound's value compared is its return under the objective
+(``Bound.objective_return``), or its late rate for ``late``. The trips are driven on after a
+wake-up (``sleep.on_wake = "continue"``), as in the evaluation.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from typing import Any
 
 from controllers.oracle import OracleOptions, clairvoyant_bound
 from envs.gym.env import SleepCruiseEnv
+from envs.gym.reward import DEFAULT_WAKE_PENALTY
 
 
 def _bound(setting: int, seed: int, opts: OracleOptions, env_config: dict[str, Any]):
@@ -23,7 +30,7 @@ def _bound(setting: int, seed: int, opts: OracleOptions, env_config: dict[str, A
 
 
 def _objective(bound: Any, opts: OracleOptions) -> float:
-    return bound.episode_return if opts.objective == "reward" else bound.late_rate
+    return bound.late_rate if opts.objective == "late" else bound.objective_return
 
 
 def _rel_change(a: float, b: float) -> float:
@@ -38,10 +45,13 @@ def bench_oracle(
     objective: str = "reward",
     refine: int = 3,
     convergence: bool = True,
+    wake_penalty: float = DEFAULT_WAKE_PENALTY,
 ) -> dict[str, Any]:
-    """Per-trip wall seconds of the bound, and its change when the beam or the grid doubles."""
+    """Per-trip wall seconds of the bound, and its change when the beam or the grid doubles
+    (``wake_penalty``: λ of the ``whole_route`` objective, reward units)."""
     env_config: dict[str, Any] = {"sleep": {"on_wake": "continue"}}
-    base = OracleOptions(beam=beam, levels=levels, objective=objective, refine=refine)
+    base = OracleOptions(beam=beam, levels=levels, objective=objective, refine=refine,
+                         wake_penalty=float(wake_penalty))
     refined = {
         "beam_x2": base.model_copy(update={"beam": 2 * beam}),
         "levels_x2": base.model_copy(update={"levels": 2 * levels - 1}),
@@ -52,7 +62,9 @@ def bench_oracle(
         row: dict[str, Any] = {
             "setting": setting, "seed": seed, "wall_s": b.wall_s,
             "sections": len(b.levels), "sections_simulated": b.sections_simulated,
-            "episode_return": b.episode_return, "late_rate": b.late_rate,
+            "seconds_per_section_simulated": b.wall_s / max(b.sections_simulated, 1),
+            "episode_return": b.episode_return, "objective_return": b.objective_return,
+            "late_rate": b.late_rate,
             "wake_sections": b.wake_sections, "levels": list(b.levels),
         }
         if convergence:
@@ -65,6 +77,7 @@ def bench_oracle(
         "options": base.model_dump(),
         "seconds_per_trip_median": statistics.median(t["wall_s"] for t in trips),
         "seconds_per_trip_max": max(t["wall_s"] for t in trips),
+        "sections_simulated_median": statistics.median(t["sections_simulated"] for t in trips),
         "target_seconds_per_trip": 30.0,
         "trips": trips,
     }
