@@ -81,12 +81,15 @@ def write_plots(study: Any, out: Path) -> dict[str, Path]:
         return files
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        warnings.simplefilter("ignore", UserWarning)  # "too few trials for importances"
         _save_axes(ovm.plot_optimization_history(study), out / "history.png")
         files["history"] = out / "history.png"
-        try:
-            ax = ovm.plot_param_importances(study)
-        except (ValueError, RuntimeError, ZeroDivisionError):
-            ax = None  # too few trials or parameters to rank
+        ax = None
+        if len(complete) >= 2:
+            try:
+                ax = ovm.plot_param_importances(study)
+            except (ValueError, RuntimeError, ZeroDivisionError):
+                ax = None  # too few trials or parameters to rank
         if ax is not None:
             _save_axes(ax, out / "importance.png")
             files["importance"] = out / "importance.png"
