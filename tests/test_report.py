@@ -219,3 +219,9 @@ def test_readme_results_tables_are_what_report_prints_for_the_shipped_bundles() 
     for doc in REPORTED_DOCS:
         drift = document.readme_drift(ROOT / doc, bundles, blocks)
         assert not drift, f"{doc}: blocks differ from `sleepcruise report`: {sorted(drift)}"
+
+
+def test_bench_oracle_takes_every_objective_and_refuses_others() -> None:
+    result = CliRunner().invoke(app, ["bench", "oracle", "--objective", "late_route"])
+    assert result.exit_code == 2
+    assert "--objective = 'late_route': allowed reward, late, whole_route" in result.output

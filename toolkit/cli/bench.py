@@ -156,8 +156,12 @@ def bench_oracle_cmd(
     beam: Annotated[int, typer.Option(help="nodes kept per section", min=1, max=4096)] = 8,
     levels: Annotated[int, typer.Option(
         help="candidate levels per section, evenly spaced over 0..10", min=2, max=101)] = 11,
-    objective: Annotated[str, typer.Option(help="reward (the paper's return) or late")
-                         ] = "reward",
+    objective: Annotated[str, typer.Option(
+        help="reward (the paper's return), late (the least late sequence that never wakes "
+        "the infant) or whole_route (every wake-up costs --wake-penalty)")] = "reward",
+    wake_penalty: Annotated[float, typer.Option(
+        help="whole_route: the price of one wake-up, in reward units", min=0.0, max=100.0)
+    ] = 1.5,
     refine: Annotated[int, typer.Option(
         help="local-search passes after the beam, each halving the level step", min=0, max=6)
     ] = 3,
@@ -170,11 +174,11 @@ def bench_oracle_cmd(
     when the beam doubles or the level grid is refined (converged: < 1 %)."""
     from toolkit.bench.oracle import bench_oracle
 
-    if objective not in ("reward", "late"):
-        fail(f"--objective = {objective!r}: allowed reward, late")
+    if objective not in ("reward", "late", "whole_route"):
+        fail(f"--objective = {objective!r}: allowed reward, late, whole_route")
     res = bench_oracle(seeds=tuple(int_list(seeds, "--seeds")), setting=setting, beam=beam,
                        levels=levels, objective=objective, refine=refine,
-                       convergence=convergence)
+                       convergence=convergence, wake_penalty=wake_penalty)
     if json_out:
         typer.echo(json.dumps(res))
         return
