@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import contextlib
 import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -441,8 +442,12 @@ class ClairvoyantOracle(Controller):
                     "oracle: no env bound; drive it with controllers.episode.run_episode"
                 )
             _check_env(self._env, self.options)
-            start = self._env.snapshot()  # the search's root, and where the trip goes on
-            self.bound = _bound(self._env, self.options, start)
+            start = self._env.snapshot()  # where the trip goes on, with its per-tick records
+            # the search branches the trip thousands of times: without the per-tick records
+            # in every snapshot (a recorded trip's would hold its ticks so far, tens of MB)
+            suspend = getattr(self._env, "without_tick_records", contextlib.nullcontext)
+            with suspend():
+                self.bound = _bound(self._env, self.options, self._env.snapshot())
             self._env.restore(start)
             self._plan = self.bound.levels
         level = self._plan[min(self._next, len(self._plan) - 1)]

@@ -174,3 +174,31 @@ def test_options_of_the_objectives() -> None:
         make("oracle:objective=fast")
     with pytest.raises(ValueError, match=r"beam = '2\.5': must be an integer"):
         make("oracle:beam=2.5")
+
+
+def test_a_recorded_trip_searches_without_tick_records_and_keeps_its_own() -> None:
+    """The evaluation records every tick; the search must not copy them into each of its
+    thousands of snapshots (it ran out of memory doing so), yet find the same bound and leave
+    the trip's own record whole."""
+    cfg = {"route": {"length_m": 1500.0}, "sleep": {"on_wake": "continue"}}
+    plain = run_episode(ClairvoyantOracle(OracleOptions(beam=3)), SleepCruiseEnv(config=cfg),
+                        seed=5)
+    oracle = ClairvoyantOracle(OracleOptions(beam=3))
+    env = SleepCruiseEnv(config={**cfg, "record_ticks": True})
+    sizes: list[int] = []
+    snapshot = env.snapshot
+
+    def counting_snapshot():  # every snapshot the search takes, with its tick count
+        snap = snapshot()
+        sizes.append(len((snap["env"] or {}).get("ticks", [])))
+        return snap
+
+    env.snapshot = counting_snapshot  # type: ignore[method-assign]
+    recorded = run_episode(oracle, env, seed=5)
+    assert list(recorded.record.sections["level"]) == list(plain.record.sections["level"])
+    assert recorded.record.sections.equals(plain.record.sections)
+    assert len(sizes) > 10 and max(sizes[1:]) == 0  # only the trip's own snapshot has ticks
+    ticks = recorded.record.ticks
+    assert ticks is not None and len(ticks["time_s"]) > 0
+    assert float(np.max(ticks["time_s"])) == pytest.approx(
+        float(recorded.record.sections["ata_s"].iloc[-1]), abs=0.02)

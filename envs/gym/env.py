@@ -9,6 +9,8 @@ with ``"continue"`` it drives on, counting wake-ups) and truncates at the route'
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import gymnasium as gym
@@ -98,6 +100,8 @@ class SleepCruiseEnv(gym.Env):
             self.action_space = spaces.Box(LEVEL_MIN, LEVEL_MAX, shape=(1,), dtype=np.float32)
         self.sleep_model = make_sleep_model(self.config.sleep)
         self.low_level: LongitudinalController | None = None
+        #: inside :meth:`without_tick_records`: sections record no ticks, snapshots carry none
+        self._ticks_suspended = False
         self._ep: dict[str, Any] | None = None
         self._scenario = None
 
@@ -281,7 +285,7 @@ class SleepCruiseEnv(gym.Env):
             **{name: float(x) for name, x in zip(STATE_FIELDS, vec, strict=True)},
         }
         ep["rows"].append(row)
-        if cfg.record_ticks:
+        if cfg.record_ticks and not self._ticks_suspended:
             ep["ticks"].append((T, level, i))
         if woke:
             ep["wake_count"] += 1
@@ -386,14 +390,30 @@ class SleepCruiseEnv(gym.Env):
         It carries its own trip (the scenario: route, signals, drivers; the trip's metadata
         and sections so far), so :meth:`restore` brings that trip back even after a
         ``reset()`` to another seed."""
+        ep = self._ep
+        if self._ticks_suspended and ep is not None:  # a search's branch: no per-tick records
+            ep = {**ep, "ticks": []}
         return {
             "backend": self.backend.snapshot(),
-            "env": copy.deepcopy(self._ep),
+            "env": copy.deepcopy(ep),
             "scenario": self._scenario,  # shared, never modified
             "config": self.config,
             "sleep": copy.deepcopy(self.sleep_model),
             "low_level": copy.deepcopy(self.low_level),
         }
+
+    @contextmanager
+    def without_tick_records(self) -> Iterator[None]:
+        """Within it, sections record no per-tick data and :meth:`snapshot` carries none: for a
+        search that branches the trip many times (the clairvoyant bound) and needs only the
+        sections. The trip's dynamics are the same; take the snapshot to come back to (with
+        its ticks) before entering, and restore it after."""
+        before = self._ticks_suspended
+        self._ticks_suspended = True
+        try:
+            yield
+        finally:
+            self._ticks_suspended = before
 
     def restore(self, snap: dict[str, Any]) -> None:
         """Back to a :meth:`snapshot`: its trip, simulation state, sleep model and low level.
