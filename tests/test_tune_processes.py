@@ -20,12 +20,16 @@ ROOT = Path(__file__).resolve().parents[1]
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
-def _start(out: Path, trials: int, sleep_s: float, storage: str | None = None):
+def _start(out: Path, trials: int, sleep_s: float, storage: str | None = None,
+           go: Path | None = None):
     args = [sys.executable, str(SUPPORT), str(out), str(trials), str(sleep_s)]
     if storage:
         args.append(storage)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    if go is not None:
+        env["TUNE_GO_FILE"] = str(go)
     return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+                            env=env)
 
 
 def _load(url: str) -> optuna.Study:
@@ -91,7 +95,10 @@ def test_killed_mid_trial_then_resumed_finishes_exactly_n(tmp_path) -> None:
 def test_two_processes_share_one_sqlite_study(tmp_path) -> None:
     url = f"sqlite:///{tmp_path / 'shared.db'}"
     n = 10
-    procs = [_start(tmp_path / f"p{i}", n, 0.3, url) for i in range(2)]
+    go = tmp_path / "go"
+    procs = [_start(tmp_path / f"p{i}", n, 0.3, url, go) for i in range(2)]
+    _wait_for(lambda: len(list(tmp_path.glob("go.*.ready"))) == 2)  # both imported
+    go.write_text("")
     for p in procs:
         out, err = p.communicate(timeout=300)
         assert p.returncode == 0, err.decode()[-2000:]

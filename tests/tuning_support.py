@@ -62,8 +62,16 @@ def ensure_registered() -> Family:
 
 
 if __name__ == "__main__":
+    import os
+
     ensure_registered()
     from toolkit.tuning import tune
+
+    go = os.environ.get("TUNE_GO_FILE")  # start together: say ready, wait for the go
+    if go:
+        Path(f"{go}.{os.getpid()}.ready").write_text("")
+        while not Path(go).exists():
+            time.sleep(0.05)
 
     out, trials = Path(sys.argv[1]), int(sys.argv[2])
     sleep_s = sys.argv[3] if len(sys.argv) > 3 else "0"

@@ -67,8 +67,8 @@ def _save_axes(ax: Any, path: Path) -> None:
 
 
 def write_plots(study: Any, out: Path) -> dict[str, Path]:
-    """history.png always (once a trial is complete), importance.png where Optuna can
-    compute importances (two complete trials, two searched parameters)."""
+    """history.png once a trial is complete, importance.png once two are (where Optuna can
+    compute importances)."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -17,6 +17,7 @@ import contextlib
 import copy
 import os
 import socket
+import time
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,8 @@ GRACE_S = 120
 #: SQLite: how long a writer waits for the file's lock (s) before failing.
 SQLITE_TIMEOUT_S = 120
 DB_NAME = "study.db"
+#: tries to open a new database that other processes are creating at the same moment
+CREATE_ATTEMPTS = 10
 OWNER_ATTRS = ("host", "pid")
 
 
@@ -52,15 +55,29 @@ def _requeue(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
 
 def make_storage(url: str) -> RDBStorage:
     """The RDB storage at ``url`` with heartbeats and the re-queue of stale trials."""
+    from sqlalchemy.exc import IntegrityError, OperationalError
+
     kwargs: dict[str, Any] = {}
     if url.startswith("sqlite"):
         kwargs = {"connect_args": {"timeout": SQLITE_TIMEOUT_S}}
-    try:
-        return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=HEARTBEAT_S,
-                          grace_period=GRACE_S, heartbeat_stale_trial_callback=_requeue)
-    except Exception as err:  # sqlalchemy's errors: a bad URL, a missing driver, no server
-        raise ValueError(f"--storage {url!r}: cannot open it ({type(err).__name__}: "
-                         f"{str(err).splitlines()[0] if str(err) else ''})") from None
+    for attempt in range(CREATE_ATTEMPTS):
+        try:
+            return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=HEARTBEAT_S,
+                              grace_period=GRACE_S, heartbeat_stale_trial_callback=_requeue)
+        except (OperationalError, IntegrityError) as err:
+            # processes creating one new database together race on its tables: try again
+            if attempt + 1 < CREATE_ATTEMPTS:
+                time.sleep(0.2 * (attempt + 1))
+                continue
+            raise ValueError(_cannot(url, err)) from None
+        except Exception as err:  # sqlalchemy's errors: a bad URL, a missing driver
+            raise ValueError(_cannot(url, err)) from None
+    raise AssertionError("unreachable")
+
+
+def _cannot(url: str, err: Exception) -> str:
+    first = str(err).splitlines()[0] if str(err) else ""
+    return f"--storage {url!r}: cannot open it ({type(err).__name__}: {first})"
 
 
 def owner() -> dict[str, Any]:
