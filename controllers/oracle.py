@@ -46,8 +46,8 @@ controller a car could run, and it is named so in every table.
 from __future__ import annotations
 
 import bisect
-import math
 import contextlib
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Literal

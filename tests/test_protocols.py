@@ -119,7 +119,8 @@ def test_repro_hook_trains_and_labels_agents_by_protocol(
     assert [a.label for a in gen] == ["LSTM-gen", "TF-gen"]
     ks = repro_protocols.paper_settings(2)
     assert [a.label for a in paper] == [f"{p}-s{k}" for k in ks for p in ("LSTM", "TF")]
-    assert gen[0].spec == f"LSTM-gen=ppo-lstm:{opts.results_dir / 'protocols/generalisation/lstm/seed0'}"
+    seed0 = opts.results_dir / "protocols" / "generalisation" / "lstm" / "seed0"
+    assert gen[0].spec == f"LSTM-gen=ppo-lstm:{seed0}"
     assert calls[0]["settings"] == tuple(get_split("train").settings)
     assert calls[2]["setting"] == ks[0] and calls[2]["settings"] is None
     n = len(calls)

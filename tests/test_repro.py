@@ -107,10 +107,10 @@ def test_fig3_trains_judges_and_draws(tmp_path: Path, monkeypatch: pytest.Monkey
 
 def test_training_is_called_from_one_place_only() -> None:
     """PPO training (``controllers.ppo.train``) is called only by toolkit/repro/training.py
-    here (and by the `train` command)."""
+    here (and by the `train` command and the tuner's PPO families)."""
     import re
 
-    allowed = {"toolkit/repro/training.py", "toolkit/cli/train.py"}
+    allowed = {"toolkit/repro/training.py", "toolkit/cli/train.py", "toolkit/tuning/ppo.py"}
     hits = []
     for pkg in ("toolkit", "paper_repro", "analysis"):
         for path in (ROOT / pkg).rglob("*.py"):
