@@ -118,7 +118,7 @@ def _table_rows(text: str, first_cell: str) -> list[str]:
 
 def test_the_readme_verdict_table_is_the_results_table() -> None:
     """The main table is copied into the README: both copies must stay the same."""
-    first = "| `actn:2` | 100 |"
+    first = "| `actn:2` | — | 100 |"
     readme = _table_rows((ROOT / "README.md").read_text(encoding="utf-8"), first)
     results = _table_rows((DOCS / "results.md").read_text(encoding="utf-8"), first)
     assert readme, "the README has no verdict table"

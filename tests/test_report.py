@@ -191,6 +191,13 @@ def test_readme_blocks_round_trip(tmp_path: Path) -> None:
     assert document.update_readme(readme, [bundle], blocks) == ["t/bounds"]
     assert document.readme_drift(readme, [bundle], blocks) == {}
     assert readme.read_text().startswith("x\n<!-- report:t/bounds -->\n| bound |")
+    # empty blocks side by side: each is its own block, the text between them stays
+    readme.write_text("a\n<!-- report:t/bounds -->\n<!-- /report -->\nmiddle\n"
+                      "<!-- report:t/penalty -->\n<!-- /report -->\nz\n")
+    assert document.update_readme(readme, [bundle], blocks) == ["t/bounds", "t/penalty"]
+    text = readme.read_text()
+    assert "\nmiddle\n" in text and text.endswith("<!-- /report -->\nz\n")
+    assert document.readme_drift(readme, [bundle], blocks) == {}
     readme.write_text("<!-- report:t/nothing -->\n\n<!-- /report -->\n")
     with pytest.raises(ValueError, match="name no table"):
         document.update_readme(readme, [bundle], blocks)

@@ -215,14 +215,21 @@ def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
     # the shipped agents were trained on the generated maps: reused there ...
     opts = repro_options.ReproOptions(out=tmp_path / "a", oracle=False, map_kind="town07")
     assert opts.results_dir == tmp_path / "a" / "full-generated"
-    assert repro_stages.pending_training(opts, ["claims"]) == []  # nothing to train: reused
+    # seed 0 of each generalisation agent is the shipped one; seeds 1 and 2 train
+    pending = repro_stages.pending_training(opts, ["claims"])
+    assert sorted((j.policy, j.seed) for j in pending) == [
+        ("lstm", 1), ("lstm", 2), ("transformer", 1), ("transformer", 2)]
     for policy in ("lstm", "transformer"):
         run = opts.results_dir / "protocols" / "generalisation" / policy / "seed0"
         assert (run / "model" / "model.json").is_file()
+    one_seed = repro_options.ReproOptions(out=tmp_path / "a1", oracle=False, map_kind="town07",
+                                          agent_seeds=1)
+    assert repro_stages.pending_training(one_seed, ["claims"]) == []  # nothing: reused
     again = repro_options.ReproOptions(out=tmp_path / "b", oracle=False, retrain=True,
                                        map_kind="town07")
     jobs = repro_stages.pending_training(again, ["claims"])
-    assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
+    assert sorted((j.policy, j.seed) for j in jobs) == [
+        (p, k) for p in ("lstm", "transformer") for k in range(3)]
     assert all(j.iterations == 2000 for j in jobs)
     # Fig. 3's seed-0 runs are the shipped :paper agents, with their reward logs
     f3_jobs = repro_stages.pending_training(opts, ["fig3"])
@@ -234,7 +241,7 @@ def test_paper_scale_reuses_the_shipped_agents_unless_retrain(tmp_path) -> None:
     # ... but not on CARLA's Town07, the default map, where they are trained on Town07
     town = repro_options.ReproOptions(out=tmp_path / "c", oracle=False)
     jobs = repro_stages.pending_training(town, ["claims"])
-    assert sorted(j.policy for j in jobs) == ["lstm", "transformer"]
+    assert sorted(j.policy for j in jobs) == ["lstm"] * 3 + ["transformer"] * 3
     assert all(j.opts.map_kind == "carla-town07" for j in jobs)
     assert not (town.results_dir / "protocols" / "generalisation" / "lstm").exists()
     assert len(repro_stages.pending_training(town, ["fig3"])) == 6

@@ -52,28 +52,49 @@ def _timing_table(bundle: Bundle, n_boot: int = 0) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _claims(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
-    """The paper's claims (:func:`analysis.claims.evaluate_claims`) one row per component:
-    the claim and its verdict, which agents (the labels pooled) or baselines it tests, the
-    paired difference with its interval and the Holm-adjusted p (a bound where a p at the
-    resampling floor makes it one: "≤ …", :func:`analysis.stats.format_p`)."""
+def _claims_table(bundle: Bundle, n_boot: int) -> pd.DataFrame:
+    """The paper's claims (:func:`analysis.claims.evaluate_claims`, which raises ``n_boot`` to
+    what its Holm correction needs), one row per component."""
     from analysis.claims import evaluate_claims
+
+    table = evaluate_claims(bundle.trips, n_boot=n_boot)
+    return table[table["metric"].notna()]
+
+
+def _holm_p(r: object) -> str:
     from analysis.stats import format_p
 
-    table = evaluate_claims(bundle.trips, n_boot=n_boot)  # raised to what Holm needs
+    p = format_p(r.p_holm, bound=bool(r.p_holm_bound))  # type: ignore[attr-defined]
+    if r.expect == "≈":  # type: ignore[attr-defined]
+        p += f"; equivalence {format_p(r.p_equiv_holm, bound=bool(r.p_equiv_holm_bound))}"  # type: ignore[attr-defined]
+    return p
+
+
+def _claims_detail(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
+    """One row per component: the claim and its verdict, which agents (the labels pooled) or
+    baselines it tests, the paired difference with its interval and the Holm-adjusted p (a
+    bound where a p at the resampling floor makes it one: "≤ …",
+    :func:`analysis.stats.format_p`)."""
+    rows = [{
+        "claim": r.claim, "tests": str(r.group).split(" (")[0], "verdict": r.verdict,
+        "component": f"{r.metric}: `{r.a}` {r.expect} `{r.b}`",
+        "difference [95 % CI]": tables.ci_text(r.diff, r.lo, r.hi, 3),
+        "Holm p": _holm_p(r), "outcome": r.outcome,
+    } for r in _claims_table(bundle, n_boot).itertuples()]
+    return pd.DataFrame(rows)
+
+
+def _claims(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
+    """One row per claim: its verdict, which agents or baselines it tests, and each
+    component's paired difference, Holm p and outcome in one cell."""
     rows = []
-    for r in table.itertuples():
-        if pd.isna(r.metric):
-            continue
-        p = format_p(r.p_holm, bound=bool(r.p_holm_bound))
-        if r.expect == "≈":
-            p += f"; equivalence {format_p(r.p_equiv_holm, bound=bool(r.p_equiv_holm_bound))}"
-        rows.append({
-            "claim": r.claim, "tests": r.group, "verdict": r.verdict,
-            "component": f"{r.metric}: `{r.a}` {r.expect} `{r.b}`",
-            "difference [95 % CI]": tables.ci_text(r.diff, r.lo, r.hi, 3),
-            "Holm p": p, "outcome": r.outcome,
-        })
+    for (claim, group), g in _claims_table(bundle, n_boot).groupby(["claim", "group"],
+                                                                   sort=False):
+        evidence = "; ".join(
+            f"{r.metric} `{r.a}` − `{r.b}` {r.diff:+.2f} [{r.lo:+.2f}, {r.hi:+.2f}], "
+            f"p {_holm_p(r)} ({r.outcome})" for r in g.itertuples())
+        rows.append({"claim": claim, "tests": str(group).split(" (")[0],
+                     "verdict": g["verdict"].iloc[0], "evidence (paired, Holm p)": evidence})
     return pd.DataFrame(rows)
 
 
@@ -98,10 +119,12 @@ _TABLES = (
     ("claims", "The paper's claims",
      lambda b: "paired tests on shared trips, decided at Holm-adjusted α = 0.05",
      _claims),
+    ("claims-detail", "The paper's claims, component by component",
+     lambda b: "every component's paired difference, Holm p and outcome", _claims_detail),
     ("verdicts", "RL against the MPCs and the best fixed level, under both objectives",
      lambda b: "paired difference of the objective's return on the same trips; Holm over "
                "each objective's pairs",
-     lambda b, n: tables.verdict_table(b.trips, n_boot=n)),
+     lambda b, n: tables.verdict_summary(b.trips, n_boot=n)),
     ("bounds", "The clairvoyant bound under each objective",
      lambda b: "each bound searched for its own objective; the paper's return lets a "
                "wake-up in the last section cost nothing",
@@ -227,8 +250,9 @@ def write_report(bundles: Sequence[Bundle], out: Path, *, with_figures: bool = T
     return [*written, out / "report.md", out / "report.html"]
 
 
-_BLOCK = re.compile(r"(<!-- report:(?P<key>[\w./-]+) -->\n)(?P<body>.*?)(\n<!-- /report -->)",
-                    re.S)
+#: ``<!-- report:KEY -->``, the table (possibly empty, never another marker), ``<!-- /report -->``
+_BLOCK = re.compile(r"<!-- report:(?P<key>[\w./-]+) -->\n(?P<body>(?:(?!<!-- /?report).)*?)\n?"
+                    r"<!-- /report -->", re.S)
 
 
 def readme_blocks(bundles: Sequence[Bundle], n_boot: int = DEFAULT_N_BOOT) -> dict[str, str]:
@@ -250,7 +274,8 @@ def update_readme(path: Path, bundles: Sequence[Bundle],
     if unknown:
         raise ValueError(f"{path}: report block(s) {unknown} name no table of the bundles "
                          f"(tables: {sorted(blocks)})")
-    new = _BLOCK.sub(lambda m: m.group(1) + blocks[m.group("key")] + m.group(4), text)
+    new = _BLOCK.sub(lambda m: f"<!-- report:{m.group('key')} -->\n{blocks[m.group('key')]}\n"
+                               "<!-- /report -->", text)
     atomic_write_text(path, new)
     return _keys_in(new)
 

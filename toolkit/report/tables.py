@@ -248,6 +248,19 @@ def verdict_table(trips: pd.DataFrame, objectives: Sequence[str] = ("paper", "wh
     return pd.DataFrame(rows)
 
 
+def verdict_summary(trips: pd.DataFrame, *, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
+    """:func:`verdict_table` with one row per pair and one column per objective:
+    ``difference [95 % CI], Holm p → verdict``."""
+    long = verdict_table(trips, n_boot=n_boot)
+    if long.empty:
+        return long
+    rows: dict[str, dict[str, str]] = {}
+    for r in long.itertuples():
+        rows.setdefault(r.claim, {"claim": r.claim})[OBJECTIVES[r.objective][1]] = (
+            f"{r._3}, p {r._4} → {r.verdict}")
+    return pd.DataFrame(list(rows.values()))
+
+
 def penalty_table(trips: pd.DataFrame, penalties: Sequence[float] = PENALTIES) -> pd.DataFrame:
     """The whole-route objective at each λ of ``penalties``: every controller's mean
     whole-route return (no bound: it was searched at the default λ only) and the best

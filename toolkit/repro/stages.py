@@ -185,7 +185,7 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
         frames = list(built.values())
         paths.append(tables.write_timing(opts, names, time.perf_counter() - t_run, dict(clock),
                                          frames[0] if frames else None))
-        if frames:
+        if frames and (opts.results_dir / "results.parquet").is_file():
             paths.append(write_bundle(opts))
     return paths
 
