@@ -9,6 +9,7 @@ trip is planned on that kind, so this leaf module imports nothing of the map cod
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -69,3 +70,16 @@ def map_kind(name: str) -> MapKind:
 def map_kinds_help() -> str:
     """``name: help; name: help; …`` for ``--help`` texts."""
     return "; ".join(f"{k.name}: {k.help}" for k in MAP_KINDS)
+
+
+def map_record(map_config: Any) -> dict[str, Any]:
+    """The map of an ``EnvConfig``'s ``map`` section for a JSON output or a benchmark's
+    result: ``kind``, ``label``, and the ``path`` (a map file) or ``map_seed`` (a generated
+    map) it needs. The one definition: the CLI and the benchmarks record it alike."""
+    row = map_kind(map_config.kind)
+    out: dict[str, Any] = {"kind": map_config.kind, "label": row.label}
+    if map_config.kind == "file":
+        out["path"] = map_config.path
+    elif row.seeded:
+        out["map_seed"] = map_config.map_seed
+    return out

@@ -17,16 +17,9 @@ def machine() -> dict[str, Any]:
 
 
 def map_of(config: Any) -> dict[str, Any]:
-    """The map a benchmark drove, for its result's ``map`` field: ``kind``, ``label`` and the
-    ``path`` (a map file) or ``map_seed`` (a generated map) it needs; ``config`` is an
-    :class:`envs.config.EnvConfig` (the same record as the CLI's ``--json`` outputs)."""
-    from envs.map_kinds import map_kind
+    """The map a benchmark drove, for its result's ``map`` field
+    (:func:`envs.map_kinds.map_record` of an :class:`envs.config.EnvConfig`'s map; the same
+    record as the CLI's ``--json`` outputs)."""
+    from envs.map_kinds import map_record
 
-    m = config.map
-    row = map_kind(m.kind)
-    out: dict[str, Any] = {"kind": m.kind, "label": row.label}
-    if m.kind == "file":
-        out["path"] = m.path
-    elif row.seeded:
-        out["map_seed"] = m.map_seed
-    return out
+    return map_record(config.map)

@@ -149,15 +149,11 @@ def map_line(cfg: Any) -> str:
 
 
 def map_record(cfg: Any) -> dict[str, Any]:
-    """The map of ``cfg`` for a JSON output: kind, label, and the path or seed it needs."""
-    m = cfg.map
-    row = map_kind(m.kind)
-    out: dict[str, Any] = {"kind": m.kind, "label": row.label}
-    if m.kind == "file":
-        out["path"] = m.path
-    elif row.seeded:
-        out["map_seed"] = m.map_seed
-    return out
+    """The map of ``cfg`` for a JSON output: kind, label, and the path or seed it needs
+    (:func:`envs.map_kinds.map_record`)."""
+    from envs.map_kinds import map_record as record
+
+    return record(cfg.map)
 
 
 def env_config(config: Path | None, map_flag: str | None = None):

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from toolkit.cli.options import ConfigOpt, MapOpt
+from toolkit.cli.options import DEFAULT_MAP, ConfigOpt, MapOpt
 
 
 def tune_cmd(
@@ -57,7 +57,7 @@ def tune_cmd(
     progress: Annotated[bool, typer.Option(
         "--progress/--no-progress", help="show a progress bar")] = True,
     config: ConfigOpt = None,
-    map_kind: MapOpt = None,
+    map_kind: MapOpt = DEFAULT_MAP,
 ) -> None:
     """Tune FAMILY's hyper-parameters on the validation split, with the same budget for every
     family, so RL and MPC are compared after equal tuning effort.
