@@ -254,7 +254,11 @@ def test_route_file_without_a_map_name_is_taken(tmp_path: Path) -> None:
 @pytest.fixture
 def trained(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
     """The TrainConfigs `train` would train (a stand-in records them)."""
-    import controllers.ppo.train
+    import importlib
+
+    # the module itself: `controllers.ppo.train` as an attribute can be the package's lazily
+    # exported function of that name once another test has asked the package for it
+    train_module = importlib.import_module("controllers.ppo.train")
 
     got: list[Any] = []
 
@@ -262,7 +266,7 @@ def trained(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
         got.append(cfg)
         return Path(out) / "model"
 
-    monkeypatch.setattr(controllers.ppo.train, "train", fake_train)
+    monkeypatch.setattr(train_module, "train", fake_train)
     return got
 
 
