@@ -55,13 +55,11 @@ from analysis.labels import (
 from analysis.stats import (
     DEFAULT_N_BOOT,
     TRIP_KEYS,
-    at_floor,
     bootstrap_one_sided_p,
     bootstrap_p_floor,
     controller_summary,
     format_p,
-    holm,
-    holm_bounds,
+    holm_with_bounds,
     paired_comparison,
     per_seed_summary,
     required_n_boot,
@@ -303,10 +301,7 @@ def evaluate_claims(
         df[col] = df[col].fillna(0).astype(int) if col in df else 0
     p_all = np.r_[df["p"].to_numpy(float), df["p_equiv"].to_numpy(float)]
     floors = np.r_[df["p_floor"].to_numpy(float), df["p_equiv_floor"].to_numpy(float)]
-    censored = np.array([at_floor(p, f) for p, f in zip(p_all, floors, strict=True)],
-                        dtype=bool)
-    adjusted = holm(p_all)
-    bound = holm_bounds(p_all, censored)
+    adjusted, bound = holm_with_bounds(p_all, floors)
     df["p_holm"] = adjusted[: len(df)]
     df["p_holm_bound"] = bound[: len(df)]
     df["p_equiv_holm"] = adjusted[len(df):]

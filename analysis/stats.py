@@ -463,6 +463,21 @@ def holm_bounds(pvalues: Sequence[float] | np.ndarray,
     return out
 
 
+def holm_with_bounds(pvalues: Sequence[float] | np.ndarray,
+                     floors: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Holm-adjusted p-values of a family (:func:`holm`) and which of them are only upper
+    bounds (:func:`holm_bounds`), where ``floors[i]`` is the resampling floor of
+    ``pvalues[i]`` (:func:`bootstrap_p_floor`; a p at it is censored, :func:`at_floor`)."""
+    p = np.asarray(pvalues, dtype=float)
+    f = np.asarray(floors, dtype=float)
+    if p.shape != f.shape:
+        raise ValueError(f"pvalues {p.shape} and floors {f.shape} differ in shape")
+    if p.size == 0:
+        return np.array([], dtype=float), np.array([], dtype=bool)
+    censored = np.array([at_floor(x, y) for x, y in zip(p, f, strict=True)], dtype=bool)
+    return holm(p), holm_bounds(p, censored)
+
+
 def _natural_key(name: str) -> list[tuple[int, int | str]]:
     """Sort key that orders embedded integers numerically ("fixed2" < "fixed10")."""
     return [(0, int(t)) if t.isdigit() else (1, t.lower()) for t in re.split(r"(\d+)", name) if t]

@@ -79,3 +79,19 @@ def test_required_n_boot_puts_the_floor_below_alpha_over_m(m: int, alpha: float)
 def test_required_n_boot_bad_input(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         required_n_boot(**kwargs)
+
+
+def test_holm_with_bounds_is_holm_and_its_bounds_at_once() -> None:
+    from analysis.stats import at_floor, holm, holm_bounds, holm_with_bounds
+
+    p = np.array([2 / 10_001, 0.01, 0.04, np.nan])
+    floors = np.array([2 / 10_001] * 4)
+    adjusted, bound = holm_with_bounds(p, floors)
+    np.testing.assert_array_equal(adjusted, holm(p))
+    np.testing.assert_array_equal(bound, holm_bounds(p, [at_floor(x, f) for x, f in
+                                                          zip(p, floors, strict=True)]))
+    assert bound[0] and not bound[1]
+    empty = holm_with_bounds([], [])
+    assert empty[0].size == 0 and empty[1].size == 0
+    with pytest.raises(ValueError, match="differ in shape"):
+        holm_with_bounds([0.1, 0.2], [0.01])

@@ -15,7 +15,6 @@ Objectives (:data:`OBJECTIVES`): ``paper`` scores a trip by the paper's episode 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,12 +26,10 @@ from analysis.metrics import whole_route_return
 from analysis.regret import regret_table
 from analysis.stats import (
     DEFAULT_N_BOOT,
-    at_floor,
     bootstrap_p_floor,
     controller_summary,
     format_p,
-    holm,
-    holm_bounds,
+    holm_with_bounds,
     paired_comparison,
     required_n_boot,
 )
@@ -230,11 +227,8 @@ def verdict_table(trips: pd.DataFrame, objectives: Sequence[str] = ("paper", "wh
         # enough resamples that the floor is no limit at Holm's strictest threshold
         b = max(n_boot, required_n_boot(len(pairs), ALPHA)) if pairs else n_boot
         cmps = [(p, paired_comparison(pooled, p.a, p.b, col, n_boot=b)) for p in pairs]
-        raw = np.array([c.p for _, c in cmps], dtype=float)
-        floors = np.array([bootstrap_p_floor(c.boot) for _, c in cmps], dtype=float)
-        adjusted = holm(raw) if cmps else np.array([])
-        bounds = (holm_bounds(raw, [at_floor(x, f) for x, f in zip(raw, floors, strict=True)])
-                  if cmps else np.array([], dtype=bool))
+        adjusted, bounds = holm_with_bounds([c.p for _, c in cmps],
+                                            [bootstrap_p_floor(c.boot) for _, c in cmps])
         for (p, c), p_holm, bound in zip(cmps, adjusted, bounds, strict=True):
             decided = p_holm <= ALPHA
             verdict = ("holds" if decided and c.diff > 0 else
@@ -255,9 +249,9 @@ def verdict_summary(trips: pd.DataFrame, *, n_boot: int = DEFAULT_N_BOOT) -> pd.
     if long.empty:
         return long
     rows: dict[str, dict[str, str]] = {}
-    for r in long.itertuples():
-        rows.setdefault(r.claim, {"claim": r.claim})[OBJECTIVES[r.objective][1]] = (
-            f"{r._3}, p {r._4} → {r.verdict}")
+    for r in long.to_dict(orient="records"):
+        rows.setdefault(r["claim"], {"claim": r["claim"]})[OBJECTIVES[r["objective"]][1]] = (
+            f"{r['difference a − b [95 % CI]']}, p {r['Holm p']} → {r['verdict']}")
     return pd.DataFrame(list(rows.values()))
 
 
@@ -293,4 +287,4 @@ def regret_frame(trips: pd.DataFrame, objective: str = "paper", *,
 
 def nan_to_dash(x: float) -> str:
     """``—`` for NaN, else the number to two decimals (for callers' own cells)."""
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else _fmt(float(x))
+    return _fmt(float(x))
