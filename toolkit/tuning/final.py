@@ -3,12 +3,16 @@ parameters from scratch (same schedule, the study's seed) in ``<out>/final/``; e
 then scores the winner on the **whole** validation split (the study may have used a subset).
 The result, ``final.json``, names the controller spec to compare; driving the ``test``
 split is left to the comparison (``sleepcruise evaluate`` / ``compare``), never done here.
+
+:func:`retrain_seeds` is the multi-seed final of a PPO family: the best parameters retrained
+from scratch once per training seed, as one population (the equal-budget stage,
+``sleepcruise repro budget``, gives every learned row three seeds); it trains, never scores.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -54,3 +58,40 @@ def run_final(result: Any, progress: bool = True,
         rec["train_config"] = best["train_config"]
     atomic_write_text(out / "final.json", json.dumps(rec, indent=1, default=str))
     return rec
+
+
+def retrain_seeds(best: Mapping[str, Any], env_config: Any, seeds: Sequence[int],
+                  out_dir: str | Path, progress: bool = True) -> list[str]:
+    """Retrain a PPO family's best trial (``best``: its ``best.json`` record,
+    :func:`~toolkit.tuning.outputs.best_record`) from scratch once per training seed, as one
+    population in ``out_dir`` (members ``seed<k>``, :func:`controllers.ppo.population.
+    train_population`; the same call again resumes it, or returns at once when done).
+
+    Every member has the trial's parameters, the study's options (schedule) and trips (the
+    ``train`` split's pool) and ``env_config`` — which must be the study's (its config id is
+    checked) —; only its ``seed`` differs. Returns the members' controller specs
+    (``ppo-<policy>:<out_dir>/seed<k>``). ValueError for a non-PPO family, no seeds, repeated
+    seeds or another env config."""
+    from controllers.ppo.config import make_train_config
+    from controllers.ppo.population import MemberSpec, train_population
+    from envs.config import make_env_config
+    from toolkit.runner import config_id
+    from toolkit.tuning import ppo
+    from toolkit.tuning.registry import get_family
+
+    fam = get_family(str(best["family"]))
+    policy = ppo.policy_of(fam.name)
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"seeds = {seeds}: allowed distinct integers >= 0, at least one")
+    env = make_env_config(env_config)
+    stored = best["settings"].get("env_config_id")
+    if stored is not None and stored != config_id(env):
+        raise ValueError(f"env config: the study of {fam.name} ran on config id {stored}, "
+                         f"the retraining would run on {config_id(env)}; give the study's")
+    options = fam.make_options(dict(best["settings"]["options"]))
+    members = [MemberSpec(f"seed{s}", make_train_config(
+        ppo.train_config(policy, dict(best["params"]), options, s, env))) for s in seeds]
+    out = Path(out_dir)
+    train_population(members, out, resume=True, progress=progress)
+    return [f"{fam.name}:{(out / m.name).resolve()}" for m in members]

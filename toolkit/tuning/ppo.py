@@ -78,6 +78,16 @@ def train_config(policy: str, params: dict[str, Any], options: PpoTuneOptions, s
     return data
 
 
+def policy_of(family: str) -> str:
+    """The network of a PPO family's name (``ppo-lstm`` → ``lstm``); ValueError for any other
+    family."""
+    policy = family.removeprefix("ppo-")
+    if family == policy or policy not in ("lstm", "transformer", "mlp"):
+        raise ValueError(f"family {family!r}: not a PPO family (allowed ppo-lstm, "
+                         "ppo-transformer, ppo-mlp)")
+    return policy
+
+
 def stages(options: PpoTuneOptions) -> list[int]:
     """The iteration counts after which a trial is evaluated (the last is ``iterations``)."""
     every, total = options.eval_every, options.iterations
