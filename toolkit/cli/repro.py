@@ -21,15 +21,19 @@ REPRO_QUICK_HELP = ("small run instead of the paper's scale: routes 1.5 km, resu
 #: The stages of `repro` (toolkit.repro.stages.stage_names(), checked by tests/test_cli.py).
 REPRO_STAGES = ("fig3", "fig4", "fig5", "fig6", "reward", "route", "timeseries", "regret",
                 "claims", "protocols")
+#: The opt-in stages, run only when named (toolkit.repro.stages.OPT_IN_STAGES).
+REPRO_OPT_IN_STAGES = ("budget",)
 
 
 def repro(
     figure: Annotated[
         list[str] | None,
         typer.Argument(
-            help=f"stages to run, only these: {' '.join(REPRO_STAGES)} (default: all). fig3 "
-            "trains (or reuses) the PPO agents; fig4-6 and timeseries run (or resume) the "
-            "evaluation and print the claims; reward and route need neither",
+            help=f"stages to run, only these: {' '.join(REPRO_STAGES)} (default: all), and "
+            f"only when named {' '.join(REPRO_OPT_IN_STAGES)}. fig3 trains (or reuses) the PPO "
+            "agents; fig4-6 and timeseries run (or resume) the evaluation and print the "
+            "claims; reward and route need neither; budget tunes every family with the same "
+            "CPU hours and prints the equal-budget verdict, RL vs MPC (docs/tuning.md)",
             show_default=False,
         ),
     ] = None,
@@ -52,6 +56,10 @@ def repro(
         "--retrain", help="train the generalisation agents instead of reusing the shipped "
         "ones (ppo-lstm:gen, ppo-transformer:gen; paper scale on the map they were trained "
         "on only)")] = False,
+    budget_cpu_h: Annotated[float | None, typer.Option(
+        "--budget-cpu-h", help="the budget stage's tuning budget, CPU hours per family (PPO's "
+        "training included), the same for every family; default 0.004 with --quick, 2 at "
+        "the paper's scale", show_default=False)] = None,
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
     from toolkit.repro.options import ReproOptions, check_map
@@ -72,8 +80,19 @@ def repro(
         fail(str(err))
     if not oracle and "regret" in (figure or []):
         fail("the regret stage needs the bound: drop --no-oracle")
+    if budget_cpu_h is not None:
+        from toolkit.repro.options import check_budget_cpu_h
+
+        try:
+            check_budget_cpu_h(budget_cpu_h)
+        except ValueError as err:
+            fail(str(err))
+        if "budget" not in (figure or []):
+            fail(f"--budget-cpu-h = {budget_cpu_h!r}: it sets the budget stage's budget; name "
+                 "the stage (sleepcruise repro budget --budget-cpu-h H)")
     paths = run(ReproOptions(out=out, quick=quick, workers=workers, map_kind=map_kind,
-                             protocols=choices[protocol], oracle=oracle, retrain=retrain),
+                             protocols=choices[protocol], oracle=oracle, retrain=retrain,
+                             budget_cpu_h=budget_cpu_h),
                 figure or None)
     if paths:
         folders = sorted({str(Path(p).parent) for p in paths})

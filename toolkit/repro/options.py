@@ -1,8 +1,10 @@
 """Where and at what scale the reproduction runs: :class:`ReproOptions`, Fig. 3's
-:class:`Fig3Options`, the maps it drives and :func:`scale` (the trips, the env)."""
+:class:`Fig3Options`, the maps it drives, :func:`scale` (the trips, the env) and the
+equal-budget stage's :class:`BudgetScale` (:func:`budget_scale`)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,16 @@ REPRO_MAP = "carla-town07"
 #: Training seeds of every learned controller at the paper's scale: a learned result moves
 #: with its training seed (Fig. 3), so each agent is trained three times (seeds 0, 1, 2).
 AGENT_SEEDS = 3
+#: The families the equal-budget stage (``sleepcruise repro budget``) tunes, each with the
+#: same CPU-hour budget, in the verdict table's order.
+BUDGET_FAMILIES: tuple[str, ...] = ("ppo-lstm", "ppo-transformer", "mpc-osqp", "mpc-casadi",
+                                    "actn")
+#: The budget stage's default CPU hours per family: the quick scale's (a few trials each),
+#: the paper scale's (≈ 15 PPO trials at the paper's schedule; pass ``--budget-cpu-h``).
+BUDGET_CPU_H_QUICK = 0.003
+BUDGET_CPU_H_FULL = 2.0
+#: Training seeds (0, 1, 2) of every learned row of the budget stage, at both scales.
+BUDGET_SEEDS = 3
 
 
 @dataclass(frozen=True)
@@ -59,11 +71,22 @@ class ReproOptions:
     #: train the generalisation agents even where a shipped agent of the paper's scale exists
     #: (:func:`~toolkit.repro.training.reuse_shipped_agents`)
     retrain: bool = False
+    #: the budget stage's CPU hours per family (:func:`check_budget_cpu_h`); None: the
+    #: scale's (:data:`BUDGET_CPU_H_QUICK`, :data:`BUDGET_CPU_H_FULL`)
+    budget_cpu_h: float | None = None
 
     def __post_init__(self) -> None:
         check_map(self.map_kind)
         if self.agent_seeds is not None and self.agent_seeds < 1:
             raise ValueError(f"agent_seeds = {self.agent_seeds}: allowed >= 1")
+        if self.budget_cpu_h is not None:
+            check_budget_cpu_h(self.budget_cpu_h)
+
+    @property
+    def budget(self) -> BudgetScale:
+        """The budget stage's set-up at this scale (:func:`budget_scale`), with this run's
+        budget."""
+        return budget_scale(self.quick, self.budget_cpu_h)
 
     @property
     def n_agent_seeds(self) -> int:
@@ -166,3 +189,78 @@ class Fig3Options:
         from analysis.convergence import default_window
 
         return seeds, iterations, self.window or default_window(iterations)
+
+
+def check_budget_cpu_h(value: object) -> float:
+    """``value`` as CPU hours per family if it is a finite number > 0; else ValueError of
+    one line naming ``--budget-cpu-h``, the value and what is allowed."""
+    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+          and math.isfinite(float(value)) and float(value) > 0)
+    if not ok:
+        raise ValueError(f"--budget-cpu-h = {value!r}: allowed a finite number of CPU hours "
+                         f"> 0 per family (default: {BUDGET_CPU_H_QUICK:g} with --quick, "
+                         f"{BUDGET_CPU_H_FULL:g} at the paper's scale)")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class BudgetScale:
+    """The equal-budget stage's set-up (``sleepcruise repro budget``, docs/tuning.md).
+
+    budget_cpu_h: every family's tuning budget (CPU hours, PPO's training included);
+    trials: the studies' trial cap, far above what the budget allows (the budget binds);
+    validation_trips: the seeded subset of the validation split trials are scored on (None:
+    all 20); ppo_options / ppo_space: the PPO families' ``--option`` / ``--space`` entries
+    (the paper's schedule at full scale); seeds: training seeds of every learned row
+    (:data:`BUDGET_SEEDS`); over_mpc_iterations / over_mpc_n_steps: the schedule of the LSTM
+    over the tuned MPC (the paper's 2000 × 20 at full scale); families:
+    :data:`BUDGET_FAMILIES`; seed: the studies' seed (sampler, subset, PPO's trial runs).
+    """
+
+    budget_cpu_h: float
+    trials: int
+    validation_trips: int | None
+    ppo_options: tuple[tuple[str, int], ...]
+    ppo_space: tuple[str, ...]
+    seeds: int
+    over_mpc_iterations: int
+    over_mpc_n_steps: int
+    families: tuple[str, ...] = BUDGET_FAMILIES
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_budget_cpu_h(self.budget_cpu_h)
+        if self.seeds < BUDGET_SEEDS:
+            raise ValueError(f"seeds = {self.seeds}: allowed >= {BUDGET_SEEDS} (a learned "
+                             "result moves with its training seed)")
+        unknown = [f for f in self.families if f not in BUDGET_FAMILIES]
+        if unknown or not self.families:
+            raise ValueError(f"families = {list(self.families)}: allowed a non-empty subset "
+                             f"of {list(BUDGET_FAMILIES)}")
+
+    def as_dict(self) -> dict[str, Any]:
+        """The set-up as plain JSON values (for the stage's manifest)."""
+        from dataclasses import asdict
+
+        out = asdict(self)
+        out["ppo_options"] = dict(self.ppo_options)
+        out["ppo_space"] = list(self.ppo_space)
+        out["families"] = list(self.families)
+        return out
+
+
+def budget_scale(quick: bool, budget_cpu_h: float | None = None) -> BudgetScale:
+    """The budget stage at the quick scale (a tiny budget, 1 validation trip, PPO trials of
+    4 iterations × 10 sections, the LSTM over the MPC 2 iterations × 5 sections) or the
+    paper's (the whole validation split, the paper's schedule); ``budget_cpu_h`` replaces
+    the scale's budget."""
+    budget = check_budget_cpu_h(budget_cpu_h) if budget_cpu_h is not None else (
+        BUDGET_CPU_H_QUICK if quick else BUDGET_CPU_H_FULL)
+    if quick:
+        return BudgetScale(budget_cpu_h=budget, trials=1000, validation_trips=1,
+                           ppo_options=(("iterations", 4), ("eval_every", 4), ("n_steps", 10)),
+                           ppo_space=("batch_size=5,10",), seeds=BUDGET_SEEDS,
+                           over_mpc_iterations=2, over_mpc_n_steps=5)
+    return BudgetScale(budget_cpu_h=budget, trials=1000, validation_trips=None,
+                       ppo_options=(), ppo_space=(), seeds=BUDGET_SEEDS,
+                       over_mpc_iterations=2000, over_mpc_n_steps=20)

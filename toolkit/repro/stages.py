@@ -1,6 +1,7 @@
-"""The stage runner: the stages of ``sleepcruise repro`` (:func:`stage_names`), checked
-before any work (:func:`check_request`), the agents they need trained up front
-(:func:`pending_training`), then run in order (:func:`run`)."""
+"""The stage runner: the stages of ``sleepcruise repro`` (:func:`stage_names`, the default
+set, and the opt-in ones, :data:`OPT_IN_STAGES`), checked before any work
+(:func:`check_request`), the agents they need trained up front (:func:`pending_training`),
+then run in order (:func:`run`)."""
 
 from __future__ import annotations
 
@@ -53,9 +54,21 @@ PRINT_STAGES = ("claims", "protocols")
 RESULTS_STAGES = ("fig4", "fig5", "fig6", "timeseries", "regret", "claims")
 
 
+#: Stages run only when named, never by default (the default reproduction is unchanged):
+#: ``budget``, the equal-budget verdict (:func:`toolkit.repro.budget.run_budget`: each family
+#: tuned with the same CPU hours, the winners on the held-out trips, RL vs MPC).
+OPT_IN_STAGES = ("budget",)
+
+
 def stage_names() -> list[str]:
-    """Every stage :func:`run` knows, in the order it runs them."""
+    """The default stages (what :func:`run` runs when none is named), in the order it runs
+    them; the opt-in ones (:data:`OPT_IN_STAGES`) are not among them."""
     return [*FIGURES, *PRINT_STAGES]
+
+
+def all_stage_names() -> list[str]:
+    """Every stage :func:`run` knows: the default ones, then the opt-in ones."""
+    return [*stage_names(), *OPT_IN_STAGES]
 
 
 def quick_description() -> str:
@@ -72,12 +85,14 @@ def quick_description() -> str:
 
 
 def check_request(names: Sequence[str] | None, protocols: Sequence[str]) -> list[str]:
-    """The stages to run (default: all, :func:`stage_names`); ValueError naming unknown
-    stages or protocols — checked before any work starts."""
+    """The stages to run (default: the default set, :func:`stage_names`; an opt-in stage only
+    when named); ValueError naming unknown stages or protocols — checked before any work
+    starts."""
     names = list(names or stage_names())
-    unknown = [f for f in names if f not in stage_names()]
+    unknown = [f for f in names if f not in all_stage_names()]
     if unknown:
-        raise ValueError(f"unknown figure(s) {unknown}; available: {stage_names()}")
+        raise ValueError(f"unknown figure(s) {unknown}; available: {stage_names()} and, "
+                         f"only when named, {list(OPT_IN_STAGES)}")
     bad = [p for p in protocols if p not in PROTOCOLS]
     if bad:
         raise ValueError(f"unknown protocol(s) {bad}; available: {list(PROTOCOLS)}")
@@ -132,16 +147,18 @@ def pending_training(opts: ReproOptions, names: Sequence[str]) -> list[training.
 
 
 def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
-    """Run the named stages (default: all, :func:`stage_names`) and nothing else; return the
-    files written.
+    """Run the named stages (default: all of the default set, :func:`stage_names`) and
+    nothing else; return the files written.
 
     Each figure stage prints the paths it wrote (Fig. 3 prints its own report); the paper's
     claims with their CIs are printed when a stage built the results table (fig4, fig5,
     fig6, timeseries) or ``claims`` is named; ``protocols`` (in the default run) prints each
     of ``opts.protocols`` other than ``generalisation`` (which joins the main table) as its
     own table (:func:`~toolkit.repro.protocols.ensure_protocol_results`). ``fig3``,
-    ``reward`` and ``route`` alone run no evaluation. Unknown names or protocols: SystemExit
-    before any work.
+    ``reward`` and ``route`` alone run no evaluation. ``budget`` (opt-in, run last) is the
+    equal-budget verdict (:mod:`toolkit.repro.budget`); alone it writes no ``timing.json``
+    of the main run (its own times are in ``budget/budget.json``). Unknown names or
+    protocols: SystemExit before any work.
     """
     default = not names
     try:
@@ -150,9 +167,23 @@ def run(opts: ReproOptions, names: Sequence[str] | None = None) -> list[Path]:
             names = [n for n in names if n != "regret"]
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    paths: list[Path] = []
     print(f"map: {options.map_name(opts.map_kind)} (map.kind = {opts.map_kind!r}); results in "
           f"{opts.results_dir}", flush=True)
+    main = [n for n in names if n not in OPT_IN_STAGES]
+    paths = _run_main(opts, main) if main else []
+    if "budget" in names:
+        from toolkit.repro.budget import run_budget
+
+        made = run_budget(opts)
+        print("\n".join(map(str, made)))
+        paths += made
+    return paths
+
+
+def _run_main(opts: ReproOptions, names: Sequence[str]) -> list[Path]:
+    """The default set's stages ``names`` (:func:`run`), with the run's ``timing.json`` and,
+    where the comparison ran, its results bundle."""
+    paths: list[Path] = []
     t_run = time.perf_counter()
     with results.one_run() as (built, clock):
         # every agent the stages need, trained up front (as populations: Fig. 3's seeds of a

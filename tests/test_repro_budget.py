@@ -1,0 +1,341 @@
+"""`sleepcruise repro budget`: the equal-budget verdict. An opt-in stage (not in the default
+set); its budget flag refused in one line; the verdict's pairs, Holm and holds / refuted on
+constructed tables; the tuning curves never fall; and one real run end to end, shrunk (three
+families, one test setting × two seeds, 600 m routes, a budget of seconds), which never drives
+a test trip while tuning or training, gives every learned row three seeds and resumes."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from analysis.labels import pool_training_seeds, seed_label
+from envs.gym.env import SleepCruiseEnv
+from toolkit import cli
+from toolkit.cli import repro as repro_cmd
+from toolkit.protocol import get_split
+from toolkit.repro import budget, budget_curves, budget_verdict
+from toolkit.repro import options as repro_options
+from toolkit.repro import stages as repro_stages
+
+
+def invoke(*args: object):
+    return CliRunner().invoke(cli.app, [str(a) for a in args], prog_name="sleepcruise")
+
+
+def one_line_error(result) -> str:
+    assert result.exit_code == 2, result.output
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    assert "Traceback" not in result.output
+    return err
+
+
+# ------------------------------------------------------------------ the stage and its flag
+def test_budget_is_opt_in_not_a_default_stage() -> None:
+    assert "budget" not in repro_stages.stage_names()
+    assert "budget" not in repro_stages.check_request(None, ())  # the default run
+    assert repro_stages.check_request(["budget"], ()) == ["budget"]
+    assert repro_stages.all_stage_names()[-1] == "budget"
+    assert repro_cmd.REPRO_OPT_IN_STAGES == repro_stages.OPT_IN_STAGES
+    assert "budget" not in repro_cmd.REPRO_STAGES
+
+
+@pytest.mark.parametrize(("value", "needle"), [
+    ("-1", "--budget-cpu-h = -1.0"), ("0", "--budget-cpu-h = 0.0"),
+    ("nan", "--budget-cpu-h = nan"), ("inf", "--budget-cpu-h = inf"),
+    ("abc", "'--budget-cpu-h'"),
+])
+def test_bad_budget_is_one_line_naming_the_flag(value: str, needle: str, tmp_path) -> None:
+    err = one_line_error(invoke("repro", "budget", "--quick", "--out", tmp_path,
+                                "--budget-cpu-h", value))
+    assert needle in err, err
+    if value != "abc":  # typer's own message for a non-number
+        assert "> 0" in err
+    assert not (tmp_path / "quick" / "budget").exists()  # refused before any work
+
+
+def test_budget_flag_needs_the_stage_and_options_check_it(tmp_path) -> None:
+    err = one_line_error(invoke("repro", "fig3", "--quick", "--out", tmp_path,
+                                "--budget-cpu-h", "0.5"))
+    assert "--budget-cpu-h = 0.5" in err and "repro budget" in err
+    for bad in (0, -2.0, float("nan"), "1", True):
+        with pytest.raises(ValueError, match="--budget-cpu-h"):
+            repro_options.ReproOptions(out=tmp_path, quick=True, budget_cpu_h=bad)
+    quick = repro_options.ReproOptions(out=tmp_path, quick=True)
+    assert quick.budget.budget_cpu_h == repro_options.BUDGET_CPU_H_QUICK
+    assert repro_options.ReproOptions(out=tmp_path).budget.budget_cpu_h == (
+        repro_options.BUDGET_CPU_H_FULL)
+    assert repro_options.ReproOptions(out=tmp_path, budget_cpu_h=3).budget.budget_cpu_h == 3.0
+    assert quick.budget.families == repro_options.BUDGET_FAMILIES
+    assert quick.budget.seeds >= 3 and repro_options.budget_scale(False).seeds >= 3
+    with pytest.raises(ValueError, match="seeds = 2"):
+        replace(quick.budget, seeds=2)
+    # every study of the stage has the same budget, trips and seed
+    jobs = budget.tune_jobs(quick)
+    assert [j.family for j in jobs] == list(repro_options.BUDGET_FAMILIES)
+    assert {(j.budget_cpu_h, j.validation, j.seed) for j in jobs} == {
+        (repro_options.BUDGET_CPU_H_QUICK, 1, 0)}
+    assert all(j.out == tmp_path / "quick" / "budget" / j.family for j in jobs)
+
+
+# ------------------------------------------------------------------ the verdict's statistics
+RL = ("LSTM-tuned", "TF-tuned", "LSTM-over-OSQP")
+MPC = ("OSQP-tuned", "CasADi-tuned")
+
+
+def constructed(rl_shift: float, *, rl: tuple[str, ...] = RL, mpc: tuple[str, ...] = MPC,
+                noise: float = 0.05, seed: int = 0) -> pd.DataFrame:
+    """5 settings × 6 trip seeds; each RL row with 3 training seeds whose return is the MPCs'
+    plus ``rl_shift`` (trip effects shared, so the pairs are tight)."""
+    rng = np.random.default_rng(seed)
+    trips = [(k, s) for k in range(5) for s in range(6)]
+    base = {t: 0.5 + 0.1 * t[0] - 0.02 * t[1] for t in trips}
+    rows = []
+
+    def add(label: str, shift: float) -> None:
+        for k, s in trips:
+            rows.append({"controller": label, "setting": k, "seed": s,
+                         "accumulated_reward": base[k, s] + shift + rng.normal(0, noise),
+                         "late_rate_route": 0.1 - 0.2 * shift + rng.normal(0, noise),
+                         "late_rate": 0.1, "rel_max_movement": 0.5,
+                         "woke": bool(rng.random() < 0.2)})
+
+    for label in mpc:
+        add(label, 0.0)
+    for label in rl:
+        for t in range(3):
+            add(seed_label(label, t), rl_shift + 0.01 * t)
+    return pd.DataFrame(rows)
+
+
+def test_the_pairs_are_every_rl_row_against_every_mpc_and_holm_is_above_raw() -> None:
+    pairs = budget_verdict.verdict_pairs(RL, MPC)
+    assert pairs == [(a, b) for a in RL for b in MPC] and len(pairs) == 6
+    tests = budget_verdict.pair_tests(constructed(0.02), pairs, n_boot=2000)
+    assert list(dict.fromkeys(zip(tests["a"], tests["b"], strict=True))) == pairs
+    assert len(tests) == 6 * 3
+    assert set(tests["metric"]) == {"accumulated_reward", "late_rate_route", "woke"}
+    assert (tests["p_holm"] >= tests["p"] - 1e-12).all()
+    assert (tests["n_boot"] >= 7199).all()  # raised to what 18 Holm tests need
+    assert (tests["training_seeds_a"] == 3).all() and (tests["training_seeds_b"] == 1).all()
+    text = budget_verdict.format_pairs(tests)
+    lines = text.splitlines()
+    assert len(lines) == 7 and "Holm over 18 tests" in lines[0]
+    assert all(f" {a} vs {b}: " in line for (a, b), line in zip(pairs, lines[1:], strict=True))
+
+
+@pytest.mark.parametrize(("shift", "verdict"), [(0.3, "holds"), (-0.3, "refuted"),
+                                                (0.0, "undecided")])
+def test_a_clear_difference_decides_the_verdict(shift: float, verdict: str) -> None:
+    df = constructed(shift, noise=0.02)
+    tests = budget_verdict.pair_tests(df, budget_verdict.verdict_pairs(RL, MPC))
+    assert set(tests["verdict"]) == {verdict}
+    ret = tests[tests["metric"] == "accumulated_reward"]
+    assert np.allclose(ret["diff"], shift + 0.01, atol=0.03)
+    if shift:
+        assert (ret["p_holm"] <= 0.05).all()
+        assert set(ret["outcome"]) == {"better" if shift > 0 else "worse"}
+
+
+def test_rows_pool_the_training_seeds_and_carry_the_regret() -> None:
+    df = constructed(0.1, rl=("LSTM-tuned",), mpc=("OSQP-tuned",))
+    bound = df[df["controller"] == "OSQP-tuned"].assign(
+        controller="Bound", accumulated_reward=lambda d: d["accumulated_reward"] + 1.0)
+    df = pd.concat([df, bound], ignore_index=True)
+    roles = {"LSTM-tuned": budget.ROLE_RL, "OSQP-tuned": budget.ROLE_MPC,
+             "Bound": budget.ROLE_BOUND, "absent": budget.ROLE_REFERENCE}
+    table = budget_verdict.row_table(df, roles, oracle="Bound")
+    assert list(table["controller"]) == ["LSTM-tuned", "OSQP-tuned", "Bound"]
+    assert list(table["n_training_seeds"]) == [3, 1, 1]
+    assert list(table["n_trips"]) == [90, 30, 30]
+    lstm = table.set_index("controller").loc["LSTM-tuned"]
+    assert lstm["reward_regret"] == pytest.approx(0.9, abs=0.05)
+    assert lstm["reward_regret_lo"] < lstm["reward_regret"] < lstm["reward_regret_hi"]
+    assert np.isnan(table.set_index("controller").loc["Bound", "reward_regret"])
+    assert "LSTM-tuned*" in budget_verdict.format_rows(table)
+
+
+def test_the_winners_become_rows_with_three_seeds(tmp_path) -> None:
+    """From the studies' best records: a PPO winner is retrained with seeds 0-2 (three
+    labelled specs), actn's is BestFixed<k>, the MPC's is its spec, and the RL-over-MPC agent
+    sits on the tuned OSQP without its level; a family without a complete trial has no
+    row."""
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True)
+    osqp = "mpc-osqp:level=6.5,horizon=4,w_jerk=2"
+    tuned = {"ppo-lstm": {"best": {"trial": 7, "params": {}, "spec": "ppo-lstm:x"}},
+             "ppo-transformer": {"best": None},
+             "mpc-osqp": {"best": {"trial": 3, "params": {"level": 6.5}, "spec": osqp}},
+             "mpc-casadi": {"best": {"trial": 0, "params": {}, "spec": "mpc-casadi:level=2"}},
+             "actn": {"best": {"trial": 4, "params": {"level": 4}, "spec": "actn:4"}}}
+    rows, units = budget.plan_rows(opts, tuned)
+    assert [(r.label, r.role) for r in rows] == [
+        ("LSTM-tuned", budget.ROLE_RL), ("LSTM-over-OSQP", budget.ROLE_OVER_MPC),
+        ("OSQP-tuned", budget.ROLE_MPC), ("CasADi-tuned", budget.ROLE_MPC),
+        ("BestFixed4-tuned", budget.ROLE_FIXED)]
+    by = {r.label: r for r in rows}
+    winner = (budget.stage_dir(opts) / "ppo-lstm" / "winner" / "trial00007").resolve()
+    assert by["LSTM-tuned"].specs == tuple(
+        f"{seed_label('LSTM-tuned', k)}=ppo-lstm:{winner / f'seed{k}'}" for k in range(3))
+    assert all(s.endswith(",low_level=mpc-osqp:horizon=4,w_jerk=2")
+               for s in by["LSTM-over-OSQP"].specs) and len(by["LSTM-over-OSQP"].specs) == 3
+    assert by["BestFixed4-tuned"].specs == ("BestFixed4-tuned=actn:4",)
+    assert by["OSQP-tuned"].specs == (f"OSQP-tuned={osqp}",)
+    assert [u.label for u in units] == ["LSTM-tuned", "LSTM-over-OSQP"]
+    assert all(u.seeds == (0, 1, 2) for u in units)
+    over = [json.loads(c) for c in units[1].configs]
+    assert [c["seed"] for c in over] == [0, 1, 2]
+    assert {c["low_level"] for c in over} == {"mpc-osqp:horizon=4,w_jerk=2"}
+    assert {tuple(c["settings"]) for c in over} == {tuple(get_split("train").settings)}
+    assert budget.mpc_seat("mpc-osqp:level=5") == "mpc-osqp"
+
+
+# ------------------------------------------------------------------ tuning curves
+def test_a_tuning_curve_is_the_best_complete_value_so_far() -> None:
+    trials = pd.DataFrame({
+        "trial": [3, 0, 1, 2, 4],
+        "state": ["COMPLETE", "PRUNED", "COMPLETE", "PRUNED", "COMPLETE"],
+        "value": [0.4, 0.9, 0.5, 2.0, 0.45],  # pruned values are never the winner
+        "cpu_s": [36.0, 360.0, 720.0, 36.0, 18.0]})
+    c = budget_curves.tuning_curve(trials)
+    assert list(c["trial"]) == [0, 1, 2, 3, 4]
+    assert np.allclose(c["cpu_h"], np.cumsum([360, 720, 36, 36, 18]) / 3600)
+    assert np.isnan(c["best_value"].iloc[0])
+    assert list(c["best_value"].iloc[1:]) == [0.5, 0.5, 0.5, 0.5]
+
+
+# ------------------------------------------------------------------ one real run, shrunk
+FAMILIES = ("ppo-lstm", "mpc-osqp")
+
+
+def _tiny_scale(quick_scale):
+    def tiny(quick: bool, map_kind: str = repro_options.REPRO_MAP) -> dict:
+        s = quick_scale(quick, map_kind)
+        return {**s, "settings": s["settings"][:1], "seeds": s["seeds"][:2],
+                "env": {**s["env"], "route": {"length_m": 600.0}}}
+    return tiny
+
+
+def _tiny_budget(budget_scale):
+    def tiny(quick: bool, budget_cpu_h: float | None = None):
+        return replace(budget_scale(quick, budget_cpu_h), families=FAMILIES,
+                       ppo_options=(("iterations", 2), ("eval_every", 2), ("n_steps", 4)),
+                       ppo_space=("batch_size=2,4",), over_mpc_iterations=1,
+                       over_mpc_n_steps=2)
+    return tiny
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory):
+    """The stage run twice through the stage runner (the second resumes), every env reset
+    recorded, and where the comparison began."""
+    out = tmp_path_factory.mktemp("budget")
+    seen: list[tuple[int, int]] = []
+    marks: dict[str, int] = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(repro_options, "scale", _tiny_scale(repro_options.scale))
+        mp.setattr(repro_options, "budget_scale", _tiny_budget(repro_options.budget_scale))
+        reset = SleepCruiseEnv.reset
+
+        def spy(self, *, seed=None, options=None):
+            trip = (options or {}).get("trip_seed", seed)
+            seen.append((self.config.traffic.setting_index, int(trip)))
+            return reset(self, seed=seed, options=options)
+
+        mp.setattr(SleepCruiseEnv, "reset", spy)
+        compare = budget.compare
+
+        def marked(opts, rows):
+            marks.setdefault("compare", len(seen))
+            return compare(opts, rows)
+
+        mp.setattr(budget, "compare", marked)
+        opts = repro_options.ReproOptions(out=out, quick=True, workers=1, oracle=False,
+                                          budget_cpu_h=0.0015)
+        paths = repro_stages.run(opts, ["budget"])
+        d = budget.stage_dir(opts)
+        first = {f: pd.read_csv(d / f / "study.csv") for f in FAMILIES}
+        n_seen = len(seen)
+        again = repro_stages.run(opts, ["budget"])
+        second = {f: pd.read_csv(d / f / "study.csv") for f in FAMILIES}
+    return {"opts": opts, "dir": d, "paths": paths, "again": again, "seen": seen,
+            "n_first": n_seen, "marks": marks, "first": first, "second": second}
+
+
+def test_the_run_writes_the_verdict_figure_manifest_and_bundle(run) -> None:
+    d = run["dir"]
+    names = {Path(p).name for p in run["paths"]}
+    assert {budget.VERDICT_TXT, budget.ROWS_CSV, budget.PAIRS_CSV, budget.CURVES_CSV,
+            budget.CURVES_PNG, budget.MANIFEST_JSON, "bundle"} <= names
+    assert not (run["opts"].results_dir / "timing.json").exists()  # the main run's untouched
+    assert (d / budget.CURVES_PNG).read_bytes()[:4] == b"\x89PNG"
+    text = (d / budget.VERDICT_TXT).read_text()
+    assert "RL vs MPC at equal budget" in text and "0.0015 CPU h of tuning per family" in text
+    pairs = pd.read_csv(d / budget.PAIRS_CSV)
+    assert set(zip(pairs["a"], pairs["b"], strict=True)) == {
+        ("LSTM-tuned", "OSQP-tuned"), ("LSTM-over-OSQP", "OSQP-tuned")}
+    assert set(pairs["verdict"]) <= set(budget_verdict.VERDICTS)
+    assert (pairs["p_holm"] >= pairs["p"] - 1e-12).all()
+    manifest = json.loads((d / budget.MANIFEST_JSON).read_text())
+    assert manifest["setup"]["budget_cpu_h"] == 0.0015
+    assert manifest["training_seeds"] == [0, 1, 2]
+    assert "optuna" in manifest["versions"] and "numpy" in manifest["versions"]
+    for f in FAMILIES:
+        fam = manifest["families"][f]
+        assert fam["budget_cpu_h"] == 0.0015 and fam["spent_cpu_h"] > 0
+        assert fam["spent_cpu_h"] == pytest.approx(run["first"][f]["cpu_s"].sum() / 3600)
+        assert fam["winner"] is not None
+    bundle = json.loads((d / "bundle" / "manifest.json").read_text())
+    assert bundle["name"] == "quick-carla-town07-budget"
+
+
+def test_every_learned_row_has_three_training_seeds(run) -> None:
+    rows = pd.read_csv(run["dir"] / budget.ROWS_CSV)
+    learned = rows[rows["role"].isin([budget.ROLE_RL, budget.ROLE_OVER_MPC])]
+    assert set(learned["controller"]) == {"LSTM-tuned", "LSTM-over-OSQP"}
+    assert (learned["n_training_seeds"] >= 3).all()
+    assert set(rows["controller"]) == {"LSTM-tuned", "LSTM-over-OSQP", "OSQP-tuned"}
+    trips = pd.read_parquet(run["dir"] / "comparison" / "results.parquet")
+    pooled = pool_training_seeds(trips)
+    for label in learned["controller"]:
+        assert sorted(pooled.loc[pooled["controller"] == label, "training_seed"].unique()) == [
+            0, 1, 2]
+    over = trips.loc[trips["controller"] == "LSTM-over-OSQP", "spec"].iloc[0]
+    assert "low_level=mpc-osqp:" in over and "level=" not in over.split("low_level=")[1][:12]
+
+
+def test_tuning_and_training_never_drive_a_test_trip(run) -> None:
+    test = get_split("test")
+    val = get_split("validation")
+    train = get_split("train")
+    before = run["seen"][:run["marks"]["compare"]]
+    assert before
+    assert not [t for t in before if t[0] in test.settings or t[1] in test.seeds]
+    allowed = ({(k, s) for k in val.settings for s in val.seeds}
+               | {(k, s) for k in train.settings for s in train.seeds})
+    assert set(before) <= allowed
+    driven = set(run["seen"][run["marks"]["compare"]:run["n_first"]])
+    scaled = repro_options.scale(True)
+    assert driven == {(scaled["settings"][0], s) for s in scaled["seeds"][:2]}
+
+
+def test_the_tuning_curves_never_fall(run) -> None:
+    curves = pd.read_csv(run["dir"] / budget.CURVES_CSV)
+    assert set(curves["family"]) == set(FAMILIES)
+    for _, g in curves.groupby("family"):
+        best = g.sort_values("trial")["best_value"].dropna().to_numpy()
+        assert best.size and (np.diff(best) >= 0).all()
+        assert (np.diff(g.sort_values("trial")["cpu_h"].to_numpy()) >= 0).all()
+
+
+def test_running_again_resumes(run) -> None:
+    for f in FAMILIES:  # the budget was spent (or the grid done): no new trial
+        assert len(run["second"][f]) == len(run["first"][f])
+    assert len(run["seen"]) == run["n_first"]  # nothing trained or driven again
+    assert {Path(p).name for p in run["again"]} == {Path(p).name for p in run["paths"]}
