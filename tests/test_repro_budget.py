@@ -196,6 +196,21 @@ def test_the_winners_become_rows_with_three_seeds(tmp_path) -> None:
     assert budget.mpc_seat("mpc-osqp:level=5") == "mpc-osqp"
 
 
+def test_the_main_runs_untuned_agents_join_where_on_disk(tmp_path) -> None:
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True, oracle=True)
+    assert budget.reference_rows(opts) == []
+    for run in (opts.results_dir / "fig3_runs" / "lstm" / "seed0",
+                opts.results_dir / "protocols" / "generalisation" / "transformer" / "seed0"):
+        (run / "model").mkdir(parents=True)
+        (run / "model" / "model.json").write_text("{}")
+    rows = budget.reference_rows(opts)
+    assert [(r.label, r.role, len(r.specs)) for r in rows] == [
+        ("LSTM", budget.ROLE_REFERENCE, 1), ("TF-gen", budget.ROLE_REFERENCE, 1)]
+    assert rows[0].specs[0].startswith("LSTM=ppo-lstm:")
+    assert [r.specs for r in budget.bound_rows(opts)] == [("Bound-clairvoyant=oracle",)]
+    assert budget.bound_rows(replace(opts, oracle=False)) == []
+
+
 # ------------------------------------------------------------------ tuning curves
 def test_a_tuning_curve_is_the_best_complete_value_so_far() -> None:
     trials = pd.DataFrame({

@@ -9,7 +9,11 @@ import typer
 
 from toolkit.cli.errors import fail
 from toolkit.cli.options import DEFAULT_MAP, ReproMapOpt
-from toolkit.repro.options import results_folders_help
+from toolkit.repro.options import (
+    BUDGET_CPU_H_FULL,
+    BUDGET_CPU_H_QUICK,
+    results_folders_help,
+)
 
 #: What `repro --quick` shortens (tests/test_cli.py checks it against toolkit.repro.stages'
 #: quick_description(), which reads the scale itself; kept literal so `--help` stays fast).
@@ -58,8 +62,8 @@ def repro(
         "on only)")] = False,
     budget_cpu_h: Annotated[float | None, typer.Option(
         "--budget-cpu-h", help="the budget stage's tuning budget, CPU hours per family (PPO's "
-        "training included), the same for every family; default 0.004 with --quick, 2 at "
-        "the paper's scale", show_default=False)] = None,
+        f"training included), the same for every family; default {BUDGET_CPU_H_QUICK:g} with "
+        f"--quick, {BUDGET_CPU_H_FULL:g} at the paper's scale", show_default=False)] = None,
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
     from toolkit.repro.options import ReproOptions, check_map

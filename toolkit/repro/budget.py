@@ -134,7 +134,6 @@ def run_tune_job(job: TuneJob) -> dict[str, Any]:
     from toolkit.tuning.budget import spent_cpu_s
 
     warm_up(job.family)
-
     r = tune(job.family, job.out, trials=job.trials, budget_cpu_h=job.budget_cpu_h,
              validation=job.validation, seed=job.seed, options=dict(job.options),
              space=job.space, env_config=job.env, progress=job.progress)

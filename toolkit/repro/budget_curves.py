@@ -72,7 +72,7 @@ def fig_tuning_curves(curves: pd.DataFrame, budget_cpu_h: float, path: Path,
     ax.set_ylabel(f"best {objective} so far")
     ax.set_title("Tuning at equal budget: best validation score so far")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
