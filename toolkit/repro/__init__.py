@@ -27,6 +27,12 @@ module per stage of the work:
 * :mod:`~toolkit.repro.figures` — Figs. 2, 4, 5, 6, the route map and trip time series;
 * :mod:`~toolkit.repro.regret` — every controller's regret against the bound;
 * :mod:`~toolkit.repro.tables` — a protocol's printed table and ``timing.json``;
+* :mod:`~toolkit.repro.budget` — the opt-in ``budget`` stage (issue: RL against MPC on equal
+  terms): every family tuned with the same CPU hours on ``validation``, the winners retrained
+  over training seeds 0–2, RL over the tuned OSQP MPC, all driven on the held-out ``test``
+  trips; :mod:`~toolkit.repro.budget_verdict` its verdict table (RL − MPC, paired, Holm) and
+  :mod:`~toolkit.repro.budget_curves` the families' tuning curves on one axis
+  (docs/tuning.md);
 * :mod:`~toolkit.repro.stages` — the stage runner: stage names, the checks before any work,
   the training up front, the stages in order, the paper's §V-B claims printed
   (:func:`analysis.claims.print_claims`).
