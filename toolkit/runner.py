@@ -422,17 +422,25 @@ def sweep_temporary_files(out: Path) -> list[Path]:
     return swept
 
 
+def canonical_spec(entry: str) -> tuple:
+    """What controller a (possibly labelled) spec names, whatever its label and the order
+    of its options: two entries with the same canonical spec drive the same controller."""
+    from controllers.registry import parse_spec, split_label
+
+    name, arg, opts = parse_spec(split_label(entry)[1])
+    return (name, arg, tuple(sorted(opts.items())))
+
+
 def _check_unique(controllers: list[str], settings: list[int | None], seeds: list[int]) -> None:
     """Refuse repeated controllers (by label or by spec), settings and seeds: they would
     merge trips into one summary row or count trips twice."""
-    from controllers.registry import parse_spec, split_label
+    from controllers.registry import split_label
 
     labels: dict[str, str] = {}
     specs: dict[tuple, str] = {}
     for c in controllers:
         label, spec = split_label(c)
-        name, arg, opts = parse_spec(spec)
-        canon = (name, arg, tuple(sorted(opts.items())))
+        canon = canonical_spec(c)
         if canon in specs:
             raise ValueError(
                 f"controllers: spec {spec!r} is given twice ({specs[canon]!r} and {c!r}); "
@@ -626,6 +634,7 @@ __all__ = [
     "OutputFolderBusy",
     "TripFileWarning",
     "TripKey",
+    "canonical_spec",
     "config_id",
     "config_identity",
     "load_record",

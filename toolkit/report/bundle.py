@@ -107,6 +107,26 @@ def run_table(folder: Path) -> pd.DataFrame:
     return pd.read_parquet(path)
 
 
+def _with_aliases(trips: pd.DataFrame, aliases: dict[str, str]) -> pd.DataFrame:
+    """``trips`` with each alias's rows (its source's, relabelled) right after the source's;
+    BundleError for an alias whose source is missing or whose label is taken."""
+    if not aliases:
+        return trips
+    labels = list(dict.fromkeys(trips["controller"]))
+    missing = sorted(src for src in aliases.values() if src not in labels)
+    taken = sorted(a for a in aliases if a in labels)
+    if missing or taken:
+        raise BundleError(f"aliases: source controller(s) {missing} not in the runs, label(s) "
+                          f"{taken} already there; an alias names a driven controller and a "
+                          "new label")
+    frames = []
+    for label in labels:
+        rows = trips[trips["controller"] == label]
+        frames.append(rows)
+        frames += [rows.assign(controller=a) for a, src in aliases.items() if src == label]
+    return pd.concat(frames, ignore_index=True)
+
+
 def export_bundle(
     out: Path,
     runs: Mapping[str, Path],
@@ -119,6 +139,7 @@ def export_bundle(
     results_dir: Path | None = None,
     drop_controllers: Sequence[str] = (),
     select: Mapping[str, Mapping[str, str]] | None = None,
+    aliases: Mapping[str, str] | None = None,
 ) -> Path:
     """Write the bundle ``out`` from the runner output folders ``runs`` (role → folder, e.g.
     ``{"main": …, "bound-whole_route": …}``; their tables are concatenated, a controller label
@@ -126,7 +147,10 @@ def export_bundle(
     its ``timing.json`` and ``tune_fixed.csv`` (optional); ``drop_controllers``: labels left
     out; ``select``: per run role, the controllers taken from that run and their labels in
     the bundle (old → new; the others of that run are left out), for a run made by another
-    command under other labels (recorded in the manifest). Replaces ``out`` whole,
+    command under other labels (recorded in the manifest); ``aliases``: label → the label of
+    a controller driven once for both (the reproduction's ``aliases.json``: the tuned
+    constant baseline when its level is a paper baseline's), whose rows the alias gets under
+    its own label, right after them (recorded in the manifest). Replaces ``out`` whole,
     atomically (written beside it, then renamed)."""
     frames = []
     run_manifests: dict[str, Any] = {}
@@ -143,6 +167,7 @@ def export_bundle(
         run_manifests[role] = _read_json(Path(folder) / "manifest.json") or {}
     trips = pd.concat(frames, ignore_index=True)
     trips = trips[~trips["controller"].isin(list(drop_controllers))]
+    trips = _with_aliases(trips, dict(aliases or {}))
     per_run = trips.groupby("controller")["run"].nunique()
     if (per_run > 1).any():
         raise BundleError(f"controller(s) {sorted(per_run[per_run > 1].index)} appear in more "
@@ -154,6 +179,7 @@ def export_bundle(
         "map_label": map_label, "command": command, "trips": len(trips),
         "controllers": list(dict.fromkeys(trips["controller"])), "runs": run_manifests,
         "selected": {role: dict(m) for role, m in select.items()},
+        "aliases": dict(aliases or {}),
     }
     if results_dir is not None:
         timing = _read_json(Path(results_dir) / "timing.json")

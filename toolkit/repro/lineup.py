@@ -6,6 +6,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import pandas as pd
+
 from analysis import labels
 from envs.io import atomic_write_text
 from toolkit.repro import options, training
@@ -84,6 +86,48 @@ def controllers(
         if spec not in specs:
             specs.append(spec)
     return specs
+
+
+def drive_once(specs: Sequence[str]) -> tuple[list[str], dict[str, str]]:
+    """The entries of ``specs`` to drive, and the aliases: an entry that names the same
+    controller as one before it (the tuned constant baseline when its level is a paper
+    baseline's, ``BestFixed2=actn:2`` beside ``actn:2``) is driven once, and ``aliases``
+    maps its label to the driven entry's label. The runner drives a controller on a trip
+    deterministically (every seed comes from the trip), so the alias's rows
+    (:func:`with_aliases`) are what a second drive would give, bit for bit."""
+    from controllers.registry import split_label
+    from toolkit.runner import canonical_spec
+
+    driven: list[str] = []
+    first: dict[tuple, str] = {}
+    aliases: dict[str, str] = {}
+    for entry in specs:
+        canon = canonical_spec(entry)
+        if canon in first:
+            aliases[split_label(entry)[0]] = split_label(first[canon])[0]
+        else:
+            first[canon] = entry
+            driven.append(entry)
+    return driven, aliases
+
+
+def with_aliases(results: pd.DataFrame, specs: Sequence[str],
+                 aliases: dict[str, str]) -> pd.DataFrame:
+    """``results`` (driven by :func:`drive_once`'s entries) with each alias's rows: its
+    source's rows under the alias's label, every controller's rows in the order of
+    ``specs``."""
+    from controllers.registry import split_label
+
+    if not aliases:
+        return results
+    frames = []
+    for entry in specs:
+        label = split_label(entry)[0]
+        source = aliases.get(label, label)
+        frames.append(results[results["controller"] == source].assign(controller=label))
+    listed = {split_label(e)[0] for e in specs}
+    frames.append(results[~results["controller"].isin(listed)])
+    return pd.concat(frames, ignore_index=True)
 
 
 def best_fixed_spec(opts: ReproOptions) -> str:

@@ -157,12 +157,14 @@ def ensure_protocol_results(opts: ReproOptions, protocol: str) -> pd.DataFrame:
     groups: dict[tuple[tuple[int, ...], tuple[int, ...]], list[str]] = {}
     for a in agents:
         groups.setdefault((a.test_settings, a.test_seeds), []).append(a.spec)
-    frames = [run_comparison(baselines + specs, list(sets), list(seeds),
-                             opts.results_dir / f"protocol_{protocol}",
-                             env_config=options.scale(opts.quick, opts.map_kind)["env"],
-                             workers=opts.workers,
-                             progress=True)
-              for (sets, seeds), specs in groups.items()]
+    frames = []
+    for (sets, seeds), specs in groups.items():
+        driven, aliases = lineup.drive_once(baselines + specs)  # BestFixed2 = actn:2: once
+        df = run_comparison(driven, list(sets), list(seeds),
+                            opts.results_dir / f"protocol_{protocol}",
+                            env_config=options.scale(opts.quick, opts.map_kind)["env"],
+                            workers=opts.workers, progress=True)
+        frames.append(lineup.with_aliases(df, baselines + specs, aliases))
     df = pd.concat(frames, ignore_index=True).assign(protocol=protocol)
     atomic_write_text(opts.results_dir / f"protocol_{protocol}.csv", df.to_csv(index=False))
     return df

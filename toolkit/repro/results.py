@@ -3,14 +3,20 @@ built (or resumed) once per :func:`toolkit.repro.stages.run`."""
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import pandas as pd
 
+from envs.io import atomic_write_text
 from toolkit.repro import lineup, options, protocols
 from toolkit.repro.options import ReproOptions
+
+#: The main comparison's aliases (label → the label of the entry driven for it,
+#: :func:`toolkit.repro.lineup.drive_once`), beside its results, for the bundle.
+ALIASES_FILE = "aliases.json"
 
 #: Results tables already built during one :func:`~toolkit.repro.stages.run` (None outside
 #: it): each stage that needs the table gets it once, not one resumed comparison per figure.
@@ -60,10 +66,14 @@ def _build_results(opts: ReproOptions) -> pd.DataFrame:
     agents = ([a.spec for a in protocols.ensure_protocol_agents(opts, "generalisation")]
               if "generalisation" in opts.protocols else [])
     oracle = lineup.bound_specs(opts.quick) if opts.oracle else []
-    return run_comparison(
-        lineup.controllers(list(opts.extra_controllers) + agents + oracle, opts.results_dir,
-                    opts.quick, best_fixed=lineup.best_fixed_spec(opts),
-                    seeds=opts.n_agent_seeds),
+    specs = lineup.controllers(list(opts.extra_controllers) + agents + oracle, opts.results_dir,
+                               opts.quick, best_fixed=lineup.best_fixed_spec(opts),
+                               seeds=opts.n_agent_seeds)
+    driven, aliases = lineup.drive_once(specs)  # BestFixed2 = actn:2: driven once
+    opts.results_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(opts.results_dir / ALIASES_FILE, json.dumps(aliases, indent=1) + "\n")
+    df = run_comparison(
+        driven,
         scaled["settings"],
         scaled["seeds"],
         opts.results_dir,
@@ -71,6 +81,7 @@ def _build_results(opts: ReproOptions) -> pd.DataFrame:
         workers=opts.workers,
         progress=True,
     )
+    return lineup.with_aliases(df, specs, aliases)
 
 
 def sampled_trips(df: pd.DataFrame, n: int) -> pd.DataFrame:

@@ -236,11 +236,13 @@ def write_bundle(opts: ReproOptions) -> Path:
     from toolkit.report.bundle import export_bundle
 
     scale_name = "quick run" if opts.quick else "paper scale"
+    aliases_file = opts.results_dir / results.ALIASES_FILE
+    aliases = json.loads(aliases_file.read_text()) if aliases_file.is_file() else {}
     out = export_bundle(
         opts.results_dir / "bundle", {"main": opts.results_dir}, name=bundle_name(opts),
         title=f"{options.map_name(opts.map_kind)}, {scale_name}", map_kind=opts.map_kind,
         map_label=options.map_name(opts.map_kind),
         command=" ".join(["sleepcruise", *sys.argv[1:]]) if sys.argv[1:] else "sleepcruise repro",
-        results_dir=opts.results_dir)
+        results_dir=opts.results_dir, aliases=aliases)
     print(f"results bundle: {out} (sleepcruise report {out})")
     return out
