@@ -72,6 +72,21 @@ def test_the_budget_stops_the_study(tmp_path) -> None:
     assert set(table.loc[table["cut"].notna(), "state"]) <= {"PRUNED"}
 
 
+def test_a_trial_whose_last_report_is_past_the_budget_is_kept(tmp_path) -> None:
+    # one report per trial, each its last: the trial that crosses the budget completes
+    r = tune(ts.NAME, tmp_path, trials=50, budget_cpu_h=0.12 / 3600, seed=0,
+             options={"burn_cpu_s": 0.05, "steps": 1}, progress=False)
+    assert r.stopped.startswith("CPU budget spent")
+    trials = r.study.get_trials()
+    assert 2 <= len(trials) < 50
+    assert all(t.state == TrialState.COMPLETE and "cut" not in t.user_attrs for t in trials)
+    # two reports: a trial past the budget at its first report is cut, not at its last
+    r2 = tune(ts.NAME, tmp_path / "two", trials=50, budget_cpu_h=0.12 / 3600, seed=0,
+              options={"burn_cpu_s": 0.05, "steps": 2}, progress=False)
+    cut = [t for t in r2.study.get_trials() if t.user_attrs.get("cut")]
+    assert all(len(t.intermediate_values) == 1 and t.state == TrialState.PRUNED for t in cut)
+
+
 def test_patience_stops_a_converged_family(tmp_path) -> None:
     r = tune(ts.NAME, tmp_path, trials=200, patience=5, seed=0, prune=False, progress=False)
     done = sorted(_finished(r.study), key=lambda t: t.number)

@@ -42,7 +42,7 @@ def score(ctx: TrialContext) -> float:
             t0 = time.process_time()
             while time.process_time() - t0 < ctx.options.burn_cpu_s:
                 pass
-        ctx.report(step, value)
+        ctx.report(step, value, last=step == ctx.options.steps - 1)
     return value
 
 

@@ -30,8 +30,9 @@ class TrialContext:
     """What a family's ``score`` gets for one trial.
 
     ``trips``: the validation trips (setting, seed) it must be scored on, in this order;
-    ``report(step, value)`` records an intermediate value, charges the CPU spent so far and
-    raises :class:`optuna.TrialPruned` when the pruner (or the spent budget) says so;
+    ``report(step, value, last=False)`` records an intermediate value, charges the CPU spent
+    so far and raises :class:`optuna.TrialPruned` when the pruner (or the spent budget, except
+    at the ``last`` value, the trial's result) says so;
     ``work_dir``: a folder of its own (PPO trains there).
     """
 
@@ -43,7 +44,7 @@ class TrialContext:
     env_config: Any
     work_dir: Path
     seed: int
-    report: Callable[[int, float], None]
+    report: Callable[..., None]
     progress: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 

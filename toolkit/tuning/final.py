@@ -39,7 +39,7 @@ def run_final(result: Any, progress: bool = True,
     ctx = TrialContext(trial=None, params=best["params"], options=result.options,
                        trips=trips, objective=best["objective"], env_config=env,
                        work_dir=out / "final", seed=int(best["seed"]),
-                       report=lambda step, value: None, progress=progress)
+                       report=lambda step, value, last=False: None, progress=progress)
     if fam.final is not None:
         done = fam.final(ctx)
         spec, value = done["spec"], float(done["value"])

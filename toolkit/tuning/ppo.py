@@ -118,13 +118,14 @@ def _family(policy: str) -> Family:
         cfg = make_train_config(train_config(policy, ctx.params, ctx.options, ctx.seed,
                                              ctx.env_config))
         value = float("nan")
-        for it in stages(ctx.options):
+        schedule = list(stages(ctx.options))
+        for i, it in enumerate(schedule):
             train(cfg, run_dir, resume=True, progress=False, iterations=it)
             returns = score_spec(spec(ctx.params, ctx.options, run_dir), ctx.trips,
                                  ctx.objective, ctx.env_config)
             value = float(np.mean(returns))
             ctx.extra["returns"] = returns
-            ctx.report(it, value)
+            ctx.report(it, value, last=i == len(schedule) - 1)
         return value
 
     def score(ctx: TrialContext) -> float:

@@ -205,10 +205,11 @@ def tune(family: str, out_dir: str | Path, *, trials: int = 50,
         def charge() -> None:
             trial.set_user_attr(CPU_ATTR, cpu_clock() - t0)
 
-        def report(step: int, value: float) -> None:
+        def report(step: int, value: float, last: bool = False) -> None:
             charge()
             trial.report(float(value), int(step))
-            if budget_s is not None and spent_cpu_s(study) >= budget_s:
+            # a trial's last value is its result: the budget stops the next trial, not this one
+            if not last and budget_s is not None and spent_cpu_s(study) >= budget_s:
                 trial.set_user_attr("cut", "budget spent")
                 raise optuna.TrialPruned("the CPU budget is spent")
             if trial.should_prune():

@@ -60,9 +60,10 @@ def check_validation(trips: Sequence[tuple[int, int]]) -> None:
 
 
 def score_spec(spec: str, trips: Sequence[tuple[int, int]], objective: str, env_config: Any,
-               on_trip: Callable[[int, float], None] | None = None) -> list[float]:
+               on_trip: Callable[..., None] | None = None) -> list[float]:
     """Drive ``spec`` on every trip (validation only) and return each trip's return under
-    ``objective``; ``on_trip(i, running_mean)`` after each trip (the pruner's hook)."""
+    ``objective``; ``on_trip(i, running_mean, last=…)`` after each trip (the pruner's hook;
+    ``last`` for the last trip, whose mean is the result)."""
     from envs.config import make_env_config
     from toolkit.runner import TripKey, run_trip
 
@@ -74,5 +75,5 @@ def score_spec(spec: str, trips: Sequence[tuple[int, int]], objective: str, env_
         row = run_trip(TripKey(spec, int(setting), int(seed)), config_json)
         values.append(float(row[column]))
         if on_trip is not None:
-            on_trip(i, float(np.mean(values)))
+            on_trip(i, float(np.mean(values)), last=i == len(trips) - 1)
     return values
