@@ -56,7 +56,7 @@ def test_resume_with_other_settings_is_refused(tmp_path) -> None:
 
 
 def test_the_budget_stops_the_study(tmp_path) -> None:
-    budget_s = 0.3
+    budget_s = 0.6  # room for ≥ 2 whole trials of 0.1 s burnt plus a trial's overhead
     r = tune(ts.NAME, tmp_path, trials=50, budget_cpu_h=budget_s / 3600, seed=0,
              options={"burn_cpu_s": 0.05, "steps": 2}, progress=False)
     assert r.stopped.startswith("CPU budget spent")
@@ -74,14 +74,14 @@ def test_the_budget_stops_the_study(tmp_path) -> None:
 
 def test_a_trial_whose_last_report_is_past_the_budget_is_kept(tmp_path) -> None:
     # one report per trial, each its last: the trial that crosses the budget completes
-    r = tune(ts.NAME, tmp_path, trials=50, budget_cpu_h=0.12 / 3600, seed=0,
+    r = tune(ts.NAME, tmp_path, trials=50, budget_cpu_h=0.3 / 3600, seed=0,
              options={"burn_cpu_s": 0.05, "steps": 1}, progress=False)
     assert r.stopped.startswith("CPU budget spent")
     trials = r.study.get_trials()
     assert 2 <= len(trials) < 50
     assert all(t.state == TrialState.COMPLETE and "cut" not in t.user_attrs for t in trials)
     # two reports: a trial past the budget at its first report is cut, not at its last
-    r2 = tune(ts.NAME, tmp_path / "two", trials=50, budget_cpu_h=0.12 / 3600, seed=0,
+    r2 = tune(ts.NAME, tmp_path / "two", trials=50, budget_cpu_h=0.3 / 3600, seed=0,
               options={"burn_cpu_s": 0.05, "steps": 2}, progress=False)
     cut = [t for t in r2.study.get_trials() if t.user_attrs.get("cut")]
     assert all(len(t.intermediate_values) == 1 and t.state == TrialState.PRUNED for t in cut)
