@@ -15,12 +15,13 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
+from analysis import budget_verdict
 from analysis.labels import pool_training_seeds, seed_label
 from envs.gym.env import SleepCruiseEnv
 from toolkit import cli
 from toolkit.cli import repro as repro_cmd
 from toolkit.protocol import get_split
-from toolkit.repro import budget, budget_curves, budget_verdict
+from toolkit.repro import budget, budget_curves
 from toolkit.repro import options as repro_options
 from toolkit.repro import stages as repro_stages
 
@@ -226,6 +227,7 @@ def test_a_tuning_curve_is_the_best_complete_value_so_far() -> None:
 
 
 # ------------------------------------------------------------------ one real run, shrunk
+ROOT = Path(__file__).resolve().parents[1]
 FAMILIES = ("ppo-lstm", "mpc-osqp")
 
 
@@ -308,6 +310,25 @@ def test_the_run_writes_the_verdict_figure_manifest_and_bundle(run) -> None:
         assert fam["winner"] is not None
     bundle = json.loads((d / "bundle" / "manifest.json").read_text())
     assert bundle["name"] == "quick-carla-town07-budget"
+
+
+def test_report_rebuilds_the_verdict_from_the_bundle(run) -> None:
+    from toolkit.report import document
+    from toolkit.report.bundle import load_bundle
+
+    bundle = load_bundle(run["dir"] / "bundle")
+    secs = {s.key.split("/")[1]: s for s in document.sections(bundle, ["budget", "budget-pairs"])}
+    assert set(secs) == {"budget", "budget-pairs"}
+    assert "0.0015 CPU h of tuning per family" in secs["budget"].caption
+    rows = pd.read_csv(run["dir"] / budget.ROWS_CSV)
+    for label in rows["controller"]:
+        assert f"`{label}`" in secs["budget"].table
+    verdicts = json.loads((run["dir"] / budget.MANIFEST_JSON).read_text())["verdicts"]
+    for pair, verdict in verdicts.items():
+        a, b = pair.split(" vs ")
+        assert f"| `{a}` vs `{b}` | {verdict} |" in secs["budget-pairs"].table
+    main = load_bundle(ROOT / "results" / "bundles" / "town07")  # not a budget bundle
+    assert document.sections(main, ["budget", "budget-pairs"]) == []
 
 
 def test_every_learned_row_has_three_training_seeds(run) -> None:

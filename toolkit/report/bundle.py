@@ -140,6 +140,7 @@ def export_bundle(
     drop_controllers: Sequence[str] = (),
     select: Mapping[str, Mapping[str, str]] | None = None,
     aliases: Mapping[str, str] | None = None,
+    extra: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write the bundle ``out`` from the runner output folders ``runs`` (role → folder, e.g.
     ``{"main": …, "bound-whole_route": …}``; their tables are concatenated, a controller label
@@ -150,8 +151,9 @@ def export_bundle(
     command under other labels (recorded in the manifest); ``aliases``: label → the label of
     a controller driven once for both (the reproduction's ``aliases.json``: the tuned
     constant baseline when its level is a paper baseline's), whose rows the alias gets under
-    its own label, right after them (recorded in the manifest). Replaces ``out`` whole,
-    atomically (written beside it, then renamed)."""
+    its own label, right after them (recorded in the manifest); ``extra``: further manifest
+    entries a command's report tables read (the budget stage's ``budget``), never one of the
+    bundle's own keys. Replaces ``out`` whole, atomically (written beside it, then renamed)."""
     frames = []
     run_manifests: dict[str, Any] = {}
     select = dict(select or {})
@@ -181,6 +183,10 @@ def export_bundle(
         "selected": {role: dict(m) for role, m in select.items()},
         "aliases": dict(aliases or {}),
     }
+    clash = sorted(set(extra or {}) & set(manifest))
+    if clash:
+        raise BundleError(f"extra: key(s) {clash} are the bundle's own; use other names")
+    manifest.update(dict(extra or {}))
     if results_dir is not None:
         timing = _read_json(Path(results_dir) / "timing.json")
         if timing is not None:

@@ -98,6 +98,59 @@ def _claims(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _budget_spec(bundle: Bundle) -> dict | None:
+    """The budget stage's verdict entry of a bundle's manifest (None for other bundles)."""
+    spec = bundle.manifest.get("budget")
+    return spec if isinstance(spec, dict) and "roles" in spec else None
+
+
+def _budget_rows(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
+    """The equal-budget verdict's rows (:func:`analysis.budget_verdict.row_table`):
+    every controller pooled over its training seeds, with its role; empty for a bundle the
+    budget stage did not write."""
+    spec = _budget_spec(bundle)
+    if spec is None:
+        return pd.DataFrame()
+    from analysis import budget_verdict
+
+    t = budget_verdict.row_table(bundle.trips, dict(spec["roles"]), spec.get("oracle"))
+    return pd.DataFrame([{
+        "controller": f"`{r.controller}`", "role": r.role,
+        "seeds": int(r.n_training_seeds), "trips": int(r.n_trips),
+        "episode return (paper) [95 % CI]": tables.ci_text(
+            r.accumulated_reward_mean, r.accumulated_reward_lo, r.accumulated_reward_hi),
+        "late rate, whole route [95 % CI]": tables.ci_text(
+            r.late_rate_route_mean, r.late_rate_route_lo, r.late_rate_route_hi),
+        "wake-up rate [95 % CI]": tables.ci_text(r.wake_rate, r.wake_rate_lo, r.wake_rate_hi),
+        "regret vs bound [95 % CI]": tables.ci_text(
+            r.reward_regret, r.reward_regret_lo, r.reward_regret_hi),
+    } for r in t.itertuples()])
+
+
+def _budget_pairs(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
+    """One row per RL-vs-MPC pair (:func:`analysis.budget_verdict.pair_tests`): its
+    verdict (the return's) and each test's paired difference, Holm p and outcome."""
+    spec = _budget_spec(bundle)
+    if spec is None:
+        return pd.DataFrame()
+    from analysis import budget_verdict
+    from analysis.stats import format_p
+
+    tests = budget_verdict.pair_tests(
+        bundle.trips, budget_verdict.verdict_pairs(list(spec["rl"]), list(spec["mpc"])),
+        n_boot=n_boot)
+    names = {metric: short for metric, _, short in budget_verdict.PAIR_TESTS}
+    rows = []
+    for (a, b), g in tests.groupby(["a", "b"], sort=False):
+        row = {"RL vs MPC": f"`{a}` vs `{b}`", "verdict": g["verdict"].iloc[0]}
+        for r in g.itertuples():
+            row[f"{names[r.metric]} (RL − MPC)"] = (
+                f"{tables.ci_text(r.diff, r.lo, r.hi, 3)}, Holm p "
+                f"{format_p(r.p_holm, bound=bool(r.p_holm_bound))} ({r.outcome})")
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 #: (table name, heading, caption maker, table maker), in the report's order.
 _TABLES: tuple[tuple[str, str, Callable[[Bundle], str],
                     Callable[[Bundle, int], pd.DataFrame]], ...]
@@ -134,6 +187,11 @@ _TABLES = (
      penalty_table(b.trips)),
     ("timing", "Where the run's wall time went", lambda b: str(b.manifest.get("command", "")),
      _timing_table),
+    ("budget", "The equal-budget comparison: every tuned family and RL over MPC",
+     lambda b: str((_budget_spec(b) or {}).get("caption", "")), _budget_rows),
+    ("budget-pairs", "RL against MPC at equal budget",
+     lambda b: "paired on the same trips, RL − MPC; Holm over every pair's three tests; the "
+               "verdict is the return's", _budget_pairs),
 )
 
 #: The table names of a bundle's report, in order.

@@ -16,7 +16,7 @@ compared after the same tuning effort, on the held-out trips.
    :func:`~toolkit.repro.options.scale`) with :func:`toolkit.runner.run_comparison`
    (resumable, ``<results>/budget/comparison/``), with the main run's untuned agents found
    on disk and the clairvoyant bound (unless ``--no-oracle``) for the regrets.
-5. **Verdict** (:mod:`~toolkit.repro.budget_verdict`): one row per controller, one line per
+5. **Verdict** (:mod:`analysis.budget_verdict`): one row per controller, one line per
    pair "RL vs MPC at equal budget", written atomically with the tuning curves
    (:mod:`~toolkit.repro.budget_curves`), a manifest (``budget.json``: set-up, seeds,
    budget, spent CPU, winners, package versions) and a results bundle.
@@ -34,9 +34,10 @@ from typing import Any
 
 import pandas as pd
 
+from analysis import budget_verdict
 from analysis.labels import seed_label
 from envs.io import atomic_write_text
-from toolkit.repro import budget_curves, budget_verdict, lineup, options, protocols, training
+from toolkit.repro import budget_curves, lineup, options, protocols, training
 from toolkit.repro.options import ReproOptions
 
 #: Row label of each family's winner (``actn``: ``BestFixed<k>-tuned``, its level in it).
@@ -473,13 +474,17 @@ def write_outputs(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
     }
     atomic_write_text(d / MANIFEST_JSON, json.dumps(manifest, indent=1, default=str))
     paths.append(d / MANIFEST_JSON)
-    paths.append(write_bundle(opts))
+    paths.append(write_bundle(opts, {
+        "roles": roles, "oracle": oracle, "rl": rl, "mpc": mpc,
+        "caption": caption(opts, tuned, trained, rows)}))
     return paths
 
 
-def write_bundle(opts: ReproOptions) -> Path:
+def write_bundle(opts: ReproOptions, verdict: dict[str, Any] | None = None) -> Path:
     """The stage's results bundle (:func:`toolkit.report.bundle.export_bundle`) in
-    ``<results>/budget/bundle``: the comparison's per-trip table and its manifest."""
+    ``<results>/budget/bundle``: the comparison's per-trip table and its manifest, with
+    ``verdict`` (the rows' roles, the bound, the RL and MPC rows, the caption) as its
+    ``budget`` entry, from which ``sleepcruise report`` rebuilds the verdict tables."""
     from toolkit.report.bundle import export_bundle
 
     scale_name = "quick run" if opts.quick else "paper scale"
@@ -489,7 +494,8 @@ def write_bundle(opts: ReproOptions) -> Path:
         title=f"equal-budget verdict, {options.map_name(opts.map_kind)}, {scale_name}",
         map_kind=opts.map_kind, map_label=options.map_name(opts.map_kind),
         command=" ".join(["sleepcruise", *sys.argv[1:]]) if sys.argv[1:] else
-        "sleepcruise repro budget", results_dir=stage_dir(opts))
+        "sleepcruise repro budget", results_dir=stage_dir(opts),
+        extra=None if verdict is None else {"budget": verdict})
     print(f"results bundle: {out}")
     return out
 
