@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import tuning_support as ts
 from typer.testing import CliRunner
 
 from analysis import budget_verdict
 from analysis.labels import pool_training_seeds, seed_label
-from envs.gym.env import SleepCruiseEnv
 from toolkit import cli
 from toolkit.cli import repro as repro_cmd
 from toolkit.protocol import get_split
@@ -253,19 +253,11 @@ def run(tmp_path_factory: pytest.TempPathFactory):
     """The stage run twice through the stage runner (the second resumes), every env reset
     recorded, and where the comparison began."""
     out = tmp_path_factory.mktemp("budget")
-    seen: list[tuple[int, int]] = []
     marks: dict[str, int] = {}
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(repro_options, "scale", _tiny_scale(repro_options.scale))
         mp.setattr(repro_options, "budget_scale", _tiny_budget(repro_options.budget_scale))
-        reset = SleepCruiseEnv.reset
-
-        def spy(self, *, seed=None, options=None):
-            trip = (options or {}).get("trip_seed", seed)
-            seen.append((self.config.traffic.setting_index, int(trip)))
-            return reset(self, seed=seed, options=options)
-
-        mp.setattr(SleepCruiseEnv, "reset", spy)
+        seen = ts.spy_resets(mp)
         compare = budget.compare
 
         def marked(opts, rows):

@@ -8,8 +8,8 @@ from __future__ import annotations
 import json
 
 import pytest
+import tuning_support as ts
 
-from envs.gym.env import SleepCruiseEnv
 from toolkit.protocol import get_split
 from toolkit.tuning import run_final, tune
 from toolkit.tuning.trips import ProtocolError, score_spec
@@ -18,16 +18,7 @@ from toolkit.tuning.trips import ProtocolError, score_spec
 @pytest.fixture
 def driven(monkeypatch):
     """Every (setting, trip seed) an env is reset to."""
-    seen: list[tuple[int | None, int]] = []
-    reset = SleepCruiseEnv.reset
-
-    def spy(self, *, seed=None, options=None):
-        trip = (options or {}).get("trip_seed", seed)
-        seen.append((self.config.traffic.setting_index, int(trip)))
-        return reset(self, seed=seed, options=options)
-
-    monkeypatch.setattr(SleepCruiseEnv, "reset", spy)
-    return seen
+    return ts.spy_resets(monkeypatch)
 
 
 def _split_trips(name: str) -> set[tuple[int, int]]:

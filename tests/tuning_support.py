@@ -13,6 +13,7 @@ from pathlib import Path
 
 from pydantic import Field
 
+from envs.gym.env import SleepCruiseEnv
 from toolkit.tuning.families import Family, FamilyOptions, TrialContext
 from toolkit.tuning.registry import get_family, register_family
 from toolkit.tuning.space import Float, as_space
@@ -78,3 +79,18 @@ if __name__ == "__main__":
     storage = sys.argv[4] if len(sys.argv) > 4 else None
     tune(NAME, out, trials=trials, options={"sleep_s": sleep_s}, storage=storage,
          progress=False)
+
+
+def spy_resets(monkeypatch) -> list[tuple[int | None, int]]:
+    """Record every (setting, trip seed) an env is reset to while ``monkeypatch`` holds; the
+    list it returns fills as envs reset (the protocol tests: no test trip is ever driven)."""
+    seen: list[tuple[int | None, int]] = []
+    reset = SleepCruiseEnv.reset
+
+    def spy(self, *, seed=None, options=None):
+        trip = (options or {}).get("trip_seed", seed)
+        seen.append((self.config.traffic.setting_index, int(trip)))
+        return reset(self, seed=seed, options=options)
+
+    monkeypatch.setattr(SleepCruiseEnv, "reset", spy)
+    return seen
