@@ -196,6 +196,39 @@ def test_run_writes_where_its_time_went(tmp_path: Path, monkeypatch: pytest.Monk
     assert "wall time" in capsys.readouterr().out
 
 
+def test_a_resumed_run_adds_a_sitting_and_a_killed_one_counts_its_finished_parts(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """timing.json over sittings: a sitting killed in its second stage leaves its training
+    and first stage (a checkpoint); the sitting that resumes adds its own, and the totals are
+    the sums over both."""
+    import time
+
+    def slow_stage(o):
+        time.sleep(0.2)
+        return []
+
+    def killed(o):
+        raise KeyboardInterrupt
+
+    opts = repro_options.ReproOptions(out=tmp_path, quick=True, protocols=())
+    monkeypatch.setattr(repro_stages, "FIGURES", {"reward": slow_stage, "route": killed})
+    with pytest.raises(KeyboardInterrupt):
+        repro_stages.run(opts, ["reward", "route"])
+    timing = tmp_path / "quick" / "timing.json"
+    first = json.loads(timing.read_text())
+    assert [s["finished"] for s in first["sittings"]] == [False]
+    assert first["parts_wall_s"]["reward"] >= 0.2 and "route" not in first["parts_wall_s"]
+
+    monkeypatch.setattr(repro_stages, "FIGURES", {"reward": slow_stage, "route": slow_stage})
+    repro_stages.run(opts, ["reward", "route"])
+    info = json.loads(timing.read_text())
+    assert [s["finished"] for s in info["sittings"]] == [False, True]
+    assert info["parts_wall_s"]["reward"] == pytest.approx(
+        sum(s["parts_wall_s"]["reward"] for s in info["sittings"]))
+    assert info["parts_wall_s"]["reward"] >= 0.4 and info["parts_wall_s"]["route"] >= 0.2
+    assert info["total_wall_s"] == pytest.approx(sum(s["wall_s"] for s in info["sittings"]))
+
+
 def test_check_request_refuses_before_work() -> None:
     assert repro_stages.check_request(None, ()) == repro_stages.stage_names()
     assert "fig3" in repro_stages.stage_names() and "claims" in repro_stages.stage_names()

@@ -41,8 +41,10 @@ def _timing_table(bundle: Bundle, n_boot: int = 0) -> pd.DataFrame:
     if not timing:
         return pd.DataFrame()
     parts = timing.get("parts_wall_s") or {}
-    rows = [{"part": "total", "wall time (min)": tables.nan_to_dash(
-        float(timing.get("total_wall_s", float("nan"))) / 60)}]
+    n_sittings = len(timing.get("sittings") or [None])
+    rows = [{"part": "total" + (f" ({n_sittings} sittings)" if n_sittings > 1 else ""),
+             "wall time (min)": tables.nan_to_dash(
+                 float(timing.get("total_wall_s", float("nan"))) / 60)}]
     rows += [{"part": part, "wall time (min)": tables.nan_to_dash(sec / 60)}
              for part, sec in sorted(parts.items(), key=lambda kv: -kv[1]) if sec >= 3.0]
     per = timing.get("trip_seconds_per_controller") or {}

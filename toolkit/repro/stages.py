@@ -185,13 +185,20 @@ def _run_main(opts: ReproOptions, names: Sequence[str]) -> list[Path]:
     where the comparison ran, its results bundle."""
     paths: list[Path] = []
     t_run = time.perf_counter()
+    sitting = tables.new_sitting_id()
     with results.one_run() as (built, clock):
+
+        def checkpoint() -> None:  # a sitting killed part-way still counts its finished parts
+            tables.write_timing(opts, names, time.perf_counter() - t_run, dict(clock), None,
+                                sitting_id=sitting, finished=False)
+
         # every agent the stages need, trained up front (as populations: Fig. 3's seeds of a
         # policy in one process) in opts.workers processes
         jobs = pending_training(opts, names)
         t0 = time.perf_counter()
         training.train_in_parallel(jobs, opts.workers)
-        clock[f"training ({len(jobs)} agents)"] = time.perf_counter() - t0
+        clock["training"] = time.perf_counter() - t0
+        checkpoint()
         for name in names:
             if name in PRINT_STAGES:
                 continue
@@ -199,6 +206,7 @@ def _run_main(opts: ReproOptions, names: Sequence[str]) -> list[Path]:
             made = FIGURES[name](opts)
             clock[name] = (time.perf_counter() - t0
                            - (clock.get("evaluation", 0.0) - before))
+            checkpoint()
             if name != "fig3":
                 print("\n".join(map(str, made)))
             paths += made
@@ -215,7 +223,7 @@ def _run_main(opts: ReproOptions, names: Sequence[str]) -> list[Path]:
                     paths.append(table)
         frames = list(built.values())
         paths.append(tables.write_timing(opts, names, time.perf_counter() - t_run, dict(clock),
-                                         frames[0] if frames else None))
+                                         frames[0] if frames else None, sitting_id=sitting))
         if frames and (opts.results_dir / "results.parquet").is_file():
             paths.append(write_bundle(opts))
     return paths
