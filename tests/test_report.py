@@ -67,6 +67,7 @@ def _run_folder(path: Path, df: pd.DataFrame) -> Path:
     path.mkdir(parents=True)
     df.to_parquet(path / "results.parquet")
     (path / "manifest.json").write_text(json.dumps({"controllers": list(df.controller.unique()),
+                                                    "specs": list(df.spec.unique()),
                                                     "seeds": [1000], "versions": {"x": "1"}}))
     return path
 
@@ -109,6 +110,9 @@ def test_bundle_round_trip_is_exact_deterministic_and_relative(tmp_path: Path) -
         np.testing.assert_array_equal(bundle.trips[col].to_numpy(), df[col].to_numpy())
     assert bundle.trips["woke"].dtype == bool
     assert bundle.manifest["runs"]["main"]["versions"] == {"x": "1"}
+    # the run's own manifest names its agents by path too: relative like the trip table
+    assert str(tmp_path) not in json.dumps(bundle.manifest)
+    assert any("<run>" in s for s in bundle.manifest["runs"]["main"]["specs"])
 
 
 def test_bundle_refusals_name_the_file_and_the_fault(tmp_path: Path) -> None:

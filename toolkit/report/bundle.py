@@ -90,6 +90,19 @@ def _relative_specs(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
     return df.assign(spec=spec)
 
 
+def _relative_json(value: Any, roots: Sequence[Path]) -> Any:
+    """``value`` (a run's manifest) with every string's absolute run paths replaced by
+    :data:`RUN_PLACEHOLDER`, as :func:`_relative_specs` does for the trip table."""
+    if isinstance(value, dict):
+        return {k: _relative_json(v, roots) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relative_json(v, roots) for v in value]
+    if isinstance(value, str):
+        for root in sorted({str(Path(r).resolve()) for r in roots}, key=len, reverse=True):
+            value = value.replace(root, RUN_PLACEHOLDER)
+    return value
+
+
 def _read_json(path: Path) -> dict[str, Any] | None:
     try:
         value = json.loads(path.read_text())
@@ -176,6 +189,7 @@ def export_bundle(
                           "than one run: label them apart")
     roots = [Path(f) for f in runs.values()] + ([Path(results_dir)] if results_dir else [])
     trips = _relative_specs(trips, roots).reset_index(drop=True)
+    run_manifests = _relative_json(run_manifests, roots)
     manifest: dict[str, Any] = {
         "bundle_format": BUNDLE_FORMAT, "name": name, "title": title, "map_kind": map_kind,
         "map_label": map_label, "command": command, "trips": len(trips),
