@@ -87,3 +87,22 @@ def test_bundle_takes_the_aliases_after_their_source_and_refuses_bad_ones(
         export_bundle(tmp_path / "c", {"main": run}, aliases={"X": "actn:5"}, **kw)
     with pytest.raises(BundleError, match=r"label\(s\) \['actn:8'\] already there"):
         export_bundle(tmp_path / "c", {"main": run}, aliases={"actn:8": "actn:2"}, **kw)
+
+
+def test_an_alias_driven_once_is_timed_once() -> None:
+    """Where the time went counts an alias's trips once, under the controller driven."""
+    from toolkit.report import document
+    from toolkit.repro import tables
+
+    df = pd.DataFrame({"controller": ["actn:2", "BestFixed2", "rand"],
+                       "wall_s": [3.0, 3.0, 1.0]})
+    assert tables.trip_seconds(df, ["BestFixed2"]) == {"actn:2": 3.0, "rand": 1.0}
+    assert tables.trip_seconds(df) == {"actn:2": 3.0, "BestFixed2": 3.0, "rand": 1.0}
+
+    class Stub:  # the two fields the timing table reads
+        manifest = {"aliases": {"BestFixed2": "actn:2"}, "timing": {
+            "total_wall_s": 60.0, "parts_wall_s": {}, "trip_seconds_per_controller":
+                {"actn:2": 180.0, "BestFixed2": 180.0}}}
+
+    parts = list(document._timing_table(Stub())["part"])
+    assert parts == ["total", "trips of `actn:2` (CPU, summed)"]

@@ -47,7 +47,9 @@ def _timing_table(bundle: Bundle, n_boot: int = 0) -> pd.DataFrame:
                  float(timing.get("total_wall_s", float("nan"))) / 60)}]
     rows += [{"part": part, "wall time (min)": tables.nan_to_dash(sec / 60)}
              for part, sec in sorted(parts.items(), key=lambda kv: -kv[1]) if sec >= 3.0]
-    per = timing.get("trip_seconds_per_controller") or {}
+    aliases = bundle.manifest.get("aliases") or {}  # driven once, under their source's label
+    per = {c: s for c, s in (timing.get("trip_seconds_per_controller") or {}).items()
+           if c not in aliases}
     rows += [{"part": f"trips of `{c}` (CPU, summed)", "wall time (min)":
               tables.nan_to_dash(sec / 60)}
              for c, sec in sorted(per.items(), key=lambda kv: -kv[1])[:8]]

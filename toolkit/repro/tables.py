@@ -12,6 +12,7 @@ import pandas as pd
 
 from envs.io import atomic_write_text
 from toolkit.repro.options import ReproOptions
+from toolkit.repro.results import ALIASES_FILE
 
 
 def print_protocol(df: pd.DataFrame) -> None:
@@ -26,12 +27,14 @@ def print_protocol(df: pd.DataFrame) -> None:
     print(table.to_string(float_format=lambda x: f"{x:.3f}"))
 
 
-def trip_seconds(df: pd.DataFrame) -> dict[str, float]:
+def trip_seconds(df: pd.DataFrame, aliases: Sequence[str] = ()) -> dict[str, float]:
     """Controller → summed wall seconds of its trips in ``df`` (each trip runs on one worker,
     so this is the controller's share of the evaluation's CPU time; resumed trips count the
-    time of the run that drove them)."""
+    time of the run that drove them); ``aliases``: labels whose rows are another
+    controller's, driven once (:mod:`toolkit.repro.lineup`), left out."""
     if "wall_s" not in df.columns:
         return {}
+    df = df[~df["controller"].isin(list(aliases))]
     per = df.groupby("controller", sort=False)["wall_s"].sum().sort_values(ascending=False)
     return {str(k): float(v) for k, v in per.items()}
 
@@ -87,7 +90,9 @@ def write_timing(opts: ReproOptions, names: Sequence[str], total_s: float,
     for s in sittings:
         for part, sec in s["parts_wall_s"].items():
             parts_all[part] = parts_all.get(part, 0.0) + float(sec)
-    per_ctrl = trip_seconds(df) if df is not None else {}
+    aliases_file = opts.results_dir / ALIASES_FILE
+    aliases = json.loads(aliases_file.read_text()) if aliases_file.is_file() else {}
+    per_ctrl = trip_seconds(df, list(aliases)) if df is not None else {}
     info = {"stages": list(names), "workers": opts.workers, "quick": opts.quick,
             "map_kind": opts.map_kind,
             "total_wall_s": sum(float(s["wall_s"]) for s in sittings),
