@@ -225,7 +225,12 @@ def test_readme_results_tables_are_what_report_prints_for_the_shipped_bundles() 
     readme = (ROOT / "README.md").read_text()
     keys = re.findall(r"<!-- report:([\w./-]+) -->", readme)
     assert {k.split("/")[0] for k in keys} == {b.name for b in bundles}
-    assert {"main", "claims", "verdicts", "bounds"} <= {k.split("/")[1] for k in keys}
+    # the headline tables come from the reproduction's own map, and come first
+    from toolkit.repro.options import REPRO_MAP
+
+    headline = [k for k in keys if k.split("/")[1] in {"main", "claims", "verdicts", "bounds"}]
+    assert headline[:4] == [f"{REPRO_MAP}/{t}" for t in ("main", "claims", "verdicts", "bounds")]
+    assert {b.manifest["map_kind"] for b in bundles if b.name == REPRO_MAP} == {REPRO_MAP}
     blocks = document.readme_blocks(bundles)  # computed once for both documents
     for doc in REPORTED_DOCS:
         drift = document.readme_drift(ROOT / doc, bundles, blocks)
