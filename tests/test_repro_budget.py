@@ -188,9 +188,18 @@ def test_the_winners_become_rows_with_three_seeds(tmp_path) -> None:
                for s in by["LSTM-over-OSQP"].specs) and len(by["LSTM-over-OSQP"].specs) == 3
     assert by["BestFixed4-tuned"].specs == ("BestFixed4-tuned=actn:4",)
     assert by["OSQP-tuned"].specs == (f"OSQP-tuned={osqp}",)
-    assert [u.label for u in units] == ["LSTM-tuned", "LSTM-over-OSQP"]
-    assert all(u.seeds == (0, 1, 2) for u in units)
-    over = [json.loads(c) for c in units[1].configs]
+    # the PPO winner trains as one population; over the MPC (whose steps, not the network,
+    # are the cost) each seed is its own single run, so the seeds share the workers
+    assert [u.label for u in units] == ["LSTM-tuned", "LSTM-over-OSQP", "LSTM-over-OSQP.seed1",
+                                        "LSTM-over-OSQP.seed2"]
+    assert units[0].seeds == (0, 1, 2)
+    assert [u.seeds for u in units[1:]] == [(0,), (1,), (2,)]
+    assert {u.row for u in units[1:]} == {"LSTM-over-OSQP"}
+    over_dir = units[1].out.parent
+    assert [u.out for u in units[1:]] == [over_dir / f"seed{k}" for k in range(3)]
+    assert all(f"path={over_dir.resolve() / f'seed{k}'}," in s
+               for k, s in enumerate(by["LSTM-over-OSQP"].specs))
+    over = [json.loads(c) for u in units[1:] for c in u.configs]
     assert [c["seed"] for c in over] == [0, 1, 2]
     assert {c["low_level"] for c in over} == {"mpc-osqp:horizon=4,w_jerk=2"}
     assert {tuple(c["settings"]) for c in over} == {tuple(get_split("train").settings)}

@@ -210,8 +210,11 @@ class Row:
 
 @dataclass(frozen=True)
 class TrainUnit:
-    """One population to train (or resume): a PPO winner's seeds (``best``: its record) or
-    the RL-over-MPC agent's (``configs``: its members' TrainConfig JSON)."""
+    """One population to train (or resume): a PPO winner's seeds (``best``: its record), or
+    one seed of the RL-over-MPC agent (``configs``: its TrainConfig JSON, a single run in
+    ``out``: over an MPC the env's steps are the cost, which a population cannot batch, so
+    the seeds train in parallel processes instead). ``row``: the table row it trains for
+    (default ``label``)."""
 
     label: str
     out: Path
@@ -220,6 +223,7 @@ class TrainUnit:
     best: dict[str, Any] | None = None
     configs: tuple[str, ...] = ()
     progress: bool = True
+    row: str = ""
 
 
 def mpc_seat(spec: str) -> str:
@@ -281,8 +285,9 @@ def plan_rows(opts: ReproOptions, tuned: dict[str, dict[str, Any]]
         seat = mpc_seat(seat_best["spec"])
         out = stage_dir(opts) / "lstm-over-osqp" / f"trial{int(seat_best['trial']):05d}"
         configs = over_mpc_configs(opts, seat)
-        units.append(TrainUnit(OVER_MPC_LABEL, out, seeds, env,
-                               configs=tuple(c.model_dump_json() for c in configs)))
+        units += [TrainUnit(seed_label(OVER_MPC_LABEL, k), out / f"seed{k}", (k,), env,
+                            configs=(c.model_dump_json(),), row=OVER_MPC_LABEL)
+                  for k, c in zip(seeds, configs, strict=True)]
         rows.insert(sum(r.role == ROLE_RL for r in rows), Row(
             OVER_MPC_LABEL, ROLE_OVER_MPC, f"ppo-lstm over {OVER_MPC_SEAT}", tuple(
                 f"{seed_label(OVER_MPC_LABEL, k)}=ppo-lstm:path={(out / f'seed{k}').resolve()},"
@@ -310,11 +315,11 @@ def run_train_unit(unit: TrainUnit) -> dict[str, Any]:
         retrain_seeds(unit.best, unit.env, unit.seeds, unit.out, progress=unit.progress)
     else:
         from controllers.ppo.config import TrainConfig
-        from controllers.ppo.population import MemberSpec, train_population
+        from controllers.ppo.train import train
 
-        members = [MemberSpec(f"seed{k}", TrainConfig.model_validate_json(c))
-                   for k, c in zip(unit.seeds, unit.configs, strict=True)]
-        train_population(members, unit.out, resume=True, progress=unit.progress)
+        (config,) = unit.configs
+        train(TrainConfig.model_validate_json(config), unit.out, resume=True,
+              progress=unit.progress)
     total = float(stored.get("cpu_s", 0.0)) + cpu_clock() - t0
     atomic_write_text(path, json.dumps({"cpu_s": total, "done": True}))
     return {"label": unit.label, "out": str(unit.out), "cpu_s": total}
@@ -333,7 +338,15 @@ def train_units(units: Sequence[TrainUnit], workers: int) -> dict[str, dict[str,
         for u in units:
             print(f"train {u.label} (seeds {', '.join(map(str, u.seeds))}) -> {u.out}",
                   flush=True)
-    return {r["label"]: r for r in _in_processes(run_train_unit, units, workers)}
+    rows: dict[str, dict[str, Any]] = {}
+    for unit, rec in zip(units, _in_processes(run_train_unit, units, workers), strict=True):
+        row = unit.row or unit.label  # a row trained as one run per seed sums their CPU
+        if row in rows:
+            rows[row]["cpu_s"] += rec["cpu_s"]
+        else:
+            rows[row] = {**rec, "label": row, "out": str(Path(rec["out"]).parent)
+                         if unit.row else rec["out"]}
+    return rows
 
 
 # ------------------------------------------------------------------------------ comparison
