@@ -315,11 +315,10 @@ def run_train_unit(unit: TrainUnit) -> dict[str, Any]:
         retrain_seeds(unit.best, unit.env, unit.seeds, unit.out, progress=unit.progress)
     else:
         from controllers.ppo.config import TrainConfig
-        from controllers.ppo.train import train
 
         (config,) = unit.configs
-        train(TrainConfig.model_validate_json(config), unit.out, resume=True,
-              progress=unit.progress)
+        training.ppo_train().train(TrainConfig.model_validate_json(config), unit.out,
+                                   resume=True, progress=unit.progress)
     total = float(stored.get("cpu_s", 0.0)) + cpu_clock() - t0
     atomic_write_text(path, json.dumps({"cpu_s": total, "done": True}))
     return {"label": unit.label, "out": str(unit.out), "cpu_s": total}
