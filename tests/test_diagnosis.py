@@ -153,3 +153,28 @@ def test_collapse_iteration_reads_the_reward_log() -> None:
     up = log.assign(wake_rate=[0, 1, 0, 1, 1, 1, 1, 1, 1, 1])
     assert collapse_iteration(up, raw_mean=+50.0) == 4  # every episode wakes from 4
     assert collapse_iteration(log.assign(wake_rate=[0] * 9 + [1]), raw_mean=-50.0) is None
+
+
+def test_the_remedy_file_trains_what_the_diagnosis_reads_at_the_paper_schedule():
+    """experiments/transformer_remedy.json (docs/results.md's remedy at the paper's schedule,
+    trained with ``sleepcruise train --train-config``) is the config the diagnosis trains for
+    its ``output-scaled`` variant, seed by seed, so ``sleepcruise diagnose`` may read those
+    runs as its own."""
+    from pathlib import Path
+
+    from controllers.ppo.config import make_train_config
+    from envs.config import load_config_file
+    from toolkit.diagnosis import VARIANTS
+    from toolkit.repro.options import Fig3Options
+    from toolkit.repro.training import agent_config
+
+    raw = load_config_file(Path(__file__).resolve().parents[1] / "experiments"
+                           / "transformer_remedy.json")
+    opts = DiagnosisOptions(map_kind="carla-town07")
+    fig3 = Fig3Options(setting=0, data_regime="pool", lr=1e-4, n_steps=20)
+    for seed in (0, 4):
+        want = agent_config("transformer", iterations=opts.iterations, seed=seed, opts=fig3,
+                            **VARIANTS["output-scaled"], env_config=opts.env)
+        got = make_train_config({**raw, "seed": seed, "env_config": opts.env})
+        assert got == want
+    assert raw["transformer_output_scale"] == pytest.approx(128 ** -0.5)

@@ -131,7 +131,8 @@ class TrainConfig(BaseModel):
         1.0, gt=0.0, le=1.0, description="factor on the Transformer extractor's output (the "
         "class token after the final LayerNorm, whose entries are ~1 each); 1: the paper's "
         "network; 1/sqrt(d_model) gives the action head inputs of the LSTM's scale "
-        "(docs/results.md: why the Transformer collapses); only the transformer policy has it",
+        "(docs/results.md: why the Transformer collapses; at the paper's schedule it saves 4 of "
+        "5 seeds on the generated maps, none on Town07); only the transformer policy has it",
     )
     ent_coef: float = Field(
         0.0, ge=0.0, le=1.0, description="entropy bonus coefficient of the PPO loss (sb3: 0.0)"
