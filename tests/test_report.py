@@ -134,6 +134,29 @@ def test_bundle_refusals_name_the_file_and_the_fault(tmp_path: Path) -> None:
                       map_kind="town07", map_label="g", command="c")
 
 
+def test_a_bundle_is_one_run_of_another(tmp_path: Path) -> None:
+    """A bundle's folder as a run of a new bundle: the selected controllers' records come
+    over unchanged, and the new manifest names the bundle they came from."""
+    df = _trips(np.random.default_rng(2), 2, 2)
+    first = export_bundle(tmp_path / "b1", {"main": _run_folder(tmp_path / "run", df)},
+                          name="first", title="T", map_kind="town07", map_label="g",
+                          command="sleepcruise repro")
+    other = _run_folder(tmp_path / "run2", df[df.controller == "actn:2"].assign(
+        controller="new", spec="new=actn:2"))
+    keep = {"LSTM": "LSTM", "LSTM.seed1": "LSTM.seed1"}
+    second = load_bundle(export_bundle(
+        tmp_path / "b2", {"budget": other, "main": first}, select={"main": keep},
+        name="second", title="T2", map_kind="town07", map_label="g", command="c2"))
+    assert list(dict.fromkeys(second.trips["controller"])) == ["new", "LSTM", "LSTM.seed1"]
+    got = second.trips[second.trips["controller"] == "LSTM.seed1"]
+    want = df[df["controller"] == "LSTM.seed1"]
+    np.testing.assert_array_equal(got["accumulated_reward"].to_numpy(),
+                                  want["accumulated_reward"].to_numpy())
+    assert set(second.trips["run"]) == {"budget", "main"}
+    assert second.manifest["runs"]["main"]["bundle"] == "first"
+    assert second.manifest["runs"]["main"]["command"] == "sleepcruise repro"
+
+
 def test_report_tables_pool_training_seeds_and_score_both_objectives() -> None:
     trips = _trips(np.random.default_rng(2))
     main = tables.main_table(trips, "paper", n_boot=500)

@@ -7,6 +7,7 @@ a test trip while tuning or training, gives every learned row three seeds and re
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from analysis.labels import pool_training_seeds, seed_label
 from toolkit import cli
 from toolkit.cli import repro as repro_cmd
 from toolkit.protocol import get_split
+from toolkit.report.bundle import load_bundle
 from toolkit.repro import budget, budget_curves
 from toolkit.repro import options as repro_options
 from toolkit.repro import stages as repro_stages
@@ -219,6 +221,69 @@ def test_the_main_runs_untuned_agents_join_where_on_disk(tmp_path) -> None:
     assert rows[0].specs[0].startswith("LSTM=ppo-lstm:")
     assert [r.specs for r in budget.bound_rows(opts)] == [("Bound-clairvoyant=oracle",)]
     assert budget.bound_rows(replace(opts, oracle=False)) == []
+
+
+def test_the_main_runs_bundle_stands_in_for_agents_not_on_disk_and_for_the_bound(
+        tmp_path) -> None:
+    """At the paper's scale the untuned agents (every seed the main table used) and the
+    three bounds come from the shipped CARLA Town07 bundle: its records on the same 100 test
+    trips, unchanged. An agent driven from disk is not taken again, the bound only with the
+    oracle, nothing at the quick scale (other trips)."""
+    opts = repro_options.ReproOptions(out=tmp_path, quick=False)
+    rows, trips = budget.stored_rows(opts)
+    ref, bound = budget.ROLE_REFERENCE, budget.ROLE_BOUND
+    assert [(r.label, r.role, len(r.specs)) for r in rows] == [
+        ("LSTM", ref, 3), ("TF", ref, 3), ("LSTM-gen", ref, 3), ("TF-gen", ref, 3),
+        ("Bound-clairvoyant", bound, 1), ("Bound-whole_route", bound, 1), ("Bound-late", bound, 1)]
+    scaled = repro_options.scale(False)
+    assert len(trips) == 15 * len(scaled["settings"]) * len(scaled["seeds"]) == 1500
+    shipped = load_bundle(budget.main_run_bundle(opts)).trips
+    for label in ("TF.seed2", "Bound-late"):
+        np.testing.assert_array_equal(
+            trips.loc[trips.controller == label, "accumulated_reward"].to_numpy(),
+            shipped.loc[shipped.controller == label, "accumulated_reward"].to_numpy())
+    assert "run" not in trips.columns
+    rows, _ = budget.stored_rows(replace(opts, oracle=False), driven=["LSTM"])
+    assert [r.label for r in rows] == ["TF", "LSTM-gen", "TF-gen"]
+    assert budget.stored_rows(replace(opts, quick=True))[0] == []
+
+
+def test_a_bundle_of_other_trips_or_another_config_stands_in_for_nothing(
+        tmp_path, monkeypatch, capsys) -> None:
+    opts = repro_options.ReproOptions(out=tmp_path, quick=False)
+    shipped = load_bundle(budget.main_run_bundle(opts))
+    folder = tmp_path / "bundle"
+    folder.mkdir()
+    monkeypatch.setattr(budget, "main_run_bundle", lambda _: folder)
+    trips = shipped.trips
+    one_tf_trip = trips.index[trips.controller == "TF.seed1"][0]
+    trips.drop(index=one_tf_trip).to_csv(folder / "trips.csv.gz", index=False,
+                                         compression="gzip")
+    (folder / "manifest.json").write_text(json.dumps(shipped.manifest))
+    assert [r.label for r in budget.stored_rows(opts)[0]] == [
+        "LSTM", "LSTM-gen", "TF-gen", "Bound-clairvoyant", "Bound-whole_route", "Bound-late"]
+    assert "TF: not taken" in capsys.readouterr().out
+    manifest = json.loads(json.dumps(shipped.manifest))
+    manifest["runs"]["main"]["config_id"] = "0" * 16
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    assert budget.stored_rows(opts)[0] == []
+    assert "config id '0000000000000000'" in capsys.readouterr().out
+
+
+def test_a_trainings_cpu_is_on_disk_while_it_runs(tmp_path) -> None:
+    """The ledger rewrites the CPU seconds spent so far (on top of an earlier sitting's) while
+    the block runs, so a training killed midway keeps them; done stays false (the caller marks
+    it)."""
+    path = tmp_path / "unit" / budget.TRAIN_CPU_JSON
+    with budget.cpu_ledger(path, 100.0, every_s=0.02) as spent:
+        busy_until = time.process_time() + 0.3
+        while time.process_time() < busy_until:
+            pass
+        time.sleep(0.1)
+        mid = json.loads(path.read_text())
+        assert mid["done"] is False and 100.25 <= mid["cpu_s"] <= spent()
+    after = json.loads(path.read_text())
+    assert after["done"] is False and mid["cpu_s"] <= after["cpu_s"] <= spent()
 
 
 # ------------------------------------------------------------------ tuning curves

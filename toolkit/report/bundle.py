@@ -111,13 +111,42 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return value if isinstance(value, dict) else None
 
 
+def is_bundle(folder: Path | str) -> bool:
+    """Whether ``folder`` holds a bundle's two files (not a runner output folder)."""
+    return (Path(folder) / TRIPS_FILE).is_file() and (Path(folder) / MANIFEST_FILE).is_file()
+
+
+def shipped_bundle(name: str) -> Path | None:
+    """The shipped bundle ``name`` (:data:`SHIPPED_ROOT` under the working folder, else under
+    the repository this package was installed from); None where neither has it."""
+    here = Path(__file__).resolve().parents[2]
+    for root in (Path.cwd(), here):
+        folder = root / SHIPPED_ROOT / name
+        if is_bundle(folder):
+            return folder
+    return None
+
+
 def run_table(folder: Path) -> pd.DataFrame:
-    """The per-trip table of one runner output folder (``results.parquet``); BundleError
-    naming the folder if it has none."""
+    """The per-trip table of one runner output folder (``results.parquet``) or of a bundle
+    (its trips, without their ``run`` column: the bundle is then one run of the new one);
+    BundleError naming the folder if it has neither."""
     path = Path(folder) / "results.parquet"
-    if not path.is_file():
-        raise BundleError(f"{folder}: no results.parquet (run the comparison first)")
-    return pd.read_parquet(path)
+    if path.is_file():
+        return pd.read_parquet(path)
+    if is_bundle(folder):
+        return load_bundle(folder).trips.drop(columns="run", errors="ignore")
+    raise BundleError(f"{folder}: no results.parquet (run the comparison first)")
+
+
+def _run_manifest(folder: Path) -> dict[str, Any]:
+    """What a bundle records of one of its runs: the runner's manifest, or for a run that is
+    itself a bundle, its name, title, command and its runs' manifests."""
+    manifest = _read_json(Path(folder) / "manifest.json") or {}
+    if not is_bundle(folder):
+        return manifest
+    return {"bundle": manifest.get("name"), "title": manifest.get("title"),
+            "command": manifest.get("command"), "runs": manifest.get("runs", {})}
 
 
 def _with_aliases(trips: pd.DataFrame, aliases: dict[str, str]) -> pd.DataFrame:
@@ -156,8 +185,9 @@ def export_bundle(
     extra: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write the bundle ``out`` from the runner output folders ``runs`` (role → folder, e.g.
-    ``{"main": …, "bound-whole_route": …}``; their tables are concatenated, a controller label
-    appearing in two runs is refused). ``results_dir``: the reproduction's results folder, for
+    ``{"main": …, "bound-whole_route": …}``, or a bundle's folder, whose trips are then one
+    run; their tables are concatenated, a controller label appearing in two runs is
+    refused). ``results_dir``: the reproduction's results folder, for
     its ``timing.json`` and ``tune_fixed.csv`` (optional); ``drop_controllers``: labels left
     out; ``select``: per run role, the controllers taken from that run and their labels in
     the bundle (old → new; the others of that run are left out), for a run made by another
@@ -179,7 +209,7 @@ def export_bundle(
             df = df[df["controller"].isin(list(select[role]))]
             df = df.assign(controller=df["controller"].map(dict(select[role])))
         frames.append(df.assign(run=role))
-        run_manifests[role] = _read_json(Path(folder) / "manifest.json") or {}
+        run_manifests[role] = _run_manifest(Path(folder))
     trips = pd.concat(frames, ignore_index=True)
     trips = trips[~trips["controller"].isin(list(drop_controllers))]
     trips = _with_aliases(trips, dict(aliases or {}))

@@ -15,7 +15,10 @@ compared after the same tuning effort, on the held-out trips.
 4. **Drive** every row on the scale's held-out ``test`` trips (the main table's,
    :func:`~toolkit.repro.options.scale`) with :func:`toolkit.runner.run_comparison`
    (resumable, ``<results>/budget/comparison/``), with the main run's untuned agents found
-   on disk and the clairvoyant bound (unless ``--no-oracle``) for the regrets.
+   on disk and the clairvoyant bound (unless ``--no-oracle``) for the regrets; at the
+   paper's scale, an agent not on disk and the bound come from the main run's shipped
+   results bundle instead (:func:`stored_rows`: its records on the same trips, under the
+   same env config id).
 5. **Verdict** (:mod:`analysis.budget_verdict`): one row per controller, one line per
    pair "RL vs MPC at equal budget", written atomically with the tuning curves
    (:mod:`~toolkit.repro.budget_curves`), a manifest (``budget.json``: set-up, seeds,
@@ -27,7 +30,8 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -62,6 +66,8 @@ CURVES_CSV = "tuning_curves.csv"
 CURVES_PNG = "fig_tuning_curves.png"
 MANIFEST_JSON = "budget.json"
 TRAIN_CPU_JSON = "train_cpu.json"
+#: Seconds between two writes of a running training's CPU seconds (:func:`cpu_ledger`).
+LEDGER_EVERY_S = 60.0
 
 
 def stage_dir(opts: ReproOptions) -> Path:
@@ -206,6 +212,9 @@ class Row:
     role: str
     family: str
     specs: tuple[str, ...]
+    #: the results bundle whose per-trip records the row takes (its specs are then that
+    #: bundle's labels, :func:`stored_rows`); "": the row is driven
+    bundle: str = ""
 
 
 @dataclass(frozen=True)
@@ -297,31 +306,65 @@ def plan_rows(opts: ReproOptions, tuned: dict[str, dict[str, Any]]
 
 def run_train_unit(unit: TrainUnit) -> dict[str, Any]:
     """Train (or resume) one population; ``label``, ``out`` and ``cpu_s``: its training's CPU
-    seconds, summed over the runs that trained it and kept in ``<out>/train_cpu.json``, which
-    marks it done (a finished population is not opened again)."""
+    seconds, summed over the runs that trained it and kept in ``<out>/train_cpu.json``
+    (:func:`cpu_ledger`: rewritten while it trains, so a killed sitting's CPU is counted),
+    which marks it done (a finished population is not opened again)."""
     path = unit.out / TRAIN_CPU_JSON
     stored = json.loads(path.read_text()) if path.is_file() else {}
     if stored.get("done"):
         return {"label": unit.label, "out": str(unit.out), "cpu_s": float(stored["cpu_s"])}
     import torch
 
-    from toolkit.tuning.budget import cpu_clock
-
     torch.set_num_threads(1)
-    t0 = cpu_clock()
-    if unit.best is not None:
-        from toolkit.tuning.final import retrain_seeds
+    with cpu_ledger(path, float(stored.get("cpu_s", 0.0))) as spent:
+        if unit.best is not None:
+            from toolkit.tuning.final import retrain_seeds
 
-        retrain_seeds(unit.best, unit.env, unit.seeds, unit.out, progress=unit.progress)
-    else:
-        from controllers.ppo.config import TrainConfig
+            retrain_seeds(unit.best, unit.env, unit.seeds, unit.out, progress=unit.progress)
+        else:
+            from controllers.ppo.config import TrainConfig
 
-        (config,) = unit.configs
-        training.ppo_train().train(TrainConfig.model_validate_json(config), unit.out,
-                                   resume=True, progress=unit.progress)
-    total = float(stored.get("cpu_s", 0.0)) + cpu_clock() - t0
+            (config,) = unit.configs
+            training.ppo_train().train(TrainConfig.model_validate_json(config), unit.out,
+                                       resume=True, progress=unit.progress)
+    total = spent()
     atomic_write_text(path, json.dumps({"cpu_s": total, "done": True}))
     return {"label": unit.label, "out": str(unit.out), "cpu_s": total}
+
+
+@contextmanager
+def cpu_ledger(path: Path, base_s: float, every_s: float = LEDGER_EVERY_S
+               ) -> Iterator[Callable[[], float]]:
+    """While the block runs, ``path`` holds ``{"cpu_s": base_s + this process's CPU seconds
+    since the block began, "done": false}``, rewritten every ``every_s`` seconds (and when the
+    block ends), so a training killed midway keeps what it spent; yields the function that
+    reads that sum."""
+    import threading
+
+    from toolkit.tuning.budget import cpu_clock
+
+    t0 = cpu_clock()
+    stop = threading.Event()
+
+    def spent() -> float:
+        return base_s + cpu_clock() - t0
+
+    def write() -> None:
+        atomic_write_text(path, json.dumps({"cpu_s": spent(), "done": False}))
+
+    def loop() -> None:
+        while not stop.wait(every_s):
+            write()
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    thread = threading.Thread(target=loop, name="cpu-ledger", daemon=True)
+    thread.start()
+    try:
+        yield spent
+    finally:
+        stop.set()
+        thread.join()
+        write()
 
 
 def train_units(units: Sequence[TrainUnit], workers: int) -> dict[str, dict[str, Any]]:
@@ -349,30 +392,108 @@ def train_units(units: Sequence[TrainUnit], workers: int) -> dict[str, dict[str,
 
 
 # ------------------------------------------------------------------------------ comparison
-def reference_rows(opts: ReproOptions) -> list[Row]:
-    """The main run's untuned agents on disk (Fig. 3's ``LSTM``/``TF`` and the
-    generalisation agents ``LSTM-gen``/``TF-gen``, the seeds the main table uses), for
-    reference."""
-    rows: list[Row] = []
+def reference_candidates(opts: ReproOptions) -> list[tuple[str, str, list[tuple[str, Path]]]]:
+    """The main run's untuned agents (Fig. 3's ``LSTM``/``TF`` and, with the generalisation
+    protocol, ``LSTM-gen``/``TF-gen``, over the training seeds the main table uses), on disk
+    or not: (label, family, [(labelled spec, run folder) per seed])."""
+    out: list[tuple[str, str, list[tuple[str, Path]]]] = []
     for policy, label in lineup.AGENT_POLICIES.items():
         runs = [(k, training.run_dir(opts.results_dir, policy, k))
                 for k in range(opts.n_agent_seeds)]
-        specs = tuple(f"{seed_label(label, k)}=ppo-{policy}:{run}" for k, run in runs
-                      if training.model_json(run).is_file())
-        if specs:
-            rows.append(Row(label, ROLE_REFERENCE, f"ppo-{policy} (Fig. 3)", specs))
+        out.append((label, f"ppo-{policy} (Fig. 3)",
+                    [(f"{seed_label(label, k)}=ppo-{policy}:{run}", run) for k, run in runs]))
     if "generalisation" in opts.protocols:
         agents = protocols.protocol_agents("generalisation", opts.results_dir, opts.quick,
                                            opts.agent_policies,
                                            protocols.agent_seeds(opts, "generalisation"))
-        by_label: dict[str, list[Any]] = {}
+        groups: dict[str, tuple[str, list[tuple[str, Path]]]] = {}
         for a in agents:
-            if training.model_json(a.run).is_file():
-                by_label.setdefault(lineup.seed_of_label(a.label)[0], []).append(a)
-        for label, found in by_label.items():
-            rows.append(Row(label, ROLE_REFERENCE, f"ppo-{found[0].policy} (generalisation)",
-                            tuple(a.spec for a in found)))
+            label = lineup.seed_of_label(a.label)[0]
+            groups.setdefault(label, (f"ppo-{a.policy} (generalisation)", []))[1].append(
+                (a.spec, a.run))
+        out += [(label, family, members) for label, (family, members) in groups.items()]
+    return out
+
+
+def reference_rows(opts: ReproOptions) -> list[Row]:
+    """The main run's untuned agents on disk (:func:`reference_candidates`; the seeds found),
+    for reference."""
+    rows: list[Row] = []
+    for label, family, members in reference_candidates(opts):
+        specs = tuple(spec for spec, run in members if training.model_json(run).is_file())
+        if specs:
+            rows.append(Row(label, ROLE_REFERENCE, family, specs))
     return rows
+
+
+def main_run_bundle(opts: ReproOptions) -> Path | None:
+    """The shipped results bundle of the main run on this map (``results/bundles/<map>``),
+    at the paper's scale only (the quick scale's test trips are others); None without one."""
+    if opts.quick:
+        return None
+    from toolkit.report.bundle import shipped_bundle
+
+    return shipped_bundle(opts.map_kind)
+
+
+def stored_rows(opts: ReproOptions, driven: Sequence[str] = ()) -> tuple[list[Row], pd.DataFrame]:
+    """The rows the main run's shipped bundle (:func:`main_run_bundle`) gives instead of
+    driving them: each untuned agent of :func:`reference_candidates` with no seed on disk
+    (``driven``: the labels driven instead) over every seed the main table used, and the
+    bound(s) (unless ``--no-oracle``) — their per-trip records on these same trips. Taken only
+    where the bundle's run has this stage's env config id (:func:`toolkit.runner.config_id`:
+    the config, the files it names, the package version) and the row's records are exactly
+    this stage's test trips; otherwise the row is not taken (an agent then has no row, the
+    bound is driven). The rows (``bundle`` set, specs = the bundle's labels) and their
+    trips."""
+    folder = main_run_bundle(opts)
+    if folder is None:
+        return [], pd.DataFrame()
+    from envs.config import make_env_config
+    from toolkit.report.bundle import load_bundle
+    from toolkit.runner import config_id
+
+    bundle = load_bundle(folder)
+    scaled = options.scale(opts.quick, opts.map_kind)
+    want_id = config_id(make_env_config(scaled["env"]))
+    run_ids = {role: (m or {}).get("config_id") for role, m in bundle.manifest["runs"].items()}
+    trips = {(int(s), int(k)) for s in scaled["settings"] for k in scaled["seeds"]}
+    from controllers.registry import split_label
+
+    candidates = [(label, ROLE_REFERENCE, family, [split_label(spec)[0] for spec, _ in members])
+                  for label, family, members in reference_candidates(opts)
+                  if label not in driven]
+    if opts.oracle:
+        candidates += [(split_label(s)[0], ROLE_BOUND, "oracle", [split_label(s)[0]])
+                       for s in lineup.bound_specs(opts.quick)]
+    rows: list[Row] = []
+    frames: list[pd.DataFrame] = []
+    for label, role, family, labels in candidates:
+        got = bundle.trips[bundle.trips["controller"].isin(labels)]
+        why = _stored_mismatch(got, labels, trips, run_ids, want_id)
+        if why:
+            print(f"{label}: not taken from the bundle {folder} ({why})", flush=True)
+            continue
+        rows.append(Row(label, role, family, tuple(labels), bundle=str(folder)))
+        frames.append(got.drop(columns="run"))
+    return rows, (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame())
+
+
+def _stored_mismatch(got: pd.DataFrame, labels: Sequence[str], trips: set[tuple[int, int]],
+                     run_ids: dict[str, Any], want_id: str) -> str:
+    """Why a bundle's records of ``labels`` cannot stand for driving them here ("": they
+    can)."""
+    missing = sorted(set(labels) - set(got["controller"]))
+    if missing:
+        return f"no records of {missing}"
+    for role in sorted(set(got["run"])):
+        if run_ids.get(role) != want_id:
+            return f"its run {role!r} has config id {run_ids.get(role)!r}, this stage {want_id!r}"
+    for label, g in got.groupby("controller"):
+        have = {(int(s), int(k)) for s, k in zip(g["setting"], g["seed"], strict=True)}
+        if len(g) != len(have) or have != trips:
+            return f"{label}'s {len(g)} trips are not this stage's {len(trips)} test trips"
+    return ""
 
 
 def bound_rows(opts: ReproOptions) -> list[Row]:
@@ -386,12 +507,12 @@ def bound_rows(opts: ReproOptions) -> list[Row]:
 
 
 def compare(opts: ReproOptions, rows: Sequence[Row]) -> pd.DataFrame:
-    """Every row's specs on the scale's held-out ``test`` trips (resumable): the per-trip
-    table (:func:`toolkit.runner.run_comparison`)."""
+    """Every driven row's specs (not those taken from a bundle) on the scale's held-out
+    ``test`` trips (resumable): the per-trip table (:func:`toolkit.runner.run_comparison`)."""
     from toolkit.runner import run_comparison
 
     scaled = options.scale(opts.quick, opts.map_kind)
-    specs = [s for r in rows for s in r.specs]
+    specs = [s for r in rows if not r.bundle for s in r.specs]
     return run_comparison(specs, scaled["settings"], scaled["seeds"],
                           stage_dir(opts) / "comparison", env_config=scaled["env"],
                           workers=opts.workers, progress=True)
@@ -427,6 +548,12 @@ def caption(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
                      f"section (its weights and horizon in the seat), PPO at the paper's "
                      f"defaults, {b.over_mpc_iterations} iterations × {b.over_mpc_n_steps} "
                      "sections; no search of its own.")
+    bundles = sorted({Path(r.bundle).name for r in rows if r.bundle})
+    if bundles:
+        taken = ", ".join(r.label for r in rows if r.bundle)
+        lines.append(f"Taken from the main run's results bundle {', '.join(bundles)} (its "
+                     f"per-trip records on these same trips, the same env config id), not "
+                     f"driven again: {taken}.")
     lines.append(f"Held-out test trips: {len(scaled['settings'])} settings × "
                  f"{len(scaled['seeds'])} seeds, map {options.map_name(opts.map_kind)}"
                  f"{', 1.5 km routes (quick)' if opts.quick else ''}; '*': pooled over "
@@ -488,20 +615,27 @@ def write_outputs(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
     paths.append(d / MANIFEST_JSON)
     paths.append(write_bundle(opts, {
         "roles": roles, "oracle": oracle, "rl": rl, "mpc": mpc,
-        "caption": caption(opts, tuned, trained, rows)}))
+        "caption": caption(opts, tuned, trained, rows)}, stored=[r for r in rows if r.bundle]))
     return paths
 
 
-def write_bundle(opts: ReproOptions, verdict: dict[str, Any] | None = None) -> Path:
+def write_bundle(opts: ReproOptions, verdict: dict[str, Any] | None = None,
+                 stored: Sequence[Row] = ()) -> Path:
     """The stage's results bundle (:func:`toolkit.report.bundle.export_bundle`) in
-    ``<results>/budget/bundle``: the comparison's per-trip table and its manifest, with
+    ``<results>/budget/bundle``: the comparison's per-trip table (and the ``stored`` rows'
+    records, from the main run's bundle, as its run ``main``) and its manifest, with
     ``verdict`` (the rows' roles, the bound, the RL and MPC rows, the caption) as its
     ``budget`` entry, from which ``sleepcruise report`` rebuilds the verdict tables."""
     from toolkit.report.bundle import export_bundle
 
     scale_name = "quick run" if opts.quick else "paper scale"
+    runs: dict[str, Path] = {"budget": stage_dir(opts) / "comparison"}
+    select: dict[str, dict[str, str]] = {}
+    for r in stored:
+        runs["main"] = Path(r.bundle)
+        select.setdefault("main", {}).update({label: label for label in r.specs})
     out = export_bundle(
-        stage_dir(opts) / "bundle", {"budget": stage_dir(opts) / "comparison"},
+        stage_dir(opts) / "bundle", runs, select=select,
         name=("quick-" if opts.quick else "") + f"{opts.map_kind}-budget",
         title=f"equal-budget verdict, {options.map_name(opts.map_kind)}, {scale_name}",
         map_kind=opts.map_kind, map_label=options.map_name(opts.map_kind),
@@ -527,8 +661,13 @@ def run_budget(opts: ReproOptions) -> list[Path]:
     t0 = time.perf_counter()
     trained = train_units(units, opts.workers)
     parts["training"] = time.perf_counter() - t0
-    rows += reference_rows(opts) + bound_rows(opts)
+    references = reference_rows(opts)
+    stored, stored_trips = stored_rows(opts, driven=[r.label for r in references])
+    taken = {r.label for r in stored}
+    rows += references + stored + [r for r in bound_rows(opts) if r.label not in taken]
     t0 = time.perf_counter()
     df = compare(opts, rows)
+    if len(stored_trips):
+        df = pd.concat([df, stored_trips], ignore_index=True)
     parts["evaluation"] = time.perf_counter() - t0
     return write_outputs(opts, tuned, trained, rows, df, parts)
