@@ -193,3 +193,57 @@ def test_a_killed_trial_cpu_still_counts() -> None:
             return [_T(1.5), _T(None), _T(2.0)]
 
     assert math.isclose(spent_cpu_s(_S()), 3.5)
+
+
+def test_the_first_trial_scores_the_family_defaults_once(tmp_path) -> None:
+    """A family's untuned point is the study's first trial (moved into the space: x = 12 is
+    clipped to the range's 10), marked ``default`` in the table, and not queued again when
+    the study resumes; the winner is then never below the defaults."""
+    from dataclasses import replace
+
+    from toolkit.tuning.registry import get_family, register_family
+
+    name = "synthetic-defaults"
+    try:
+        get_family(name)
+    except ValueError:
+        register_family(replace(ts.FAMILY, name=name, defaults=lambda options: {"x": 12.0}))
+    r = tune(name, tmp_path, trials=3, seed=0, progress=False)
+    first = min(r.study.get_trials(), key=lambda t: t.number)
+    assert first.params == {"x": 10.0} and first.user_attrs["default"] is True
+    r = tune(name, tmp_path, trials=6, seed=0, progress=False)
+    table = pd.read_csv(tmp_path / "study.csv")
+    assert len(table) == 6 and table["default"].tolist() == [True] + [False] * 5
+    assert r.study.best_value >= first.value
+    # the plain synthetic family declares no defaults: nothing is queued
+    plain = tune(ts.NAME, tmp_path / "plain", trials=2, seed=0, progress=False)
+    assert not any(t.user_attrs.get("default") for t in plain.study.get_trials())
+
+
+def test_the_real_families_defaults_are_the_untuned_controllers() -> None:
+    """PPO's default point is TrainConfig's (the paper's PPO; the entropy bonus 0 moved to the
+    log range's floor, the minibatch the whole rollout); the MPCs' is MpcOptions's: its spec
+    builds the same controller options as the bare ``mpc-osqp``."""
+    from controllers.mpc.options import MpcOptions, weights_for_level
+    from controllers.ppo.config import TrainConfig
+    from toolkit.tuning.registry import get_family
+
+    fam = get_family("ppo-transformer")
+    opts = fam.make_options({})
+    point = fam.space.nearest(fam.defaults(opts))
+    cfg = TrainConfig.model_fields
+    assert point == {"lr": cfg["lr"].default, "n_epochs": cfg["n_epochs"].default,
+                     "batch_size": 20, "gamma": cfg["gamma"].default,
+                     "gae_lambda": cfg["gae_lambda"].default,
+                     "clip_range": cfg["clip_range"].default, "ent_coef": 1e-6,
+                     "log_std_init": cfg["log_std_init"].default,
+                     "transformer_output_scale": 1.0}
+    mpc = get_family("mpc-osqp")
+    point = mpc.space.nearest(mpc.defaults(None))
+    base = MpcOptions()
+    assert point["level"] == base.level and point["horizon_s"] == base.horizon_s
+    weights = weights_for_level(base.level)
+    assert all(point[k] == weights[k.removeprefix("w_")] for k in point if k.startswith("w_"))
+    assert mpc.spec(point, None) == ("mpc-osqp:level=5,horizon=5,w_jerk=1,w_wrist=1,"
+                                     "w_wake_l1=5,w_wake_l2=5,w_soft_l1=20,w_soft_l2=20")
+    assert get_family("actn").defaults is None  # the grid scores every level anyway

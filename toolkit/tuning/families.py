@@ -14,6 +14,9 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from toolkit.tuning.space import Space
 
+#: User attribute of the trial that scores a family's untuned point (:attr:`Family.defaults`).
+DEFAULT_ATTR = "default"
+
 
 class FamilyOptions(BaseModel):
     """Base of a family's own options (``--option KEY=VALUE``): typed, unknown keys refused."""
@@ -59,7 +62,9 @@ class Family:
     cannot build (raise ValueError naming the parameter); ``final(ctx) -> dict``: retrain or
     re-evaluate the winner once (default: score again on ``ctx.trips``).
     ``exhaustive``: search the whole grid (GridSampler) instead of TPE; ``prunable``: whether
-    the pruner may stop its trials early.
+    the pruner may stop its trials early; ``defaults(options) -> dict``: the family's untuned
+    point (every parameter at its default), the study's first trial
+    (:func:`toolkit.tuning.study.enqueue_defaults`).
     """
 
     name: str
@@ -73,6 +78,7 @@ class Family:
     exhaustive: bool = False
     prunable: bool = True
     config: Callable[[dict[str, Any], Any, int], dict[str, Any]] | None = None
+    defaults: Callable[[Any], dict[str, Any]] | None = None
 
     def make_options(self, entries: dict[str, Any] | list[str] | tuple[str, ...]) -> Any:
         """The family's options from ``KEY=VALUE`` texts (or a dict); a bad one is one line

@@ -76,10 +76,23 @@ def _score_of(name: str):
     return score
 
 
+def default_point(options: Any = None) -> dict[str, Any]:
+    """MpcOptions's defaults: level 5, its horizon, and the weights the level gives."""
+    from controllers.mpc.options import MpcOptions, weights_for_level
+
+    base = MpcOptions()
+    weights = weights_for_level(base.level)
+    point: dict[str, Any] = {"level": float(base.level), "horizon_s": float(base.horizon_s)}
+    for p in _space("mpc").names:
+        if p.startswith("w_"):
+            point[p] = float(weights[p.removeprefix("w_")])
+    return point
+
+
 FAMILIES = tuple(
     Family(name=name, description=f"{what}: level, horizon, comfort and wake-up weights",
            space=_space(name), options=NoOptions, score=_score_of(name), spec=_spec_of(name),
-           check=_check_of(name))
+           check=_check_of(name), defaults=default_point)
     for name, what in (("mpc-osqp", "the linear MPC (OSQP)"),
                        ("mpc-casadi", "the nonlinear MPC (CasADi)"))
 )

@@ -1,7 +1,8 @@
 """What a study leaves in its folder, every file written atomically (envs/io.py):
 
 * ``study.csv`` / ``study.md`` — one row per trial: number, state, value, CPU seconds, the
-  parameters, whether it re-runs a dead trial (``retry_of``) or was a surplus start;
+  parameters, whether it re-runs a dead trial (``retry_of``) or was a surplus start, and
+  whether it scores the family's untuned point (``default``);
 * ``history.png`` / ``importance.png`` — Optuna's optimization history and parameter
   importances (:mod:`optuna.visualization.matplotlib`, headless);
 * ``best.json`` — the best trial: value, parameters, the controller spec or training config,
@@ -22,6 +23,7 @@ from optuna.trial import TrialState
 
 from envs.io import atomic_write_bytes, atomic_write_text
 from toolkit.tuning.budget import CPU_ATTR
+from toolkit.tuning.families import DEFAULT_ATTR
 
 
 def trials_table(study: Any) -> pd.DataFrame:
@@ -35,6 +37,7 @@ def trials_table(study: Any) -> pd.DataFrame:
             "cpu_s": float(t.user_attrs.get(CPU_ATTR, 0.0)),
             "retry_of": t.system_attrs.get("failed_trial", ""),
             "cut": t.user_attrs.get("cut", ""),
+            "default": bool(t.user_attrs.get(DEFAULT_ATTR, False)),
         }
         for k, v in t.params.items():
             row[f"param_{k}"] = v

@@ -78,6 +78,18 @@ def train_config(policy: str, params: dict[str, Any], options: PpoTuneOptions, s
     return data
 
 
+def default_point(policy: str, options: PpoTuneOptions) -> dict[str, Any]:
+    """TrainConfig's defaults (the paper's PPO) of the space's parameters; the minibatch
+    default (the whole rollout) as its number of sections."""
+    from controllers.ppo.config import TrainConfig
+
+    fields = TrainConfig.model_fields
+    point = {name: fields[name].default for name in _space(policy).names}
+    if point["batch_size"] is None:
+        point["batch_size"] = options.n_steps * options.n_envs
+    return point
+
+
 def policy_of(family: str) -> str:
     """The network of a PPO family's name (``ppo-lstm`` → ``lstm``); ValueError for any other
     family."""
@@ -139,12 +151,15 @@ def _family(policy: str) -> Family:
     def config(params: dict[str, Any], options: Any, seed: int) -> dict[str, Any]:
         return train_config(policy, params, options, seed)
 
+    def defaults(options: Any) -> dict[str, Any]:
+        return default_point(policy, options)
+
     return Family(
         name=name, description=f"PPO with the {policy} extractor: learning rate, epochs, "
         "minibatch, γ, GAE λ, clip range, entropy coefficient, initial log σ"
         + (", output scale" if policy == "transformer" else ""),
         space=_space(policy), options=PpoTuneOptions, score=score, spec=spec, check=check,
-        final=final, config=config,
+        final=final, config=config, defaults=defaults,
     )
 
 

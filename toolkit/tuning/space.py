@@ -283,6 +283,25 @@ class Space:
                 out.append({**base, p.name: v})
         return out
 
+    def nearest(self, point: dict[str, Any]) -> dict[str, Any] | None:
+        """The searched parameters of ``point`` moved into this space: a number clipped to
+        its range (and onto its grid of ``step``), a choice kept if it is one (else None: no
+        such point); fixed parameters left out (the space sets them)."""
+        out: dict[str, Any] = {}
+        for p in self.searched():
+            value = point[p.name]
+            if isinstance(p, Choice):
+                if value not in p.choices:
+                    return None
+                out[p.name] = value
+                continue
+            value = min(max(value, p.low), p.high)  # type: ignore[union-attr]
+            step = getattr(p, "step", None)
+            if step:
+                value = min(p.low + round((value - p.low) / step) * step, p.high)
+            out[p.name] = int(value) if isinstance(p, Int) else float(value)
+        return out
+
     def as_dict(self) -> dict[str, str]:
         return {p.name: p.describe() for p in self.params}
 

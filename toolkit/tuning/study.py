@@ -25,7 +25,7 @@ from optuna.trial import TrialState
 
 from envs.gym.reward import check_objective
 from toolkit.tuning.budget import CPU_ATTR, check_budget, cpu_clock, spent_cpu_s
-from toolkit.tuning.families import Family, TrialContext
+from toolkit.tuning.families import DEFAULT_ATTR, Family, TrialContext
 from toolkit.tuning.registry import get_family
 from toolkit.tuning.space import Space
 from toolkit.tuning.storage import make_storage, owner, recover_dead_trials, storage_url
@@ -128,6 +128,19 @@ def _pruner(family: Family, prune: bool) -> optuna.pruners.BasePruner:
                                        n_warmup_steps=PRUNER_WARMUP_STEPS)
 
 
+def enqueue_defaults(study: optuna.Study, family: Family, space: Space, options: Any) -> None:
+    """Queue the family's untuned point (:attr:`Family.defaults`, moved into the space by
+    :meth:`Space.nearest`) as the study's next trial unless a trial already has it: the
+    study then scores the defaults, so its winner is never below them on the validation
+    trips. Nothing for a family without defaults, an exhaustive one, or a point the space
+    cannot hold."""
+    if family.defaults is None or family.exhaustive:
+        return
+    point = space.nearest(family.defaults(options))
+    if point:
+        study.enqueue_trial(point, user_attrs={DEFAULT_ATTR: True}, skip_if_exists=True)
+
+
 def check_trials(trials: int) -> int:
     if isinstance(trials, bool) or not 1 <= int(trials) <= TRIALS_MAX:
         raise ValueError(f"--trials = {trials!r}: allowed 1 to {TRIALS_MAX} (the study's total)")
@@ -188,6 +201,7 @@ def tune(family: str, out_dir: str | Path, *, trials: int = 50,
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     study = open_study(fam, sp, out, storage, seed, prune)
     _check_settings(study, settings)
+    enqueue_defaults(study, fam, sp, opts)
 
     def objective_fn(trial: optuna.Trial) -> float:
         for key, value in owner().items():
