@@ -47,7 +47,7 @@ def test_actn_scores_on_validation_only(tmp_path, driven) -> None:
 def test_ppo_trains_on_train_and_scores_on_validation(tmp_path, driven) -> None:
     r = tune("ppo-mlp", tmp_path, trials=1, validation=1, seed=0, progress=False,
              options={"iterations": 2, "eval_every": 1, "n_steps": 4},
-             space=["batch_size=2,4"])
+             space=["batch_size=2,4"], env_config={"route": {"length_m": 800.0}})
     val = {tuple(t) for t in r.settings["validation_trips"]}
     train = _split_trips("train")
     scored = [t for t in driven if t in val]
@@ -57,6 +57,13 @@ def test_ppo_trains_on_train_and_scores_on_validation(tmp_path, driven) -> None:
     _never_test(driven)
     trial = r.study.trials[0]
     assert sorted(trial.intermediate_values) == [1, 2]
+    # best.json's training config is the study's, its world included: it retrains as is
+    from controllers.ppo.config import make_train_config
+    from toolkit.runner import config_id
+
+    best = json.loads((tmp_path / "best.json").read_text())
+    cfg = make_train_config(best["train_config"])
+    assert config_id(cfg.env_config) == r.settings["env_config_id"]
     rec = run_final(r, progress=False, trips=sorted(val))
     assert rec["spec"].startswith("ppo-mlp:") and (tmp_path / "final.json").is_file()
     assert rec["train_config"]["settings"] == list(get_split("train").settings)

@@ -138,6 +138,8 @@ def best_record(result: Any) -> dict[str, Any] | None:
     }
     if fam.config is not None:
         rec["train_config"] = fam.config(params, result.options, result.settings["seed"])
+        if result.env_config is not None:  # the study's world: a retraining needs it
+            rec["train_config"]["env_config"] = json.loads(result.env_config.model_dump_json())
         rec["run_dir"] = str((result.out_dir / "trials" / f"{best.number:05d}" / "run").resolve())
         rec["spec"] = fam.spec(params, result.options, Path(rec["run_dir"]))
     else:
