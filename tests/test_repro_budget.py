@@ -395,6 +395,13 @@ def test_report_rebuilds_the_verdict_from_the_bundle(run) -> None:
         assert f"| `{a}` vs `{b}` | {verdict} |" in secs["budget-pairs"].table
     main = load_bundle(ROOT / "results" / "bundles" / "town07")  # not a budget bundle
     assert document.sections(main, ["budget", "budget-pairs"]) == []
+    # a report of the budget bundle holds its own tables, not the paper's claims
+    assert [s.key.split("/")[1] for s in document.sections(bundle)] == [
+        "budget", "budget-pairs", "seeds"]
+    assert document.default_tables(main) == tuple(
+        n for n in document.TABLE_NAMES if not n.startswith("budget"))
+    with pytest.raises(ValueError, match="report table 'nope': unknown"):
+        document.sections(main, ["nope"])
 
 
 def test_every_learned_row_has_three_training_seeds(run) -> None:

@@ -202,15 +202,31 @@ _TABLES = (
 TABLE_NAMES: tuple[str, ...] = tuple(t[0] for t in _TABLES)
 
 
-def sections(bundle: Bundle, names: Sequence[str] = TABLE_NAMES,
+#: The tables of an equal-budget bundle's report (its rows are not the main table's: the
+#: paper's claims and the main table's verdicts would test controllers it does not hold).
+BUDGET_TABLE_NAMES: tuple[str, ...] = ("budget", "budget-pairs", "seeds")
+
+
+def default_tables(bundle: Bundle) -> tuple[str, ...]:
+    """The tables a report of ``bundle`` holds: :data:`BUDGET_TABLE_NAMES` for the budget
+    stage's bundle, every other table for the others."""
+    if _budget_spec(bundle) is not None:
+        return BUDGET_TABLE_NAMES
+    return tuple(n for n in TABLE_NAMES if n not in BUDGET_TABLE_NAMES[:2])
+
+
+def sections(bundle: Bundle, names: Sequence[str] | None = None,
              n_boot: int = DEFAULT_N_BOOT) -> list[Section]:
-    """The report's tables for ``bundle`` (``names``: which, default all; ``n_boot``: the
-    bootstrap resamples, the README's tables use the default), empty ones left out (e.g. no
-    per-seed table without agents trained over seeds)."""
+    """The report's tables for ``bundle`` (``names``: which, in that order; default
+    :func:`default_tables`; ``n_boot``: the bootstrap resamples, the README's tables use the
+    default), empty ones left out (e.g. no per-seed table without agents trained over
+    seeds)."""
     out = []
-    for name, heading, caption, make in _TABLES:
-        if name not in names:
-            continue
+    by_name = {t[0]: t for t in _TABLES}
+    for name in default_tables(bundle) if names is None else names:
+        if name not in by_name:
+            raise ValueError(f"report table {name!r}: unknown; allowed: {', '.join(TABLE_NAMES)}")
+        _, heading, caption, make = by_name[name]
         df = make(bundle, n_boot)
         if len(df):
             out.append(Section(f"{bundle.name}/{name}", f"{heading} — {bundle.title}",
