@@ -7,6 +7,7 @@ a test trip while tuning or training, gives every learned row three seeds and re
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -248,6 +249,54 @@ def test_the_main_runs_bundle_stands_in_for_agents_not_on_disk_and_for_the_bound
     assert budget.stored_rows(replace(opts, quick=True))[0] == []
 
 
+def test_at_the_papers_scale_the_verdict_and_its_bundle_hold_the_stored_rows(
+        tmp_path, monkeypatch) -> None:
+    """The stage's glue at the paper's scale, with the studies and the driving stubbed (a
+    tuned constant whose trips are the shipped bundle's ``actn:2``, relabelled): the
+    untuned agents and the bounds join from the shipped bundle without being driven, the
+    verdict's table has them with three seeds and a regret, and the stage's own bundle holds
+    them as its run ``main``, from which the report rebuilds the same rows."""
+    from toolkit.report import document
+
+    opts = repro_options.ReproOptions(out=tmp_path, quick=False, workers=1)
+    families = opts.budget.families
+    tuned = {f: {"family": f, "best": None, "cpu_s": 0.0, "states": {}, "stopped": "-"}
+             for f in families}
+    tuned["actn"] = {"family": "actn", "cpu_s": 36.0, "states": {"COMPLETE": 11},
+                     "stopped": "grid done", "best": {"trial": 2, "params": {"level": 2},
+                                                      "spec": "actn:2", "value": 2.0}}
+    monkeypatch.setattr(budget, "tune_families", lambda o: tuned)
+    shipped = load_bundle(budget.main_run_bundle(opts)).trips
+    driven: list[list[str]] = []
+
+    def compare(o, rows):
+        specs = [s for r in rows if not r.bundle for s in r.specs]
+        driven.append(specs)
+        df = shipped[shipped.controller == "actn:2"].drop(columns="run").assign(
+            controller="BestFixed2-tuned", spec="BestFixed2-tuned=actn:2")
+        out = budget.stage_dir(o) / "comparison"
+        out.mkdir(parents=True)
+        df.to_parquet(out / "results.parquet")
+        (out / "manifest.json").write_text("{}")
+        return df.reset_index(drop=True)
+
+    monkeypatch.setattr(budget, "compare", compare)
+    budget.run_budget(opts)
+    assert driven == [["BestFixed2-tuned=actn:2"]]  # nothing of the bundle's driven again
+    rows = pd.read_csv(budget.stage_dir(opts) / budget.ROWS_CSV).set_index("controller")
+    assert list(rows.index) == ["BestFixed2-tuned", "LSTM", "TF", "LSTM-gen", "TF-gen",
+                                "Bound-clairvoyant", "Bound-whole_route", "Bound-late"]
+    assert rows.loc["LSTM", "n_training_seeds"] == 3 and rows.loc["LSTM", "n_trips"] == 300
+    assert rows.loc["LSTM", "reward_regret"] > 0
+    text = (budget.stage_dir(opts) / budget.VERDICT_TXT).read_text()
+    assert "Taken from the main run's results bundle carla-town07" in text
+    bundle = load_bundle(budget.stage_dir(opts) / "bundle")
+    assert set(bundle.trips["run"]) == {"budget", "main"}
+    assert bundle.manifest["runs"]["main"]["bundle"] == "carla-town07"
+    table = document.sections(bundle, ["budget"])[0].table
+    assert re.findall(r"^\| `([^`]+)` \|", table, re.M) == list(rows.index)
+
+
 def test_a_bundle_of_other_trips_or_another_config_stands_in_for_nothing(
         tmp_path, monkeypatch, capsys) -> None:
     opts = repro_options.ReproOptions(out=tmp_path, quick=False)
@@ -389,6 +438,9 @@ def test_report_rebuilds_the_verdict_from_the_bundle(run) -> None:
     rows = pd.read_csv(run["dir"] / budget.ROWS_CSV)
     for label in rows["controller"]:
         assert f"`{label}`" in secs["budget"].table
+    # in the verdict's order (roles: tuned RL first), though the manifest sorts its keys
+    labels = re.findall(r"^\| `([^`]+)` \|", secs["budget"].table, re.M)
+    assert labels == [str(c).rstrip("*") for c in rows["controller"]]
     verdicts = json.loads((run["dir"] / budget.MANIFEST_JSON).read_text())["verdicts"]
     for pair, verdict in verdicts.items():
         a, b = pair.split(" vs ")

@@ -117,7 +117,9 @@ def _budget_rows(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
         return pd.DataFrame()
     from analysis import budget_verdict
 
-    t = budget_verdict.row_table(bundle.trips, dict(spec["roles"]), spec.get("oracle"))
+    roles = dict(spec["roles"])  # the manifest's keys are sorted: the table's order is kept
+    roles = {label: roles[label] for label in spec.get("order", roles)}
+    t = budget_verdict.row_table(bundle.trips, roles, spec.get("oracle"))
     return pd.DataFrame([{
         "controller": f"`{r.controller}`", "role": r.role,
         "seeds": int(r.n_training_seeds), "trips": int(r.n_trips),

@@ -614,7 +614,7 @@ def write_outputs(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
     atomic_write_text(d / MANIFEST_JSON, json.dumps(manifest, indent=1, default=str))
     paths.append(d / MANIFEST_JSON)
     paths.append(write_bundle(opts, {
-        "roles": roles, "oracle": oracle, "rl": rl, "mpc": mpc,
+        "roles": roles, "order": list(roles), "oracle": oracle, "rl": rl, "mpc": mpc,
         "caption": caption(opts, tuned, trained, rows)}, stored=[r for r in rows if r.bundle]))
     return paths
 
