@@ -247,3 +247,18 @@ def test_the_real_families_defaults_are_the_untuned_controllers() -> None:
     assert mpc.spec(point, None) == ("mpc-osqp:level=5,horizon=5,w_jerk=1,w_wrist=1,"
                                      "w_wake_l1=5,w_wake_l2=5,w_soft_l1=20,w_soft_l2=20")
     assert get_family("actn").defaults is None  # the grid scores every level anyway
+
+
+def test_log_trials_prints_one_line_per_finished_trial(tmp_path, capsys) -> None:
+    """Without a progress bar (a worker process), each finished trial is one line: its
+    number, state, value and the CPU hours spent of the budget."""
+    import re
+
+    tune(ts.NAME, tmp_path, trials=3, seed=0, budget_cpu_h=1.0, progress=False,
+         log_trials=True)
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("tune ")]
+    assert len(lines) == 3
+    pattern = r"tune synthetic: trial (\d) COMPLETE -?\d+\.\d{4}; \d\.\d{3} of 1 CPU h spent"
+    assert [int(re.fullmatch(pattern, ln).group(1)) for ln in lines] == [0, 1, 2]
+    tune(ts.NAME, tmp_path / "quiet", trials=2, seed=0, progress=False)
+    assert "tune synthetic" not in capsys.readouterr().out

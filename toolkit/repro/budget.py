@@ -143,7 +143,8 @@ def run_tune_job(job: TuneJob) -> dict[str, Any]:
     warm_up(job.family)
     r = tune(job.family, job.out, trials=job.trials, budget_cpu_h=job.budget_cpu_h,
              validation=job.validation, seed=job.seed, options=dict(job.options),
-             space=job.space, env_config=job.env, progress=job.progress)
+             space=job.space, env_config=job.env, progress=job.progress,
+             log_trials=not job.progress)
     states: dict[str, int] = {}
     for t in r.study.get_trials(deepcopy=False):
         states[t.state.name] = states.get(t.state.name, 0) + 1
@@ -329,6 +330,8 @@ def run_train_unit(unit: TrainUnit) -> dict[str, Any]:
                                        resume=True, progress=unit.progress)
     total = spent()
     atomic_write_text(path, json.dumps({"cpu_s": total, "done": True}))
+    if not unit.progress:  # a worker without a bar: one line when done
+        print(f"trained {unit.label}: {total / 3600:.3f} CPU h -> {unit.out}", flush=True)
     return {"label": unit.label, "out": str(unit.out), "cpu_s": total}
 
 

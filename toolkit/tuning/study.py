@@ -141,6 +141,22 @@ def enqueue_defaults(study: optuna.Study, family: Family, space: Space, options:
         study.enqueue_trial(point, user_attrs={DEFAULT_ATTR: True}, skip_if_exists=True)
 
 
+def _trial_line(budget_cpu_h: float | None):
+    """An Optuna callback printing one line per finished trial: its state, value, and the
+    study's CPU hours spent (of the budget)."""
+    def line(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        if trial.user_attrs.get("surplus"):
+            return
+        value = "" if trial.value is None else f" {trial.value:.4f}"
+        last = max(trial.intermediate_values, default=None)
+        at = f" (at step {last})" if trial.state == TrialState.PRUNED and last is not None else ""
+        of = f" of {budget_cpu_h:g}" if budget_cpu_h is not None else ""
+        print(f"tune {study.study_name}: trial {trial.number} {trial.state.name}{value}{at}; "
+              f"{spent_cpu_s(study) / 3600:.3f}{of} CPU h spent", flush=True)
+
+    return line
+
+
 def check_trials(trials: int) -> int:
     if isinstance(trials, bool) or not 1 <= int(trials) <= TRIALS_MAX:
         raise ValueError(f"--trials = {trials!r}: allowed 1 to {TRIALS_MAX} (the study's total)")
@@ -181,13 +197,14 @@ def tune(family: str, out_dir: str | Path, *, trials: int = 50,
          storage: str | None = None, seed: int = 0, objective: str = "paper",
          space: Sequence[str] = (), options: Sequence[str] | dict = (),
          patience: int | None = None, prune: bool = True, env_config: Any = None,
-         progress: bool = True, write: bool = True) -> Tuned:
+         progress: bool = True, write: bool = True, log_trials: bool = False) -> Tuned:
     """Run (or resume) the study of ``family`` in ``out_dir`` (module docstring).
 
     ``validation``: a seeded subset of that many validation trips (None: all);
     ``space``: ``NAME=LOW:HIGH`` / ``NAME=A,B`` / ``NAME=VALUE`` overrides; ``options``: the
-    family's ``KEY=VALUE`` options. Every bad input is a ValueError of one line, raised before
-    any trial runs."""
+    family's ``KEY=VALUE`` options; ``log_trials``: print one line per finished trial (for
+    a process whose progress bar is off). Every bad input is a ValueError of one line,
+    raised before any trial runs."""
     from envs.config import make_env_config
 
     fam, sp, opts, trips = prepare(family, space=space, options=options, trials=trials,
@@ -270,7 +287,8 @@ def tune(family: str, out_dir: str | Path, *, trials: int = 50,
                 stopped = (f"{finished} trials finished, {counts['RUNNING']} running in other "
                            "processes")
                 break
-            study.optimize(objective_fn, n_trials=1, catch=(Surplus,))
+            study.optimize(objective_fn, n_trials=1, catch=(Surplus,),
+                           callbacks=[_trial_line(budget_cpu_h)] if log_trials else None)
     finally:
         bar.close()
     result = Tuned(study=study, family=fam, space=sp, options=opts, settings=settings,
