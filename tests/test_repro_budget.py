@@ -24,7 +24,7 @@ from toolkit import cli
 from toolkit.cli import repro as repro_cmd
 from toolkit.protocol import get_split
 from toolkit.report.bundle import load_bundle
-from toolkit.repro import budget, budget_curves
+from toolkit.repro import budget, budget_curves, budget_rows
 from toolkit.repro import options as repro_options
 from toolkit.repro import stages as repro_stages
 
@@ -153,8 +153,8 @@ def test_rows_pool_the_training_seeds_and_carry_the_regret() -> None:
     bound = df[df["controller"] == "OSQP-tuned"].assign(
         controller="Bound", accumulated_reward=lambda d: d["accumulated_reward"] + 1.0)
     df = pd.concat([df, bound], ignore_index=True)
-    roles = {"LSTM-tuned": budget.ROLE_RL, "OSQP-tuned": budget.ROLE_MPC,
-             "Bound": budget.ROLE_BOUND, "absent": budget.ROLE_REFERENCE}
+    roles = {"LSTM-tuned": budget_rows.ROLE_RL, "OSQP-tuned": budget_rows.ROLE_MPC,
+             "Bound": budget_rows.ROLE_BOUND, "absent": budget_rows.ROLE_REFERENCE}
     table = budget_verdict.row_table(df, roles, oracle="Bound")
     assert list(table["controller"]) == ["LSTM-tuned", "OSQP-tuned", "Bound"]
     assert list(table["n_training_seeds"]) == [3, 1, 1]
@@ -180,9 +180,9 @@ def test_the_winners_become_rows_with_three_seeds(tmp_path) -> None:
              "actn": {"best": {"trial": 4, "params": {"level": 4}, "spec": "actn:4"}}}
     rows, units = budget.plan_rows(opts, tuned)
     assert [(r.label, r.role) for r in rows] == [
-        ("LSTM-tuned", budget.ROLE_RL), ("LSTM-over-OSQP", budget.ROLE_OVER_MPC),
-        ("OSQP-tuned", budget.ROLE_MPC), ("CasADi-tuned", budget.ROLE_MPC),
-        ("BestFixed4-tuned", budget.ROLE_FIXED)]
+        ("LSTM-tuned", budget_rows.ROLE_RL), ("LSTM-over-OSQP", budget_rows.ROLE_OVER_MPC),
+        ("OSQP-tuned", budget_rows.ROLE_MPC), ("CasADi-tuned", budget_rows.ROLE_MPC),
+        ("BestFixed4-tuned", budget_rows.ROLE_FIXED)]
     by = {r.label: r for r in rows}
     winner = (budget.stage_dir(opts) / "ppo-lstm" / "winner" / "trial00007").resolve()
     assert by["LSTM-tuned"].specs == tuple(
@@ -211,17 +211,17 @@ def test_the_winners_become_rows_with_three_seeds(tmp_path) -> None:
 
 def test_the_main_runs_untuned_agents_join_where_on_disk(tmp_path) -> None:
     opts = repro_options.ReproOptions(out=tmp_path, quick=True, oracle=True)
-    assert budget.reference_rows(opts) == []
+    assert budget_rows.reference_rows(opts) == []
     for run in (opts.results_dir / "fig3_runs" / "lstm" / "seed0",
                 opts.results_dir / "protocols" / "generalisation" / "transformer" / "seed0"):
         (run / "model").mkdir(parents=True)
         (run / "model" / "model.json").write_text("{}")
-    rows = budget.reference_rows(opts)
+    rows = budget_rows.reference_rows(opts)
     assert [(r.label, r.role, len(r.specs)) for r in rows] == [
-        ("LSTM", budget.ROLE_REFERENCE, 1), ("TF-gen", budget.ROLE_REFERENCE, 1)]
+        ("LSTM", budget_rows.ROLE_REFERENCE, 1), ("TF-gen", budget_rows.ROLE_REFERENCE, 1)]
     assert rows[0].specs[0].startswith("LSTM=ppo-lstm:")
-    assert [r.specs for r in budget.bound_rows(opts)] == [("Bound-clairvoyant=oracle",)]
-    assert budget.bound_rows(replace(opts, oracle=False)) == []
+    assert [r.specs for r in budget_rows.bound_rows(opts)] == [("Bound-clairvoyant=oracle",)]
+    assert budget_rows.bound_rows(replace(opts, oracle=False)) == []
 
 
 def test_the_main_runs_bundle_stands_in_for_agents_not_on_disk_and_for_the_bound(
@@ -231,22 +231,22 @@ def test_the_main_runs_bundle_stands_in_for_agents_not_on_disk_and_for_the_bound
     trips, unchanged. An agent driven from disk is not taken again, the bound only with the
     oracle, nothing at the quick scale (other trips)."""
     opts = repro_options.ReproOptions(out=tmp_path, quick=False)
-    rows, trips = budget.stored_rows(opts)
-    ref, bound = budget.ROLE_REFERENCE, budget.ROLE_BOUND
+    rows, trips = budget_rows.stored_rows(opts)
+    ref, bound = budget_rows.ROLE_REFERENCE, budget_rows.ROLE_BOUND
     assert [(r.label, r.role, len(r.specs)) for r in rows] == [
         ("LSTM", ref, 3), ("TF", ref, 3), ("LSTM-gen", ref, 3), ("TF-gen", ref, 3),
         ("Bound-clairvoyant", bound, 1), ("Bound-whole_route", bound, 1), ("Bound-late", bound, 1)]
     scaled = repro_options.scale(False)
     assert len(trips) == 15 * len(scaled["settings"]) * len(scaled["seeds"]) == 1500
-    shipped = load_bundle(budget.main_run_bundle(opts)).trips
+    shipped = load_bundle(budget_rows.main_run_bundle(opts)).trips
     for label in ("TF.seed2", "Bound-late"):
         np.testing.assert_array_equal(
             trips.loc[trips.controller == label, "accumulated_reward"].to_numpy(),
             shipped.loc[shipped.controller == label, "accumulated_reward"].to_numpy())
     assert "run" not in trips.columns
-    rows, _ = budget.stored_rows(replace(opts, oracle=False), driven=["LSTM"])
+    rows, _ = budget_rows.stored_rows(replace(opts, oracle=False), driven=["LSTM"])
     assert [r.label for r in rows] == ["TF", "LSTM-gen", "TF-gen"]
-    assert budget.stored_rows(replace(opts, quick=True))[0] == []
+    assert budget_rows.stored_rows(replace(opts, quick=True))[0] == []
 
 
 def test_at_the_papers_scale_the_verdict_and_its_bundle_hold_the_stored_rows(
@@ -266,7 +266,7 @@ def test_at_the_papers_scale_the_verdict_and_its_bundle_hold_the_stored_rows(
                      "stopped": "grid done", "best": {"trial": 2, "params": {"level": 2},
                                                       "spec": "actn:2", "value": 2.0}}
     monkeypatch.setattr(budget, "tune_families", lambda o: tuned)
-    shipped = load_bundle(budget.main_run_bundle(opts)).trips
+    shipped = load_bundle(budget_rows.main_run_bundle(opts)).trips
     driven: list[list[str]] = []
 
     def compare(o, rows):
@@ -300,22 +300,22 @@ def test_at_the_papers_scale_the_verdict_and_its_bundle_hold_the_stored_rows(
 def test_a_bundle_of_other_trips_or_another_config_stands_in_for_nothing(
         tmp_path, monkeypatch, capsys) -> None:
     opts = repro_options.ReproOptions(out=tmp_path, quick=False)
-    shipped = load_bundle(budget.main_run_bundle(opts))
+    shipped = load_bundle(budget_rows.main_run_bundle(opts))
     folder = tmp_path / "bundle"
     folder.mkdir()
-    monkeypatch.setattr(budget, "main_run_bundle", lambda _: folder)
+    monkeypatch.setattr(budget_rows, "main_run_bundle", lambda _: folder)
     trips = shipped.trips
     one_tf_trip = trips.index[trips.controller == "TF.seed1"][0]
     trips.drop(index=one_tf_trip).to_csv(folder / "trips.csv.gz", index=False,
                                          compression="gzip")
     (folder / "manifest.json").write_text(json.dumps(shipped.manifest))
-    assert [r.label for r in budget.stored_rows(opts)[0]] == [
+    assert [r.label for r in budget_rows.stored_rows(opts)[0]] == [
         "LSTM", "LSTM-gen", "TF-gen", "Bound-clairvoyant", "Bound-whole_route", "Bound-late"]
     assert "TF: not taken" in capsys.readouterr().out
     manifest = json.loads(json.dumps(shipped.manifest))
     manifest["runs"]["main"]["config_id"] = "0" * 16
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    assert budget.stored_rows(opts)[0] == []
+    assert budget_rows.stored_rows(opts)[0] == []
     assert "config id '0000000000000000'" in capsys.readouterr().out
 
 
@@ -458,7 +458,7 @@ def test_report_rebuilds_the_verdict_from_the_bundle(run) -> None:
 
 def test_every_learned_row_has_three_training_seeds(run) -> None:
     rows = pd.read_csv(run["dir"] / budget.ROWS_CSV)
-    learned = rows[rows["role"].isin([budget.ROLE_RL, budget.ROLE_OVER_MPC])]
+    learned = rows[rows["role"].isin([budget_rows.ROLE_RL, budget_rows.ROLE_OVER_MPC])]
     assert set(learned["controller"]) == {"LSTM-tuned", "LSTM-over-OSQP"}
     assert (learned["n_training_seeds"] >= 3).all()
     assert set(rows["controller"]) == {"LSTM-tuned", "LSTM-over-OSQP", "OSQP-tuned"}

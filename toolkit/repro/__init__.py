@@ -30,7 +30,9 @@ module per stage of the work:
 * :mod:`~toolkit.repro.budget` — the opt-in ``budget`` stage (issue: RL against MPC on equal
   terms): every family tuned with the same CPU hours on ``validation``, the winners retrained
   over training seeds 0–2, RL over the tuned OSQP MPC, all driven on the held-out ``test``
-  trips; :mod:`analysis.budget_verdict` its verdict table (RL − MPC, paired, Holm) and
+  trips; :mod:`~toolkit.repro.budget_rows` its rows and where their trips come from (the
+  main run's untuned agents and the bound driven, or taken from the main run's shipped
+  bundle), :mod:`analysis.budget_verdict` its verdict table (RL − MPC, paired, Holm) and
   :mod:`~toolkit.repro.budget_curves` the families' tuning curves on one axis
   (docs/tuning.md);
 * :mod:`~toolkit.repro.stages` — the stage runner: stage names, the checks before any work,
