@@ -209,6 +209,31 @@ def test_the_winners_become_rows_with_three_seeds(tmp_path) -> None:
     assert budget.mpc_seat("mpc-osqp:level=5") == "mpc-osqp"
 
 
+def test_the_longest_units_train_first_and_rows_sum_their_seeds(tmp_path, monkeypatch) -> None:
+    """The RL-over-MPC seeds (hours each) start before the PPO winners' populations, so the
+    short units fill the cores at the end; the records come back per row, in the units'
+    order, an over-MPC row summing its seeds' CPU."""
+    ran: list[str] = []
+
+    def fake(unit):
+        ran.append(unit.label)
+        return {"label": unit.label, "out": str(unit.out), "cpu_s": 10.0 * len(ran)}
+
+    monkeypatch.setattr(budget, "run_train_unit", fake)
+    units = [budget.TrainUnit("LSTM-tuned", tmp_path / "a", (0, 1, 2), {}, best={"trial": 1}),
+             *[budget.TrainUnit(seed_label("LSTM-over-OSQP", k), tmp_path / "o" / f"seed{k}",
+                                (k,), {}, configs=("{}",), row="LSTM-over-OSQP")
+               for k in range(3)],
+             budget.TrainUnit("TF-tuned", tmp_path / "t", (0, 1, 2), {}, best={"trial": 2})]
+    rows = budget.train_units(units, workers=1)
+    assert ran == ["LSTM-over-OSQP", "LSTM-over-OSQP.seed1", "LSTM-over-OSQP.seed2",
+                   "LSTM-tuned", "TF-tuned"]
+    assert list(rows) == ["LSTM-tuned", "LSTM-over-OSQP", "TF-tuned"]
+    assert rows["LSTM-over-OSQP"]["cpu_s"] == 10.0 + 20.0 + 30.0
+    assert rows["LSTM-over-OSQP"]["out"] == str(tmp_path / "o")
+    assert rows["LSTM-tuned"]["cpu_s"] == 40.0 and rows["TF-tuned"]["cpu_s"] == 50.0
+
+
 def test_the_main_runs_untuned_agents_join_where_on_disk(tmp_path) -> None:
     opts = repro_options.ReproOptions(out=tmp_path, quick=True, oracle=True)
     assert budget_rows.reference_rows(opts) == []

@@ -361,20 +361,27 @@ def cpu_ledger(path: Path, base_s: float, every_s: float = LEDGER_EVERY_S
 
 
 def train_units(units: Sequence[TrainUnit], workers: int) -> dict[str, dict[str, Any]]:
-    """Every population trained (or resumed) in ``workers`` processes; label → record."""
+    """Every population trained (or resumed) in ``workers`` processes, the longest first (the
+    RL-over-MPC seeds, hours each, before the PPO winners' populations, so the short ones
+    fill the cores at the end); label → record, in the units' order."""
     if not units:
         return {}
+    order = sorted(range(len(units)), key=lambda i: not units[i].configs)  # stable
     if workers > 1 and len(units) > 1:
         units = [replace(u, progress=False) for u in units]
-        print(f"training {len(units)} populations ({', '.join(u.label for u in units)}; "
-              f"seeds {', '.join(map(str, units[0].seeds))}) in "
-              f"{min(workers, len(units))} processes", flush=True)
+        names = ", ".join(f"{units[i].label} (seed{'s' if len(units[i].seeds) > 1 else ''} "
+                          f"{', '.join(map(str, units[i].seeds))})" for i in order)
+        print(f"training {len(units)} units in {min(workers, len(units))} processes, the "
+              f"longest first: {names}", flush=True)
     else:
-        for u in units:
-            print(f"train {u.label} (seeds {', '.join(map(str, u.seeds))}) -> {u.out}",
-                  flush=True)
+        for i in order:
+            print(f"train {units[i].label} (seeds {', '.join(map(str, units[i].seeds))}) -> "
+                  f"{units[i].out}", flush=True)
+    done = dict(zip(order, _in_processes(run_train_unit, [units[i] for i in order], workers),
+                    strict=True))
     rows: dict[str, dict[str, Any]] = {}
-    for unit, rec in zip(units, _in_processes(run_train_unit, units, workers), strict=True):
+    for i, unit in enumerate(units):
+        rec = done[i]
         row = unit.row or unit.label  # a row trained as one run per seed sums their CPU
         if row in rows:
             rows[row]["cpu_s"] += rec["cpu_s"]
