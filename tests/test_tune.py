@@ -215,6 +215,11 @@ def test_the_first_trial_scores_the_family_defaults_once(tmp_path) -> None:
     table = pd.read_csv(tmp_path / "study.csv")
     assert len(table) == 6 and table["default"].tolist() == [True] + [False] * 5
     assert r.study.best_value >= first.value
+    assert json.loads((tmp_path / "best.json").read_text())["default"] is False
+    # where the defaults are the optimum (x = 10 after clipping), best.json says the winner is
+    # the defaults
+    tune(name, tmp_path / "at", trials=2, seed=0, options={"optimum": 10.0}, progress=False)
+    assert json.loads((tmp_path / "at" / "best.json").read_text())["default"] is True
     # the plain synthetic family declares no defaults: nothing is queued
     plain = tune(ts.NAME, tmp_path / "plain", trials=2, seed=0, progress=False)
     assert not any(t.user_attrs.get("default") for t in plain.study.get_trials())

@@ -418,11 +418,13 @@ def caption(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
     for family in b.families:
         rec = tuned[family]
         states = ", ".join(f"{n} {s.lower()}" for s, n in sorted(rec["states"].items()))
-        note = "" if rec["best"] is not None else "; no complete trial, no row"
+        note = ("; no complete trial, no row" if rec["best"] is None else
+                "; the winner is the defaults" if rec["best"].get("default") else "")
         spent.append(f"{family} {rec['cpu_s'] / 3600:.4f} ({states}{note})")
     lines = [f"Equal budget: {b.budget_cpu_h:g} CPU h of tuning per family (every trial's CPU "
              f"time, PPO's training included; trials scored on {val}, seed {b.seed}; the test "
-             "split never driven while tuning).",
+             "split never driven while tuning; each study's first trial is the family's "
+             "defaults: PPO's paper hyper-parameters, the MPC at level 5).",
              "CPU h spent tuning: " + "; ".join(spent) + "."]
     retrain = [f"{label} {rec['cpu_s'] / 3600:.4f}" for label, rec in trained.items()]
     if retrain:

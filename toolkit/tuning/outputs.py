@@ -127,6 +127,7 @@ def best_record(result: Any) -> dict[str, Any] | None:
         "family": fam.name, "trial": best.number, "value": best.value,
         "objective": result.settings["objective"], "params": params,
         "cpu_s": float(best.user_attrs.get(CPU_ATTR, 0.0)),
+        "default": bool(best.user_attrs.get(DEFAULT_ATTR, False)),
         "returns": best.user_attrs.get("returns"),
         "seed": result.settings["seed"],
         "validation_trips": result.settings["validation_trips"],
