@@ -349,7 +349,8 @@ def test_a_trainings_cpu_is_on_disk_while_it_runs(tmp_path) -> None:
     the block runs, so a training killed midway keeps them; done stays false (the caller marks
     it)."""
     path = tmp_path / "unit" / budget.TRAIN_CPU_JSON
-    with budget.cpu_ledger(path, 100.0, every_s=0.02) as spent:
+    seen: list[float] = []
+    with budget.cpu_ledger(path, 100.0, every_s=0.02, on_write=seen.append) as spent:
         busy_until = time.process_time() + 0.3
         while time.process_time() < busy_until:
             pass
@@ -358,6 +359,29 @@ def test_a_trainings_cpu_is_on_disk_while_it_runs(tmp_path) -> None:
         assert mid["done"] is False and 100.25 <= mid["cpu_s"] <= spent()
     after = json.loads(path.read_text())
     assert after["done"] is False and mid["cpu_s"] <= after["cpu_s"] <= spent()
+    assert seen and seen == sorted(seen) and seen[0] >= 100.0
+
+
+def test_a_workers_training_prints_its_progress(tmp_path, capsys) -> None:
+    """A training in a worker (no bar) prints iterations done and CPU so far: a single run's
+    rewards.csv rows, a population's slowest member's."""
+    single = tmp_path / "single"
+    single.mkdir()
+    (single / "rewards.csv").write_text("iteration,x\n1,0\n2,0\n3,0\n")
+    assert budget.iterations_done(single) == 3
+    pop = tmp_path / "pop"
+    for member, rows in (("seed0", 5), ("seed1", 2)):
+        (pop / member).mkdir(parents=True)
+        (pop / member / "rewards.csv").write_text("iteration\n" + "1\n" * rows)
+    assert budget.iterations_done(pop) == 2
+    assert budget.iterations_done(tmp_path / "none") == 0
+    unit = budget.TrainUnit("LSTM-tuned", pop, (0, 1), {}, progress=False)
+    line = budget._progress_line(unit, every_s=0.0)
+    line(5400.0)
+    assert capsys.readouterr().out == "train LSTM-tuned: 2 iterations, 1.50 CPU h so far\n"
+    quiet = budget._progress_line(unit, every_s=3600.0)
+    quiet(5400.0)
+    assert capsys.readouterr().out == ""
 
 
 # ------------------------------------------------------------------ tuning curves

@@ -72,6 +72,8 @@ MANIFEST_JSON = "budget.json"
 TRAIN_CPU_JSON = "train_cpu.json"
 #: Seconds between two writes of a running training's CPU seconds (:func:`cpu_ledger`).
 LEDGER_EVERY_S = 60.0
+#: Wall seconds between two progress lines of a training in a worker process (no bar there).
+PROGRESS_EVERY_S = 600.0
 
 
 def stage_dir(opts: ReproOptions) -> Path:
@@ -307,7 +309,8 @@ def run_train_unit(unit: TrainUnit) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    with cpu_ledger(path, float(stored.get("cpu_s", 0.0))) as spent:
+    report = None if unit.progress else _progress_line(unit)
+    with cpu_ledger(path, float(stored.get("cpu_s", 0.0)), on_write=report) as spent:
         if unit.best is not None:
             from toolkit.tuning.final import retrain_seeds
 
@@ -325,13 +328,43 @@ def run_train_unit(unit: TrainUnit) -> dict[str, Any]:
     return {"label": unit.label, "out": str(unit.out), "cpu_s": total}
 
 
+def iterations_done(out: Path) -> int:
+    """PPO iterations finished in the run folder ``out`` (its ``rewards.csv`` rows), or for a
+    population the fewest of its members' (``out/<member>/rewards.csv``); 0 before any."""
+    from controllers.ppo.callbacks import REWARDS_CSV
+
+    files = [out / REWARDS_CSV] if (out / REWARDS_CSV).is_file() else sorted(
+        out.glob(f"*/{REWARDS_CSV}"))
+    counts = []
+    for f in files:
+        with f.open() as fh:
+            counts.append(max(sum(1 for _ in fh) - 1, 0))
+    return min(counts, default=0)
+
+
+def _progress_line(unit: TrainUnit, every_s: float = PROGRESS_EVERY_S
+                   ) -> Callable[[float], None]:
+    """A ledger callback printing, at most every ``every_s`` wall seconds, one line of a
+    unit's progress (iterations done, CPU hours so far): a worker's training has no bar."""
+    last = [time.perf_counter()]
+
+    def line(spent_s: float) -> None:
+        if time.perf_counter() - last[0] >= every_s:
+            last[0] = time.perf_counter()
+            print(f"train {unit.label}: {iterations_done(unit.out)} iterations, "
+                  f"{spent_s / 3600:.2f} CPU h so far", flush=True)
+
+    return line
+
+
 @contextmanager
-def cpu_ledger(path: Path, base_s: float, every_s: float = LEDGER_EVERY_S
+def cpu_ledger(path: Path, base_s: float, every_s: float = LEDGER_EVERY_S,
+               on_write: Callable[[float], None] | None = None
                ) -> Iterator[Callable[[], float]]:
     """While the block runs, ``path`` holds ``{"cpu_s": base_s + this process's CPU seconds
     since the block began, "done": false}``, rewritten every ``every_s`` seconds (and when the
-    block ends), so a training killed midway keeps what it spent; yields the function that
-    reads that sum."""
+    block ends; ``on_write`` then gets the sum), so a training killed midway keeps what it
+    spent; yields the function that reads that sum."""
     import threading
 
     from toolkit.tuning.budget import cpu_clock
@@ -348,6 +381,8 @@ def cpu_ledger(path: Path, base_s: float, every_s: float = LEDGER_EVERY_S
     def loop() -> None:
         while not stop.wait(every_s):
             write()
+            if on_write is not None:
+                on_write(spent())
 
     path.parent.mkdir(parents=True, exist_ok=True)
     thread = threading.Thread(target=loop, name="cpu-ledger", daemon=True)
