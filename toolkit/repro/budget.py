@@ -362,9 +362,9 @@ def cpu_ledger(path: Path, base_s: float, every_s: float = LEDGER_EVERY_S,
                on_write: Callable[[float], None] | None = None
                ) -> Iterator[Callable[[], float]]:
     """While the block runs, ``path`` holds ``{"cpu_s": base_s + this process's CPU seconds
-    since the block began, "done": false}``, rewritten every ``every_s`` seconds (and when the
-    block ends; ``on_write`` then gets the sum), so a training killed midway keeps what it
-    spent; yields the function that reads that sum."""
+    since the block began, "done": false}``, rewritten every ``every_s`` seconds (``on_write``,
+    if given, then gets the sum) and once more when the block ends, so a training killed
+    midway keeps what it spent; yields the function that reads that sum."""
     import threading
 
     from toolkit.tuning.budget import cpu_clock
