@@ -238,6 +238,12 @@ def mpc_seat(spec: str) -> str:
     return f"{name}:{','.join(f'{k}={v}' for k, v in opts.items())}" if opts else name
 
 
+#: iterations between the over-MPC agent's checkpoints: an iteration costs ~6 CPU s (Town07,
+#: measured), so a killed sitting loses at most ~2.5 CPU min a seed; a checkpoint is a
+#: small zip (an execution field: changing it keeps a run resumable)
+OVER_MPC_CHECKPOINT_EVERY = 25
+
+
 def over_mpc_configs(opts: ReproOptions, seat: str) -> list[Any]:
     """The RL-over-MPC agent's TrainConfig per training seed: an LSTM with the paper's PPO
     defaults (not tuned: a trial over the MPC costs ~17 × one over the autopilot) over
@@ -252,7 +258,7 @@ def over_mpc_configs(opts: ReproOptions, seat: str) -> list[Any]:
         "lstm", iterations=b.over_mpc_iterations, n_steps=b.over_mpc_n_steps,
         settings=list(settings), seeds=list(seeds), data_regime="pool", seed=k,
         env_config=options.scale(opts.quick, opts.map_kind)["env"], low_level=seat,
-        checkpoint_every=max(1, b.over_mpc_iterations // 10), keep_checkpoints=1,
+        checkpoint_every=OVER_MPC_CHECKPOINT_EVERY, keep_checkpoints=1,
         num_threads=1) for k in range(b.seeds)]
 
 
