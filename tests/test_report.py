@@ -244,13 +244,17 @@ REPORTED_DOCS = ("README.md", "docs/results.md")
 
 
 def test_readme_results_tables_are_what_report_prints_for_the_shipped_bundles() -> None:
+    from toolkit.repro.options import REPRO_MAP
+
     bundles = [load_bundle(p) for p in _shipped()]
     readme = (ROOT / "README.md").read_text()
     keys = re.findall(r"<!-- report:([\w./-]+) -->", readme)
-    assert {k.split("/")[0] for k in keys} == {b.name for b in bundles}
+    # every shipped bundle is shown somewhere (the README is a door: some only in results.md)
+    shown = {k.split("/")[0] for doc in REPORTED_DOCS
+             for k in re.findall(r"<!-- report:([\w./-]+) -->", (ROOT / doc).read_text())}
+    assert shown == {b.name for b in bundles}
+    assert REPRO_MAP in {k.split("/")[0] for k in keys}
     # the headline tables come from the reproduction's own map, and come first
-    from toolkit.repro.options import REPRO_MAP
-
     headline = [k for k in keys if k.split("/")[1] in {"main", "claims", "verdicts", "bounds"}]
     assert headline[:4] == [f"{REPRO_MAP}/{t}" for t in ("main", "claims", "verdicts", "bounds")]
     assert {b.manifest["map_kind"] for b in bundles if b.name == REPRO_MAP} == {REPRO_MAP}
