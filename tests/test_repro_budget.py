@@ -498,11 +498,36 @@ def test_report_rebuilds_the_verdict_from_the_bundle(run) -> None:
     assert document.sections(main, ["budget", "budget-pairs"]) == []
     # a report of the budget bundle holds its own tables, not the paper's claims
     assert [s.key.split("/")[1] for s in document.sections(bundle)] == [
-        "budget", "budget-pairs", "seeds"]
+        "budget", "budget-tuning", "budget-pairs", "seeds"]
     assert document.default_tables(main) == tuple(
         n for n in document.TABLE_NAMES if not n.startswith("budget"))
     with pytest.raises(ValueError, match="report table 'nope': unknown"):
         document.sections(main, ["nope"])
+
+
+def test_the_report_states_each_familys_budget_and_winner(run) -> None:
+    from toolkit.report import document
+
+    bundle = load_bundle(run["dir"] / "bundle")
+    [sec] = document.sections(bundle, ["budget-tuning"])
+    manifest = json.loads((run["dir"] / budget.MANIFEST_JSON).read_text())
+    lines = sec.table.splitlines()[2:]
+    assert [re.match(r"\| `([^`]+)` \|", ln).group(1) for ln in lines] == list(FAMILIES)
+    for f, line in zip(FAMILIES, lines, strict=True):
+        fam = manifest["families"][f]
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1] == "0.0015"  # the same budget for every family
+        assert cells[2] == f"{fam['spent_cpu_h']:.3f}"
+        assert cells[3].startswith(f"{sum(fam['trials'].values())} (")
+        win = fam["winner"]
+        assert cells[5] == f"{win['value']:.3f}"
+        assert cells[4] == ("the defaults" if run["first"][f].loc[
+            run["first"][f]["trial"] == win["trial"], "default"].item() else
+            f"trial {win['trial']}")
+    # a budget bundle written before the study records were kept: no table, no error
+    old = {**bundle.manifest, "budget": {k: v for k, v in bundle.manifest["budget"].items()
+                                         if k != "families"}}
+    assert document.sections(replace(bundle, manifest=old), ["budget-tuning"]) == []
 
 
 def test_every_learned_row_has_three_training_seeds(run) -> None:

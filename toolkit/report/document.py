@@ -17,6 +17,7 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
@@ -133,6 +134,36 @@ def _budget_rows(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
     } for r in t.itertuples()])
 
 
+def _param_text(params: dict[str, Any]) -> str:
+    """``name value`` pairs, 3 significant digits: a winner's parameters in one cell."""
+    return ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                     for k, v in params.items())
+
+
+def _budget_tuning(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
+    """One row per tuned family: its budget, the CPU h its study spent, its trials and its
+    winner on the validation split (empty for a bundle without the stage's study records)."""
+    spec = _budget_spec(bundle)
+    families = (spec or {}).get("families")
+    if not isinstance(families, list):
+        return pd.DataFrame()
+    rows = []
+    for fam in families:
+        trials = fam.get("trials", {})
+        counts = ", ".join(f"{n} {state.lower()}" for state, n in sorted(trials.items()))
+        win = fam.get("winner")
+        rows.append({
+            "family": f"`{fam['family']}`", "budget (CPU h)": f"{fam['budget_cpu_h']:g}",
+            "spent (CPU h)": f"{fam['spent_cpu_h']:.3f}",
+            "trials": f"{sum(trials.values())} ({counts})",
+            "winner": "—" if win is None else
+            "the defaults" if win["default"] else f"trial {win['trial']}",
+            "validation return": "—" if win is None else f"{win['value']:.3f}",
+            "winner's parameters": "—" if win is None or win["default"] else
+            _param_text(win["params"])})
+    return pd.DataFrame(rows)
+
+
 def _budget_pairs(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
     """One row per RL-vs-MPC pair (:func:`analysis.budget_verdict.pair_tests`): its
     verdict (the return's) and each test's paired difference, Holm p and outcome."""
@@ -195,6 +226,10 @@ _TABLES = (
      _timing_table),
     ("budget", "The equal-budget comparison: every tuned family and RL over MPC",
      lambda b: str((_budget_spec(b) or {}).get("caption", "")), _budget_rows),
+    ("budget-tuning", "Each family's tuning at equal budget",
+     lambda b: "every trial scored on the validation split (mean episode return); the "
+               "study's CPU h include PPO's training; a winner that is the defaults keeps the "
+               "family's untuned parameters", _budget_tuning),
     ("budget-pairs", "RL against MPC at equal budget",
      lambda b: "paired on the same trips, RL − MPC; Holm over every pair's three tests; the "
                "verdict is the return's", _budget_pairs),
@@ -206,7 +241,7 @@ TABLE_NAMES: tuple[str, ...] = tuple(t[0] for t in _TABLES)
 
 #: The tables of an equal-budget bundle's report (its rows are not the main table's: the
 #: paper's claims and the main table's verdicts would test controllers it does not hold).
-BUDGET_TABLE_NAMES: tuple[str, ...] = ("budget", "budget-pairs", "seeds")
+BUDGET_TABLE_NAMES: tuple[str, ...] = ("budget", "budget-tuning", "budget-pairs", "seeds")
 
 
 def default_tables(bundle: Bundle) -> tuple[str, ...]:
@@ -214,7 +249,7 @@ def default_tables(bundle: Bundle) -> tuple[str, ...]:
     stage's bundle, every other table for the others."""
     if _budget_spec(bundle) is not None:
         return BUDGET_TABLE_NAMES
-    return tuple(n for n in TABLE_NAMES if n not in BUDGET_TABLE_NAMES[:2])
+    return tuple(n for n in TABLE_NAMES if n not in BUDGET_TABLE_NAMES or n == "seeds")
 
 
 def sections(bundle: Bundle, names: Sequence[str] | None = None,

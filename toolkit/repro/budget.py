@@ -490,6 +490,24 @@ def caption(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
     return "\n".join(lines)
 
 
+def tuning_summary(opts: ReproOptions, tuned: dict[str, dict[str, Any]]
+                   ) -> list[dict[str, Any]]:
+    """Each family's study, compact, for the bundle (the report's ``budget-tuning`` table):
+    its budget and the CPU h it spent, its trials per state, and its winner (trial, whether it
+    is the defaults, validation return, parameters); in the stage's family order."""
+    out = []
+    for family in opts.budget.families:
+        rec = tuned[family]
+        best = rec["best"]
+        out.append({"family": family, "budget_cpu_h": opts.budget.budget_cpu_h,
+                    "spent_cpu_h": rec["cpu_s"] / 3600, "stopped": rec["stopped"],
+                    "trials": dict(rec["states"]),
+                    "winner": None if best is None else {
+                        "trial": best.get("trial"), "default": bool(best.get("default")),
+                        "value": best.get("value"), "params": best.get("params", {})}})
+    return out
+
+
 def write_outputs(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
                   trained: dict[str, dict[str, Any]], rows: Sequence[Row],
                   df: pd.DataFrame, parts_s: dict[str, float]) -> list[Path]:
@@ -544,6 +562,7 @@ def write_outputs(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
     paths.append(d / MANIFEST_JSON)
     paths.append(write_bundle(opts, {
         "roles": roles, "order": list(roles), "oracle": oracle, "rl": rl, "mpc": mpc,
+        "families": tuning_summary(opts, tuned),
         "caption": caption(opts, tuned, trained, rows)}, stored=[r for r in rows if r.bundle]))
     return paths
 
