@@ -255,8 +255,12 @@ def test_readme_results_tables_are_what_report_prints_for_the_shipped_bundles() 
     assert shown == {b.name for b in bundles}
     assert REPRO_MAP in {k.split("/")[0] for k in keys}
     # the headline tables come from the reproduction's own map, and come first
-    headline = [k for k in keys if k.split("/")[1] in {"main", "claims", "verdicts", "bounds"}]
-    assert headline[:4] == [f"{REPRO_MAP}/{t}" for t in ("main", "claims", "verdicts", "bounds")]
+    # (the equal-budget verdict first where its bundle is shipped)
+    names = {b.name for b in bundles}
+    budget = f"{REPRO_MAP}-budget"
+    assert keys[0] == (f"{budget}/budget" if budget in names else f"{REPRO_MAP}/main")
+    headline = [k for k in keys if k.split("/")[1] in {"main", "bounds"}]
+    assert headline[:2] == [f"{REPRO_MAP}/main", f"{REPRO_MAP}/bounds"]
     assert {b.manifest["map_kind"] for b in bundles if b.name == REPRO_MAP} == {REPRO_MAP}
     blocks = document.readme_blocks(bundles)  # computed once for both documents
     for doc in REPORTED_DOCS:
