@@ -521,6 +521,8 @@ def test_the_report_states_each_familys_budget_and_winner(run) -> None:
         assert cells[3].startswith(f"{sum(fam['trials'].values())} (")
         win = fam["winner"]
         assert cells[5] == f"{win['value']:.3f}"
+        if cells[4] != "the defaults":  # the parameters in the search space's order
+            assert [c.rsplit(" ", 1)[0] for c in cells[6].split(", ")] == list(win["params"])
         assert cells[4] == ("the defaults" if run["first"][f].loc[
             run["first"][f]["trial"] == win["trial"], "default"].item() else
             f"trial {win['trial']}")

@@ -134,10 +134,9 @@ def _budget_rows(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
     } for r in t.itertuples()])
 
 
-def _param_text(params: dict[str, Any]) -> str:
+def _param_text(params: Sequence[tuple[str, Any]]) -> str:
     """``name value`` pairs, 3 significant digits: a winner's parameters in one cell."""
-    return ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                     for k, v in params.items())
+    return ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in params)
 
 
 def _budget_tuning(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:

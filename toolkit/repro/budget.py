@@ -504,7 +504,9 @@ def tuning_summary(opts: ReproOptions, tuned: dict[str, dict[str, Any]]
                     "trials": dict(rec["states"]),
                     "winner": None if best is None else {
                         "trial": best.get("trial"), "default": bool(best.get("default")),
-                        "value": best.get("value"), "params": best.get("params", {})}})
+                        "value": best.get("value"),
+                        # name-value pairs: a manifest's keys are sorted, the space's order kept
+                        "params": [[k, v] for k, v in best.get("params", {}).items()]}})
     return out
 
 
