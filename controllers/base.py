@@ -43,6 +43,13 @@ class Controller(ABC):
         """A controller for the autopilot's longitudinal seat, or None for the autopilot's own."""
         return None
 
+    def driving_config(self) -> Any | None:
+        """What alone decides how this controller drives a trip, comparable with ``==`` (two
+        controllers of one class with equal configs drive every trip alike), or None where it
+        cannot say (the default: then only an identical spec counts as the same controller,
+        :func:`controllers.registry.same_controller`)."""
+        return None
+
     def shield(self) -> ShieldConfig | None:
         """The comfort shield this controller drives behind (:class:`envs.config.ShieldConfig`),
         or None for the env config's own ``shield`` (off by default); see

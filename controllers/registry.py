@@ -30,7 +30,7 @@ from controllers.specs import parse_spec, split_label
 
 __all__ = [
     "ENTRY_POINT_GROUP", "Entry", "Factory", "available", "load_plugins", "make", "parse_spec",
-    "register", "split_label", "split_specs",
+    "register", "same_controller", "split_label", "split_specs",
 ]
 
 
@@ -145,6 +145,25 @@ def make(spec: str) -> Controller:
     ctrl.spec = spec
     ctrl.label = label
     return ctrl
+
+
+def same_controller(a: str, b: str) -> bool:
+    """Whether two (possibly labelled) specs build the same controller: the same name,
+    argument and options in any order, or controllers of one class with equal
+    :meth:`~controllers.base.Controller.driving_config` (``mpc-casadi:level=5`` and the same
+    with level 5's weights spelled out). Anything else counts as different (conservative: a
+    False only costs driving it again)."""
+    sa, sb = split_label(a)[1], split_label(b)[1]
+    pa, pb = parse_spec(sa), parse_spec(sb)
+    if (pa[0], pa[1], sorted(pa[2].items())) == (pb[0], pb[1], sorted(pb[2].items())):
+        return True
+    if pa[0] != pb[0]:
+        return False
+    ca, cb = make(sa), make(sb)
+    if type(ca) is not type(cb):
+        return False
+    config = ca.driving_config()
+    return config is not None and config == cb.driving_config()
 
 
 _BUILTINS_DONE = False

@@ -152,3 +152,22 @@ def test_listing_the_families_imports_no_solver() -> None:
                           cwd=ROOT, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize(("a", "b", "same"), [
+    ("actn:2", "BestFixed2-tuned=actn:2", True),  # a label is not the controller
+    ("mpc-osqp:level=5,horizon=6", "mpc-osqp:horizon=6,level=5", True),  # option order
+    # the tuner's default point: level 5's weights and horizon spelled out
+    ("mpc-casadi:level=5", "mpc-casadi:level=5,horizon=5,w_jerk=1,w_wrist=1,w_wake_l1=5,"
+                           "w_wake_l2=5,w_soft_l1=20,w_soft_l2=20", True),
+    ("mpc-casadi:level=5", "mpc-casadi:level=5,w_jerk=1.5", False),  # another weight
+    ("mpc-casadi:level=5", "mpc-casadi:level=4", False),
+    ("mpc-casadi:level=5", "mpc-casadi:level=5,horizon=6", False),
+    ("mpc-casadi:level=5", "mpc-osqp:level=5", False),  # another MPC, the same options
+    ("actn:2", "actn:3", False),
+    ("rand", "rand:discrete=true", False),  # no driving config: only the same spec counts
+])
+def test_same_controller_is_the_same_driving_not_the_same_spelling(a: str, b: str,
+                                                                   same: bool) -> None:
+    assert registry.same_controller(a, b) is same
+    assert registry.same_controller(b, a) is same

@@ -276,11 +276,13 @@ def test_the_main_runs_bundle_stands_in_for_agents_not_on_disk_and_for_the_bound
 
 def test_at_the_papers_scale_the_verdict_and_its_bundle_hold_the_stored_rows(
         tmp_path, monkeypatch) -> None:
-    """The stage's glue at the paper's scale, with the studies and the driving stubbed (a
-    tuned constant whose trips are the shipped bundle's ``actn:2``, relabelled): the
-    untuned agents and the bounds join from the shipped bundle without being driven, the
-    verdict's table has them with three seeds and a regret, and the stage's own bundle holds
-    them as its run ``main``, from which the report rebuilds the same rows."""
+    """The stage's glue at the paper's scale, with the studies and the driving stubbed: the
+    untuned agents and the bounds join from the shipped bundle without being driven, and so
+    do a tuned constant at the paper's level 2 and a tuned CasADi MPC whose winner is its
+    defaults spelled out (the bundle's ``actn:2`` and ``mpc-casadi:level=5``, relabelled);
+    a tuned OSQP MPC at another point is driven. The verdict's table has them with three
+    seeds and a regret, and the stage's own bundle holds the taken ones as its run ``main``,
+    from which the report rebuilds the same rows."""
     from toolkit.report import document
 
     opts = repro_options.ReproOptions(out=tmp_path, quick=False, workers=1)
@@ -290,15 +292,25 @@ def test_at_the_papers_scale_the_verdict_and_its_bundle_hold_the_stored_rows(
     tuned["actn"] = {"family": "actn", "cpu_s": 36.0, "states": {"COMPLETE": 11},
                      "stopped": "grid done", "best": {"trial": 2, "params": {"level": 2},
                                                       "spec": "actn:2", "value": 2.0}}
+    defaults = ("mpc-casadi:level=5,horizon=5,w_jerk=1,w_wrist=1,w_wake_l1=5,w_wake_l2=5,"
+                "w_soft_l1=20,w_soft_l2=20")
+    tuned["mpc-casadi"] = {"family": "mpc-casadi", "cpu_s": 1800.0, "states": {"COMPLETE": 7},
+                           "stopped": "budget", "best": {"trial": 0, "params": {},
+                                                         "spec": defaults, "value": 2.5}}
     monkeypatch.setattr(budget, "tune_families", lambda o: tuned)
+    monkeypatch.setattr(budget, "OVER_MPC_SEAT", "none")  # no RL-over-MPC training here
+    osqp = "mpc-osqp:level=3.5,horizon=3"
+    tuned["mpc-osqp"] = {"family": "mpc-osqp", "cpu_s": 1800.0, "states": {"COMPLETE": 19},
+                         "stopped": "budget", "best": {"trial": 13, "params": {},
+                                                       "spec": osqp, "value": 2.48}}
     shipped = load_bundle(budget_rows.main_run_bundle(opts)).trips
     driven: list[list[str]] = []
 
     def compare(o, rows):
         specs = [s for r in rows if not r.bundle for s in r.specs]
         driven.append(specs)
-        df = shipped[shipped.controller == "actn:2"].drop(columns="run").assign(
-            controller="BestFixed2-tuned", spec="BestFixed2-tuned=actn:2")
+        df = shipped[shipped.controller == "mpc-osqp:level=5"].drop(columns="run").assign(
+            controller="OSQP-tuned", spec=osqp)  # stands for driving it
         out = budget.stage_dir(o) / "comparison"
         out.mkdir(parents=True)
         df.to_parquet(out / "results.parquet")
@@ -307,14 +319,19 @@ def test_at_the_papers_scale_the_verdict_and_its_bundle_hold_the_stored_rows(
 
     monkeypatch.setattr(budget, "compare", compare)
     budget.run_budget(opts)
-    assert driven == [["BestFixed2-tuned=actn:2"]]  # nothing of the bundle's driven again
+    assert driven == [[f"OSQP-tuned={osqp}"]]  # nothing the bundle holds is driven again
     rows = pd.read_csv(budget.stage_dir(opts) / budget.ROWS_CSV).set_index("controller")
-    assert list(rows.index) == ["BestFixed2-tuned", "LSTM", "TF", "LSTM-gen", "TF-gen",
-                                "Bound-clairvoyant", "Bound-whole_route", "Bound-late"]
+    assert list(rows.index) == ["OSQP-tuned", "CasADi-tuned", "BestFixed2-tuned", "LSTM", "TF",
+                                "LSTM-gen", "TF-gen", "Bound-clairvoyant", "Bound-whole_route",
+                                "Bound-late"]
+    for label, held in (("CasADi-tuned", "mpc-casadi:level=5"), ("BestFixed2-tuned", "actn:2")):
+        assert rows.loc[label, "accumulated_reward_mean"] == pytest.approx(
+            shipped.loc[shipped.controller == held, "accumulated_reward"].mean())
     assert rows.loc["LSTM", "n_training_seeds"] == 3 and rows.loc["LSTM", "n_trips"] == 300
     assert rows.loc["LSTM", "reward_regret"] > 0
     text = (budget.stage_dir(opts) / budget.VERDICT_TXT).read_text()
     assert "Taken from the main run's results bundle carla-town07" in text
+    assert "CasADi-tuned (its records of mpc-casadi:level=5: the same controller)" in text
     bundle = load_bundle(budget.stage_dir(opts) / "bundle")
     assert set(bundle.trips["run"]) == {"budget", "main"}
     assert bundle.manifest["runs"]["main"]["bundle"] == "carla-town07"

@@ -55,3 +55,8 @@ class MpcController(Controller):
 
     def low_level(self) -> MpcBase:
         return self.mpc
+
+    def driving_config(self) -> tuple[type, Any]:
+        """The MPC's class and its options held at this controller's level
+        (:meth:`controllers.mpc.options.MpcOptions.fixed_at`)."""
+        return type(self.mpc), self.mpc.options.fixed_at(self._level)

@@ -184,6 +184,14 @@ class MpcOptions(BaseModel):
         out.update(self.weights)
         return out
 
+    def fixed_at(self, level: float) -> MpcOptions:
+        """These options as an MPC held at ``level`` drives them: every weight spelled out
+        (:meth:`weights_at`), so two option sets that differ only in spelling a weight the
+        level gives anyway compare equal. Not for a seat whose level changes (an overridden
+        weight no longer follows the level)."""
+        return self.model_copy(update={"level": check_level(level),
+                                       "weights": self.weights_at(level)})
+
 
 def check_level(value: Any, name: str = "level") -> float:
     """``value`` as a level in [0, 10]; else a :class:`ValueError` naming it and the range."""

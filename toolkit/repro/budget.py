@@ -18,7 +18,8 @@ compared after the same tuning effort, on the held-out trips.
    on disk and the clairvoyant bound (unless ``--no-oracle``) for the regrets; at the
    paper's scale, an agent not on disk and the bound come from the main run's shipped
    results bundle instead (:func:`stored_rows`: its records on the same trips, under the
-   same env config id).
+   same env config id), and so does a tuned MPC or constant that is a controller the bundle
+   drove (:func:`stored_equivalents`: a winner that is the defaults).
 5. **Verdict** (:mod:`analysis.budget_verdict`): one row per controller, one line per
    pair "RL vs MPC at equal budget", written atomically with the tuning curves
    (:mod:`~toolkit.repro.budget_curves`), a manifest (``budget.json``: set-up, seeds,
@@ -52,6 +53,7 @@ from toolkit.repro.budget_rows import (
     Row,
     bound_rows,
     reference_rows,
+    stored_equivalents,
     stored_rows,
 )
 from toolkit.repro.options import ReproOptions
@@ -440,6 +442,8 @@ def compare(opts: ReproOptions, rows: Sequence[Row]) -> pd.DataFrame:
 
     scaled = options.scale(opts.quick, opts.map_kind)
     specs = [s for r in rows if not r.bundle for s in r.specs]
+    if not specs:  # every row taken from the main run's bundle
+        return pd.DataFrame()
     return run_comparison(specs, scaled["settings"], scaled["seeds"],
                           stage_dir(opts) / "comparison", env_config=scaled["env"],
                           workers=opts.workers, progress=True)
@@ -479,7 +483,9 @@ def caption(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
                      "sections; no search of its own.")
     bundles = sorted({Path(r.bundle).name for r in rows if r.bundle})
     if bundles:
-        taken = ", ".join(r.label for r in rows if r.bundle)
+        taken = ", ".join(r.label + (f" (its records of {', '.join(r.bundle_labels)}: the same "
+                                     "controller)" if r.bundle_labels else "")
+                          for r in rows if r.bundle)
         lines.append(f"Taken from the main run's results bundle {', '.join(bundles)} (its "
                      f"per-trip records on these same trips, the same env config id), not "
                      f"driven again: {taken}.")
@@ -579,11 +585,13 @@ def write_bundle(opts: ReproOptions, verdict: dict[str, Any] | None = None,
     from toolkit.report.bundle import export_bundle
 
     scale_name = "quick run" if opts.quick else "paper scale"
-    runs: dict[str, Path] = {"budget": stage_dir(opts) / "comparison"}
+    driven = stage_dir(opts) / "comparison"
+    runs: dict[str, Path] = ({"budget": driven} if (driven / "results.parquet").is_file()
+                             else {})
     select: dict[str, dict[str, str]] = {}
     for r in stored:
         runs["main"] = Path(r.bundle)
-        select.setdefault("main", {}).update({label: label for label in r.specs})
+        select.setdefault("main", {}).update(r.relabel)
     out = export_bundle(
         stage_dir(opts) / "bundle", runs, select=select,
         name=("quick-" if opts.quick else "") + f"{opts.map_kind}-budget",
@@ -614,10 +622,12 @@ def run_budget(opts: ReproOptions) -> list[Path]:
     references = reference_rows(opts)
     stored, stored_trips = stored_rows(opts, driven=[r.label for r in references])
     taken = {r.label for r in stored}
+    rows, same_trips = stored_equivalents(opts, rows)
     rows += references + stored + [r for r in bound_rows(opts) if r.label not in taken]
     t0 = time.perf_counter()
     df = compare(opts, rows)
-    if len(stored_trips):
-        df = pd.concat([df, stored_trips], ignore_index=True)
+    bundled = [t for t in (stored_trips, same_trips) if len(t)]
+    if bundled:
+        df = pd.concat([df, *bundled], ignore_index=True)
     parts["evaluation"] = time.perf_counter() - t0
     return write_outputs(opts, tuned, trained, rows, df, parts)

@@ -3,7 +3,8 @@ where their trips come from: a :class:`Row` per controller with its role; the ma
 untuned agents, driven where their weights are on disk (:func:`reference_rows`) or taken from
 the main run's shipped results bundle (:func:`stored_rows`: the records of the same trips
 under the same env config id, as for the clairvoyant bound); the bound otherwise driven
-(:func:`bound_rows`)."""
+(:func:`bound_rows`); a tuned MPC or constant that the bundle already drove, taken from it
+(:func:`stored_equivalents`)."""
 
 from __future__ import annotations
 
@@ -37,9 +38,17 @@ class Row:
     role: str
     family: str
     specs: tuple[str, ...]
-    #: the results bundle whose per-trip records the row takes (its specs are then that
-    #: bundle's labels, :func:`stored_rows`); "": the row is driven
+    #: the results bundle whose per-trip records the row takes (its specs are then the
+    #: labels of those records here, :func:`stored_rows`); "": the row is driven
     bundle: str = ""
+    #: the bundle's labels of those records, where they differ from ``specs`` (a tuned row
+    #: that is a controller the bundle holds under another label, :func:`stored_equivalents`)
+    bundle_labels: tuple[str, ...] = ()
+
+    @property
+    def relabel(self) -> dict[str, str]:
+        """The bundle's label → this row's label, for each record taken from the bundle."""
+        return dict(zip(self.bundle_labels or self.specs, self.specs, strict=True))
 
 
 def reference_candidates(opts: ReproOptions) -> list[tuple[str, str, list[tuple[str, Path]]]]:
@@ -99,16 +108,12 @@ def stored_rows(opts: ReproOptions, driven: Sequence[str] = ()) -> tuple[list[Ro
     folder = main_run_bundle(opts)
     if folder is None:
         return [], pd.DataFrame()
-    from envs.config import make_env_config
+    from controllers.registry import split_label
     from toolkit.report.bundle import load_bundle
-    from toolkit.runner import config_id
 
     bundle = load_bundle(folder)
-    scaled = options.scale(opts.quick, opts.map_kind)
-    want_id = config_id(make_env_config(scaled["env"]))
+    want_id, trips = _stage_id_and_trips(opts)
     run_ids = {role: (m or {}).get("config_id") for role, m in bundle.manifest["runs"].items()}
-    trips = {(int(s), int(k)) for s in scaled["settings"] for k in scaled["seeds"]}
-    from controllers.registry import split_label
 
     candidates = [(label, ROLE_REFERENCE, family, [split_label(spec)[0] for spec, _ in members])
                   for label, family, members in reference_candidates(opts)
@@ -127,6 +132,59 @@ def stored_rows(opts: ReproOptions, driven: Sequence[str] = ()) -> tuple[list[Ro
         rows.append(Row(label, role, family, tuple(labels), bundle=str(folder)))
         frames.append(got.drop(columns="run"))
     return rows, (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame())
+
+
+#: the roles whose row may be a controller the main run's bundle already holds
+REUSABLE_ROLES = (ROLE_MPC, ROLE_FIXED)
+
+
+def stored_equivalents(opts: ReproOptions, rows: Sequence[Row]
+                       ) -> tuple[list[Row], pd.DataFrame]:
+    """``rows`` with each tuned MPC or constant that is a controller the main run's shipped
+    bundle drove (:func:`controllers.registry.same_controller`: e.g. a winner that is the
+    family's defaults, ``mpc-casadi:level=5`` with its weights spelled out) taken from it
+    instead of driven again — the same checks as :func:`stored_rows` (env config id, exactly
+    these test trips); such a row keeps its label, its records are the bundle's, relabelled.
+    The rows (in order) and the taken trips."""
+    folder = main_run_bundle(opts)
+    if folder is None or not any(r.role in REUSABLE_ROLES and not r.bundle for r in rows):
+        return list(rows), pd.DataFrame()
+    from controllers.registry import same_controller, split_label
+    from toolkit.report.bundle import load_bundle
+
+    bundle = load_bundle(folder)
+    want_id, trips = _stage_id_and_trips(opts)
+    run_ids = {role: (m or {}).get("config_id") for role, m in bundle.manifest["runs"].items()}
+    held = bundle.trips[["controller", "spec"]].drop_duplicates("controller")
+    out: list[Row] = []
+    frames: list[pd.DataFrame] = []
+    for row in rows:
+        match = None
+        if row.role in REUSABLE_ROLES and not row.bundle and len(row.specs) == 1:
+            match = next((c for c, spec in zip(held["controller"], held["spec"], strict=True)
+                          if same_controller(row.specs[0], spec)), None)
+        got = bundle.trips[bundle.trips["controller"] == match] if match else None
+        why = "" if got is None else _stored_mismatch(got, [match], trips, run_ids, want_id)
+        if got is None or why:
+            if why:
+                print(f"{row.label}: not taken from the bundle {folder} ({why})", flush=True)
+            out.append(row)
+            continue
+        label = split_label(row.specs[0])[0]
+        out.append(Row(row.label, row.role, row.family, (label,), bundle=str(folder),
+                       bundle_labels=(match,)))
+        frames.append(got.drop(columns="run").assign(controller=label))
+    return out, (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame())
+
+
+def _stage_id_and_trips(opts: ReproOptions) -> tuple[str, set[tuple[int, int]]]:
+    """This stage's env config id and its test trips (setting, seed)."""
+    from envs.config import make_env_config
+    from toolkit.runner import config_id
+
+    scaled = options.scale(opts.quick, opts.map_kind)
+    trips = {(int(s), int(k)) for s in scaled["settings"] for k in scaled["seeds"]}
+    return config_id(make_env_config(scaled["env"])), trips
 
 
 def _stored_mismatch(got: pd.DataFrame, labels: Sequence[str], trips: set[tuple[int, int]],
