@@ -593,3 +593,59 @@ def test_running_again_resumes(run) -> None:
         assert len(run["second"][f]) == len(run["first"][f])
     assert len(run["seen"]) == run["n_first"]  # nothing trained or driven again
     assert {Path(p).name for p in run["again"]} == {Path(p).name for p in run["paths"]}
+
+
+def test_status_reads_where_the_run_stands(run, monkeypatch, tmp_path) -> None:
+    """``--status`` from the folder alone: the finished run's studies, units and trips; then a
+    copy with one unit cut back to a resumable state: its iterations and the CPU it has left
+    at its own rate so far."""
+    import shutil
+
+    from toolkit.repro import budget_status
+
+    monkeypatch.setattr(repro_options, "scale", _tiny_scale(repro_options.scale))
+    monkeypatch.setattr(repro_options, "budget_scale", _tiny_budget(repro_options.budget_scale))
+    text = budget_status.status_text(run["opts"])
+    for f in FAMILIES:
+        n = len(run["first"][f])
+        assert f"  {f}: {n} trials (" in text and "of 0.0015 CPU h" in text
+    units = budget_status.training_status(run["opts"])
+    assert [u.label for u in units] == ["LSTM-tuned", "LSTM-over-OSQP", "LSTM-over-OSQP.seed1",
+                                        "LSTM-over-OSQP.seed2"]
+    assert all(u.done and u.remaining_cpu_s == 0.0 for u in units)
+    n_trips = len(pd.read_parquet(run["dir"] / "comparison" / "results.parquet"))
+    assert f"finished: {n_trips} trips driven" in text
+    # a copy, one over-MPC seed as a killed sitting leaves it: 1 iteration of 4, 30 CPU s
+    opts = replace(run["opts"], out=tmp_path)
+    shutil.copytree(run["dir"], budget.stage_dir(opts))
+    for f in FAMILIES:  # the winners' records name their own folders: point them here
+        best = budget.stage_dir(opts) / f / "best.json"
+        best.write_text(best.read_text().replace(str(run["dir"]), str(budget.stage_dir(opts))))
+    seed = next(u for u in budget.plan_rows(opts, budget_status._winners(opts))[1]
+                if u.label == "LSTM-over-OSQP.seed1")
+    monkeypatch.setattr(budget_status, "_schedule", lambda unit: 4)
+    (seed.out / budget.TRAIN_CPU_JSON).write_text(json.dumps({"cpu_s": 30.0, "done": False}))
+    rewards = seed.out / "rewards.csv"
+    rewards.write_text("".join(rewards.read_text().splitlines(keepends=True)[:2]))
+    (budget.stage_dir(opts) / "comparison" / "results.parquet").unlink()  # killed mid-way
+    assert f"comparison:\n  {n_trips} trips driven so far" in budget_status.status_text(opts)
+    shutil.rmtree(budget.stage_dir(opts) / "comparison")
+    [u] = [u for u in budget_status.training_status(opts) if u.label == seed.label]
+    assert (u.iterations_done, u.iterations, u.done) == (1, 4, False)
+    assert u.remaining_cpu_s == pytest.approx(90.0)  # 3 iterations at 30 CPU s each
+    text = budget_status.status_text(opts, cores=2)
+    assert "LSTM-over-OSQP.seed1: 1 of 4 iterations, 0.01 CPU h so far; 0.03 CPU h to go" in text
+    assert "left: 0.03 CPU h of training, about 0.0 h on 2 cores" in text
+    assert text.endswith("comparison:\n  not started")
+
+
+def test_status_needs_the_budget_stage(tmp_path) -> None:
+    result = CliRunner().invoke(cli.app, ["repro", "--status", "--out", str(tmp_path)])
+    assert result.exit_code != 0
+    assert "--status: only the budget stage reports where its run stands" in result.output
+    result = CliRunner().invoke(cli.app, ["repro", "budget", "--status", "--quick", "--out",
+                                          str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert "ppo-lstm: not started" in result.output
+    assert "waits for every study's winner" in result.output
+    assert not any(tmp_path.iterdir())  # nothing written

@@ -64,6 +64,10 @@ def repro(
         "--budget-cpu-h", help="the budget stage's tuning budget, CPU hours per family (PPO's "
         f"training included), the same for every family; default {BUDGET_CPU_H_QUICK:g} with "
         f"--quick, {BUDGET_CPU_H_FULL:g} at the paper's scale", show_default=False)] = None,
+    status: Annotated[bool, typer.Option(
+        "--status", help="with the budget stage: print where its run in --out stands (each "
+        "study's trials and CPU hours, each training's iterations and the CPU hours it has "
+        "left, the trips driven) and exit; runs nothing")] = False,
 ) -> None:
     """Reproduce the paper's figures and print its claims with confidence intervals."""
     from toolkit.repro.options import ReproOptions, check_map
@@ -94,6 +98,19 @@ def repro(
         if "budget" not in (figure or []):
             fail(f"--budget-cpu-h = {budget_cpu_h!r}: it sets the budget stage's budget; name "
                  "the stage (sleepcruise repro budget --budget-cpu-h H)")
+    if status:
+        if "budget" not in (figure or []):
+            fail("--status: only the budget stage reports where its run stands; name it "
+                 "(sleepcruise repro budget --status)")
+        import os
+
+        from toolkit.repro.budget_status import status_text
+
+        typer.echo(status_text(ReproOptions(
+            out=out, quick=quick, workers=workers, map_kind=map_kind,
+            protocols=choices[protocol], oracle=oracle, retrain=retrain,
+            budget_cpu_h=budget_cpu_h), cores=os.cpu_count() or 1))
+        return
     paths = run(ReproOptions(out=out, quick=quick, workers=workers, map_kind=map_kind,
                              protocols=choices[protocol], oracle=oracle, retrain=retrain,
                              budget_cpu_h=budget_cpu_h),
