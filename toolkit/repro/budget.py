@@ -240,9 +240,9 @@ def mpc_seat(spec: str) -> str:
     return f"{name}:{','.join(f'{k}={v}' for k, v in opts.items())}" if opts else name
 
 
-#: iterations between the over-MPC agent's checkpoints: an iteration costs ~6 CPU s (Town07,
-#: measured), so a killed sitting loses at most ~2.5 CPU min a seed; a checkpoint is a
-#: small zip (an execution field: changing it keeps a run resumable)
+#: iterations between the over-MPC agent's checkpoints: an iteration costs 6–9 CPU s (Town07,
+#: measured), so a killed sitting loses at most ~4 CPU min a seed; a checkpoint is a 3 MB
+#: zip (an execution field: changing it keeps a run resumable)
 OVER_MPC_CHECKPOINT_EVERY = 25
 
 
