@@ -450,6 +450,11 @@ def compare(opts: ReproOptions, rows: Sequence[Row]) -> pd.DataFrame:
 
 
 # ------------------------------------------------------------------------------ outputs
+def trial_counts(states: dict[str, int]) -> str:
+    """A study's trials per state as text: ``"3 complete, 1 pruned"``."""
+    return ", ".join(f"{n} {state.lower()}" for state, n in sorted(states.items()))
+
+
 def caption(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
             trained: dict[str, dict[str, Any]], rows: Sequence[Row]) -> str:
     """What the table is: the budget per family and what each family spent, the retraining,
@@ -462,7 +467,7 @@ def caption(opts: ReproOptions, tuned: dict[str, dict[str, Any]],
     spent = []
     for family in b.families:
         rec = tuned[family]
-        states = ", ".join(f"{n} {s.lower()}" for s, n in sorted(rec["states"].items()))
+        states = trial_counts(rec["states"])
         note = ("; no complete trial, no row" if rec["best"] is None else
                 "; the winner is the defaults" if rec["best"].get("default") else "")
         spent.append(f"{family} {rec['cpu_s'] / 3600:.4f} ({states}{note})")

@@ -51,8 +51,7 @@ def study_lines(opts: ReproOptions) -> list[str]:
             lines.append(f"  {job.family}: not started (budget {job.budget_cpu_h:g} CPU h)")
             continue
         trials = pd.read_csv(csv)
-        counts = ", ".join(f"{n} {s.lower()}" for s, n in
-                           sorted(trials["state"].value_counts().items()))
+        counts = budget.trial_counts(trials["state"].value_counts().to_dict())
         complete = trials[trials["state"] == "COMPLETE"]
         best = (f"; best so far trial {int(complete.loc[complete['value'].idxmax(), 'trial'])}: "
                 f"{complete['value'].max():.3f}") if len(complete) else ""
