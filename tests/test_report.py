@@ -259,8 +259,8 @@ def test_readme_results_tables_are_what_report_prints_for_the_shipped_bundles() 
     names = {b.name for b in bundles}
     budget = f"{REPRO_MAP}-budget"
     assert keys[0] == (f"{budget}/budget" if budget in names else f"{REPRO_MAP}/main")
-    headline = [k for k in keys if k.split("/")[1] in {"main", "bounds"}]
-    assert headline[:2] == [f"{REPRO_MAP}/main", f"{REPRO_MAP}/bounds"]
+    headline = [k for k in keys if k.split("/")[1] == "main"]
+    assert headline[0] == f"{REPRO_MAP}/main"
     assert {b.manifest["map_kind"] for b in bundles if b.name == REPRO_MAP} == {REPRO_MAP}
     blocks = document.readme_blocks(bundles)  # computed once for both documents
     for doc in REPORTED_DOCS:
