@@ -504,6 +504,11 @@ def test_report_rebuilds_the_verdict_from_the_bundle(run) -> None:
     rows = pd.read_csv(run["dir"] / budget.ROWS_CSV)
     for label in rows["controller"]:
         assert f"`{label}`" in secs["budget"].table
+    # its trips column counts distinct trips, as the main table does, not trips x seeds
+    for r in rows.itertuples():
+        per_seed = r.n_trips // r.n_training_seeds
+        assert re.search(rf"^\| `{re.escape(str(r.controller).rstrip('*'))}` \| [^|]+ \| "
+                         rf"{r.n_training_seeds} \| {per_seed} \|", secs["budget"].table, re.M)
     # in the verdict's order (roles: tuned RL first), though the manifest sorts its keys
     labels = re.findall(r"^\| `([^`]+)` \|", secs["budget"].table, re.M)
     assert labels == [str(c).rstrip("*") for c in rows["controller"]]
