@@ -131,6 +131,12 @@ def seeds_per_row(results: pd.DataFrame) -> dict[str, int]:
     return {str(c): training_seeds(g) for c, g in pooled.groupby("controller", sort=False)}
 
 
+def distinct_trips(n_trips: int, n_training_seeds: int) -> int:
+    """The held-out trips a row covers: ``n_trips`` counts trips × seeds (every seed drives
+    them all); a table's ``trips`` column shows the trips, as the main table does."""
+    return int(n_trips) // max(int(n_training_seeds), 1)
+
+
 def _ci(mean: float, lo: float, hi: float) -> str:
     if math.isnan(mean):
         return "—"
@@ -148,7 +154,7 @@ def format_rows(rows: pd.DataFrame) -> str:
         ret = _ci(r.accumulated_reward_mean, r.accumulated_reward_lo, r.accumulated_reward_hi)
         lines.append(
             f"{r.controller + star:<22} {r.role:<26} {int(r.n_training_seeds):>5} "
-            f"{int(r.n_trips):>5}  {ret:<25} "
+            f"{distinct_trips(r.n_trips, r.n_training_seeds):>5}  {ret:<25} "
             f"{_ci(r.late_rate_route_mean, r.late_rate_route_lo, r.late_rate_route_hi):<25} "
             f"{_ci(r.wake_rate, r.wake_rate_lo, r.wake_rate_hi):<25} "
             f"{_ci(r.reward_regret, r.reward_regret_lo, r.reward_regret_hi)}")

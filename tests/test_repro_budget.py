@@ -163,7 +163,11 @@ def test_rows_pool_the_training_seeds_and_carry_the_regret() -> None:
     assert lstm["reward_regret"] == pytest.approx(0.9, abs=0.05)
     assert lstm["reward_regret_lo"] < lstm["reward_regret"] < lstm["reward_regret_hi"]
     assert np.isnan(table.set_index("controller").loc["Bound", "reward_regret"])
-    assert "LSTM-tuned*" in budget_verdict.format_rows(table)
+    text = budget_verdict.format_rows(table)
+    assert "LSTM-tuned*" in text
+    # the text table's trips column counts the trips (30), not trips x seeds (90)
+    lstm_line = next(line for line in text.splitlines() if line.startswith("LSTM-tuned*"))
+    assert lstm_line.split()[3:5] == ["3", "30"]
 
 
 def test_the_winners_become_rows_with_three_seeds(tmp_path) -> None:

@@ -123,9 +123,8 @@ def _budget_rows(bundle: Bundle, n_boot: int = DEFAULT_N_BOOT) -> pd.DataFrame:
     t = budget_verdict.row_table(bundle.trips, roles, spec.get("oracle"))
     return pd.DataFrame([{
         "controller": f"`{r.controller}`", "role": r.role,
-        # trips: distinct held-out trips, as in the main table (each seed drives them all)
         "seeds": int(r.n_training_seeds),
-        "trips": int(r.n_trips) // max(int(r.n_training_seeds), 1),
+        "trips": budget_verdict.distinct_trips(r.n_trips, r.n_training_seeds),
         "episode return (paper) [95 % CI]": tables.ci_text(
             r.accumulated_reward_mean, r.accumulated_reward_lo, r.accumulated_reward_hi),
         "late rate, whole route [95 % CI]": tables.ci_text(
