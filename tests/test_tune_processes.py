@@ -68,8 +68,10 @@ def test_killed_mid_trial_then_resumed_finishes_exactly_n(tmp_path) -> None:
         except Exception:  # the study is not created yet
             return False
         done = [t for t in trials if t.state in FINISHED]
+        # mid-trial: its owner recorded and its parameters drawn (the objective records the
+        # owner first, so a kill between the two would leave a trial with no params to retry)
         return len(done) >= 2 and any(t.state == TrialState.RUNNING and "pid" in t.user_attrs
-                                      for t in trials)
+                                      and t.params for t in trials)
 
     _wait_for(running_after_two)
     proc.send_signal(signal.SIGKILL)
